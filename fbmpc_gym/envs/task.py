@@ -1,0 +1,154 @@
+"""The polishing task: phases, position reference p̄(t) and force reference λ̄(t).
+
+One :class:`PolishingTask` is shared by the environment (rewards, metrics, observations) and
+the controllers (cost references): ``env.unwrapped.task`` is the only copy of the schedule.
+
+Phases (time-based, known to the controllers), defaults from the paper's reference setup:
+
+========  ==============  =====================================================================
+phase     times (s)       what the tool does
+========  ==============  =====================================================================
+REACH     [0, 0.5)        moves above the table towards ``contact_target``
+APPROACH  [0.5, 1)        comes down onto the table (controllers ramp their position weights)
+CONTACT   [1, 3)          pushes; λ̄ ramps 5 → 50 N over [1, 2) s, then holds 50 N
+CIRCLE    [3, 10]         draws a circle of radius 0.07 m at 3 rad/s while pushing 50 N
+========  ==============  =====================================================================
+
+The circle starts at the contact target and is centred ``circle_radius`` further along +x;
+it runs counter-clockwise seen from +z. The paper's reference implementation starts the circle
+from the *measured* tool position at t = 1 s; we start it from the reference position at that
+time, so that every controller and the metrics see the same deterministic p̄(t) (after the
+reach phase the two differ by the reach error, about a millimetre).
+
+All positions are of the ``contact`` frame (the centre of the tool's ball tip) in the world
+frame, in m. Forces follow the controllers' convention: λ is the force the table exerts on the
+tool, in N, whose component along the surface normal is positive while the tool pushes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+
+import numpy as np
+
+__all__ = ["Phase", "PolishingTask"]
+
+
+class Phase(enum.IntEnum):
+    """Task phase; the integer value is what observations carry."""
+
+    REACH = 0
+    APPROACH = 1
+    CONTACT = 2
+    CIRCLE = 3
+
+
+@dataclasses.dataclass(frozen=True)
+class PolishingTask:
+    """Phase schedule and references of the polishing task (s, m, N, rad/s).
+
+    The table geometry here is the *nominal* (untilted) one the controllers know; the env's
+    actual table may be tilted about world x through ``table_point``.
+    """
+
+    table_point: tuple[float, float, float] = (0.65, 0.0, 0.01)
+    """A point of the table surface, m (world); the tilt axis passes through it."""
+    tip_radius: float = 0.015
+    """Radius of the tool's ball tip, m: the contact frame sits this far above the surface."""
+    reach_end: float = 0.5
+    """End of the reach phase, s."""
+    approach_end: float = 1.0
+    """End of the approach phase and start of contact (contact models switch on), s."""
+    circle_start: float = 3.0
+    """Start of the circle phase, s; the metrics are computed from here on."""
+    duration: float = 10.0
+    """Episode length, s."""
+    force_ramp_end: float = 2.0
+    """End of the force ramp, s (it starts at ``approach_end``)."""
+    force_initial: float = 5.0
+    """Force reference at the start of contact, N."""
+    force_target: float = 50.0
+    """Force reference after the ramp and during the circle, N."""
+    circle_radius: float = 0.07
+    """Radius of the circle, m."""
+    circle_angular_speed: float = 3.0
+    """Angular speed along the circle, rad/s (counter-clockwise seen from +z)."""
+
+    def __post_init__(self) -> None:
+        times = (0.0, self.reach_end, self.approach_end, self.circle_start, self.duration)
+        if any(b < a for a, b in zip(times, times[1:])):
+            raise ValueError(
+                "phase times must satisfy 0 <= reach_end <= approach_end <= circle_start <= "
+                f"duration, got {times[1:]}"
+            )
+        if not self.approach_end <= self.force_ramp_end <= self.circle_start:
+            raise ValueError(
+                "force_ramp_end must lie in [approach_end, circle_start] = "
+                f"[{self.approach_end}, {self.circle_start}], got {self.force_ramp_end}"
+            )
+        for name in ("tip_radius", "circle_radius", "force_initial", "force_target"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+
+    @property
+    def contact_target(self) -> np.ndarray:
+        """Contact-frame position when touching the nominal table at ``table_point``, m."""
+        return np.array(self.table_point) + np.array([0.0, 0.0, self.tip_radius])
+
+    @property
+    def circle_center(self) -> np.ndarray:
+        """Centre of the circle, m (world)."""
+        return self.contact_target + np.array([self.circle_radius, 0.0, 0.0])
+
+    def phase(self, t: float) -> Phase:
+        """The phase at time ``t`` (s)."""
+        if t < self.reach_end:
+            return Phase.REACH
+        if t < self.approach_end:
+            return Phase.APPROACH
+        if t < self.circle_start:
+            return Phase.CONTACT
+        return Phase.CIRCLE
+
+    def in_contact_phase(self, t: float) -> bool:
+        """Whether the controllers' contact models are active at ``t`` (s): t >= approach_end."""
+        return t >= self.approach_end
+
+    def position_reference(self, t: float) -> np.ndarray:
+        """Reference position p̄(t) of the contact frame, m, shape (3,)."""
+        target = self.contact_target
+        if t < self.circle_start:
+            return target
+        angle = self.circle_angular_speed * (t - self.circle_start)
+        return self.circle_center - self.circle_radius * np.array(
+            [np.cos(angle), np.sin(angle), 0.0]
+        )
+
+    def velocity_reference(self, t: float) -> np.ndarray:
+        """Time derivative of p̄(t), m/s, shape (3,)."""
+        if t < self.circle_start:
+            return np.zeros(3)
+        angle = self.circle_angular_speed * (t - self.circle_start)
+        speed = self.circle_radius * self.circle_angular_speed
+        return speed * np.array([np.sin(angle), -np.cos(angle), 0.0])
+
+    def force_reference(self, t: float) -> float:
+        """Reference normal force λ̄(t), N: 0 before contact, then the ramp, then the target."""
+        if t < self.approach_end:
+            return 0.0
+        if t >= self.force_ramp_end:
+            return float(self.force_target)
+        ramp = (t - self.approach_end) / max(self.force_ramp_end - self.approach_end, 1e-12)
+        return float(self.force_initial + ramp * (self.force_target - self.force_initial))
+
+    def references(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vectorised references at ``times`` (s, shape (T,)).
+
+        :return: ``(p_ref, force_ref, phase)`` of shapes (T, 3) m, (T,) N and (T,) int.
+        """
+        times = np.asarray(times, dtype=float)
+        p_ref = np.array([self.position_reference(t) for t in times]).reshape(-1, 3)
+        force_ref = np.array([self.force_reference(t) for t in times])
+        phase = np.array([int(self.phase(t)) for t in times], dtype=int)
+        return p_ref, force_ref, phase
