@@ -1,0 +1,506 @@
+"""Tests of the OCP, the Gauss-Newton SQP and its code generation (toy models only)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+import warnings
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from fbmpc_gym.agents import codegen
+from fbmpc_gym.agents.ocp import OptimalControlProblem
+from fbmpc_gym.agents.solver import GaussNewtonSQP, SQPOptions, SolverStats, linearization_functions
+from fbmpc_gym.agents.toy_models import ToyArmModel
+
+EPS = np.finfo(float).eps
+
+MODEL_FACTORY = {
+    "pendulum": lambda: ToyArmModel(n_joints=1),
+    "two_link": lambda: ToyArmModel(n_joints=2),
+    "three_link_lowpass": lambda: ToyArmModel(n_joints=3, lowpass=True, dt=0.005),
+}
+
+
+@pytest.fixture(scope="session")
+def cache_dir(tmp_path_factory: pytest.TempPathFactory) -> str:
+    return str(tmp_path_factory.mktemp("fbmpc_codegen_cache"))
+
+
+def make_solver(model, horizon, cache_dir, **options) -> GaussNewtonSQP:
+    return GaussNewtonSQP(OptimalControlProblem(model, horizon), SQPOptions(cache_dir=cache_dir, **options))
+
+
+def start_state(model: ToyArmModel, angle: float = 0.8) -> np.ndarray:
+    x0 = np.zeros(model.nx)
+    x0[: model.n_joints] = angle
+    x0[model.n_joints : 2 * model.n_joints] = -0.5
+    return x0
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def numdiff(fun, z: np.ndarray) -> np.ndarray:
+    """Generic forward-difference Jacobian of fun: R^n -> R^m, step sqrt(eps) scaled."""
+    f0 = np.asarray(fun(z), dtype=float).ravel()
+    jac = np.empty((f0.size, z.size))
+    for i in range(z.size):
+        h = np.sqrt(EPS) * max(1.0, abs(z[i]))
+        zp = z.copy()
+        zp[i] += h
+        jac[:, i] = (np.asarray(fun(zp), dtype=float).ravel() - f0) / h
+    return jac
+
+
+def ipopt_solve(problem: OptimalControlProblem, x0, params, xs_init, us_init) -> tuple[float, np.ndarray]:
+    """The oracle: the same NLP through casadi.nlpsol('ipopt'), tight tolerance."""
+    n, nx, nu = problem.horizon, problem.nx, problem.nu
+    fns = problem.stage_functions()
+    X = ca.SX.sym("X", nx, n + 1)
+    U = ca.SX.sym("U", nu, n)
+    cost = 0
+    g = [X[:, 0] - x0]
+    for k in range(n):
+        r = fns.running_residual(X[:, k], U[:, k], params[k])
+        cost += 0.5 * ca.dot(r, r)
+        g.append(fns.dynamics(X[:, k], U[:, k], params[k]) - X[:, k + 1])
+    rn = fns.terminal_residual(X[:, n], params[n])
+    cost += 0.5 * ca.dot(rn, rn)
+    z = ca.vertcat(ca.vec(X), ca.vec(U))
+    solver = ca.nlpsol("oracle", "ipopt", {"x": z, "f": cost, "g": ca.vertcat(*g)},
+                       {"ipopt.tol": 1e-12, "ipopt.print_level": 0, "print_time": False})
+    z0 = np.concatenate([xs_init.ravel(), us_init.ravel()])
+    sol = solver(x0=z0, lbg=0, ubg=0)
+    assert solver.stats()["success"]
+    zs = np.asarray(sol["x"]).ravel()
+    us = zs[nx * (n + 1):].reshape(n, nu)
+    return float(sol["f"]), us
+
+
+# ----------------------------------------------------------------------------- options
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("max_iterations", 0), ("max_iterations", 2.5), ("kkt_tolerance", 0.0), ("kkt_tolerance", float("nan")),
+        ("regularization_min", 0.0), ("regularization_max", 1e-12), ("regularization_initial", 1e12),
+        ("regularization_factor", 1.0), ("line_search_step_lengths", ()), ("line_search_step_lengths", (0.5, 1.0)),
+        ("line_search_step_lengths", (1.5,)), ("armijo_coefficient", 0.5), ("merit_penalty_factor", 0.5),
+        ("merit_penalty_min", -1.0), ("backend", "gpu"), ("optimization_flag", "-O9"), ("compiler", ""),
+        ("cache_dir", 3),
+    ],
+)
+def test_options_validation_names_the_field(field, value):
+    with pytest.raises(ValueError, match=f"SQPOptions.{field}"):
+        SQPOptions(**{field: value})
+
+
+def test_options_defaults():
+    opts = SQPOptions()
+    assert opts.max_iterations == 8 and opts.kkt_tolerance == 1e-4 and opts.backend == "compiled"
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        opts.max_iterations = 3  # type: ignore[misc]
+
+
+def test_problem_validation():
+    with pytest.raises(ValueError, match="horizon"):
+        OptimalControlProblem(ToyArmModel(), 0)
+
+    class BadDynamics(ToyArmModel):
+        def discrete_dynamics(self, x, u, p):
+            return x[:1]
+
+    with pytest.raises(ValueError, match=r"discrete_dynamics must return shape \(4, 1\)"):
+        OptimalControlProblem(BadDynamics(), 3).stage_functions()
+
+
+# ----------------------------------------------------------------------------- derivatives
+
+
+@pytest.mark.parametrize("name", sorted(MODEL_FACTORY))
+def test_linearization_matches_finite_differences(name):
+    model = MODEL_FACTORY[name]()
+    problem = OptimalControlProblem(model, 3)
+    running, terminal = linearization_functions(problem)
+    rng = np.random.default_rng(0)
+    tol = EPS ** (1 / 3)
+    for _ in range(5):
+        x = rng.normal(size=model.nx)
+        u = rng.normal(size=model.nu)
+        p = np.array([rng.normal(), rng.normal(), 2.0])
+        f, fx, fu, r, rx, ru = (np.asarray(v) for v in running(x, u, p))
+        fd_fx = numdiff(lambda z: running(z, u, p)[0], x)
+        fd_fu = numdiff(lambda z: running(x, z, p)[0], u)
+        fd_rx = numdiff(lambda z: running(z, u, p)[3], x)
+        fd_ru = numdiff(lambda z: running(x, z, p)[3], u)
+        for analytic, fd in ((fx, fd_fx), (fu, fd_fu), (rx, fd_rx), (ru, fd_ru)):
+            np.testing.assert_allclose(analytic, fd, atol=tol, rtol=tol)
+        rn, rnx = (np.asarray(v) for v in terminal(x, p))
+        np.testing.assert_allclose(rnx, numdiff(lambda z: terminal(z, p)[0], x), atol=tol, rtol=tol)
+        # the linearisation is the model itself
+        fns = problem.stage_functions()
+        np.testing.assert_allclose(f.ravel(), np.asarray(fns.dynamics(x, u, p)).ravel(), atol=1e-14)
+
+
+def _dense_gauss_newton_qp(problem, xs, us, params, mu):
+    """Reference: the regularised Gauss-Newton QP in the variables (dx_1..dx_N, du_0..du_{N-1})."""
+    n, nx, nu = problem.horizon, problem.nx, problem.nu
+    running, terminal = linearization_functions(problem)
+    nz = n * nx + n * nu
+    ix = lambda k: slice((k - 1) * nx, k * nx)  # noqa: E731  (k >= 1)
+    iu = lambda k: slice(n * nx + k * nu, n * nx + (k + 1) * nu)  # noqa: E731
+    H = np.zeros((nz, nz))
+    g = np.zeros(nz)
+    A = np.zeros((n * nx, nz))
+    b = np.zeros(n * nx)
+    for k in range(n):
+        f, fx, fu, r, rx, ru = (np.asarray(v) for v in running(xs[k], us[k], params[k]))
+        r = r.ravel()
+        rows = slice(k * nx, (k + 1) * nx)
+        if k > 0:
+            H[ix(k), ix(k)] += rx.T @ rx
+            H[ix(k), iu(k)] += rx.T @ ru
+            H[iu(k), ix(k)] += ru.T @ rx
+            g[ix(k)] += rx.T @ r
+            A[rows, ix(k)] = fx
+        H[iu(k), iu(k)] += ru.T @ ru
+        g[iu(k)] += ru.T @ r
+        A[rows, iu(k)] = fu
+        A[rows, ix(k + 1)] = -np.eye(nx)
+        b[rows] = -(f.ravel() - xs[k + 1])
+    rn, rnx = (np.asarray(v) for v in terminal(xs[n], params[n]))
+    H[ix(n), ix(n)] += rnx.T @ rnx
+    g[ix(n)] += rnx.T @ rn.ravel()
+    H += mu * np.eye(nz)
+    kkt = np.block([[H, A.T], [A, np.zeros((n * nx, n * nx))]])
+    sol = np.linalg.solve(kkt, np.concatenate([-g, b]))
+    dz, nu_mult = sol[:nz], sol[nz:]
+    dxs = np.vstack([np.zeros(nx), dz[: n * nx].reshape(n, nx)])
+    dus = dz[n * nx:].reshape(n, nu)
+    # KKT multipliers of f_k(x_k, u_k) - x_{k+1} = 0 (sign: L = cost + lambda^T (f - x_next))
+    lams = nu_mult.reshape(n, nx)
+    return dxs, dus, lams
+
+
+@pytest.mark.parametrize("mu", [1e-9, 1e-2])
+def test_riccati_step_matches_dense_qp(cache_dir, mu):
+    model = ToyArmModel(n_joints=2)
+    solver = make_solver(model, 4, cache_dir)
+    rng = np.random.default_rng(1)
+    xs = rng.normal(size=(5, model.nx))  # with gaps
+    us = rng.normal(size=(4, model.nu))
+    params = model.default_params(4)
+    out = solver.evaluate_iteration(xs, us, params, mu)
+    dxs, dus, lams = _dense_gauss_newton_qp(solver.problem, xs, us, params, mu)
+    np.testing.assert_allclose(out["dxs"], dxs, atol=1e-9)
+    np.testing.assert_allclose(out["dus"], dus, atol=1e-9)
+    np.testing.assert_allclose(out["multipliers"][1:], lams, atol=1e-8)
+
+
+def test_kkt_definition(cache_dir):
+    """kkt = max(|grad_x L| over x_1..x_N, |grad_u L|, |gaps|) with the returned multipliers."""
+    model = ToyArmModel(n_joints=2)
+    solver = make_solver(model, 4, cache_dir)
+    problem = solver.problem
+    rng = np.random.default_rng(2)
+    xs = rng.normal(size=(5, model.nx))
+    us = rng.normal(size=(4, model.nu))
+    params = model.default_params(4)
+    out = solver.evaluate_iteration(xs, us, params, 1e-9)
+    lam = out["multipliers"]
+    running, terminal = linearization_functions(problem)
+    stat, gaps = 0.0, 0.0
+    for k in range(4):
+        f, fx, fu, r, rx, ru = (np.asarray(v) for v in running(xs[k], us[k], params[k]))
+        gu = ru.T @ r.ravel() + fu.T @ lam[k + 1]
+        stat = max(stat, np.abs(gu).max())
+        if k > 0:
+            stat = max(stat, np.abs(rx.T @ r.ravel() + fx.T @ lam[k + 1] - lam[k]).max())
+        gaps = max(gaps, np.abs(f.ravel() - xs[k + 1]).max())
+    rn, rnx = (np.asarray(v) for v in terminal(xs[4], params[4]))
+    stat = max(stat, np.abs(rnx.T @ rn.ravel() - lam[4]).max())
+    assert out["stationarity"] == pytest.approx(stat, rel=1e-9, abs=1e-12)
+    assert out["gap_norm"] == pytest.approx(gaps, rel=1e-12)
+    assert out["kkt"] == pytest.approx(max(stat, gaps), rel=1e-9)
+    cost, _ = problem.evaluate(xs, us, params)
+    assert out["cost"] == pytest.approx(cost, rel=1e-12)
+
+
+# ----------------------------------------------------------------------------- oracle
+
+
+@pytest.mark.parametrize("name", ["pendulum", "two_link", "three_link_lowpass"])
+def test_converged_solution_matches_ipopt(cache_dir, name):
+    model = MODEL_FACTORY[name]()
+    horizon = 10
+    solver = make_solver(model, horizon, cache_dir, max_iterations=200, kkt_tolerance=1e-10)
+    x0 = start_state(model)
+    params = model.default_params(horizon)
+    params[:, 0] = np.linspace(0.2, 0.4, horizon + 1)  # time-varying reference
+    stats = solver.solve(x0, params)
+    assert stats.status == "converged", stats
+    xs_init, us_init = np.tile(x0, (horizon + 1, 1)), np.zeros((horizon, model.nu))
+    cost_ref, us_ref = ipopt_solve(solver.problem, x0, params, xs_init, us_init)
+    assert abs(stats.cost - cost_ref) <= 1e-5
+    np.testing.assert_allclose(solver.us[0], us_ref[0], atol=1e-5)
+    assert stats.gap_norm <= 1e-10
+
+
+# ----------------------------------------------------------------------------- backends, cache
+
+
+def test_compiled_and_vm_agree(cache_dir):
+    model = ToyArmModel(n_joints=3, lowpass=True, dt=0.005)
+    compiled = make_solver(model, 5, cache_dir)
+    vm = make_solver(model, 5, cache_dir, backend="vm")
+    assert compiled.backend == "compiled" and vm.backend == "vm" and vm.library is None
+    params = model.default_params(5)
+    x = start_state(model)
+    for i in range(6):
+        a, b = compiled.solve(x, params), vm.solve(x, params)
+        assert a.status == b.status and a.iterations == b.iterations
+        np.testing.assert_allclose(compiled.xs, vm.xs, atol=1e-10, rtol=0)
+        np.testing.assert_allclose(compiled.us, vm.us, atol=1e-10, rtol=0)
+        assert a.cost == pytest.approx(b.cost, abs=1e-10)
+        x = compiled.xs[1] + 0.01 * np.cos(i)
+
+
+def test_cache_hit_on_second_construction(tmp_path):
+    model = ToyArmModel(n_joints=2)
+    before = codegen.compilation_count()
+    first = make_solver(model, 3, str(tmp_path))
+    assert first.library is not None and not first.library.from_cache
+    assert codegen.compilation_count() == before + 1
+    mtime = first.library.path.stat().st_mtime_ns
+    # options that do not change the compiled graph share the library
+    second = make_solver(model, 3, str(tmp_path), max_iterations=3, kkt_tolerance=1e-6)
+    assert second.library.from_cache and second.library.path == first.library.path
+    assert codegen.compilation_count() == before + 1
+    assert first.library.path.stat().st_mtime_ns == mtime
+    assert len(list(tmp_path.glob("*.so"))) == 1
+    # another process hits the same cache entry
+    script = (
+        "from fbmpc_gym.agents.ocp import OptimalControlProblem\n"
+        "from fbmpc_gym.agents.solver import GaussNewtonSQP, SQPOptions\n"
+        "from fbmpc_gym.agents.toy_models import ToyArmModel\n"
+        f"s = GaussNewtonSQP(OptimalControlProblem(ToyArmModel(n_joints=2), 3), SQPOptions(cache_dir={str(tmp_path)!r}))\n"
+        "print(s.library.from_cache, s.library.path)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["True", str(first.library.path)]
+    # a different graph (another horizon) is another library
+    third = make_solver(model, 4, str(tmp_path))
+    assert not third.library.from_cache and third.library.path != first.library.path
+
+
+@pytest.mark.parametrize("compiler", ["fbmpc-no-such-compiler", "false"])
+def test_vm_fallback_warns_with_slowdown(cache_dir, compiler):
+    model = ToyArmModel(n_joints=1)
+    with pytest.warns(RuntimeWarning, match="virtual machine.*slower"):
+        solver = make_solver(model, 3, cache_dir, compiler=compiler)
+    assert solver.backend == "vm"
+    stats = solver.solve(start_state(model), model.default_params(3))
+    assert stats.status == "converged"
+
+
+# ----------------------------------------------------------------------------- solve loop
+
+
+def test_warm_start_is_the_shifted_previous_solution(cache_dir):
+    model = ToyArmModel(n_joints=2)
+    params = model.default_params(5)
+    a = make_solver(model, 5, cache_dir)
+    b = make_solver(model, 5, cache_dir)
+    x0 = start_state(model)
+    a.solve(x0, params)
+    xs_prev, us_prev = a.xs.copy(), a.us.copy()
+    xs_shift, us_shift = a.shifted_warm_start()
+    np.testing.assert_array_equal(xs_shift[:-1], xs_prev[1:])
+    np.testing.assert_array_equal(xs_shift[-1], xs_prev[-1])
+    np.testing.assert_array_equal(us_shift[:-1], us_prev[1:])
+    np.testing.assert_array_equal(us_shift[-1], us_prev[-1])
+    x1 = xs_prev[1] + 0.01
+    sa = a.solve(x1, params)  # implicit warm start
+    sb = b.solve(x1, params, xs_shift, us_shift)  # explicit
+    assert sa.iterations == sb.iterations
+    np.testing.assert_array_equal(a.xs, b.xs)
+    np.testing.assert_array_equal(a.us, b.us)
+    # the warm start pays: fewer iterations than a cold start
+    cold = make_solver(model, 5, cache_dir)
+    assert sa.iterations <= cold.solve(x1, params).iterations
+    # reset: back to x0 repeated and zero controls
+    a.reset()
+    sa = a.solve(x1, params)
+    sb = b.solve(x1, params, np.tile(x1, (6, 1)), np.zeros((5, model.nu)))
+    np.testing.assert_array_equal(a.xs, b.xs)
+    assert a.xs[0].tolist() == x1.tolist()
+
+
+def test_kkt_stop_and_iteration_budget(cache_dir):
+    model = ToyArmModel(n_joints=2)
+    params = model.default_params(5)
+    x0 = start_state(model)
+    # a huge tolerance stops at the first linearisation, before any step
+    loose = make_solver(model, 5, cache_dir, kkt_tolerance=1e6)
+    stats = loose.solve(x0, params)
+    assert stats.status == "converged" and stats.iterations == 1 and stats.step_length == 0.0
+    np.testing.assert_array_equal(loose.xs, np.tile(x0, (6, 1)))
+    np.testing.assert_array_equal(loose.us, 0.0)
+    # the default stops as soon as kkt <= 1e-4, and the returned iterate is the one tested
+    solver = make_solver(model, 5, cache_dir)
+    stats = solver.solve(x0, params)
+    assert stats.status == "converged" and stats.kkt <= 1e-4 and stats.iterations <= 8
+    check = solver.evaluate_iteration(solver.xs, solver.us, params, 1e-9)
+    assert check["kkt"] == pytest.approx(stats.kkt, rel=1e-9)
+    assert check["cost"] == pytest.approx(stats.cost, rel=1e-12)
+    # one iteration less than needed -> max_iterations, still a usable (finite) iterate
+    short = make_solver(model, 5, cache_dir, max_iterations=stats.iterations - 1)
+    s2 = short.solve(x0, params)
+    assert s2.status == "max_iterations" and s2.iterations == stats.iterations - 1
+    assert np.isfinite(short.xs).all() and s2.cost == pytest.approx(short.problem.evaluate(short.xs, short.us, params)[0])
+    assert isinstance(s2, SolverStats) and s2.solve_time_s > 0
+
+
+def test_regularization_decreases_after_accepted_steps(cache_dir):
+    model = ToyArmModel(n_joints=2)
+    solver = make_solver(model, 5, cache_dir, regularization_initial=1e-3, regularization_min=1e-8)
+    stats = solver.solve(start_state(model), model.default_params(5))
+    assert stats.status == "converged"
+    assert stats.regularization == pytest.approx(1e-3 / 10 ** (stats.iterations - 1))
+
+
+def test_shape_errors_name_the_argument(cache_dir):
+    model = ToyArmModel(n_joints=2)
+    solver = make_solver(model, 5, cache_dir)
+    params = model.default_params(5)
+    x0 = start_state(model)
+    with pytest.raises(ValueError, match=r"x0 must have shape \(4,\)"):
+        solver.solve(x0[:3], params)
+    with pytest.raises(ValueError, match=r"x0 must be finite"):
+        solver.solve(np.full(4, np.nan), params)
+    with pytest.raises(ValueError, match=r"params must have shape \(6, 3\)"):
+        solver.solve(x0, params[:5])
+    with pytest.raises(ValueError, match=r"xs_init must have shape \(6, 4\)"):
+        solver.solve(x0, params, xs_init=np.zeros((5, 4)))
+    with pytest.raises(ValueError, match=r"us_init must have shape \(5, 2\)"):
+        solver.solve(x0, params, us_init=np.zeros(5))
+    with pytest.raises(TypeError, match="x0"):
+        solver.solve(object(), params)
+
+
+@pytest.mark.parametrize("row", [0, 3, 5])
+def test_nan_params_fail_without_raising(cache_dir, row):
+    model = ToyArmModel(n_joints=2)
+    solver = make_solver(model, 5, cache_dir)
+    params = model.default_params(5)
+    x0 = start_state(model)
+    solver.solve(x0, params)
+    good_xs, good_us = solver.shifted_warm_start()
+    bad = params.copy()
+    bad[row, 2] = np.nan
+    stats = solver.solve(x0, bad)
+    assert stats.status == "failed" and "non-finite" in stats.message
+    assert np.isfinite(solver.xs).all() and np.isfinite(solver.us).all()
+    good_xs[0] = x0
+    np.testing.assert_array_equal(solver.xs, good_xs)  # the last good iterate is kept
+    np.testing.assert_array_equal(solver.us, good_us)
+    # and the solver recovers on the next good problem
+    assert solver.solve(x0, params).status == "converged"
+
+
+class KinkModel:
+    """A residual sqrt(|x|) whose derivative is NaN at x = 0 (value finite)."""
+
+    nx, nu, n_params = 1, 1, 0
+
+    def discrete_dynamics(self, x, u, p):
+        return x + 0.1 * u
+
+    def running_residual(self, x, u, p):
+        return ca.vertcat(ca.sqrt(ca.fabs(x[0])), u)
+
+    def terminal_residual(self, x, p):
+        return ca.sqrt(ca.fabs(x[0]))
+
+
+def test_non_finite_derivatives_raise_regularization_then_fail(cache_dir):
+    solver = make_solver(KinkModel(), 3, cache_dir, regularization_max=1e-5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        stats = solver.solve(np.zeros(1), np.zeros((4, 0)))
+    assert stats.status == "failed" and "non-finite step" in stats.message
+    assert stats.regularization > 1e-5  # it was raised by factors of 10 before giving up
+    assert stats.iterations == 5  # 1e-9 -> 1e-8 ... 1e-4 > max
+    assert np.isfinite(solver.xs).all() and np.isfinite(solver.us).all()
+
+
+def test_feedback_gains_shape(cache_dir):
+    model = ToyArmModel(n_joints=2)
+    solver = make_solver(model, 5, cache_dir)
+    solver.solve(start_state(model), model.default_params(5))
+    assert solver.feedback_gains.shape == (model.nu, model.nx)
+    out = solver.evaluate_iteration(solver.xs, solver.us, model.default_params(5), 1e-9)
+    np.testing.assert_allclose(solver.feedback_gains, out["K0"], atol=1e-10)
+
+
+class DoubleWellModel:
+    """x+ = x + u with the residual p (x^2 - 1): Gauss-Newton overshoots near x = 0."""
+
+    nx, nu, n_params = 1, 1, 1
+
+    def discrete_dynamics(self, x, u, p):
+        return x + u
+
+    def running_residual(self, x, u, p):
+        return ca.vertcat(p[0] * (x[0] ** 2 - 1), 0.1 * u)
+
+    def terminal_residual(self, x, p):
+        return p[0] * (x[0] ** 2 - 1)
+
+
+@pytest.mark.parametrize("backend", ["compiled", "vm"])
+def test_line_search_picks_the_first_armijo_step(cache_dir, backend):
+    solver = make_solver(DoubleWellModel(), 3, cache_dir, backend=backend)
+    problem = solver.problem
+    params = np.full((4, 1), 3.0)
+    xs, us = np.full((4, 1), 0.05), np.zeros((3, 1))
+    xs[2] = 0.3  # with gaps
+    out = solver.evaluate_iteration(xs, us, params, 1e-9)
+    c = out["merit_penalty"]
+
+    def merit(a):
+        cost, gaps = problem.evaluate(xs + a * out["dxs"], us + a * out["dus"], params)
+        return cost + c * np.abs(gaps).sum()
+
+    phi0 = merit(0.0)
+    assert out["merit"] == pytest.approx(phi0, rel=1e-12)
+    assert c >= 1.1 * np.abs(out["multipliers"][1:]).max() * (1 - 1e-12)
+    # directional derivative of the merit along the step, by finite differences
+    h = 1e-7
+    assert out["dphi"] == pytest.approx((merit(h) - phi0) / h, rel=1e-4)
+    accepted = [a for a in (1.0, 0.5, 0.25, 0.125) if merit(a) <= phi0 + 1e-4 * a * min(out["dphi"], 0) + 1e-12 * (1 + abs(phi0))]
+    assert accepted and accepted[0] < 1.0  # the full step is rejected here: backtracking ran
+    assert out["step_length"] == accepted[0]
+    assert out["cost_new"] == pytest.approx(problem.evaluate(xs + accepted[0] * out["dxs"], us + accepted[0] * out["dus"], params)[0])
+    np.testing.assert_allclose(out["xs_new"], xs + accepted[0] * out["dxs"], atol=1e-15)
+    stats = solver.solve(np.array([0.05]), params, xs, us)
+    assert stats.status == "converged"
+
+
+def test_rejected_step_raises_regularization(cache_dir):
+    # only the full step is tried: it is rejected at the first iteration, mu goes up x10
+    solver = make_solver(DoubleWellModel(), 3, cache_dir, line_search_step_lengths=(1.0,), max_iterations=1)
+    params = np.full((4, 1), 3.0)
+    xs, us = np.full((4, 1), 0.05), np.zeros((3, 1))
+    stats = solver.solve(np.array([0.05]), params, xs, us)
+    assert stats.status == "max_iterations" and stats.step_length == 0.0
+    assert stats.regularization == pytest.approx(1e-8)
+    np.testing.assert_array_equal(solver.xs, xs)  # nothing accepted: the iterate is unchanged
+    more = make_solver(DoubleWellModel(), 3, cache_dir, line_search_step_lengths=(1.0,), max_iterations=50)
+    assert more.solve(np.array([0.05]), params, xs, us).status == "converged"
