@@ -1,0 +1,90 @@
+"""Speed of the polishing env: env steps/s with a gravity-compensation policy, raw ``mj_step``/s
+for the same scene, and their ratio.
+
+Run: ``.venv/bin/python benchmarks/env_speed.py [--steps 20000] [--variant force]``.
+Goals (issue 2): >= 10,000 env steps/s, and an env step costing at most 2x its 4 physics steps.
+The env is timed unwrapped (the object the agents step) and through ``gym.make`` (with
+Gymnasium's TimeLimit/OrderEnforcing/PassiveEnvChecker wrappers). The policy's own cost (a
+Pinocchio gravity computation) is timed separately and excluded from the env figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pinocchio as pin
+
+import fbmpc_gym  # noqa: F401  (registers the env)
+from fbmpc_gym.envs.polishing_env import CYCLES_PER_STEP
+
+
+def _time_env(env: gym.Env, n_steps: int, gravity) -> tuple[float, float]:
+    """Seconds spent in env.step and in the policy over n_steps (resetting as needed)."""
+    obs, _ = env.reset(seed=0)
+    t_env = t_pol = 0.0
+    for _ in range(n_steps):
+        t0 = time.perf_counter()
+        action = gravity(obs["q"])
+        t1 = time.perf_counter()
+        obs, _, terminated, truncated, _ = env.step(action)
+        t2 = time.perf_counter()
+        t_pol += t1 - t0
+        t_env += t2 - t1
+        if terminated or truncated:
+            obs, _ = env.reset()
+    return t_env, t_pol
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=20000, help="env steps to time")
+    parser.add_argument("--variant", default="force", help="state_variant of the env")
+    parser.add_argument("--contact", default="viscoelastic", help="contact model")
+    args = parser.parse_args()
+
+    env = gym.make(
+        "fbmpc_gym/IiwaPolishing-v0", state_variant=args.variant, contact=args.contact
+    )
+    raw = env.unwrapped
+    pmodel = raw.robot.pinocchio_model()
+    pdata = pmodel.createData()
+
+    def gravity(q: np.ndarray) -> np.ndarray:
+        return pin.computeGeneralizedGravity(pmodel, pdata, q)
+
+    _time_env(raw, 500, gravity)  # warm-up
+    t_raw, t_pol = _time_env(raw, args.steps, gravity)
+    t_made, _ = _time_env(env, args.steps, gravity)
+
+    # Raw physics of the same scene and state distribution: a gravity-compensated arm.
+    model, data = raw.model, mujoco.MjData(raw.model)
+    nq = raw.robot.nq
+    data.qpos[:nq] = raw.robot.q0
+    mujoco.mj_forward(model, data)
+    data.ctrl[:nq] = data.qfrc_bias[:nq]
+    n_phys = args.steps * CYCLES_PER_STEP
+    t0 = time.perf_counter()
+    for _ in range(n_phys):
+        mujoco.mj_step(model, data)
+    t_phys = time.perf_counter() - t0
+
+    step_us = 1e6 * t_raw / args.steps
+    made_us = 1e6 * t_made / args.steps
+    phys_us = 1e6 * t_phys / n_phys
+    print(f"scene: contact={args.contact}, state_variant={args.variant}, "
+          f"{CYCLES_PER_STEP} physics steps per env step")
+    print(f"env steps/s (unwrapped)      : {1e6 / step_us:10.0f}   ({step_us:6.1f} us/step)")
+    print(f"env steps/s (gym.make)       : {1e6 / made_us:10.0f}   ({made_us:6.1f} us/step)")
+    print(f"mj_step/s (same scene)       : {1e6 / phys_us:10.0f}   ({phys_us:6.2f} us/step)")
+    print(f"policy (pin gravity) us/call : {1e6 * t_pol / args.steps:10.2f}   (excluded)")
+    ratio = step_us / (CYCLES_PER_STEP * phys_us)
+    print(f"ratio env step / {CYCLES_PER_STEP} mj_steps : {ratio:10.2f}   "
+          f"(gym.make: {made_us / (CYCLES_PER_STEP * phys_us):.2f}; goal <= 2)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,628 @@
+"""The polishing environment: a torque-controlled iiwa 14 pushing 50 N on a tilted table while
+drawing a circle (paper Section VI)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Sequence
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from fbmpc_gym.envs.perturbations import (
+    SIM_DT,
+    ActuationConfig,
+    PerturbedPlant,
+    SensingConfig,
+    TorqueControlConfig,
+    preset as get_preset,
+)
+from fbmpc_gym.envs.scene import (
+    CONTACT_MODELS,
+    ContactParams,
+    build_scene,
+    set_table_tilt,
+    table_normal,
+    table_tangents,
+    tip_contact_force,
+)
+from fbmpc_gym.envs.task import Phase, PolishingTask
+from fbmpc_gym.robot import ALL_JOINTS, load_robot
+
+__all__ = ["IiwaPolishingEnv", "STATE_VARIANTS"]
+
+STATE_VARIANTS: tuple[str, ...] = ("classical", "torque", "force")
+MAX_TILT_DEG = 15.0
+CONTROL_DT = 0.002
+CYCLES_PER_STEP = int(round(CONTROL_DT / SIM_DT))
+CONTACT_THRESHOLD_N = 1e-3
+"""Normal force above which the tool counts as in contact, N (the paper's γ)."""
+
+# Perturbation arguments of the constructor -> (config, field).
+_PERTURBATION_ARGS: dict[str, tuple[str, str]] = {
+    "sensing_delay": ("sensing", "delay_steps"),
+    "q_noise_std": ("sensing", "q_noise_std"),
+    "dq_noise_std": ("sensing", "dq_noise_std"),
+    "torque_noise_std": ("sensing", "torque_noise_std"),
+    "force_noise_std": ("sensing", "force_noise_std"),
+    "measurement_averaging": ("sensing", "averaging"),
+    "actuation_gain_range": ("actuation", "gain_range"),
+    "actuation_offset_range": ("actuation", "offset_range"),
+    "actuation_noise_std": ("actuation", "torque_noise_std"),
+    "static_friction": ("actuation", "static_friction"),
+    "viscous_friction": ("actuation", "viscous_friction"),
+    "actuation_delay": ("actuation", "delay_steps"),
+    "ocp_delay": ("actuation", "ocp_delay"),
+    "pid_kp": ("torque_control", "kp"),
+    "pid_ki": ("torque_control", "ki"),
+    "pid_kd": ("torque_control", "kd"),
+}
+
+
+class IiwaPolishingEnv(gym.Env):
+    r"""
+    ## Description
+    A KUKA LBR iiwa 14 R820 (MuJoCo, 6 torque-controlled joints by default, A7 locked at 0)
+    carries a polishing tool with a 6-axis force/torque sensor at the flange and a 15 mm ball
+    tip. The task (paper Section VI, :class:`~fbmpc_gym.envs.task.PolishingTask`, also
+    ``env.unwrapped.task``): reach the table point (0.65, 0, 0.01) m [0, 0.5) s, approach
+    [0.5, 1) s, push with a force ramping 5 → 50 N over [1, 2) s, then draw a circle of radius
+    0.07 m at 3 rad/s from t = 3 s while pushing 50 N, for 10 s. The table is tilted by an
+    angle θ about world x through the table point, unknown to the controller (drawn at reset).
+
+    The contact has real force dynamics (a compliant tip: K = 1e4 N/m, B = 1e2 N·s/m, μ = 0.5,
+    see :mod:`fbmpc_gym.envs.scene`), and the robot is seen through the paper's sensing,
+    actuation and low-level torque-control models (Eq. 30-33,
+    :mod:`fbmpc_gym.envs.perturbations`): noisy, delayed measurements; actuation gain a and
+    offset b drawn per episode, friction, noise and delays; an optional 1 kHz torque PID; the
+    desired torque takes effect after an OCP delay δo = 5 ms.
+
+    One ``step`` is one control period of 2 ms (500 Hz, ``env.unwrapped.dt``) made of 4
+    simulation steps of 0.5 ms (``env.unwrapped.sim_dt``).
+
+    ## Action Space
+    ``Box(-τmax, τmax, (nq,), float64)``: the desired joint torque τd, N·m, one per active
+    joint in ``robot.joint_names`` order, bounded by the torque limits τmax = (320, 320, 176,
+    176, 110, 40[, 40]) N·m (``env.unwrapped.torque_limits``). Out-of-range components are
+    clipped (counted in ``info["clipped_action"]``); NaN, inf or a wrong shape raise a
+    ``ValueError``.
+
+    ## Observation Space
+    A flat ``Dict`` (keys in the order of ``observation_space``, which sorts them;
+    ``env.unwrapped.observation_structure`` maps key -> size). All entries are float64 arrays.
+
+    | Key         | Size | Variants  | Observation                                              | Unit  |
+    |-------------|------|-----------|----------------------------------------------------------|-------|
+    | `q`         | nq   | all       | measured joint positions q̂ = q(t − δs) + νq              | rad   |
+    | `dq`        | nq   | all       | measured joint velocities dq̂ = dq(t − δs) + νdq          | rad/s |
+    | `tau`       | nq   | torque    | measured joint torque τ̂ (the applied torque, Eq. 31)     | N·m   |
+    | `force`     | 3    | force     | measured contact force λ̂, world frame, force of the table on the tool (F/T sensor, tool weight removed): its z component is positive while the tool pushes down | N |
+    | `time`      | 1    | all       | time since reset                                         | s     |
+    | `p_ref`     | 3    | all       | position reference p̄(t) of the contact frame, world     | m     |
+    | `force_ref` | 1    | all       | normal-force reference λ̄(t)                             | N     |
+    | `phase`     | 1    | all       | task phase, the int of :class:`~fbmpc_gym.envs.task.Phase` (0 reach, 1 approach, 2 contact, 3 circle) | - |
+
+    ## Rewards
+    The reward is ``reward_position + reward_force + reward_ctrl`` (each in ``info``):
+
+    - ``reward_position = -position_weight * ‖e_t‖``, with e_t (m) the tool position minus p̄
+      in the tangent axes of the actual (tilted) table;
+    - ``reward_force = -force_weight * |λn − λ̄|`` from the contact phase on (t ≥ 1 s), 0
+      before, with λn the true normal force (N). Breaking contact costs ``force_weight * λ̄``.
+    - ``reward_ctrl = -ctrl_cost_weight * Σ (τd,i / τmax,i)²`` on the clipped action.
+
+    ## Starting State
+    q = q0 = (0, π/3, 0, −1.13446, 0.2, π/4[, 0]) rad, dq = 0 (the tool above the table). The
+    tilt θ, the actuation gain a ~ U[0.8, 1.2] and offset b ~ U[−2, 2] N·m per joint (paper
+    preset) and all noise are drawn from ``self.np_random``. ``reset(options=...)`` fixes
+    ``"tilt_deg"`` (deg), ``"bias_a"``, ``"bias_b"`` (N·m; a number or nq numbers) and
+    ``"noise_seed"`` (int: the noise comes from its own generator).
+
+    ## Episode End
+    Termination (``info["termination_reason"]``): ``"non_finite_state"`` (NaN/inf, or MuJoCo
+    detected an unstable acceleration), ``"joint_limit"`` (a joint outside its range) or
+    ``"contact_force_limit"`` (true normal force above ``max_contact_force``, default 500 N,
+    about 2.4× the paper's largest observed force). Truncation: ``gym.make`` adds a 10 s time
+    limit (``max_episode_steps=5000``).
+
+    ## Arguments
+    Perturbation arguments left at ``None`` take the value of ``preset`` (columns "paper" and
+    "reference"); see :mod:`fbmpc_gym.envs.perturbations` for the model.
+
+    | Parameter                | Type        | Default          | paper | reference | Description |
+    |--------------------------|-------------|------------------|-------|-----------|-------------|
+    | `state_variant`          | str         | `"force"`        |       |           | `"classical"`, `"torque"` or `"force"`: which measurement the observation adds |
+    | `torque_pid`             | bool        | `True`           |       |           | low-level torque PID (Eq. 33) on or off |
+    | `tilt_deg`               | float, tuple, None | `None`    |       |           | table tilt θ, deg: fixed, a (low, high) uniform range, or None for (−6, 6); within [−15, 15] |
+    | `contact`                | str         | `"viscoelastic"` |       |           | `"viscoelastic"` (compliant tip) or `"mujoco_soft"` (native soft contact, feedthrough) |
+    | `contact_stiffness`      | float       | `10000.0`        |       |           | static contact stiffness K, N/m |
+    | `contact_damping`        | float       | `100.0`          |       |           | contact damping B, N·s/m (reference implementation: 500) |
+    | `contact_friction`       | float       | `0.5`            |       |           | sliding friction coefficient μ |
+    | `robot_variant`          | str         | `"drake"`        |       |           | inertial variant of :func:`~fbmpc_gym.robot.load_robot` |
+    | `locked_joints`          | tuple       | `("A7",)`        |       |           | joints locked at 0; `()` gives 7 joints |
+    | `preset`                 | str         | `"paper"`        |       |           | `"paper"` or `"reference"`: defaults of the arguments below |
+    | `sensing_delay`          | int, None   | `None`           | 1     | 0         | δs, simulation cycles (0.5 ms) |
+    | `q_noise_std`            | float, None | `None`           | 0.001 | 0.001     | σq, rad |
+    | `dq_noise_std`           | float, None | `None`           | 0.001 | 0.001     | σdq, rad/s |
+    | `torque_noise_std`       | float, None | `None`           | 0.0   | 0.0       | extra noise on the measured τ̂, N·m |
+    | `force_noise_std`        | float, None | `None`           | 0.01  | 0.01      | σλ, N |
+    | `measurement_averaging`  | int, None   | `None`           | 1     | 4         | cycles averaged per observation |
+    | `actuation_gain_range`   | tuple, None | `None`           | (0.8, 1.2) | (0.8, 1.2) | range of a |
+    | `actuation_offset_range` | tuple, None | `None`           | (-2.0, 2.0) | (2.0, 2.0) | range of b, N·m |
+    | `actuation_noise_std`    | float, tuple, None | `None`    | (0.03, 0.03, 0.02, 0.02, 0.01, 0.01, 0.01) | same | ντ std, N·m (one number or 7 for A1..A7) |
+    | `static_friction`        | float, None | `None`           | 1.0   | 1.0       | μs, N·m |
+    | `viscous_friction`       | float, None | `None`           | 0.5   | 0.5       | μv, N·m·s/rad |
+    | `actuation_delay`        | int, None   | `None`           | 1     | 0         | δa, simulation cycles |
+    | `ocp_delay`              | float, None | `None`           | 0.005 | 0.0       | δo, s (multiple of 0.5 ms) |
+    | `pid_kp`                 | float, None | `None`           | 0.7   | 0.7       | KP (the reference used 0.07 with its torque-feedback MPC) |
+    | `pid_ki`                 | float, None | `None`           | 0.01  | 0.01      | KI, per 1 kHz tick |
+    | `pid_kd`                 | float, None | `None`           | 1e-05 | 1e-05     | KD, per 1 kHz tick |
+    | `position_weight`        | float       | `100.0`          |       |           | weight of `reward_position`, 1/m |
+    | `force_weight`           | float       | `0.02`           |       |           | weight of `reward_force`, 1/N |
+    | `ctrl_cost_weight`       | float       | `0.001`          |       |           | weight of `reward_ctrl` |
+    | `max_contact_force`      | float       | `500.0`          |       |           | safety bound on the true normal force, N |
+    | `render_mode`            | str, None   | `None`           |       |           | `None` or `"rgb_array"` (offscreen; headless: `MUJOCO_GL=egl`) |
+    | `width`                  | int         | `640`            |       |           | rendered image width, px |
+    | `height`                 | int         | `480`            |       |           | rendered image height, px |
+    | `camera_name`            | str         | `"side"`         |       |           | camera of the scene used by `render` |
+
+    ## Info
+    Ground truth after the step (no wall-clock times): ``contact_force`` (3, N, world, force of
+    the table on the tool), ``contact_force_normal`` (N, along the actual table normal, positive
+    pushing), ``tool_position`` (3, m, contact frame), ``tangential_position_error`` (2, m, tool
+    position minus p̄ in the tilted table's tangent axes x and cos θ·y + sin θ·z),
+    ``force_error`` (N, normal force minus λ̄), ``in_contact`` (normal force > 1e-3 N),
+    ``applied_torque`` (nq, N·m, the τ̂ applied in the last simulation cycle), ``desired_torque``
+    (nq, N·m, the clipped action), ``phase`` (int), ``time`` (s), ``tilt_deg``,
+    ``clipped_action`` (number of clipped action components this step), ``termination_reason``
+    (str or None) and, after ``step``, ``reward_position``, ``reward_force``, ``reward_ctrl``.
+    Contact forces are MuJoCo's, computed at the start of the last simulation cycle (0.5 ms
+    before ``time``); positions are at ``time``.
+
+    ## Version History
+    * v0: initial version.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1.0 / CONTROL_DT))}
+
+    def __init__(
+        self,
+        state_variant: str = "force",
+        torque_pid: bool = True,
+        tilt_deg: float | tuple[float, float] | None = None,
+        contact: str = "viscoelastic",
+        contact_stiffness: float = 10000.0,
+        contact_damping: float = 100.0,
+        contact_friction: float = 0.5,
+        robot_variant: str = "drake",
+        locked_joints: Sequence[str] = ("A7",),
+        preset: str = "paper",
+        sensing_delay: int | None = None,
+        q_noise_std: float | None = None,
+        dq_noise_std: float | None = None,
+        torque_noise_std: float | None = None,
+        force_noise_std: float | None = None,
+        measurement_averaging: int | None = None,
+        actuation_gain_range: tuple[float, float] | None = None,
+        actuation_offset_range: tuple[float, float] | None = None,
+        actuation_noise_std: float | tuple[float, ...] | None = None,
+        static_friction: float | None = None,
+        viscous_friction: float | None = None,
+        actuation_delay: int | None = None,
+        ocp_delay: float | None = None,
+        pid_kp: float | None = None,
+        pid_ki: float | None = None,
+        pid_kd: float | None = None,
+        position_weight: float = 100.0,
+        force_weight: float = 0.02,
+        ctrl_cost_weight: float = 0.001,
+        max_contact_force: float = 500.0,
+        render_mode: str | None = None,
+        width: int = 640,
+        height: int = 480,
+        camera_name: str = "side",
+    ) -> None:
+        if state_variant not in STATE_VARIANTS:
+            raise ValueError(
+                f"state_variant must be one of {STATE_VARIANTS}, got {state_variant!r}"
+            )
+        if not isinstance(torque_pid, (bool, np.bool_)):
+            raise TypeError(f"torque_pid must be a bool, got {torque_pid!r}")
+        if contact not in CONTACT_MODELS:
+            raise ValueError(f"contact must be one of {CONTACT_MODELS}, got {contact!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be None or one of {self.metadata['render_modes']}, "
+                f"got {render_mode!r}"
+            )
+        for name, value in (
+            ("position_weight", position_weight),
+            ("force_weight", force_weight),
+            ("ctrl_cost_weight", ctrl_cost_weight),
+        ):
+            _require_real(name, value, low=0.0)
+        _require_real("max_contact_force", max_contact_force, low=0.0, strict=True)
+        for name, value in (("width", width), ("height", height)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
+                raise ValueError(f"{name} must be a positive int (pixels), got {value!r}")
+        self._tilt_range = _parse_tilt("tilt_deg", tilt_deg)
+        try:
+            params = ContactParams(
+                stiffness=contact_stiffness, damping=contact_damping, friction=contact_friction
+            )
+        except (TypeError, ValueError) as err:
+            # ContactParams messages start with the field name: prefix it as the argument name.
+            raise type(err)(f"contact_{err}") from None
+        configs = dict(zip(("sensing", "actuation", "torque_control"), get_preset(preset)))
+        configs["torque_control"] = dataclasses.replace(
+            configs["torque_control"], enabled=bool(torque_pid)
+        )
+        overrides = {
+            "sensing_delay": sensing_delay, "q_noise_std": q_noise_std,
+            "dq_noise_std": dq_noise_std, "torque_noise_std": torque_noise_std,
+            "force_noise_std": force_noise_std, "measurement_averaging": measurement_averaging,
+            "actuation_gain_range": actuation_gain_range,
+            "actuation_offset_range": actuation_offset_range,
+            "actuation_noise_std": actuation_noise_std, "static_friction": static_friction,
+            "viscous_friction": viscous_friction, "actuation_delay": actuation_delay,
+            "ocp_delay": ocp_delay, "pid_kp": pid_kp, "pid_ki": pid_ki, "pid_kd": pid_kd,
+        }
+        for arg, value in overrides.items():
+            if value is None:
+                continue
+            which, field = _PERTURBATION_ARGS[arg]
+            try:
+                configs[which] = dataclasses.replace(configs[which], **{field: value})
+            except (TypeError, ValueError) as err:
+                raise type(err)(f"{arg}: " + str(err).replace(field, arg, 1)) from None
+
+        self.robot = load_robot(variant=robot_variant, locked_joints=locked_joints)
+        """The :class:`~fbmpc_gym.robot.Robot` (joint order, limits, Pinocchio model)."""
+        self.task = PolishingTask()
+        """The task schedule and references shared with the controllers."""
+        self.dt = CONTROL_DT
+        """Control period, s (one ``step``)."""
+        self.sim_dt = SIM_DT
+        """Simulation step, s."""
+        self.state_variant = state_variant
+        """``"classical"``, ``"torque"`` or ``"force"``."""
+        self.torque_limits = self.robot.torque_limits
+        """Joint torque limits, N·m, shape (nq,)."""
+        self.contact = contact
+        self.sensing_config: SensingConfig = configs["sensing"]
+        self.actuation_config: ActuationConfig = configs["actuation"]
+        self.torque_control_config: TorqueControlConfig = configs["torque_control"]
+        self.position_weight = float(position_weight)
+        self.force_weight = float(force_weight)
+        self.ctrl_cost_weight = float(ctrl_cost_weight)
+        self.max_contact_force = float(max_contact_force)
+        self.render_mode = render_mode
+        self.width, self.height, self.camera_name = int(width), int(height), camera_name
+
+        self.scene = build_scene(self.robot, contact, params)
+        self.model = self.scene.model
+        """The MuJoCo model (read it; do not edit it during an episode)."""
+        self.data = mujoco.MjData(self.model)
+        """The MuJoCo data (ground truth; controllers should use observations)."""
+        if mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera_name) < 0:
+            raise ValueError(f"camera_name must be a camera of the scene ('side'), got {camera_name!r}")
+        nq = self.robot.nq
+        self._nq = nq
+        self._plant = PerturbedPlant(
+            self.model, self.data, nq,
+            [ALL_JOINTS.index(j) for j in self.robot.joint_names],
+            self.torque_limits, self.sensing_config, self.actuation_config,
+            self.torque_control_config, self.scene.ft_site, self.scene.ft_force_adr,
+            self.scene.tool_mass, CYCLES_PER_STEP, measure_force=state_variant == "force",
+        )
+        self._lim = self.torque_limits.tolist()
+        self._jnt_lo = self.model.jnt_range[:nq, 0].tolist()
+        self._jnt_hi = self.model.jnt_range[:nq, 1].tolist()
+        self._inv_lim2 = [1.0 / (v * v) for v in self._lim]
+
+        self.action_space = spaces.Box(
+            low=-self.torque_limits, high=self.torque_limits, dtype=np.float64
+        )
+        inf = np.inf
+        obs = {
+            "q": spaces.Box(-inf, inf, (nq,), np.float64),
+            "dq": spaces.Box(-inf, inf, (nq,), np.float64),
+            "time": spaces.Box(0.0, inf, (1,), np.float64),
+            "p_ref": spaces.Box(-inf, inf, (3,), np.float64),
+            "force_ref": spaces.Box(0.0, inf, (1,), np.float64),
+            "phase": spaces.Box(0.0, float(max(Phase)), (1,), np.float64),
+        }
+        if state_variant == "torque":
+            obs["tau"] = spaces.Box(-inf, inf, (nq,), np.float64)
+        elif state_variant == "force":
+            obs["force"] = spaces.Box(-inf, inf, (3,), np.float64)
+        self.observation_space = spaces.Dict(obs)
+        self.observation_structure: dict[str, int] = {
+            key: int(space.shape[0]) for key, space in self.observation_space.spaces.items()
+        }
+        """Observation key -> size, in ``observation_space`` order."""
+        self._renderer = None
+        self._tilt_deg = 0.0
+        self._normal = table_normal(0.0)
+        self._tangents = table_tangents(0.0)
+        self._termination_reason: str | None = None
+        self._clipped = 0
+        self._tau_d = [0.0] * nq
+        self._last_info: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Start an episode; see the class docstring (Starting State) for ``options``."""
+        super().reset(seed=seed)
+        options = {} if options is None else dict(options)
+        unknown = set(options) - {"tilt_deg", "bias_a", "bias_b", "noise_seed"}
+        if unknown:
+            raise ValueError(
+                f"options has unknown keys {sorted(unknown)}; allowed: 'tilt_deg', 'bias_a', "
+                "'bias_b', 'noise_seed'"
+            )
+        rng = self.np_random
+        nq = self._nq
+        # Draw order is fixed: tilt, a, b, then the noise.
+        low, high = self._tilt_range
+        tilt = float(rng.uniform(low, high))
+        if options.get("tilt_deg") is not None:
+            lo, hi = _parse_tilt("options['tilt_deg']", options["tilt_deg"])
+            tilt = lo if lo == hi else float(rng.uniform(lo, hi))
+        act = self.actuation_config
+        a = rng.uniform(*act.gain_range, size=nq)
+        b = rng.uniform(*act.offset_range, size=nq)
+        if options.get("bias_a") is not None:
+            a = _parse_bias("options['bias_a']", options["bias_a"], nq, 0.1, 3.0)
+        if options.get("bias_b") is not None:
+            b = _parse_bias("options['bias_b']", options["bias_b"], nq, -50.0, 50.0)
+        noise_rng = rng
+        if options.get("noise_seed") is not None:
+            seed_value = options["noise_seed"]
+            if isinstance(seed_value, bool) or not isinstance(seed_value, (int, np.integer)) or seed_value < 0:
+                raise ValueError(f"options['noise_seed'] must be an int >= 0, got {seed_value!r}")
+            noise_rng = np.random.default_rng(int(seed_value))
+
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        self._tilt_deg = tilt
+        theta = math.radians(tilt)
+        set_table_tilt(self.scene, theta)
+        self._normal = table_normal(theta)
+        self._tangents = table_tangents(theta)
+        self._nvec = self._normal.tolist()
+        self._tvec = self._tangents.tolist()
+        d.qpos[:nq] = self.robot.q0
+        mujoco.mj_forward(m, d)
+        self._plant.reset(noise_rng, a, b)
+        self.bias_a = a.copy()
+        """Actuation gains a of the episode, shape (nq,)."""
+        self.bias_b = b.copy()
+        """Actuation offsets b of the episode, N·m, shape (nq,)."""
+        self._bad_qacc = self._instability_count()
+        self._termination_reason = None
+        self._clipped = 0
+        self._tau_d = list(self._plant.tau_init)
+        self._force_buf = np.zeros(3)
+        info = self._ground_truth()
+        return self._observation(), info
+
+    def step(
+        self, action: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        """Apply the desired torque ``action`` (nq,) N·m for one 2 ms control period.
+
+        :raises ValueError: for a wrong shape or non-finite values (out-of-range is clipped).
+        """
+        tau_d = self._check_action(action)
+        self._tau_d = tau_d
+        plant = self._plant
+        d = self.data
+        plant.run_period(tau_d)
+        mujoco.mj_kinematics(self.model, d)
+        info = self._ground_truth()
+        terminated = info["termination_reason"] is not None
+
+        t = info["time"]
+        ex, ey = info["tangential_position_error"].tolist()
+        r_pos = -self.position_weight * math.sqrt(ex * ex + ey * ey)
+        if t >= self.task.approach_end:
+            r_force = -self.force_weight * abs(info["force_error"])
+        else:
+            r_force = 0.0
+        inv = self._inv_lim2
+        r_ctrl = -self.ctrl_cost_weight * sum(v * v * inv[i] for i, v in enumerate(tau_d))
+        reward = r_pos + r_force + r_ctrl
+        if not math.isfinite(reward):
+            reward = 0.0
+        info["reward_position"] = r_pos
+        info["reward_force"] = r_force
+        info["reward_ctrl"] = r_ctrl
+        obs = self._observation()
+        if terminated and info["termination_reason"] == "non_finite_state":
+            obs = {k: np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0) for k, v in obs.items()}
+        return obs, float(reward), bool(terminated), False, info
+
+    def render(self) -> np.ndarray | None:
+        """An RGB image (height, width, 3) uint8 from ``camera_name``, or None without
+        ``render_mode``. Headless machines: set ``MUJOCO_GL=egl`` (or ``osmesa``)."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without render_mode; pass render_mode='rgb_array'")
+            return None
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, height=self.height, width=self.width)
+        self._renderer.update_scene(self.data, camera=self.camera_name)
+        return self._renderer.render()
+
+    def close(self) -> None:
+        """Release the renderer."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        return state
+
+    # ------------------------------------------------------------------ internals
+    def _check_action(self, action: Any) -> list[float]:
+        nq = self._nq
+        try:
+            arr = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"action must be an array of {nq} desired joint torques (N·m), got {action!r}"
+            ) from None
+        if arr.shape != (nq,):
+            raise ValueError(
+                f"action must have shape ({nq},) (one desired torque per joint, N·m), got shape "
+                f"{arr.shape}"
+            )
+        values = arr.tolist()
+        lim = self._lim
+        clipped = 0
+        for i, v in enumerate(values):
+            if not math.isfinite(v):
+                raise ValueError(f"action must be finite, got {values} (component {i})")
+            li = lim[i]
+            if v > li:
+                values[i] = li
+                clipped += 1
+            elif v < -li:
+                values[i] = -li
+                clipped += 1
+        self._clipped = clipped
+        return values
+
+    def _instability_count(self) -> int:
+        """MuJoCo's count of unstable-state warnings (it resets the data when they fire)."""
+        w = self.data.warning
+        return (
+            w[mujoco.mjtWarning.mjWARN_BADQACC].number
+            + w[mujoco.mjtWarning.mjWARN_BADQVEL].number
+            + w[mujoco.mjtWarning.mjWARN_BADQPOS].number
+        )
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        plant = self._plant
+        t = plant.cycle * SIM_DT
+        task = self.task
+        obs: dict[str, np.ndarray] = {}
+        for key in self.observation_structure:
+            if key == "q":
+                obs[key] = plant.measured_q()
+            elif key == "dq":
+                obs[key] = plant.measured_dq()
+            elif key == "tau":
+                obs[key] = plant.measured_tau()
+            elif key == "force":
+                obs[key] = plant.measured_force()
+            elif key == "time":
+                obs[key] = np.array([t])
+            elif key == "p_ref":
+                obs[key] = self._p_ref.copy()
+            elif key == "force_ref":
+                obs[key] = np.array([self._force_ref])
+            else:
+                obs[key] = np.array([float(self._phase)])
+        return obs
+
+    def _ground_truth(self) -> dict[str, Any]:
+        """Ground-truth info of the current state; also caches the references at its time."""
+        d = self.data
+        nq = self._nq
+        plant = self._plant
+        task = self.task
+        t = plant.cycle * SIM_DT
+        self._p_ref = p_ref = task.position_reference(t)
+        self._force_ref = force_ref = task.force_reference(t)
+        self._phase = phase = int(task.phase(t))
+        force = tip_contact_force(self.scene, d, np.zeros(3))
+        n = self._nvec
+        fx, fy, fz = force.tolist()
+        fn = n[0] * fx + n[1] * fy + n[2] * fz
+        p = d.site_xpos[self.scene.contact_site].copy()
+        ex, ey, ez = (p - p_ref).tolist()
+        t1, t2 = self._tvec
+        e_t = np.array(
+            [t1[0] * ex + t1[1] * ey + t1[2] * ez, t2[0] * ex + t2[1] * ey + t2[2] * ez]
+        )
+        reason = None
+        qpos = d.qpos.tolist()
+        if self._instability_count() != self._bad_qacc or not (
+            math.isfinite(sum(qpos)) and math.isfinite(sum(d.qvel.tolist()))
+        ):
+            reason = "non_finite_state"
+        else:
+            lo, hi = self._jnt_lo, self._jnt_hi
+            for i in range(nq):
+                if qpos[i] < lo[i] or qpos[i] > hi[i]:
+                    reason = "joint_limit"
+                    break
+            else:
+                if fn > self.max_contact_force:
+                    reason = "contact_force_limit"
+        self._termination_reason = reason
+        return {
+            "contact_force": force,
+            "contact_force_normal": fn,
+            "tool_position": p,
+            "tangential_position_error": e_t,
+            "force_error": fn - force_ref,
+            "in_contact": fn > CONTACT_THRESHOLD_N,
+            "applied_torque": np.array(plant.last_tau),
+            "desired_torque": np.array(self._tau_d),
+            "phase": phase,
+            "time": t,
+            "tilt_deg": self._tilt_deg,
+            "clipped_action": self._clipped,
+            "termination_reason": reason,
+        }
+
+
+def _require_real(name: str, value: Any, low: float, strict: bool = False) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
+    bad = (not math.isfinite(value)) or (value <= low if strict else value < low)
+    if bad:
+        op = ">" if strict else ">="
+        raise ValueError(f"{name} must be a finite number {op} {low}, got {value!r}")
+
+
+def _parse_tilt(name: str, value: Any) -> tuple[float, float]:
+    """(low, high) tilt range in degrees from None, a number or a pair; within ±15°."""
+    if value is None:
+        return (-6.0, 6.0)
+    if isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool):
+        lo = hi = float(value)
+    else:
+        try:
+            lo, hi = (float(v) for v in value)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"{name} must be a number, a (low, high) pair or None (deg), got {value!r}"
+            ) from None
+    if not (math.isfinite(lo) and math.isfinite(hi)) or not (
+        -MAX_TILT_DEG <= lo <= hi <= MAX_TILT_DEG
+    ):
+        raise ValueError(
+            f"{name} must lie in [-{MAX_TILT_DEG}, {MAX_TILT_DEG}] deg (as low <= high for a "
+            f"range), got {value!r}"
+        )
+    return (lo, hi)
+
+
+def _parse_bias(name: str, value: Any, nq: int, low: float, high: float) -> np.ndarray:
+    try:
+        arr = np.broadcast_to(np.asarray(value, dtype=float), (nq,)).copy()
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number or {nq} numbers, got {value!r}") from None
+    if not np.all(np.isfinite(arr)) or np.any(arr < low) or np.any(arr > high):
+        raise ValueError(f"{name} must lie in [{low}, {high}], got {value!r}")
+    return arr

@@ -1,0 +1,371 @@
+"""The polishing scene: the robot of :mod:`fbmpc_gym.robot`, a tiltable table and the contact model.
+
+The scene is assembled with ``mujoco.MjSpec`` around :meth:`Robot.mujoco_spec` (the robot file
+stays robot-only so that Pinocchio can parse it). It adds a floor, a table whose top surface
+passes through ``table_point`` = (0.65, 0, 0.01) m, lights, a camera and the contact model.
+The table tilt θ (a rotation about world x through ``table_point``, positive by the right-hand
+rule) is applied to the compiled model by :func:`set_table_tilt`, which edits
+``model.body_quat`` of the static ``table`` body: no recompilation per reset.
+
+Contact models
+--------------
+``"viscoelastic"`` (default): a **compliant tip**. The ball of radius 0.015 m (0.02 kg of the
+tool's 0.3 kg) rides on a slide joint ``tip_slide`` along the tool axis with stiffness K_s and
+damping B = 1e2 N·s/m: this is the foam. The ball touches the table through a stiff native
+contact (elliptic cone, impratio 10, μ = 0.5, ``solref`` = (0.004 s, 1)). The spring stiffness
+K_s is raised above 1e4 N/m so that the series stiffness spring + native contact is 1e4 N/m.
+The rigid ``contact`` site stays on the tool body, at the nominal ball centre, so the contact
+frame is exactly the one of the Pinocchio model; at zero deflection the tool's mass, centre of
+mass and inertia are exactly those of the robot file.
+
+Why the compliant tip rather than an explicit penalty force in ``xfrc_applied``: both give
+the real contact-force dynamics the paper's plant has (DESIGN §1b: closed-loop metrics equal
+within 0.1 N), but the compliant tip needs no Python per simulation step, while the penalty
+contact needs ``mj_step1``/``mj_step2`` around a sphere-plane force with a stateful friction
+anchor computed in Python at every 0.5 ms step. Measured on this machine (2 shared cores,
+mujoco 4.0.1): ``mj_step`` of this scene takes 6.1 µs; a lean Python penalty force (site
+velocity via ``mj_objectVelocity``, normal and anchor-spring friction force, torque about the
+tool's centre of mass, write to ``xfrc_applied``) took 8.4 µs per step on its own, i.e. it
+would more than double the cost of every physics step (4 per env step). Measured with this
+module (``tests/test_contact.py`` asserts them): static stiffness 9.88e3-1.01e4 N/m (0° and
+6° tilt, 10-70 N), sliding friction coefficient 0.500, and 0.0 % / 0.7 % of a joint-torque step
+reaching the contact force in the first / second 0.5 ms step (native soft contact: 98 %). A
+native time constant of 4 ms gave no zero-force samples while sliding at 30 N.
+
+``"mujoco_soft"``: MuJoCo's native soft contact on the rigid ball, calibrated to the same
+static stiffness. A negative ``solref`` = (−k, −b) is a mass-normalised reference
+acceleration: with a constant impedance d (``solimp`` = (d, d, ...)), the physical stiffness is
+K = k / ((1 − d)·invweight0) where ``invweight0`` is ``model.body_invweight0[tool, 0]``; we set
+k = K·(1 − d)·invweight0 and b = B·(1 − d)·invweight0 from the compiled model. This contact
+passes most of a torque step into the force within one step (near-direct feedthrough): keep it
+for robustness studies.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import mujoco
+import numpy as np
+
+from fbmpc_gym.robot import CONTACT_FRAME, FT_SENSOR_SITE, TIP_GEOM, TIP_RADIUS_M, TOOL_BODY, Robot
+
+__all__ = [
+    "CONTACT_MODELS",
+    "ContactParams",
+    "Scene",
+    "build_scene",
+    "set_table_tilt",
+]
+
+CONTACT_MODELS: tuple[str, ...] = ("viscoelastic", "mujoco_soft")
+TABLE_BODY = "table"
+TABLE_GEOM = "table_top"
+TIP_BODY = "tip_ball"
+TIP_SLIDE_JOINT = "tip_slide"
+TABLE_HALF_SIZE_M = (0.35, 0.35, 0.02)
+"""Half sizes of the table box (m); its top face is the tilted table plane."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ContactParams:
+    """Contact parameters shared by both contact models (N/m, N·s/m, unitless)."""
+
+    stiffness: float = 1e4
+    """Static normal stiffness of the contact, N/m (paper: 1e4)."""
+    damping: float = 1e2
+    """Normal damping of the contact, N·s/m (paper: 1e2; the reference implementation 500)."""
+    friction: float = 0.5
+    """Coulomb sliding friction coefficient between tip and table (paper: 0.5)."""
+    tip_mass: float = 0.02
+    """Mass of the compliant ball (viscoelastic model only), kg, taken from the tool's mass."""
+    native_timeconst: float = 0.004
+    """``solref`` time constant of the stiff native ball-table contact (viscoelastic model), s.
+    Below ~2 ms the light ball hops on the table (DESIGN §1b)."""
+    soft_impedance: float = 0.9
+    """Constant impedance d of the ``mujoco_soft`` contact (``solimp`` = (d, d, 0.001))."""
+
+    def __post_init__(self) -> None:
+        for name in ("stiffness", "damping", "tip_mass", "native_timeconst"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        if not 0.0 <= self.friction <= 2.0:
+            raise ValueError(f"friction must lie in [0, 2], got {self.friction!r}")
+        if not 0.0 < self.soft_impedance < 1.0:
+            raise ValueError(f"soft_impedance must lie in (0, 1), got {self.soft_impedance!r}")
+        if self.native_timeconst < 0.002:
+            raise ValueError(
+                "native_timeconst must be >= 0.002 s (4 simulation steps; stiffer native contact "
+                f"makes the compliant ball hop), got {self.native_timeconst!r}"
+            )
+
+
+@dataclasses.dataclass
+class Scene:
+    """A compiled polishing scene and the ids the environment needs.
+
+    ``model``/``data`` are the MuJoCo model and data; the first ``nq`` entries of ``qpos`` and
+    ``qvel`` are the robot joints in ``robot.joint_names`` order (the compliant tip's slide
+    joint, if any, comes after them).
+    """
+
+    robot: Robot
+    """The robot the scene was built from."""
+    contact: str
+    """Contact model, one of :data:`CONTACT_MODELS`."""
+    params: ContactParams
+    """Contact parameters."""
+    model: mujoco.MjModel
+    """Compiled MuJoCo model (timestep 0.5 ms)."""
+    table_body: int
+    """Body id of the table."""
+    tool_body: int
+    """Body id of the rigid tool (carries the F/T site and the ``contact`` site)."""
+    tip_body: int
+    """Body id of the body carrying the tip geom (the compliant ball or the tool)."""
+    tip_geom: int
+    """Geom id of the ball tip."""
+    table_geom: int
+    """Geom id of the table top box."""
+    contact_site: int
+    """Site id of the ``contact`` frame (nominal ball centre, rigid on the tool)."""
+    ft_site: int
+    """Site id of the force/torque sensor at the flange."""
+    ft_force_adr: int
+    """Address in ``sensordata`` of the 3 force components of the F/T sensor."""
+    tool_mass: float
+    """Total mass carried by the F/T sensor (tool subtree), kg."""
+    table_point: np.ndarray
+    """Point of the table surface on the tilt axis, m, shape (3,)."""
+    slide_qpos_adr: int | None
+    """``qpos`` address of the compliant tip's slide joint, or None for ``mujoco_soft``."""
+    slide_stiffness: float | None
+    """Stiffness of the slide joint (N/m), or None for ``mujoco_soft``."""
+    soft_solref: tuple[float, float] | None
+    """Negative ``solref`` (−k, −b) of the ``mujoco_soft`` contact, or None."""
+
+
+def _tilt_quat(theta_rad: float) -> np.ndarray:
+    return np.array([np.cos(theta_rad / 2), np.sin(theta_rad / 2), 0.0, 0.0])
+
+
+def table_normal(theta_rad: float) -> np.ndarray:
+    """Unit normal of the table tilted by ``theta_rad`` (rad) about world x, shape (3,)."""
+    return np.array([0.0, -np.sin(theta_rad), np.cos(theta_rad)])
+
+
+def table_tangents(theta_rad: float) -> np.ndarray:
+    """Tangent axes of the tilted table as rows (t1 = world x, t2 = tilted y), shape (2, 3)."""
+    return np.array([[1.0, 0.0, 0.0], [0.0, np.cos(theta_rad), np.sin(theta_rad)]])
+
+
+def set_table_tilt(scene: Scene, theta_rad: float) -> None:
+    """Tilt the table by ``theta_rad`` (rad) about world x through ``scene.table_point``.
+
+    Edits ``scene.model.body_quat`` of the static table body; call ``mj_forward`` (or step)
+    afterwards. No recompilation.
+    """
+    scene.model.body_quat[scene.table_body] = _tilt_quat(float(theta_rad))
+
+
+def _combine_tool_inertia(
+    mass: float, com: np.ndarray, inertia_diag: np.ndarray, part_mass: float, part_pos: np.ndarray
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """Remove a point-like sphere (mass ``part_mass`` at ``part_pos``) from a rigid body.
+
+    Returns the remaining mass (kg), centre of mass (m) and full inertia about it (kg·m², MJCF
+    ``fullinertia`` order xx yy zz xy xz yz), so that remainder + sphere equal the original.
+    """
+
+    def shift(m: float, r: np.ndarray) -> np.ndarray:
+        return m * (r @ r * np.eye(3) - np.outer(r, r))
+
+    sphere_inertia = 0.4 * part_mass * TIP_RADIUS_M**2 * np.eye(3)
+    total_at_origin = np.diag(inertia_diag) + shift(mass, com)
+    rest_mass = mass - part_mass
+    rest_com = (mass * com - part_mass * part_pos) / rest_mass
+    rest_at_origin = total_at_origin - sphere_inertia - shift(part_mass, part_pos)
+    rest_at_com = rest_at_origin - shift(rest_mass, rest_com)
+    full = np.array(
+        [rest_at_com[0, 0], rest_at_com[1, 1], rest_at_com[2, 2],
+         rest_at_com[0, 1], rest_at_com[0, 2], rest_at_com[1, 2]]
+    )
+    return rest_mass, rest_com, full
+
+
+# Static stiffness of the native ball-table contact (N/m), in series with the slide spring:
+# k/((1 − d)·invweight) with k = 1/(d²·timeconst²) for solref = (timeconst, 1) and constant
+# d = 0.95 (solimp (0.95, 0.95, 0.001)). Used to raise the slide stiffness so that the series
+# stiffness is K; tests/test_contact.py checks the result.
+def _native_ball_stiffness(params: ContactParams, ball_invweight: float) -> float:
+    d = 0.95
+    k = 1.0 / (d**2 * params.native_timeconst**2)
+    return k / ((1.0 - d) * ball_invweight)
+
+
+def build_scene(
+    robot: Robot,
+    contact: Literal["viscoelastic", "mujoco_soft"] | str = "viscoelastic",
+    params: ContactParams | None = None,
+) -> Scene:
+    """Assemble and compile the polishing scene.
+
+    :param robot: the robot (:func:`fbmpc_gym.robot.load_robot`).
+    :param contact: ``"viscoelastic"`` (compliant tip, default) or ``"mujoco_soft"``.
+    :param params: contact parameters (defaults: K = 1e4 N/m, B = 1e2 N·s/m, μ = 0.5).
+    :return: a :class:`Scene` with the table untilted.
+    :raises ValueError: for an unknown contact model.
+    """
+    if contact not in CONTACT_MODELS:
+        raise ValueError(f"contact must be one of {CONTACT_MODELS}, got {contact!r}")
+    params = params if params is not None else ContactParams()
+    spec = robot.mujoco_spec()
+    spec.option.timestep = 0.0005
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = 10.0
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_EULER
+    spec.visual.global_.offwidth = 640
+    spec.visual.global_.offheight = 480
+    spec.visual.quality.shadowsize = 0
+
+    world = spec.worldbody
+    world.add_light(name="top", pos=[0.5, 0.0, 2.0], dir=[0.0, 0.0, -1.0], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, castshadow=0)
+    world.add_geom(
+        name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2.0, 2.0, 0.05],
+        pos=[0.0, 0.0, -0.3], rgba=[0.85, 0.85, 0.85, 1.0], contype=0, conaffinity=2,
+    )
+    table_point = np.array([0.65, 0.0, 0.01])
+    table = world.add_body(name=TABLE_BODY, pos=table_point.tolist(), quat=[1.0, 0.0, 0.0, 0.0])
+    table.add_geom(
+        name=TABLE_GEOM, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(TABLE_HALF_SIZE_M),
+        pos=[0.0, 0.0, -TABLE_HALF_SIZE_M[2]], rgba=[0.55, 0.4, 0.3, 1.0],
+        contype=1, conaffinity=3, condim=3, friction=[params.friction, 0.005, 0.0001],
+    )
+    world.add_camera(
+        name="side", pos=[0.7, -1.4, 0.6], xyaxes=[1.0, 0.0, 0.0, 0.0, 0.4, 0.92],
+    )
+
+    tip = spec.geom(TIP_GEOM)
+    tip.friction = [params.friction, 0.005, 0.0001]
+    tool = spec.body(TOOL_BODY)
+    slide_stiffness = None
+    if contact == "viscoelastic":
+        tip_pos = np.asarray(tip.pos, dtype=float).copy()
+        full = np.asarray(tool.fullinertia, dtype=float)
+        if np.any(full[3:] != 0):
+            raise ValueError("the tool's inertia must be diagonal to split off the compliant tip")
+        rest_mass, rest_com, rest_full = _combine_tool_inertia(
+            tool.mass, np.asarray(tool.ipos, dtype=float), full[:3], params.tip_mass, tip_pos
+        )
+        tool.mass = rest_mass
+        tool.ipos = rest_com
+        tool.fullinertia = rest_full
+        spec.delete(tip)
+        ball = tool.add_body(name=TIP_BODY, pos=tip_pos.tolist())
+        ball.add_joint(
+            name=TIP_SLIDE_JOINT, type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0.0, 0.0, 1.0],
+            stiffness=params.stiffness, damping=params.damping, range=[-0.04, 0.01],
+            limited=mujoco.mjtLimited.mjLIMITED_TRUE, armature=0.0,
+        )
+        ball.mass = params.tip_mass
+        ball.ipos = [0.0, 0.0, 0.0]
+        ball.fullinertia = [0.4 * params.tip_mass * TIP_RADIUS_M**2] * 3 + [0.0] * 3
+        ball.explicitinertial = True
+        ball.add_geom(
+            name=TIP_GEOM, type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[TIP_RADIUS_M, 0, 0],
+            rgba=[0.1, 0.1, 0.1, 1.0], contype=1, conaffinity=1, condim=3, priority=1,
+            friction=[params.friction, 0.005, 0.0001],
+            solref=[params.native_timeconst, 1.0], solimp=[0.95, 0.95, 0.001, 0.5, 2.0],
+        )
+        model = spec.compile()
+        # Raise the foam stiffness so that foam and native contact in series give K.
+        ball_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, TIP_BODY)
+        native = _native_ball_stiffness(params, float(model.body_invweight0[ball_id, 0]))
+        slide_stiffness = 1.0 / (1.0 / params.stiffness - 1.0 / native)
+        jnt = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, TIP_SLIDE_JOINT)
+        model.jnt_stiffness[jnt] = slide_stiffness
+        slide_qpos_adr = int(model.jnt_qposadr[jnt])
+        soft_solref = None
+    else:
+        d = params.soft_impedance
+        tip.solimp = [d, d, 0.001, 0.5, 2.0]
+        model = spec.compile()
+        tool_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, TOOL_BODY)
+        invweight = float(model.body_invweight0[tool_id, 0])
+        soft_solref = (
+            -params.stiffness * (1.0 - d) * invweight,
+            -params.damping * (1.0 - d) * invweight,
+        )
+        geom_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, TIP_GEOM)
+        model.geom_solref[geom_id] = soft_solref
+        slide_qpos_adr = None
+
+    def oid(kind: mujoco.mjtObj, name: str) -> int:
+        return int(mujoco.mj_name2id(model, kind, name))
+
+    tip_geom = oid(mujoco.mjtObj.mjOBJ_GEOM, TIP_GEOM)
+    tool_body = oid(mujoco.mjtObj.mjOBJ_BODY, TOOL_BODY)
+    sensor = oid(mujoco.mjtObj.mjOBJ_SENSOR, "ft_force")
+    return Scene(
+        robot=robot,
+        contact=contact,
+        params=params,
+        model=model,
+        table_body=oid(mujoco.mjtObj.mjOBJ_BODY, TABLE_BODY),
+        tool_body=tool_body,
+        tip_body=int(model.geom_bodyid[tip_geom]),
+        tip_geom=tip_geom,
+        table_geom=oid(mujoco.mjtObj.mjOBJ_GEOM, TABLE_GEOM),
+        contact_site=oid(mujoco.mjtObj.mjOBJ_SITE, CONTACT_FRAME),
+        ft_site=oid(mujoco.mjtObj.mjOBJ_SITE, FT_SENSOR_SITE),
+        ft_force_adr=int(model.sensor_adr[sensor]),
+        tool_mass=float(model.body_subtreemass[tool_body]),
+        table_point=table_point,
+        slide_qpos_adr=slide_qpos_adr,
+        slide_stiffness=slide_stiffness,
+        soft_solref=soft_solref,
+    )
+
+
+def tip_contact_force(scene: Scene, data: mujoco.MjData, out: np.ndarray | None = None) -> np.ndarray:
+    """Force exerted by the table (and anything else touching it) on the ball tip, N, world frame.
+
+    Sums MuJoCo's contact forces over the contacts involving the tip geom. MuJoCo computes
+    them at the start of a step: after ``mj_step`` this is the force of the step just taken.
+    Its component along the table normal is positive while the tool pushes on the table.
+
+    :param out: optional preallocated (3,) output.
+    :return: force, shape (3,), N.
+    """
+    out = np.zeros(3) if out is None else out
+    out[:] = 0.0
+    ncon = data.ncon
+    if ncon == 0:
+        return out
+    tip = scene.tip_geom
+    con = data.contact
+    geoms = con.geom.tolist()
+    elliptic = scene.model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+    buf = np.empty(6)
+    for i in range(ncon):
+        g1, g2 = geoms[i]
+        if g1 != tip and g2 != tip:
+            continue
+        adr = int(con.efc_address[i])
+        if adr < 0:  # excluded contact
+            continue
+        dim = int(con.dim[i])
+        if elliptic:
+            local = data.efc_force[adr : adr + min(dim, 3)]
+        else:
+            mujoco.mj_contactForce(scene.model, data, i, buf)
+            local = buf[: min(dim, 3)]
+        # The contact-frame force of geom1 on geom2; the frame's rows are its axes in world.
+        world = local @ con.frame[i].reshape(3, 3)[: len(local)]
+        if g2 == tip:
+            out += world
+        else:
+            out -= world
+    return out
