@@ -1,0 +1,419 @@
+"""The three MPC agents of the paper as policies: classical, torque-feedback, force-feedback.
+
+All three are one :class:`MPCAgent` over one OCP and one solver (paper Fig. 1); they differ
+only in their dynamics model (state, control, dynamics, extra cost term, see
+:mod:`fbmpc_gym.agents.dynamics`), their weights and their command rule:
+
+=====================  ==============  =========  ============================================
+agent                  state           control    torque sent
+=====================  ==============  =========  ============================================
+:class:`ClassicalMPC`   (q, dq)        tau        u₀*
+:class:`TorqueFeedbackMPC` (q, dq, τ̂)  w          τ̂ + ε(τ₁* − τ̂), ε = control period / Δt
+:class:`ForceFeedbackMPC`  (q, dq, λ̂)  tau        u₀*
+=====================  ==============  =========  ============================================
+
+An agent satisfies stable-baselines3's ``PolicyPredictor`` protocol: ``predict(observation,
+state, episode_start, deterministic)`` takes one observation dict or a batch of them (arrays
+with a leading ``n_envs`` axis, as ``evaluate_policy`` passes), and ``episode_start`` clears
+the warm start of the environments that just reset.
+
+Everything about the task (phases, references, time step, torque limits, robot) is read from
+the environment's public attributes; the weights are per-controller dataclasses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar, Mapping
+
+import numpy as np
+import pinocchio as pin
+
+from fbmpc_gym.agents.costs import PolishingStageModel
+from fbmpc_gym.agents.dynamics import (
+    ContactDynamicsModel,
+    DynamicsLowPassActuation,
+    DynamicsRigidContact,
+    DynamicsSoftContact,
+)
+from fbmpc_gym.agents.ocp import OptimalControlProblem
+from fbmpc_gym.agents.policy import BatchedPolicy
+from fbmpc_gym.agents.solver import GaussNewtonSQP, SolverStats, SQPOptions
+from fbmpc_gym.agents.symbolic import SymbolicRobot
+from fbmpc_gym.envs.task import Phase, PolishingTask
+from fbmpc_gym.robot import ALL_JOINTS, Robot
+
+__all__ = [
+    "MPCWeights",
+    "ClassicalWeights",
+    "TorqueFeedbackWeights",
+    "ForceFeedbackWeights",
+    "MPCAgent",
+    "ClassicalMPC",
+    "TorqueFeedbackMPC",
+    "ForceFeedbackMPC",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCWeights:
+    """Cost weights c (and per-joint activations Q) of the common cost ℓ⁰ (paper Eq. 25).
+
+    Crocoddyl's convention: a term costs c·½Σ(Qᵢrᵢ)², running terms times Δt. Per-joint
+    tuples have 7 entries (A1..A7); a robot with locked joints uses the active ones.
+    """
+
+    posture: float = 0.02
+    """c₁ of the joint-state regularisation (q − q̄ and dq)."""
+    posture_q: tuple[float, ...] = (20.0, 20.0, 20.0, 10.0, 10.0, 10.0, 10.0)
+    """Q₁ per joint on q − q̄."""
+    posture_dq: tuple[float, ...] = (2.0,) * 7
+    """Q₂ per joint on dq (same c₁, as in the reference's state regularisation)."""
+    torque: float = 1e-4
+    """c₃ of tau − τg(q, λ)."""
+    translation_reach: float = 65.0
+    """c₄ of the contact-frame position in the reach phase."""
+    translation_terminal: float = 100.0
+    """c₄ of the terminal node in the reach and approach phases."""
+    translation_approach_ramp: tuple[float, float] = (2.0, 5.0)
+    """Approach phase: c₄ = min(slope·k, cap) at node k (a ramp along the horizon)."""
+    translation_contact: float = 2.0
+    """c₄ in the contact phase."""
+    translation_circle: float = 60.0
+    """c₄ in the circle phase."""
+    track_z_in_contact: bool = True
+    """Whether the position term keeps its z axis in contact (False: x, y only)."""
+    velocity: float = 0.05
+    """c₅ of the contact-frame linear velocity."""
+    velocity_terminal: float = 1.0
+    """c₅ at the terminal node."""
+    rotation: float = 20.0
+    """c of the orientation term (tool z axis down)."""
+    force: float = 1000.0
+    """c₆ of λ − λ̄ (contact phases only)."""
+    force_terminal: float = 1000.0
+    """c₆ at the terminal node (for models whose force is a function of the state)."""
+    extra: float = 0.0
+    """c of the formulation's extra term: c_w (Eq. 28) or c_λ (Eq. 29)."""
+
+    def __post_init__(self) -> None:
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            values = value if isinstance(value, tuple) else (value,)
+            if field.name == "track_z_in_contact":
+                continue
+            if any((not np.isfinite(v)) or v < 0 for v in values):
+                raise ValueError(f"{field.name} must be finite and >= 0, got {value}")
+        for name in ("posture_q", "posture_dq"):
+            if len(getattr(self, name)) != len(ALL_JOINTS):
+                raise ValueError(f"{name} must have {len(ALL_JOINTS)} entries (A1..A7)")
+
+
+@dataclasses.dataclass(frozen=True)
+class ClassicalWeights(MPCWeights):
+    """Classical MPC weights: the reference implementation's values (DESIGN §4)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TorqueFeedbackWeights(MPCWeights):
+    """Torque-feedback MPC weights (DESIGN §4): posture Q, rotation 10, translation 200, c_w."""
+
+    posture_q: tuple[float, ...] = (10.0, 10.0, 40.0, 10.0, 10.0, 50.0, 10.0)
+    rotation: float = 10.0
+    translation_contact: float = 200.0
+    translation_circle: float = 200.0
+    track_z_in_contact: bool = False
+    extra: float = 1e-9
+
+
+@dataclasses.dataclass(frozen=True)
+class ForceFeedbackWeights(MPCWeights):
+    """Force-feedback MPC weights (DESIGN §4): force 0.01 (terminal 0.05), c_λ = 6e-7."""
+
+    force: float = 0.01
+    force_terminal: float = 0.05
+    translation_contact: float = 50.0
+    translation_circle: float = 150.0
+    track_z_in_contact: bool = False
+    extra: float = 6e-7
+
+
+def _shift(xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Warm start shifted by one node, the last node repeated."""
+    return np.vstack([xs[1:], xs[-1:]]), np.vstack([us[1:], us[-1:]])
+
+
+class MPCAgent(BatchedPolicy):
+    """An MPC policy over the polishing OCP; subclasses choose the formulation.
+
+    Build it from an environment, ``ForceFeedbackMPC(env)``, or from explicit configuration
+    (``robot``, ``task``, ``control_dt``, ``torque_limits``, ``state_variant``).
+
+    :param env: a polishing env (``env.unwrapped`` gives robot, task, dt, torque limits and
+        state variant), or None with the explicit arguments.
+    :param weights: cost weights, default the formulation's dataclass.
+    :param horizon: number of OCP running nodes N.
+    :param node_dt: OCP node duration Δt, s.
+    :param solver_options: SQP options (max 8 iterations, KKT tolerance 1e-4 by default).
+    :raises ValueError: if the env's state variant is not the one this formulation needs.
+    """
+
+    formulation: ClassVar[str] = ""
+    weights_class: ClassVar[type[MPCWeights]] = MPCWeights
+
+    def __init__(
+        self,
+        env: Any = None,
+        *,
+        robot: Robot | None = None,
+        task: PolishingTask | None = None,
+        control_dt: float | None = None,
+        torque_limits: np.ndarray | None = None,
+        state_variant: str | None = None,
+        weights: MPCWeights | None = None,
+        horizon: int = 5,
+        node_dt: float = 0.003,
+        solver_options: SQPOptions | None = None,
+    ) -> None:
+        if env is not None:
+            base = env.unwrapped
+            robot, task = base.robot, base.task
+            control_dt, torque_limits = base.dt, base.torque_limits
+            state_variant = base.state_variant
+        missing = [
+            name
+            for name, value in (
+                ("robot", robot),
+                ("task", task),
+                ("control_dt", control_dt),
+                ("state_variant", state_variant),
+            )
+            if value is None
+        ]
+        if missing:
+            raise ValueError(f"pass an env, or all of robot, task, control_dt, state_variant; missing {missing}")
+        if state_variant != self.formulation:
+            raise ValueError(
+                f"{type(self).__name__} needs the {self.formulation!r} state variant (observation "
+                f"{self._variant_description()}), but the env has state_variant={state_variant!r}: "
+                f"make the env with state_variant={self.formulation!r}"
+            )
+        if not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon must be an int >= 1, got {horizon!r}")
+        if not node_dt > 0:
+            raise ValueError(f"node_dt must be > 0 s, got {node_dt}")
+        self.robot = robot
+        self.task = task
+        self.control_dt = float(control_dt)
+        self.horizon = horizon
+        self.node_dt = float(node_dt)
+        self.weights = weights if weights is not None else self.weights_class()
+        if not isinstance(self.weights, MPCWeights):
+            raise TypeError(f"weights must be an MPCWeights, got {type(self.weights).__name__}")
+        self.pin_model = robot.pinocchio_model()
+        self._pin_data = self.pin_model.createData()
+        self.nq = self.pin_model.nq
+        limits = robot.torque_limits if torque_limits is None else np.asarray(torque_limits, float)
+        self.torque_limits = limits
+        symbolic = SymbolicRobot(self.pin_model, "contact")
+        self.dynamics = self._make_dynamics(symbolic)
+        self.stage_model = PolishingStageModel(self.dynamics)
+        self.problem = OptimalControlProblem(self.stage_model, horizon)
+        self.solver = GaussNewtonSQP(self.problem, solver_options or SQPOptions())
+        self._joint_index = [ALL_JOINTS.index(j) for j in robot.joint_names]
+        self._templates = self._weight_templates()
+        self._warm: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.solver_stats: SolverStats | None = None
+        """Statistics of the latest solve (status, iterations, KKT residual, solve time)."""
+        self.failure_count = 0
+        """Number of solves that failed (a fallback command was sent instead)."""
+        self.solve_count = 0
+        """Number of solves since construction."""
+
+    # ----------------------------------------------------------- formulation hooks
+    def _make_dynamics(self, robot: SymbolicRobot) -> ContactDynamicsModel:
+        raise NotImplementedError
+
+    def _variant_description(self) -> str:
+        return {"classical": "q, dq", "torque": "q, dq, tau", "force": "q, dq, force"}[
+            self.formulation
+        ]
+
+    def _state_from_observation(self, obs: Mapping[str, np.ndarray], i: int) -> np.ndarray:
+        return np.concatenate([obs["q"][i], obs["dq"][i]])
+
+    def _command(self, obs: Mapping[str, np.ndarray], i: int, xs, us) -> np.ndarray:
+        return us[0]
+
+    # ----------------------------------------------------------- weights schedule
+    def _weight_templates(self) -> dict[Phase, np.ndarray]:
+        """Per phase, a (N+1, n_params) array of weights and constant references."""
+        w = self.weights
+        layout = self.stage_model.layout
+        q_ref = self.robot.q0
+        sel = self._joint_index
+        templates = {}
+        for phase in Phase:
+            rows = np.zeros((self.horizon + 1, layout.size))
+            for k in range(self.horizon + 1):
+                terminal = k == self.horizon
+                scale = 1.0 if terminal else self.node_dt
+                contact = phase >= Phase.CONTACT
+
+                def root(c: float) -> float:
+                    return float(np.sqrt(c * scale))
+
+                row = rows[k]
+                row[layout["q_ref"]] = q_ref
+                row[layout["w_posture"]] = root(w.posture) * np.array(w.posture_q)[sel]
+                row[layout["w_velocity_q"]] = root(w.posture) * np.array(w.posture_dq)[sel]
+                row[layout["w_torque"]] = 0.0 if terminal else root(w.torque)
+                if phase == Phase.REACH:
+                    c_translation = w.translation_terminal if terminal else w.translation_reach
+                elif phase == Phase.APPROACH:
+                    slope, cap = w.translation_approach_ramp
+                    c_translation = w.translation_terminal if terminal else min(slope * k, cap)
+                elif phase == Phase.CONTACT:
+                    c_translation = w.translation_contact
+                else:
+                    c_translation = w.translation_circle
+                axes = np.array([1.0, 1.0, 1.0 if (w.track_z_in_contact or not contact) else 0.0])
+                row[layout["w_translation"]] = root(c_translation) * axes
+                row[layout["w_velocity"]] = root(w.velocity_terminal if terminal else w.velocity)
+                row[layout["w_rotation"]] = root(w.rotation)
+                c_force = w.force_terminal if terminal else w.force
+                row[layout["w_force"]] = root(c_force) if contact else 0.0
+                if layout["w_extra"].stop > layout["w_extra"].start:
+                    row[layout["w_extra"]] = 0.0 if terminal else root(w.extra)
+            templates[phase] = rows
+        return templates
+
+    def node_parameters(self, t: float) -> np.ndarray:
+        """The (N+1, n_params) parameters of a solve at time ``t`` (s)."""
+        layout = self.stage_model.layout
+        params = np.empty((self.horizon + 1, layout.size))
+        task = self.task
+        for k in range(self.horizon + 1):
+            t_k = t + k * self.node_dt
+            params[k] = self._templates[task.phase(t_k)][k]
+            params[k, layout["p_ref"]] = task.position_reference(t_k)
+            params[k, layout["force_ref"]] = task.force_reference(t_k)
+            params[k, layout["contact_active"]] = 1.0 if task.in_contact_phase(t_k) else 0.0
+        # A node after the contact switch must not keep the free model's weights: the phase
+        # of each node is its own, but the contact flag already follows the node time.
+        return params
+
+    # ----------------------------------------------------------- policy API
+    def _forget(self, i: int | None) -> None:
+        if i is None:
+            self._warm.clear()
+            self.solver.reset()
+        else:
+            self._warm.pop(i, None)
+
+    def gravity_compensation(self, q: np.ndarray) -> np.ndarray:
+        """g(q), N·m: the command sent when no plan exists."""
+        return pin.computeGeneralizedGravity(self.pin_model, self._pin_data, q).copy()
+
+    def _act(self, obs: Mapping[str, np.ndarray], i: int) -> np.ndarray:
+        x0 = self._state_from_observation(obs, i)
+        t = float(obs["time"][i][0])
+        params = self.node_parameters(t)
+        warm = self._warm.get(i)
+        if warm is None:
+            xs_init = np.tile(x0, (self.horizon + 1, 1))
+            us_init = np.tile(self._initial_control(obs, i), (self.horizon, 1))
+        else:
+            xs_init, us_init = _shift(*warm)
+        self.solve_count += 1
+        if not np.all(np.isfinite(x0)):
+            self.failure_count += 1
+            return self._fallback(obs, i, warm)
+        stats = self.solver.solve(x0, params, xs_init, us_init)
+        self.solver_stats = stats
+        xs, us = self.solver.xs, self.solver.us
+        if stats.status == "failed" or not (np.all(np.isfinite(xs)) and np.all(np.isfinite(us))):
+            self.failure_count += 1
+            return self._fallback(obs, i, warm)
+        self._warm[i] = (xs.copy(), us.copy())
+        command = self._command(obs, i, xs, us)
+        return np.clip(command, -self.torque_limits, self.torque_limits)
+
+    def _initial_control(self, obs, i) -> np.ndarray:
+        return self.gravity_compensation(obs["q"][i])
+
+    def _fallback(self, obs, i, warm) -> np.ndarray:
+        """The shifted previous plan's first command, else gravity compensation."""
+        if warm is not None:
+            xs, us = _shift(*warm)
+            self._warm[i] = (xs, us)
+            command = self._command(obs, i, xs, us)
+            if np.all(np.isfinite(command)):
+                return np.clip(command, -self.torque_limits, self.torque_limits)
+        q = obs["q"][i]
+        if not np.all(np.isfinite(q)):
+            return np.zeros(self.nq)
+        return np.clip(self.gravity_compensation(q), -self.torque_limits, self.torque_limits)
+
+
+class ClassicalMPC(MPCAgent):
+    """Classical MPC: state (q, dq), control tau, rigid 1D contact; sends u₀* (paper §III-C)."""
+
+    formulation = "classical"
+    weights_class = ClassicalWeights
+
+    def _make_dynamics(self, robot):
+        return DynamicsRigidContact(robot, self.node_dt)
+
+
+class TorqueFeedbackMPC(MPCAgent):
+    """Torque-feedback MPC: state (q, dq, τ), control w, low-pass actuation (paper §IV).
+
+    Sends τ̂ + ε(τ₁* − τ̂) with ε = control period / Δt (Eq. 15), τ̂ the measured torque.
+    """
+
+    formulation = "torque"
+    weights_class = TorqueFeedbackWeights
+
+    def _make_dynamics(self, robot):
+        return DynamicsLowPassActuation(robot, self.node_dt)
+
+    @property
+    def interpolation(self) -> float:
+        """ε of Eq. 15: control period / OCP node duration."""
+        return self.control_dt / self.node_dt
+
+    def _state_from_observation(self, obs, i):
+        return np.concatenate([obs["q"][i], obs["dq"][i], obs["tau"][i]])
+
+    def _initial_control(self, obs, i):
+        return obs["tau"][i]
+
+    def _command(self, obs, i, xs, us):
+        tau_measured = obs["tau"][i]
+        tau_next = xs[1, 2 * self.nq : 3 * self.nq]
+        return tau_measured + self.interpolation * (tau_next - tau_measured)
+
+
+class ForceFeedbackMPC(MPCAgent):
+    """Force-feedback MPC: state (q, dq, λ), control tau, soft contact (paper §V); sends u₀*.
+
+    λ is the measured normal force: the world z component of the observation's ``force``.
+    """
+
+    formulation = "force"
+    weights_class = ForceFeedbackWeights
+
+    def __init__(self, env: Any = None, *, contact_stiffness: float = 1e3,
+                 contact_damping: float = 1e2, **kwargs: Any) -> None:
+        self.contact_stiffness = float(contact_stiffness)
+        """K of the MPC's soft contact model, N/m."""
+        self.contact_damping = float(contact_damping)
+        """B of the MPC's soft contact model, N·s/m."""
+        super().__init__(env, **kwargs)
+
+    def _make_dynamics(self, robot):
+        return DynamicsSoftContact(robot, self.node_dt, self.contact_stiffness, self.contact_damping)
+
+    def _state_from_observation(self, obs, i):
+        return np.concatenate([obs["q"][i], obs["dq"][i], obs["force"][i][2:3]])
