@@ -12,7 +12,7 @@ Contact models
 ``"viscoelastic"`` (default): a **compliant tip**. The ball of radius 0.015 m (0.02 kg of the
 tool's 0.3 kg) rides on a slide joint ``tip_slide`` along the tool axis with stiffness K_s and
 damping B = 1e2 N·s/m: this is the foam. The ball touches the table through a stiff native
-contact (elliptic cone, impratio 10, μ = 0.5, ``solref`` = (0.004 s, 1)). The spring stiffness
+contact (elliptic cone, impratio 10, μ = 0.5, ``solref`` = (0.008 s, 1)). The spring stiffness
 K_s is raised above 1e4 N/m so that the series stiffness spring + native contact is 1e4 N/m.
 The rigid ``contact`` site stays on the tool body, at the nominal ball centre, so the contact
 frame is exactly the one of the Pinocchio model; at zero deflection the tool's mass, centre of
@@ -30,7 +30,7 @@ would more than double the cost of every physics step (4 per env step). Measured
 module (``tests/test_contact.py`` asserts them): static stiffness 9.88e3-1.01e4 N/m (0° and
 6° tilt, 10-70 N), sliding friction coefficient 0.500, and 0.0 % / 0.7 % of a joint-torque step
 reaching the contact force in the first / second 0.5 ms step (native soft contact: 98 %). A
-native time constant of 4 ms gave no zero-force samples while sliding at 30 N.
+native time constant of 8 ms gave no zero-force samples while sliding at 50 N (4 ms: 38).
 
 ``"mujoco_soft"``: MuJoCo's native soft contact on the rigid ball, calibrated to the same
 static stiffness. A negative ``solref`` = (−k, −b) is a mass-normalised reference
@@ -80,9 +80,11 @@ class ContactParams:
     """Coulomb sliding friction coefficient between tip and table (paper: 0.5)."""
     tip_mass: float = 0.02
     """Mass of the compliant ball (viscoelastic model only), kg, taken from the tool's mass."""
-    native_timeconst: float = 0.004
+    native_timeconst: float = 0.008
     """``solref`` time constant of the stiff native ball-table contact (viscoelastic model), s.
-    Below ~2 ms the light ball hops on the table (DESIGN §1b)."""
+    Stiffer native contacts make the light ball chatter while sliding with μ = 0.5: with an
+    impedance controller dragging the tool at 50 N, 2 ms and 4 ms gave 137 and 38 zero-force
+    samples in 4.8 s of circle (normal-force std 16 and 13 N), 8 ms none (std 3.3 N)."""
     soft_impedance: float = 0.9
     """Constant impedance d of the ``mujoco_soft`` contact (``solimp`` = (d, d, 0.001))."""
 

@@ -1,0 +1,197 @@
+"""The ``fbmpc`` command: the paper's simulation study, single episodes, videos and tables.
+
+Usage::
+
+    fbmpc study --controllers classical,torque,force --pid both --tilts 6,4,2,0,-2,-4,-6 \\
+        --seeds 10 --preset paper --workers 2 --out results/study
+    fbmpc episode --controller force --tilt 4 --pid on --out results/episode
+    fbmpc episode --controller force --tilt 4 --video out.mp4
+    fbmpc table results/study          # re-aggregate the saved runs, run nothing
+
+``study`` is resumable: runs saved in ``--out`` are skipped. It prints the tables (paper
+layout, ours beside the paper's values) and writes them as markdown, CSV and JSON, plus the
+figures. ``MUJOCO_GL`` is set to ``egl`` (headless rendering) when unset, before mujoco is
+imported.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Sequence  # noqa: E402
+
+__all__ = ["main", "build_parser"]
+
+
+def _csv(text: str) -> tuple[str, ...]:
+    return tuple(s.strip() for s in text.split(",") if s.strip())
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``fbmpc`` (subcommands study, episode, table)."""
+    parser = argparse.ArgumentParser(
+        prog="fbmpc", description="Force-feedback MPC polishing benchmark: studies, episodes, videos."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    study = sub.add_parser("study", help="run (or resume) a batch study and print Tables II-IV")
+    study.add_argument("--controllers", default="classical,torque,force",
+                       help="comma-separated controller names (registry: classical, torque, force, "
+                            "impedance, hold, prefix:ARG); default %(default)s")
+    study.add_argument("--pid", default="both", help="low-level torque PID: on, off or both (default)")
+    study.add_argument("--tilts", default="6,4,2,0,-2,-4,-6",
+                       help="comma-separated table tilts in deg, each in [-15, 15]; default %(default)s")
+    study.add_argument("--seeds", default="10",
+                       help="a count N (seeds 0..N-1) or a comma-separated list like 0,3,7; default 10")
+    study.add_argument("--preset", default="paper", help="env preset: paper (default) or reference")
+    study.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                       help="processes (default: the number of cores, here %(default)s); 1 = in-process")
+    study.add_argument("--out", required=True, help="output directory (resumable)")
+    study.add_argument("--max-steps", type=int, default=None,
+                       help="steps per episode (2 ms each), default the full 10 s; metrics need t >= 3 s")
+    study.add_argument("--smoothing", type=int, default=1,
+                       help="causal moving-average window of the metrics, samples (1 = none, default; "
+                            "21 = the reference scripts)")
+    study.add_argument("--run-figures", action="store_true", help="also save the figure of every run")
+    study.add_argument("--retry-failed", action="store_true", help="run again the runs saved as failed")
+    study.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    episode = sub.add_parser("episode", help="run one episode: figures, or a video with --video")
+    episode.add_argument("--controller", default="force", help="controller name (default force)")
+    episode.add_argument("--tilt", type=float, default=4.0, help="table tilt, deg (default 4)")
+    episode.add_argument("--seed", type=int, default=0, help="env.reset seed (default 0)")
+    episode.add_argument("--pid", default="on", help="low-level torque PID: on (default) or off")
+    episode.add_argument("--preset", default="paper", help="env preset: paper (default) or reference")
+    episode.add_argument("--max-steps", type=int, default=None, help="steps (2 ms each), default 10 s")
+    episode.add_argument("--smoothing", type=int, default=1, help="metrics moving-average window")
+    episode.add_argument("--out", default="results/episode",
+                         help="directory of the run files and figures (default %(default)s)")
+    episode.add_argument("--video", default=None, help="write a video (e.g. out.mp4) instead of figures")
+    episode.add_argument("--fps", type=int, default=25, help="video frames per second (default 25)")
+    episode.add_argument("--width", type=int, default=640, help="video frame width, px")
+    episode.add_argument("--height", type=int, default=480, help="video frame height, px")
+
+    table = sub.add_parser("table", help="aggregate the runs saved in a study directory")
+    table.add_argument("out", help="study directory")
+    return parser
+
+
+def _study(args: argparse.Namespace) -> int:
+    from fbmpc_gym.evaluation.studies import StudyConfig, run_study  # noqa: PLC0415
+
+    config = StudyConfig(
+        out_dir=args.out,
+        controllers=_csv(args.controllers),
+        pid=StudyConfig.parse_pid(args.pid),
+        tilts=StudyConfig.parse_tilts(args.tilts),
+        seeds=StudyConfig.parse_seeds(args.seeds),
+        preset=args.preset,
+        workers=args.workers,
+        max_steps=args.max_steps,
+        smoothing_window=args.smoothing,
+        run_figures=args.run_figures,
+        retry_failed=args.retry_failed,
+    )
+    command = "fbmpc study " + " ".join(
+        f"--{k} {v}" for k, v in (("controllers", args.controllers), ("pid", args.pid),
+                                  ("tilts", args.tilts), ("seeds", args.seeds), ("preset", args.preset))
+    )
+    outcome = run_study(config, progress=not args.no_progress, title=command)
+    print(outcome.table.to_markdown())
+    print(
+        f"new runs: {outcome.n_new}, skipped (already saved): {outcome.n_skipped}, "
+        f"failed: {outcome.n_failed}, wall time {outcome.wall_time_s:.1f} s with "
+        f"{config.workers} worker(s); files in {config.out_dir}"
+    )
+    return 0
+
+
+def _episode(args: argparse.Namespace) -> int:
+    from fbmpc_gym.evaluation.episodes import run_episode  # noqa: PLC0415
+    from fbmpc_gym.evaluation.metrics import MetricsConfig  # noqa: PLC0415
+    from fbmpc_gym.evaluation.plots import save_run_figures  # noqa: PLC0415
+    from fbmpc_gym.evaluation.studies import (  # noqa: PLC0415
+        MAX_TILT_DEG, PRESETS, RunKey, make_study_env, resolve_controller,
+    )
+
+    if args.pid not in ("on", "off"):
+        raise ValueError(f"--pid must be on or off for an episode, got {args.pid!r}")
+    if not abs(args.tilt) <= MAX_TILT_DEG:
+        raise ValueError(f"--tilt must lie in [-{MAX_TILT_DEG:g}, {MAX_TILT_DEG:g}] deg, got {args.tilt}")
+    if args.preset not in PRESETS:
+        raise ValueError(f"--preset must be one of {PRESETS}, got {args.preset!r}")
+    pid = args.pid == "on"
+    spec = resolve_controller(args.controller)
+    metrics_config = MetricsConfig(smoothing_window=args.smoothing)
+    key = RunKey(args.controller, pid, float(args.tilt), args.seed)
+    options = {"tilt_deg": float(args.tilt)}
+    if args.video:
+        from fbmpc_gym.evaluation.video import record_video  # noqa: PLC0415
+
+        extra = dict(spec.env_kwargs) | {"width": args.width, "height": args.height}
+        import dataclasses  # noqa: PLC0415
+
+        env = make_study_env(dataclasses.replace(spec, env_kwargs=tuple(extra.items())), pid,
+                             args.preset, render_mode="rgb_array")
+        policy = spec.factory(env)
+        result = record_video(env, policy, args.video, seed=args.seed, options=options, fps=args.fps,
+                              max_steps=args.max_steps, title=key.label(), metrics_config=metrics_config)
+        written = [args.video]
+    else:
+        env = make_study_env(spec, pid, args.preset)
+        policy = spec.factory(env)
+        result = run_episode(env, policy, seed=args.seed, options=options, max_steps=args.max_steps,
+                             metrics_config=metrics_config)
+        out = Path(args.out)
+        written = [str(result.save(out, key.stem, extra=key.as_dict()))]
+        written += [str(p) for p in save_run_figures(result, out, key.stem, key.label())]
+    env.close()
+    m = result.metrics
+    print(f"{key.label()}: status {result.status}" + (f" ({result.reason})" if result.reason else ""))
+    if m is not None:
+        print(f"E_P {m.position_mae_mm:.2f} mm, E_λ {m.force_mae_n:.2f} N, λ_max {m.force_max_n:.2f} N, "
+              f"t_break {m.break_pct:.2f} %, E_τ {m.torque_mae_nm:.3f} N·m over {m.n_samples} samples")
+    print("wrote " + ", ".join(written))
+    return 0 if result.ok else 1
+
+
+def _table(args: argparse.Namespace) -> int:
+    import json  # noqa: PLC0415
+
+    from fbmpc_gym.evaluation.studies import load_records, write_study_outputs  # noqa: PLC0415
+    from fbmpc_gym.evaluation.tables import aggregate, sort_records  # noqa: PLC0415
+
+    out = Path(args.out)
+    records = load_records(out)
+    if not records:
+        raise ValueError(f"out: no run records in {out / 'runs'}; run `fbmpc study --out {out}` first")
+    study = json.loads((out / "study.json").read_text()) if (out / "study.json").exists() else {}
+    controllers = study.get("controllers") or list(dict.fromkeys(r["controller"] for r in records))
+    table = aggregate(sort_records(records, controllers), title=study.get("title", ""))
+    write_study_outputs(out, table, records, controllers)
+    print(table.to_markdown())
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``fbmpc``; returns the exit code (2 on invalid arguments).
+
+    :param argv: arguments without the program name; None reads ``sys.argv[1:]``.
+    """
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    handlers = {"study": _study, "episode": _episode, "table": _table}
+    try:
+        return handlers[args.command](args)
+    except ValueError as exc:
+        print(f"fbmpc {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

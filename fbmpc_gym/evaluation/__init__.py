@@ -1,0 +1,65 @@
+"""Evaluation harness: metrics, episodes, studies, tables, figures and video.
+
+The paper's simulation study (Section VI-C, Tables II-IV) as a library::
+
+    from fbmpc_gym.evaluation import StudyConfig, run_study, run_episode
+
+``run_episode(env, policy, seed=..., options=...)`` scores any object with SB3's
+``predict(obs, state, episode_start, deterministic)``; ``run_study`` runs the grid
+controllers × PID × tilts × seeds (resumable, in a process pool) and writes the tables and
+figures. The ``fbmpc`` command line wraps both (:mod:`fbmpc_gym.cli`).
+"""
+
+from fbmpc_gym.evaluation.episodes import EpisodeResult, EpisodeSeries, Policy, run_episode
+from fbmpc_gym.evaluation.metrics import (
+    METRIC_LABELS,
+    METRIC_NAMES,
+    METRIC_UNITS,
+    EpisodeMetrics,
+    MetricsConfig,
+    causal_moving_average,
+    compute_metrics,
+)
+from fbmpc_gym.evaluation.paper_values import PAPER_DELTAS, PAPER_TABLES, paper_value
+from fbmpc_gym.evaluation.studies import (
+    ControllerSpec,
+    RunKey,
+    StudyConfig,
+    StudyOutcome,
+    load_records,
+    make_study_env,
+    register_controller,
+    register_controller_prefix,
+    resolve_controller,
+    run_study,
+)
+from fbmpc_gym.evaluation.tables import StudyTable, aggregate
+
+__all__ = [
+    "METRIC_LABELS",
+    "METRIC_NAMES",
+    "METRIC_UNITS",
+    "PAPER_DELTAS",
+    "PAPER_TABLES",
+    "ControllerSpec",
+    "EpisodeMetrics",
+    "EpisodeResult",
+    "EpisodeSeries",
+    "MetricsConfig",
+    "Policy",
+    "RunKey",
+    "StudyConfig",
+    "StudyOutcome",
+    "StudyTable",
+    "aggregate",
+    "causal_moving_average",
+    "compute_metrics",
+    "load_records",
+    "make_study_env",
+    "paper_value",
+    "register_controller",
+    "register_controller_prefix",
+    "resolve_controller",
+    "run_episode",
+    "run_study",
+]

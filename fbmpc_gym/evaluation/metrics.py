@@ -1,0 +1,224 @@
+"""Task metrics of the paper's simulation study (Section VI-C, Eq. 34-35), from ground truth.
+
+All metrics are computed over the circle phase, the samples with ``t >= t_start`` (3 s by
+default, :attr:`PolishingTask.circle_start`), from the simulator's ground truth as the env
+logs it in ``info``, identically for every controller:
+
+=============  ======  ======================================================================
+metric         unit    definition over the K samples of the circle phase
+=============  ======  ======================================================================
+E_P            mm      ``1000 · mean_k ‖e_t[k]‖₂``: mean over samples of the Euclidean norm of
+                       the 2D tangential position error e_t (tool minus reference, in the
+                       tilted table's two tangent axes; the normal component is excluded)
+E_λ            N       ``mean_k |λ_n[k] − λ̄[k]|``: normal force against its reference (50 N)
+λ_max          N       ``max_k |λ_n[k]|``: largest normal force magnitude (Eq. 34, one run)
+t_break        %       ``100 · #{k : λ_n[k] <= 1e-3 N} / K``: share of simulation cycles out of
+                       contact (Eq. 35, one run)
+E_τ            N·m     ``mean_{k,j} |τd[k, j] − τ̂[k, j]|``: desired minus applied joint torque,
+                       averaged over joints and samples
+=============  ======  ======================================================================
+
+Across runs, the study reports mean ± std of E_P, E_λ and E_τ and the maximum of λ_max and
+t_break (the paper's "max over (a, b), θ"); see :mod:`fbmpc_gym.evaluation.tables`.
+
+Smoothing
+---------
+The paper's reference scripts pass every signal through a causal 21-sample moving average
+before computing the metrics. :class:`MetricsConfig` makes this an option
+(``smoothing_window=21``); **the default is no smoothing** (``smoothing_window=1``) because
+
+* the paper defines λ_max and t_break on the signal itself (Eq. 34-35), and a moving average
+  lowers λ_max and hides short contact breaks (21 samples are 42 ms at 500 Hz: a 20 ms
+  lift-off is averaged away and counts 0 % in t_break);
+* our signals are the simulator's ground truth, without sensor noise, so there is no
+  measurement noise to filter.
+
+When smoothing is on, the filter runs over the whole episode (so the window at t = 3 s uses
+the samples just before it, as an online filter would) and the first samples average over the
+samples available so far; the metrics are then taken over t >= t_start as usual.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Mapping
+
+import numpy as np
+
+__all__ = [
+    "METRIC_NAMES",
+    "METRIC_LABELS",
+    "METRIC_UNITS",
+    "MetricsConfig",
+    "EpisodeMetrics",
+    "causal_moving_average",
+    "compute_metrics",
+]
+
+METRIC_NAMES: tuple[str, ...] = (
+    "position_mae_mm",
+    "force_mae_n",
+    "force_max_n",
+    "break_pct",
+    "torque_mae_nm",
+)
+"""Field names of :class:`EpisodeMetrics`, in the paper's row order (E_P, E_λ, λ_max, t_break, E_τ)."""
+
+METRIC_LABELS: dict[str, str] = {
+    "position_mae_mm": "E_P",
+    "force_mae_n": "E_λ",
+    "force_max_n": "λ_max",
+    "break_pct": "t_break",
+    "torque_mae_nm": "E_τ",
+}
+"""The paper's symbol of each metric."""
+
+METRIC_UNITS: dict[str, str] = {
+    "position_mae_mm": "mm",
+    "force_mae_n": "N",
+    "force_max_n": "N",
+    "break_pct": "%",
+    "torque_mae_nm": "N·m",
+}
+"""Unit of each metric."""
+
+
+@dataclasses.dataclass(frozen=True)
+class MetricsConfig:
+    """How the metrics are computed (s, samples, N)."""
+
+    t_start: float = 3.0
+    """Start of the evaluated window, s: the circle phase (``PolishingTask.circle_start``)."""
+    smoothing_window: int = 1
+    """Length of the causal moving average applied before computing, in samples; 1 = none
+    (default, see the module docstring), 21 = the paper's reference scripts."""
+    break_threshold: float = 1e-3
+    """A sample is out of contact when its normal force is <= this, N (the paper's γ)."""
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.smoothing_window, int) and self.smoothing_window >= 1):
+            raise ValueError(
+                "smoothing_window must be an int >= 1 (1 = no smoothing, 21 = the reference "
+                f"scripts' moving average), got {self.smoothing_window!r}"
+            )
+        if not math.isfinite(self.t_start) or self.t_start < 0:
+            raise ValueError(f"t_start must be a finite time >= 0 s, got {self.t_start!r}")
+        if not math.isfinite(self.break_threshold) or self.break_threshold < 0:
+            raise ValueError(
+                f"break_threshold must be a finite force >= 0 N, got {self.break_threshold!r}"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeMetrics:
+    """The metrics of one episode over its circle phase (all finite)."""
+
+    position_mae_mm: float
+    """E_P: mean over samples of the norm of the 2D tangential position error, mm."""
+    force_mae_n: float
+    """E_λ: mean absolute normal-force error against the reference, N."""
+    force_max_n: float
+    """λ_max: maximum normal force magnitude, N."""
+    break_pct: float
+    """t_break: percentage of samples with normal force <= the break threshold, %."""
+    torque_mae_nm: float
+    """E_τ: mean absolute desired-minus-applied torque over joints and samples, N·m."""
+    n_samples: int
+    """Number of samples the metrics were computed over."""
+
+    def as_dict(self) -> dict[str, float | int]:
+        """The metrics as a plain dict (JSON-ready)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> "EpisodeMetrics":
+        """Inverse of :meth:`as_dict`."""
+        return cls(
+            **{name: float(values[name]) for name in METRIC_NAMES},
+            n_samples=int(values["n_samples"]),
+        )
+
+
+def causal_moving_average(signal: np.ndarray, window: int) -> np.ndarray:
+    """Causal moving average along axis 0: ``y[k] = mean(x[max(0, k - window + 1) : k + 1])``.
+
+    The first ``window - 1`` outputs average over the samples available so far.
+
+    :param signal: samples, shape (T,) or (T, ...), any unit.
+    :param window: number of samples averaged, >= 1 (1 returns a copy).
+    :return: the smoothed signal, same shape and unit.
+    :raises ValueError: if ``window`` is not an int >= 1.
+    """
+    if not (isinstance(window, (int, np.integer)) and window >= 1):
+        raise ValueError(f"window must be an int >= 1, got {window!r}")
+    x = np.asarray(signal, dtype=float)
+    if window == 1 or x.shape[0] == 0:
+        return x.copy()
+    csum = np.cumsum(x, axis=0)
+    out = csum.copy()
+    out[window:] = csum[window:] - csum[:-window]
+    counts = np.minimum(np.arange(1, x.shape[0] + 1), window).astype(float)
+    return out / counts.reshape((-1,) + (1,) * (x.ndim - 1))
+
+
+def _check(name: str, value: Any, shape_tail: tuple[int | None, ...], n: int | None) -> np.ndarray:
+    array = np.asarray(value, dtype=float)
+    if array.ndim != 1 + len(shape_tail) or (
+        any(s is not None and array.shape[1 + i] != s for i, s in enumerate(shape_tail))
+    ):
+        expected = "(T" + "".join(f", {s if s is not None else 'n'}" for s in shape_tail) + ")"
+        raise ValueError(f"{name} must have shape {expected}, got {array.shape}")
+    if n is not None and array.shape[0] != n:
+        raise ValueError(f"{name} must have as many samples as time ({n}), got {array.shape[0]}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} contains non-finite values: metrics need a finite signal")
+    return array
+
+
+def compute_metrics(
+    time: np.ndarray,
+    force_normal: np.ndarray,
+    force_reference: np.ndarray,
+    tangential_error: np.ndarray,
+    desired_torque: np.ndarray,
+    applied_torque: np.ndarray,
+    config: MetricsConfig = MetricsConfig(),
+) -> EpisodeMetrics | None:
+    """Compute E_P, E_λ, λ_max, t_break and E_τ over ``time >= config.t_start``.
+
+    :param time: sample times, shape (T,), s.
+    :param force_normal: ground-truth normal force, positive when pushing, shape (T,), N.
+    :param force_reference: normal force reference λ̄(t), shape (T,), N.
+    :param tangential_error: tool minus reference position in the table's tangent axes,
+        shape (T, 2), m.
+    :param desired_torque: torque the policy asked for τd, shape (T, nq), N·m.
+    :param applied_torque: torque really applied τ̂, shape (T, nq), N·m.
+    :param config: window, smoothing and break threshold.
+    :return: the metrics, or None when no sample lies in the window (e.g. a short episode).
+    :raises ValueError: on inconsistent shapes or non-finite samples.
+    """
+    t = _check("time", time, (), None)
+    n = t.shape[0]
+    fn = _check("force_normal", force_normal, (), n)
+    fr = _check("force_reference", force_reference, (), n)
+    et = _check("tangential_error", tangential_error, (2,), n)
+    td = _check("desired_torque", desired_torque, (None,), n)
+    ta = _check("applied_torque", applied_torque, (td.shape[1],), n)
+    window = config.smoothing_window
+    if window > 1:
+        fn, fr, et, td, ta = (causal_moving_average(s, window) for s in (fn, fr, et, td, ta))
+    # A tiny tolerance so that a sample logged at 3.0 s minus rounding counts as circle.
+    mask = t >= config.t_start - 1e-9
+    k = int(np.count_nonzero(mask))
+    if k == 0:
+        return None
+    fn, fr, et, td, ta = fn[mask], fr[mask], et[mask], td[mask], ta[mask]
+    return EpisodeMetrics(
+        position_mae_mm=float(1000.0 * np.mean(np.linalg.norm(et, axis=1))),
+        force_mae_n=float(np.mean(np.abs(fn - fr))),
+        force_max_n=float(np.max(np.abs(fn))),
+        break_pct=float(100.0 * np.count_nonzero(fn <= config.break_threshold) / k),
+        torque_mae_nm=float(np.mean(np.abs(td - ta))) if td.shape[1] else 0.0,
+        n_samples=k,
+    )

@@ -1,0 +1,326 @@
+"""Aggregate a study's runs into the paper's Tables II, III and IV (markdown, CSV, JSON).
+
+Per (controller, PID setting), over the runs that finished with status ok and have metrics:
+
+* E_P, E_λ and E_τ: mean ± std over runs (population std, ``ddof=0``, so one run gives 0);
+* λ_max and t_break: maximum over runs (the paper's Eq. 34-35);
+* failed runs are counted and listed with their reasons, never aggregated.
+
+When a controller ran with and without PID, Table IV gives ΔE_λ and ΔE_τ = (mean without PID)
+− (mean with PID); their std is that of the paired differences over the (tilt, seed) pairs
+where both runs are ok (None without pairs). The paper's values
+(:mod:`fbmpc_gym.evaluation.paper_values`) sit beside ours.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from fbmpc_gym.evaluation.episodes import json_safe
+from fbmpc_gym.evaluation.metrics import METRIC_LABELS, METRIC_NAMES, METRIC_UNITS
+from fbmpc_gym.evaluation.paper_values import PAPER_DELTAS, paper_value
+
+__all__ = [
+    "MAX_METRICS",
+    "DELTA_METRICS",
+    "MetricSummary",
+    "GroupSummary",
+    "DeltaSummary",
+    "StudyTable",
+    "aggregate",
+]
+
+MAX_METRICS: tuple[str, ...] = ("force_max_n", "break_pct")
+"""Metrics aggregated by their maximum over runs (the others by mean ± std)."""
+DELTA_METRICS: tuple[str, ...] = ("force_mae_n", "torque_mae_nm")
+"""Metrics whose change without/with PID forms Table IV."""
+
+
+@dataclasses.dataclass(frozen=True)
+class MetricSummary:
+    """One metric over the ok runs of a group, in the metric's unit."""
+
+    mean: float
+    """Mean over runs."""
+    std: float
+    """Population standard deviation over runs."""
+    max: float
+    """Maximum over runs."""
+    n: int
+    """Number of runs."""
+
+
+@dataclasses.dataclass(frozen=True)
+class GroupSummary:
+    """The runs of one (controller, PID setting)."""
+
+    controller: str
+    """Controller name (registry key)."""
+    pid: bool
+    """Whether the low-level torque PID was on."""
+    n_ok: int
+    """Runs aggregated (status ok with metrics)."""
+    n_failed: int
+    """Runs that failed (or had no metrics), left out of the aggregate."""
+    metrics: dict[str, MetricSummary]
+    """Metric name -> summary (empty if no run was ok)."""
+    failures: tuple[str, ...] = ()
+    """One line per failed run: its key and reason."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DeltaSummary:
+    """Change of a metric from with PID to without PID (without minus with)."""
+
+    controller: str
+    """Controller name."""
+    metric: str
+    """Metric name (``force_mae_n`` or ``torque_mae_nm``)."""
+    mean: float
+    """Mean without PID minus mean with PID, in the metric's unit."""
+    std: float | None
+    """Std of the paired differences over common (tilt, seed), None without pairs."""
+    n_pairs: int
+    """Number of (tilt, seed) pairs ok in both settings."""
+
+
+def _pid_label(pid: bool) -> str:
+    return "with PID" if pid else "without PID"
+
+
+def _fmt(value: float | None, digits: int = 2) -> str:
+    if value is None or not math.isfinite(value):
+        return "—"
+    return f"{value:.{digits}f}"
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyTable:
+    """The aggregate of a study: one :class:`GroupSummary` per (controller, PID) and the Δs."""
+
+    groups: tuple[GroupSummary, ...]
+    """Groups in study order (controllers, then PID off before on)."""
+    deltas: tuple[DeltaSummary, ...]
+    """Table IV entries, for controllers that ran with and without PID."""
+    title: str = ""
+    """Optional heading (e.g. the study command)."""
+
+    @property
+    def controllers(self) -> list[str]:
+        """Controllers in order of appearance."""
+        return list(dict.fromkeys(g.controller for g in self.groups))
+
+    def group(self, controller: str, pid: bool) -> GroupSummary | None:
+        """The group of ``controller`` with/without PID, or None."""
+        return next((g for g in self.groups if g.controller == controller and g.pid == pid), None)
+
+    def _cell(self, group: GroupSummary | None, metric: str) -> str:
+        if group is None or metric not in group.metrics:
+            return "—"
+        s = group.metrics[metric]
+        if metric in MAX_METRICS:
+            return _fmt(s.max)
+        return f"{_fmt(s.mean)} ± {_fmt(s.std)}"
+
+    @staticmethod
+    def _paper_cell(controller: str, pid: bool, metric: str) -> str:
+        value = paper_value(controller, pid, metric)
+        if value is None:
+            return "—"
+        mean, std = value
+        return _fmt(mean) if std is None else f"{_fmt(mean)} ± {_fmt(std)}"
+
+    def to_markdown(self) -> str:
+        """Tables II/III (one per PID setting that ran) and IV, ours beside the paper's."""
+        lines: list[str] = []
+        if self.title:
+            lines += [f"## {self.title}", ""]
+        controllers = self.controllers
+        names = {False: "Table II — without low-level torque PID",
+                 True: "Table III — with low-level torque PID"}
+        for pid in (False, True):
+            if not any(g.pid == pid for g in self.groups):
+                continue
+            lines += [f"### {names[pid]}", ""]
+            header = ["metric"]
+            for c in controllers:
+                header += [f"{c} (ours)", f"{c} (paper)"]
+            lines.append("| " + " | ".join(header) + " |")
+            lines.append("|" + "---|" * len(header))
+            for metric in METRIC_NAMES:
+                how = "max" if metric in MAX_METRICS else "mean ± std"
+                row = [f"{METRIC_LABELS[metric]} ({METRIC_UNITS[metric]}), {how}"]
+                for c in controllers:
+                    row += [self._cell(self.group(c, pid), metric), self._paper_cell(c, pid, metric)]
+                lines.append("| " + " | ".join(row) + " |")
+            row = ["runs ok / failed"]
+            for c in controllers:
+                g = self.group(c, pid)
+                row += [f"{g.n_ok} / {g.n_failed}" if g else "—", ""]
+            lines.append("| " + " | ".join(row) + " |")
+            lines.append("")
+        if self.deltas:
+            lines += ["### Table IV — change without minus with PID", ""]
+            with_delta = list(dict.fromkeys(d.controller for d in self.deltas))
+            header = ["metric"]
+            for c in with_delta:
+                header += [f"{c} (ours)", f"{c} (paper)"]
+            lines.append("| " + " | ".join(header) + " |")
+            lines.append("|" + "---|" * len(header))
+            for metric in DELTA_METRICS:
+                row = [f"Δ{METRIC_LABELS[metric]} ({METRIC_UNITS[metric]}), mean ± std"]
+                for c in with_delta:
+                    d = next((d for d in self.deltas if d.controller == c and d.metric == metric), None)
+                    row.append("—" if d is None else f"{_fmt(d.mean)} ± {_fmt(d.std)}")
+                    p = PAPER_DELTAS.get(c, {}).get(metric)
+                    row.append("—" if p is None else f"{_fmt(p[0])} ± {_fmt(p[1])}")
+                lines.append("| " + " | ".join(row) + " |")
+            lines.append("")
+        n_failed = sum(g.n_failed for g in self.groups)
+        lines.append(
+            f"Runs aggregated: {sum(g.n_ok for g in self.groups)}; failed (left out): {n_failed}. "
+            "E_P: mean over circle-phase samples of the norm of the 2D tangential error."
+        )
+        failures = [f for g in self.groups for f in g.failures]
+        if failures:
+            lines += ["", "Failed runs:", ""] + [f"- {f}" for f in failures]
+        return "\n".join(lines) + "\n"
+
+    def rows(self) -> list[dict[str, Any]]:
+        """Long-format rows (one per table, controller, metric): what :meth:`to_csv` writes."""
+        out: list[dict[str, Any]] = []
+        for g in self.groups:
+            for metric in METRIC_NAMES:
+                s = g.metrics.get(metric)
+                paper = paper_value(g.controller, g.pid, metric)
+                out.append({
+                    "table": "III" if g.pid else "II",
+                    "controller": g.controller,
+                    "pid": "on" if g.pid else "off",
+                    "metric": metric,
+                    "symbol": METRIC_LABELS[metric],
+                    "unit": METRIC_UNITS[metric],
+                    "aggregate": "max" if metric in MAX_METRICS else "mean",
+                    "value": None if s is None else (s.max if metric in MAX_METRICS else s.mean),
+                    "std": None if s is None or metric in MAX_METRICS else s.std,
+                    "paper_value": None if paper is None else paper[0],
+                    "paper_std": None if paper is None else paper[1],
+                    "n_ok": g.n_ok,
+                    "n_failed": g.n_failed,
+                })
+        for d in self.deltas:
+            paper = PAPER_DELTAS.get(d.controller, {}).get(d.metric)
+            out.append({
+                "table": "IV", "controller": d.controller, "pid": "off-on", "metric": d.metric,
+                "symbol": "Δ" + METRIC_LABELS[d.metric], "unit": METRIC_UNITS[d.metric],
+                "aggregate": "mean difference", "value": d.mean, "std": d.std,
+                "paper_value": None if paper is None else paper[0],
+                "paper_std": None if paper is None else paper[1],
+                "n_ok": d.n_pairs, "n_failed": None,
+            })
+        return json_safe(out)
+
+    def to_csv(self) -> str:
+        """The :meth:`rows` as CSV text (empty cells for missing values)."""
+        rows = self.rows()
+        buffer = io.StringIO()
+        writer = csv.DictWriter(buffer, fieldnames=list(rows[0]) if rows else ["table"])
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: ("" if v is None else v) for k, v in row.items()})
+        return buffer.getvalue()
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict: groups (with every metric's mean/std/max/n), deltas, rows."""
+        return json_safe({
+            "title": self.title,
+            "groups": [dataclasses.asdict(g) for g in self.groups],
+            "deltas": [dataclasses.asdict(d) for d in self.deltas],
+            "rows": self.rows(),
+        })
+
+    def to_json(self) -> str:
+        """:meth:`to_dict` as JSON text (no NaN: missing values are null)."""
+        return json.dumps(self.to_dict(), indent=2, ensure_ascii=False)
+
+
+def _run_label(record: Mapping[str, Any]) -> str:
+    return (
+        f"{record.get('controller')} pid-{'on' if record.get('pid') else 'off'} "
+        f"tilt {record.get('tilt_deg')}° seed {record.get('seed')}"
+    )
+
+
+def aggregate(records: Iterable[Mapping[str, Any]], title: str = "") -> StudyTable:
+    """Aggregate run records into a :class:`StudyTable`.
+
+    :param records: one dict per run with keys ``controller`` (str), ``pid`` (bool),
+        ``tilt_deg`` (deg), ``seed`` (int), ``status`` ("ok"/"failed"), ``reason`` and
+        ``metrics`` (dict of :data:`METRIC_NAMES`, or None): the run JSON files of a study.
+    :param title: heading of the markdown.
+    :return: the aggregate; groups in order of first appearance, PID off before on.
+    """
+    records = list(records)
+    order: list[tuple[str, bool]] = []
+    for r in records:
+        key = (str(r["controller"]), bool(r["pid"]))
+        if key not in order:
+            order.append(key)
+    controllers = list(dict.fromkeys(c for c, _ in order))
+    order = [(c, p) for c in controllers for p in (False, True) if (c, p) in order]
+
+    def valid(r: Mapping[str, Any]) -> bool:
+        return r.get("status") == "ok" and bool(r.get("metrics"))
+
+    groups: list[GroupSummary] = []
+    for controller, pid in order:
+        members = [r for r in records if r["controller"] == controller and bool(r["pid"]) == pid]
+        ok = [r for r in members if valid(r)]
+        metrics: dict[str, MetricSummary] = {}
+        if ok:
+            for name in METRIC_NAMES:
+                values = np.array([float(r["metrics"][name]) for r in ok])
+                metrics[name] = MetricSummary(
+                    mean=float(values.mean()), std=float(values.std()),
+                    max=float(values.max()), n=int(values.size),
+                )
+        failures = tuple(
+            f"{_run_label(r)}: {r.get('reason') or 'no metrics (episode ended before the circle phase)'}"
+            for r in members if not valid(r)
+        )
+        groups.append(GroupSummary(controller, pid, len(ok), len(members) - len(ok), metrics, failures))
+
+    deltas: list[DeltaSummary] = []
+    for controller in controllers:
+        off = {(r["tilt_deg"], r["seed"]): r for r in records
+               if r["controller"] == controller and not r["pid"] and valid(r)}
+        on = {(r["tilt_deg"], r["seed"]): r for r in records
+              if r["controller"] == controller and r["pid"] and valid(r)}
+        if not off or not on:
+            continue
+        pairs = sorted(set(off) & set(on), key=str)
+        for name in DELTA_METRICS:
+            mean = float(np.mean([off[k]["metrics"][name] for k in off])
+                         - np.mean([on[k]["metrics"][name] for k in on]))
+            diffs = np.array([off[k]["metrics"][name] - on[k]["metrics"][name] for k in pairs])
+            deltas.append(DeltaSummary(
+                controller, name, mean, float(diffs.std()) if diffs.size else None, len(pairs)
+            ))
+    return StudyTable(tuple(groups), tuple(deltas), title)
+
+
+def sort_records(records: Sequence[Mapping[str, Any]], controllers: Sequence[str]) -> list[Mapping[str, Any]]:
+    """Records sorted by controller (in ``controllers`` order), PID, tilt and seed."""
+    rank = {c: i for i, c in enumerate(controllers)}
+    return sorted(
+        records,
+        key=lambda r: (rank.get(r["controller"], len(rank)), bool(r["pid"]),
+                       -float(r["tilt_deg"]), int(r["seed"])),
+    )

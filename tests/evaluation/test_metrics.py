@@ -1,0 +1,131 @@
+"""Metrics on synthetic signals with known answers."""
+
+import numpy as np
+import pytest
+
+from fbmpc_gym.evaluation.metrics import (
+    EpisodeMetrics,
+    MetricsConfig,
+    causal_moving_average,
+    compute_metrics,
+)
+
+DT = 0.01
+T = np.arange(1000) * DT  # 0 .. 9.99 s; t >= 3 s is samples 300..999 (700 samples)
+NQ = 6
+
+
+def signals(**overrides):
+    base = dict(
+        time=T,
+        force_normal=np.full(T.size, 50.0),
+        force_reference=np.full(T.size, 50.0),
+        tangential_error=np.zeros((T.size, 2)),
+        desired_torque=np.zeros((T.size, NQ)),
+        applied_torque=np.zeros((T.size, NQ)),
+    )
+    base.update(overrides)
+    return base
+
+
+def metrics(config=MetricsConfig(), **overrides):
+    return compute_metrics(**signals(**overrides), config=config)
+
+
+def test_perfect_tracking_gives_zero_errors():
+    m = metrics()
+    assert m == EpisodeMetrics(0.0, 0.0, 50.0, 0.0, 0.0, 700)
+
+
+def test_position_error_is_mean_norm_of_2d_tangential_error_in_mm():
+    err = np.zeros((T.size, 2))
+    err[:, 0], err[:, 1] = 0.003, -0.004  # norm 5 mm in the circle phase
+    err[:300] = 1.0  # before 3 s: ignored
+    assert metrics(tangential_error=err).position_mae_mm == pytest.approx(5.0)
+    # Half the circle samples at 5 mm, half at 0: mean of norms 2.5 mm (not an RMS).
+    err[650:] = 0.0
+    assert metrics(tangential_error=err).position_mae_mm == pytest.approx(2.5)
+
+
+def test_force_error_against_reference():
+    force = np.full(T.size, 50.0)
+    force[300::2] += 2.0
+    force[301::2] -= 2.0
+    force[:300] = 0.0  # contact phase ignored
+    assert metrics(force_normal=force).force_mae_n == pytest.approx(2.0)
+    ref = np.full(T.size, 40.0)
+    assert metrics(force_normal=force, force_reference=ref).force_mae_n == pytest.approx(10.0)
+
+
+def test_force_max_over_circle_phase_only():
+    force = np.full(T.size, 50.0)
+    force[100] = 500.0  # before 3 s: ignored
+    force[700] = 123.0
+    assert metrics(force_normal=force).force_max_n == pytest.approx(123.0)
+
+
+def test_break_percentage_uses_threshold_inclusive():
+    force = np.full(T.size, 50.0)
+    force[300:335] = 0.0  # 35 samples
+    force[335:370] = 1e-3  # exactly the threshold counts as a break: 35 more
+    force[370:380] = 2e-3  # above: contact
+    force[:300] = 0.0
+    assert metrics(force_normal=force).break_pct == pytest.approx(100.0 * 70 / 700)
+
+
+def test_torque_error_mean_over_joints_and_samples():
+    desired = np.zeros((T.size, NQ))
+    applied = np.zeros((T.size, NQ))
+    applied[:, :4] = [1.0, -1.0, 2.0, -2.0]  # |τd − τ̂| sums to 6 over 6 joints: mean 1
+    applied[:300] = 100.0
+    assert metrics(desired_torque=desired, applied_torque=applied).torque_mae_nm == pytest.approx(1.0)
+
+
+def test_causal_moving_average_known_values():
+    x = np.array([3.0, 6.0, 9.0, 12.0])
+    np.testing.assert_allclose(causal_moving_average(x, 2), [3.0, 4.5, 7.5, 10.5])
+    np.testing.assert_allclose(causal_moving_average(x, 3), [3.0, 4.5, 6.0, 9.0])
+    np.testing.assert_allclose(causal_moving_average(x, 1), x)
+    two_d = np.stack([x, -x], axis=1)
+    np.testing.assert_allclose(causal_moving_average(two_d, 2)[:, 1], [-3.0, -4.5, -7.5, -10.5])
+    # Causal: changing the future does not change the past.
+    y = x.copy()
+    y[3] = 1e6
+    np.testing.assert_allclose(causal_moving_average(y, 3)[:3], causal_moving_average(x, 3)[:3])
+    with pytest.raises(ValueError, match="window"):
+        causal_moving_average(x, 0)
+
+
+def test_smoothing_option_filters_and_hides_short_breaks():
+    force = np.full(T.size, 50.0)
+    force[0::2] += 2.0
+    force[1::2] -= 2.0
+    assert metrics(force_normal=force).force_mae_n == pytest.approx(2.0)
+    assert metrics(MetricsConfig(smoothing_window=2), force_normal=force).force_mae_n == pytest.approx(0.0, abs=1e-12)
+    # A 10-sample lift-off: counted raw, averaged away by the reference's 21-sample filter.
+    force = np.full(T.size, 50.0)
+    force[500:510] = 0.0
+    assert metrics(force_normal=force).break_pct == pytest.approx(100.0 * 10 / 700)
+    assert metrics(MetricsConfig(smoothing_window=21), force_normal=force).break_pct == 0.0
+    assert MetricsConfig().smoothing_window == 1  # documented default: no smoothing
+
+
+def test_no_circle_samples_gives_none_and_bad_input_raises():
+    short = {k: v[:200] for k, v in signals().items()}
+    assert compute_metrics(**short) is None
+    bad = signals()
+    bad["force_normal"] = bad["force_normal"].copy()
+    bad["force_normal"][400] = np.nan
+    with pytest.raises(ValueError, match="force_normal"):
+        compute_metrics(**bad)
+    with pytest.raises(ValueError, match="tangential_error"):
+        compute_metrics(**signals(tangential_error=np.zeros((T.size, 3))))
+    with pytest.raises(ValueError, match="applied_torque"):
+        compute_metrics(**signals(applied_torque=np.zeros((T.size, NQ + 1))))
+    with pytest.raises(ValueError, match="smoothing_window"):
+        MetricsConfig(smoothing_window=0)
+
+
+def test_metrics_round_trip_dict():
+    m = metrics()
+    assert EpisodeMetrics.from_dict(m.as_dict()) == m

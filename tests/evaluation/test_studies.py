@@ -1,0 +1,143 @@
+"""Studies: config validation, the CLI mini-study, resume, failing policies, the pool."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from fbmpc_gym import cli
+from fbmpc_gym.evaluation.studies import ControllerSpec, StudyConfig, resolve_controller, run_study
+from fbmpc_gym.evaluation.testing import FailingPolicy, FakePolishingEnv
+
+SHORT = 1600  # steps: 3.2 s, so 101 circle-phase samples
+
+
+def failing_factory(env):
+    return FailingPolicy(env, fail_at_step=20, mode="raise")
+
+
+def broken_factory(env):
+    raise RuntimeError("cannot build this controller")
+
+
+def fake_env_factory(spec, pid, config):
+    return FakePolishingEnv(state_variant=spec.state_variant, force_offset=2.0 if pid else 5.0)
+
+
+def test_config_validation_names_parameter_and_allowed_values():
+    with pytest.raises(ValueError, match="--pid must be one of on, off, both"):
+        StudyConfig.parse_pid("maybe")
+    with pytest.raises(ValueError, match=r"--tilts must be angles in \[-15, 15\]"):
+        StudyConfig.parse_tilts("6,20")
+    with pytest.raises(ValueError, match="--tilts"):
+        StudyConfig.parse_tilts("six")
+    assert StudyConfig.parse_tilts("6,4,-2") == (6.0, 4.0, -2.0)
+    assert StudyConfig.parse_seeds("3") == (0, 1, 2)
+    assert StudyConfig.parse_seeds("0,3,7") == (0, 3, 7)
+    assert StudyConfig.parse_seeds("5,") == (5,)
+    with pytest.raises(ValueError, match="--seeds"):
+        StudyConfig.parse_seeds("-1,2")
+    with pytest.raises(ValueError, match="preset must be one of"):
+        StudyConfig(out_dir="x", preset="fancy")
+    with pytest.raises(ValueError, match="tilts"):
+        StudyConfig(out_dir="x", tilts=(30.0,))
+    with pytest.raises(ValueError, match="workers"):
+        StudyConfig(out_dir="x", workers=0)
+    with pytest.raises(ValueError, match="unknown controller 'nope'"):
+        resolve_controller("nope")
+    with pytest.raises(ValueError, match="registered by the RL module"):
+        resolve_controller("sac:model.zip")
+    assert StudyConfig(out_dir="x").n_runs == 3 * 2 * 7 * 10
+
+
+def test_cli_rejects_bad_arguments(capsys):
+    assert cli.main(["study", "--pid", "maybe", "--out", "unused"]) == 2
+    assert "on, off, both" in capsys.readouterr().err
+    assert cli.main(["study", "--tilts", "16", "--out", "unused"]) == 2
+    assert "[-15, 15]" in capsys.readouterr().err
+
+
+def test_cli_mini_study_writes_every_file_and_resumes(tmp_path, capsys):
+    out = tmp_path / "study"
+    argv = ["study", "--controllers", "hold", "--pid", "both", "--tilts", "4", "--seeds", "1",
+            "--workers", "1", "--out", str(out), "--max-steps", str(SHORT), "--run-figures",
+            "--no-progress"]
+    assert cli.main(argv) == 0
+    text = capsys.readouterr().out
+    assert "new runs: 2, skipped (already saved): 0, failed: 0" in text
+    assert "Table II" in text and "Table III" in text and "Table IV" in text
+    stems = ["hold_pid-off_tilt+4.0_seed000", "hold_pid-on_tilt+4.0_seed000"]
+    expected = [f"runs/{s}.{ext}" for s in stems for ext in ("json", "npz")]
+    expected += [f"figures/runs/{s}.png" for s in stems]
+    expected += ["table.md", "table.csv", "table.json", "runs.csv", "study.json",
+                 "figures/bars.png", "figures/vs_tilt.png", "figures/traces_pid-on.png",
+                 "figures/traces_pid-off.png"]
+    for name in expected:
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    record = json.loads((out / "runs" / f"{stems[1]}.json").read_text())
+    assert record["status"] == "ok" and record["metrics"]["n_samples"] == 101
+    assert record["options"] == {"tilt_deg": 4.0} and record["seed"] == 0
+    table = json.loads((out / "table.json").read_text())
+    assert {g["pid"] for g in table["groups"]} == {True, False}
+
+    mtimes = {p: p.stat().st_mtime_ns for p in (out / "runs").iterdir()}
+    assert cli.main(argv) == 0
+    assert "new runs: 0, skipped (already saved): 2" in capsys.readouterr().out
+    assert {p: p.stat().st_mtime_ns for p in (out / "runs").iterdir()} == mtimes
+
+    assert cli.main(["table", str(out)]) == 0  # re-aggregates, runs nothing
+    assert "Table IV" in capsys.readouterr().out
+
+    # A different episode length in the same directory is refused, not mixed in.
+    assert cli.main(argv[:-4] + ["--max-steps", "1700", "--no-progress"]) == 2
+    assert "another study" in capsys.readouterr().err
+
+
+def test_failing_policy_is_recorded_and_the_study_goes_on(tmp_path):
+    config = StudyConfig(out_dir=str(tmp_path), controllers=("failing", "broken", "hold"),
+                         pid=(True,), tilts=(0.0,), seeds=(0, 1), max_steps=SHORT)
+    specs = {"failing": ControllerSpec("failing", "classical", failing_factory),
+             "broken": ControllerSpec("broken", "classical", broken_factory)}
+    outcome = run_study(config, specs=specs, progress=False)
+    assert (outcome.n_new, outcome.n_failed) == (6, 4)
+    by = {(r["controller"], r["seed"]): r for r in outcome.records}
+    assert "policy raised RuntimeError: deliberate failure at step 20" in by["failing", 0]["reason"]
+    assert "controller construction failed: RuntimeError" in by["broken", 1]["reason"]
+    assert by["hold", 0]["status"] == by["hold", 1]["status"] == "ok"
+    assert outcome.table.group("failing", True).n_failed == 2
+    assert outcome.table.group("hold", True).n_ok == 2
+    md = (tmp_path / "table.md").read_text()
+    assert "failed (left out): 4" in md and "deliberate failure" in md
+    # Resuming skips failed runs too, unless asked to retry them.
+    again = run_study(config, specs=specs, progress=False)
+    assert again.n_new == 0 and again.n_skipped == 6
+    retry = run_study(StudyConfig(**{**config.__dict__, "retry_failed": True}), specs=specs, progress=False)
+    assert retry.n_new == 4
+
+
+def test_custom_env_factory_and_seeds_reach_reset(tmp_path):
+    config = StudyConfig(out_dir=str(tmp_path), controllers=("zero",), pid=(False, True),
+                         tilts=(2.0, -2.0), seeds=(3, 7))
+    from fbmpc_gym.evaluation.testing import ZeroTorquePolicy
+
+    specs = {"zero": ControllerSpec("zero", "force", ZeroTorquePolicy)}
+    outcome = run_study(config, specs=specs, env_factory=fake_env_factory, progress=False)
+    assert outcome.n_new == 8 and outcome.n_failed == 0
+    # Same seed -> same bias b -> same E_τ across tilts and PID settings.
+    e_tau = {}
+    for r in outcome.records:
+        e_tau.setdefault(r["seed"], set()).add(round(r["metrics"]["torque_mae_nm"], 12))
+        assert r["options"] == {"tilt_deg": r["tilt_deg"]}
+    assert all(len(v) == 1 for v in e_tau.values()) and e_tau[3] != e_tau[7]
+    deltas = {d.metric: d for d in outcome.table.deltas}
+    assert deltas["torque_mae_nm"].mean == pytest.approx(0.0, abs=1e-12)
+    assert deltas["force_mae_n"].n_pairs == 4
+
+
+def test_process_pool_study(tmp_path):
+    config = StudyConfig(out_dir=str(tmp_path), controllers=("hold",), pid=(False,),
+                         tilts=(4.0, -4.0), seeds=(0,), workers=2, max_steps=SHORT)
+    outcome = run_study(config, progress=False)
+    assert outcome.n_new == 2 and outcome.n_failed == 0
+    assert sorted(p.name for p in Path(tmp_path, "runs").glob("*.json")) == [
+        "hold_pid-off_tilt+4.0_seed000.json", "hold_pid-off_tilt-4.0_seed000.json"]

@@ -1,0 +1,60 @@
+"""Aggregation into Tables II-IV."""
+
+import json
+
+import pytest
+
+from fbmpc_gym.evaluation.tables import aggregate
+
+
+def record(controller, pid, tilt, seed, e_p, e_l, l_max, brk, e_t, status="ok"):
+    metrics = dict(position_mae_mm=e_p, force_mae_n=e_l, force_max_n=l_max, break_pct=brk,
+                   torque_mae_nm=e_t, n_samples=3501)
+    return dict(controller=controller, pid=pid, tilt_deg=tilt, seed=seed, status=status,
+                reason=None if status == "ok" else "policy raised", metrics=metrics if status == "ok" else None)
+
+
+RECORDS = [
+    record("force", False, 4.0, 0, 4.0, 10.0, 100.0, 0.0, 3.0),
+    record("force", False, 0.0, 0, 6.0, 14.0, 120.0, 1.0, 5.0),
+    record("force", False, -4.0, 0, 0, 0, 0, 0, 0, status="failed"),
+    record("force", True, 4.0, 0, 3.0, 2.0, 110.0, 0.0, 1.0),
+    record("force", True, 0.0, 0, 3.0, 4.0, 111.0, 0.0, 1.0),
+    record("classical", True, 4.0, 0, 8.0, 15.0, 180.0, 0.0, 0.5),
+]
+
+
+def test_mean_std_max_and_failed_runs_left_out():
+    table = aggregate(RECORDS)
+    g = table.group("force", False)
+    assert (g.n_ok, g.n_failed) == (2, 1)
+    assert g.metrics["position_mae_mm"].mean == pytest.approx(5.0)
+    assert g.metrics["position_mae_mm"].std == pytest.approx(1.0)
+    assert g.metrics["force_max_n"].max == pytest.approx(120.0)
+    assert g.metrics["break_pct"].max == pytest.approx(1.0)
+    assert "policy raised" in g.failures[0]
+    assert table.controllers == ["force", "classical"]
+
+
+def test_deltas_without_minus_with_pid_and_paired_std():
+    table = aggregate(RECORDS)
+    d = {x.metric: x for x in table.deltas if x.controller == "force"}
+    assert d["force_mae_n"].mean == pytest.approx(12.0 - 3.0)
+    # Paired differences 8 and 10: std 1.
+    assert d["force_mae_n"].std == pytest.approx(1.0) and d["force_mae_n"].n_pairs == 2
+    assert d["torque_mae_nm"].mean == pytest.approx(3.0)
+    assert not any(x.controller == "classical" for x in table.deltas)  # only one PID setting
+
+
+def test_outputs_have_paper_layout_and_no_nan():
+    table = aggregate(RECORDS, title="test")
+    md = table.to_markdown()
+    for heading in ("Table II", "Table III", "Table IV"):
+        assert heading in md
+    assert "5.00 ± 1.00" in md and "4.59 ± 0.01" in md  # ours and the paper's E_P, force, no PID
+    assert "8.51 ± 1.87" in md  # paper's ΔE_λ of force-feedback
+    assert "2 / 1" in md  # runs ok / failed
+    json.loads(table.to_json(), parse_constant=lambda c: pytest.fail(f"JSON has {c}"))
+    csv_text = table.to_csv()
+    assert csv_text.splitlines()[0].startswith("table,controller,pid,metric")
+    assert "nan" not in csv_text.lower()
