@@ -30,8 +30,23 @@ demo: $(VENV)/.installed
 test: $(VENV)/.installed-test
 	$(PY) -m pytest -q
 
-bench: $(VENV)/.installed
+# Benchmark oracle (issue 3 §7): Crocoddyl + mim_solvers in their own venv, never a runtime
+# dependency. crocoddyl 3.2.1 is built against pin 4.0.0 and breaks with the pin 4.1 of .venv;
+# the self-check imports it and compares a tiny solve and its dynamics with Pinocchio.
+BENCH_VENV := .venv-bench
+BENCH_PY := $(BENCH_VENV)/bin/python
+BENCH_ORACLE := crocoddyl==3.2.1 mim-solvers==0.3.0 pin==4.0.0 numpy
+
+$(BENCH_VENV)/.installed:
+	$(PYTHON) -m venv $(BENCH_VENV)
+	$(BENCH_PY) -m pip install --quiet --upgrade pip
+	$(BENCH_PY) -m pip install --quiet $(BENCH_ORACLE)
+	$(BENCH_PY) benchmarks/crocoddyl_reference.py --self-check
+	touch $@
+
+bench: $(VENV)/.installed $(BENCH_VENV)/.installed
 	$(PY) benchmarks/env_speed.py
+	$(PY) benchmarks/mpc_solve.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info
