@@ -97,7 +97,7 @@ class ContactDynamicsModel:
         ddq_free = robot.aba(q, dq, tau)
         jz = robot.frame_jacobian(q)[2, :]
         minv_jzt = robot.inverse_mass_times(q, jz.T)
-        drift_z = ca.jtimes(jz @ dq, q, dq)
+        drift_z = robot.frame_drift(q, dq)[2]
         velocity_z = jz @ dq
         free_acc_z = jz @ ddq_free + drift_z + baumgarte_gain * velocity_z
         force = -contact_active * free_acc_z / (jz @ minv_jzt)
@@ -187,7 +187,7 @@ class DynamicsSoftContact(ContactDynamicsModel):
         jz = robot.frame_jacobian(q)[2, :]
         ddq = robot.aba(q, dq, u + contact_active * jz.T * force)
         velocity_z = jz @ dq
-        acceleration_z = jz @ ddq + ca.jtimes(jz @ dq, q, dq)
+        acceleration_z = jz @ ddq + robot.frame_drift(q, dq)[2]
         force_rate = contact_active * (-self.stiffness * velocity_z - self.damping * acceleration_z)
         x_next = ca.vertcat(self._integrate(q, dq, ddq), force + self.dt * force_rate)
         return StepOutputs(x_next, u, force, force_rate)

@@ -128,6 +128,7 @@ class SymbolicRobot:
         self.damping = np.asarray(model.damping, dtype=float).copy()
         """Joint viscous damping (N·m·s/rad), shape (n,)."""
         self.motion_subspace = [np.concatenate([np.zeros(3), axis]) for axis in self._axes]
+        self._drift_function: ca.Function | None = None
 
     # ---------------------------------------------------------------- kinematics
     def joint_transforms(self, q) -> list[tuple[ca.SX, ca.SX]]:
@@ -195,11 +196,23 @@ class SymbolicRobot:
         twist = self.frame_jacobian(q) @ dq
         return twist[:3], twist[3:]
 
+    def frame_drift(self, q, dq) -> ca.SX:
+        """dJ·dq: the classical linear acceleration of the frame at ddq = 0, m/s², world (3,).
+
+        Built once as a function of pure symbols (directional derivatives need them) and
+        applied to any expressions ``q``, ``dq``.
+        """
+        if self._drift_function is None:
+            q_sym, dq_sym = ca.SX.sym("q", self.nq), ca.SX.sym("dq", self.nq)
+            velocity = self.frame_jacobian(q_sym)[:3, :] @ dq_sym
+            self._drift_function = ca.Function(
+                "frame_drift", [q_sym, dq_sym], [ca.jtimes(velocity, q_sym, dq_sym)]
+            )
+        return self._drift_function(q, dq)
+
     def frame_classical_acceleration(self, q, dq, ddq) -> ca.SX:
         """Classical linear acceleration J·ddq + dJ·dq of the frame origin, m/s², world (3,)."""
-        jacobian = self.frame_jacobian(q)[:3, :]
-        drift = ca.jtimes(jacobian @ dq, q, dq)
-        return jacobian @ ddq + drift
+        return self.frame_jacobian(q)[:3, :] @ ddq + self.frame_drift(q, dq)
 
     # ---------------------------------------------------------------- dynamics
     def rnea(self, q, dq, ddq, include_gravity: bool = True, include_damping: bool = True) -> ca.SX:
