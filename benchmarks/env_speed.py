@@ -1,7 +1,9 @@
 """Speed of the polishing env: env steps/s with a gravity-compensation policy, raw ``mj_step``/s
 for the same scene, and their ratio.
 
-Run: ``.venv/bin/python benchmarks/env_speed.py [--steps 20000] [--variant force]``.
+Run: ``.venv/bin/python benchmarks/env_speed.py [--steps 20000] [--repeat 3] [--variant force]``.
+Each repeat times all three figures back to back and prints them; on a shared machine, read
+the range over repeats (the summary line gives min-max of each figure).
 Goals (issue 2): >= 10,000 env steps/s, and an env step costing at most 2x its 4 physics steps.
 The env is timed unwrapped (the object the agents step) and through ``gym.make`` (with
 Gymnasium's TimeLimit/OrderEnforcing/PassiveEnvChecker wrappers). The policy's own cost (a
@@ -39,9 +41,23 @@ def _time_env(env: gym.Env, n_steps: int, gravity) -> tuple[float, float]:
     return t_env, t_pol
 
 
+def _time_physics(raw, n_phys: int) -> float:
+    """Seconds for n_phys raw mj_step calls of the same scene (a gravity-compensated arm)."""
+    model, data = raw.model, mujoco.MjData(raw.model)
+    nq = raw.robot.nq
+    data.qpos[:nq] = raw.robot.q0
+    mujoco.mj_forward(model, data)
+    data.ctrl[:nq] = data.qfrc_bias[:nq]
+    t0 = time.perf_counter()
+    for _ in range(n_phys):
+        mujoco.mj_step(model, data)
+    return time.perf_counter() - t0
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20000, help="env steps to time")
+    parser.add_argument("--repeat", type=int, default=3, help="repetitions of the measurement")
     parser.add_argument("--variant", default="force", help="state_variant of the env")
     parser.add_argument("--contact", default="viscoelastic", help="contact model")
     args = parser.parse_args()
@@ -56,34 +72,34 @@ def main() -> None:
     def gravity(q: np.ndarray) -> np.ndarray:
         return pin.computeGeneralizedGravity(pmodel, pdata, q)
 
-    _time_env(raw, 500, gravity)  # warm-up
-    t_raw, t_pol = _time_env(raw, args.steps, gravity)
-    t_made, _ = _time_env(env, args.steps, gravity)
-
-    # Raw physics of the same scene and state distribution: a gravity-compensated arm.
-    model, data = raw.model, mujoco.MjData(raw.model)
-    nq = raw.robot.nq
-    data.qpos[:nq] = raw.robot.q0
-    mujoco.mj_forward(model, data)
-    data.ctrl[:nq] = data.qfrc_bias[:nq]
-    n_phys = args.steps * CYCLES_PER_STEP
-    t0 = time.perf_counter()
-    for _ in range(n_phys):
-        mujoco.mj_step(model, data)
-    t_phys = time.perf_counter() - t0
-
-    step_us = 1e6 * t_raw / args.steps
-    made_us = 1e6 * t_made / args.steps
-    phys_us = 1e6 * t_phys / n_phys
     print(f"scene: contact={args.contact}, state_variant={args.variant}, "
-          f"{CYCLES_PER_STEP} physics steps per env step")
-    print(f"env steps/s (unwrapped)      : {1e6 / step_us:10.0f}   ({step_us:6.1f} us/step)")
-    print(f"env steps/s (gym.make)       : {1e6 / made_us:10.0f}   ({made_us:6.1f} us/step)")
-    print(f"mj_step/s (same scene)       : {1e6 / phys_us:10.0f}   ({phys_us:6.2f} us/step)")
-    print(f"policy (pin gravity) us/call : {1e6 * t_pol / args.steps:10.2f}   (excluded)")
-    ratio = step_us / (CYCLES_PER_STEP * phys_us)
-    print(f"ratio env step / {CYCLES_PER_STEP} mj_steps : {ratio:10.2f}   "
-          f"(gym.make: {made_us / (CYCLES_PER_STEP * phys_us):.2f}; goal <= 2)")
+          f"{CYCLES_PER_STEP} physics steps per env step, {args.steps} env steps per repeat")
+    _time_env(raw, 500, gravity)  # warm-up
+    n_phys = args.steps * CYCLES_PER_STEP
+    rows = []
+    for k in range(args.repeat):
+        t_raw, t_pol = _time_env(raw, args.steps, gravity)
+        t_made, _ = _time_env(env, args.steps, gravity)
+        t_phys = _time_physics(raw, n_phys)
+        step_us = 1e6 * t_raw / args.steps
+        made_us = 1e6 * t_made / args.steps
+        phys_us = 1e6 * t_phys / n_phys
+        ratio = step_us / (CYCLES_PER_STEP * phys_us)
+        made_ratio = made_us / (CYCLES_PER_STEP * phys_us)
+        rows.append((1e6 / step_us, 1e6 / made_us, 1e6 / phys_us, ratio, made_ratio))
+        print(f"[repeat {k + 1}/{args.repeat}]")
+        print(f"env steps/s (unwrapped)      : {1e6 / step_us:10.0f}   ({step_us:6.1f} us/step)")
+        print(f"env steps/s (gym.make)       : {1e6 / made_us:10.0f}   ({made_us:6.1f} us/step)")
+        print(f"mj_step/s (same scene)       : {1e6 / phys_us:10.0f}   ({phys_us:6.2f} us/step)")
+        print(f"policy (pin gravity) us/call : {1e6 * t_pol / args.steps:10.2f}   (excluded)")
+        print(f"ratio env step / {CYCLES_PER_STEP} mj_steps : {ratio:10.2f}   "
+              f"(gym.make: {made_ratio:.2f}; goal <= 2)")
+    cols = list(zip(*rows))
+    names = ("env steps/s unwrapped", "env steps/s gym.make", "mj_step/s", "ratio unwrapped",
+             "ratio gym.make")
+    print("summary over repeats (min-max):")
+    for name, col, fmt in zip(names, cols, ("{:.0f}", "{:.0f}", "{:.0f}", "{:.2f}", "{:.2f}")):
+        print(f"  {name:22s}: {fmt.format(min(col))} - {fmt.format(max(col))}")
 
 
 if __name__ == "__main__":

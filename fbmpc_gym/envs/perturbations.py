@@ -292,24 +292,34 @@ class PerturbedPlant:
         self._need_force = [False] * cycles_per_period
         for k in range(self._navg):
             self._need_force[(-dm - k) % cycles_per_period] = True
-        self._qpos = data.qpos[:nq]
-        self._qvel = data.qvel[:nq]
-        self._ctrl = data.ctrl[:nq]
+        self._views()
+        self._obs_layout: tuple[tuple[str, int], ...] | None = None
+        self._obs_noise: np.ndarray | None = None
+        self._noise: dict[str, np.ndarray] = {}
         self.a = [1.0] * nq
         self.b = [0.0] * nq
         self.cycle = 0
 
+    _VIEWS = ("_qpos", "_qvel", "_ctrl", "_ft_sens", "_ft_xmat")
+
+    def _views(self) -> None:
+        """Views into ``data`` used by the hot loop (rebuilt after unpickling)."""
+        d, nq, a = self.data, self.nq, self.ft_force_adr
+        self._qpos = d.qpos[:nq]
+        self._qvel = d.qvel[:nq]
+        self._ctrl = d.ctrl[:nq]
+        self._ft_sens = d.sensordata[a : a + 3]
+        self._ft_xmat = d.site_xmat[self.ft_site]
+
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        for key in ("_qpos", "_qvel", "_ctrl"):  # views into data: rebuilt after unpickling
+        for key in self._VIEWS:  # views into data: rebuilt after unpickling
             state.pop(key)
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
-        self._qpos = self.data.qpos[: self.nq]
-        self._qvel = self.data.qvel[: self.nq]
-        self._ctrl = self.data.ctrl[: self.nq]
+        self._views()
 
     # ---------------------------------------------------------------- reset and noise
     def reset(self, rng: np.random.Generator, a: np.ndarray, b: np.ndarray) -> None:
@@ -371,6 +381,34 @@ class PerturbedPlant:
                 self._noise = {k: np.concatenate([self._noise[k][-keep:], v]) for k, v in new.items()}
                 self._noise_base = self._noise_end - keep
             self._noise_end = self._noise_base + len(self._noise["q"])
+            self._build_observation_noise()
+
+    def set_observation_layout(self, layout: Sequence[tuple[str, int]]) -> None:
+        """Declare the flat observation layout, ``(key, size)`` in order, for
+        :attr:`observation_noise`: keys ``"q"``, ``"dq"``, ``"tau"``, ``"force"`` are the noisy
+        measurements, any other key is noise-free."""
+        self._obs_layout = tuple((str(k), int(n)) for k, n in layout)
+        self._build_observation_noise()
+
+    def _build_observation_noise(self) -> None:
+        if self._obs_layout is None or not self._noise:
+            return
+        streams = {"q": "q", "dq": "dq_act", "tau": "tau", "force": "force"}
+        rows = len(self._noise["q"])
+        out = np.zeros((rows, sum(n for _, n in self._obs_layout)))
+        col = 0
+        for key, n in self._obs_layout:
+            if key in streams:
+                out[:, col : col + n] = self._noise[streams[key]][:, :n]
+            col += n
+        self._obs_noise = out
+
+    @property
+    def observation_noise(self) -> np.ndarray:
+        """Noise of the current instant laid out as declared by :meth:`set_observation_layout`
+        (zero on noise-free entries), shape (width,). Without averaging, the observation is the
+        delayed sample (:attr:`q_hist` ... at the instants of :meth:`measured_q` ...) plus this."""
+        return self._obs_noise[self.cycle - self._noise_base]
 
     def _ft_force(self) -> list[float]:
         """Contact force from the F/T sensor of the current ``data`` (no noise), N, world.
@@ -379,10 +417,8 @@ class PerturbedPlant:
         on the tool is λ = −R·f − m_tool·g (tool weight removed; while the tool accelerates, its
         inertia m_tool·a is included, as on a real sensor).
         """
-        d = self.data
-        a = self.ft_force_adr
-        f0, f1, f2 = d.sensordata[a : a + 3].tolist()
-        r = d.site_xmat[self.ft_site].tolist()
+        f0, f1, f2 = self._ft_sens.tolist()
+        r = self._ft_xmat.tolist()
         w = self.tool_weight
         return [
             -(r[0] * f0 + r[1] * f1 + r[2] * f2) + w[0],

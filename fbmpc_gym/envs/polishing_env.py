@@ -13,6 +13,7 @@ import numpy as np
 from gymnasium import spaces
 
 from fbmpc_gym.envs.perturbations import (
+    _RING,
     SIM_DT,
     ActuationConfig,
     PerturbedPlant,
@@ -344,6 +345,25 @@ class IiwaPolishingEnv(gym.Env):
             key: int(space.shape[0]) for key, space in self.observation_space.spaces.items()
         }
         """Observation key -> size, in ``observation_space`` order."""
+        # Observations are built as one fresh flat array per call, handed out as views of it
+        # (slices in observation_space order; never written to after being returned).
+        self._obs_slices: list[tuple[str, slice]] = []
+        start = 0
+        for key, size in self.observation_structure.items():
+            self._obs_slices.append((key, slice(start, start + size)))
+            start += size
+        self._obs_keys = tuple(self.observation_structure)
+        self._plant.set_observation_layout(list(self.observation_structure.items()))
+        s3, s8 = 3 + 3, 3 + 3 + 2
+        self._info_slices = (slice(0, 3), slice(3, s3), slice(s3, s8), slice(s8, s8 + nq),
+                             slice(s8 + nq, s8 + 2 * nq))
+        self._ref_cache: dict[int, tuple[list[float], float, int]] = {}
+        self._ref_task: PolishingTask | None = None
+        self._warn_ids = (
+            int(mujoco.mjtWarning.mjWARN_BADQACC),
+            int(mujoco.mjtWarning.mjWARN_BADQVEL),
+            int(mujoco.mjtWarning.mjWARN_BADQPOS),
+        )
         self._renderer = None
         self._tilt_deg = 0.0
         self._normal = table_normal(0.0)
@@ -421,22 +441,21 @@ class IiwaPolishingEnv(gym.Env):
         """
         tau_d = self._check_action(action)
         self._tau_d = tau_d
-        plant = self._plant
-        d = self.data
-        plant.run_period(tau_d)
-        mujoco.mj_kinematics(self.model, d)
+        self._plant.run_period(tau_d)
+        mujoco.mj_kinematics(self.model, self.data)
         info = self._ground_truth()
-        terminated = info["termination_reason"] is not None
+        reason = info["termination_reason"]
 
-        t = info["time"]
-        ex, ey = info["tangential_position_error"].tolist()
+        ex, ey = self._e_t
         r_pos = -self.position_weight * math.sqrt(ex * ex + ey * ey)
-        if t >= self.task.approach_end:
+        if info["time"] >= self.task.approach_end:
             r_force = -self.force_weight * abs(info["force_error"])
         else:
             r_force = 0.0
-        inv = self._inv_lim2
-        r_ctrl = -self.ctrl_cost_weight * sum(v * v * inv[i] for i, v in enumerate(tau_d))
+        acc = 0
+        for v, w in zip(tau_d, self._inv_lim2):
+            acc += v * v * w
+        r_ctrl = -self.ctrl_cost_weight * acc
         reward = r_pos + r_force + r_ctrl
         if not math.isfinite(reward):
             reward = 0.0
@@ -444,9 +463,9 @@ class IiwaPolishingEnv(gym.Env):
         info["reward_force"] = r_force
         info["reward_ctrl"] = r_ctrl
         obs = self._observation()
-        if terminated and info["termination_reason"] == "non_finite_state":
+        if reason == "non_finite_state":
             obs = {k: np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0) for k, v in obs.items()}
-        return obs, float(reward), bool(terminated), False, info
+        return obs, float(reward), reason is not None, False, info
 
     def render(self) -> np.ndarray | None:
         """An RGB image (height, width, 3) uint8 from ``camera_name``, or None without
@@ -502,57 +521,91 @@ class IiwaPolishingEnv(gym.Env):
 
     def _instability_count(self) -> int:
         """MuJoCo's count of unstable-state warnings (it resets the data when they fire)."""
-        w = self.data.warning
-        return (
-            w[mujoco.mjtWarning.mjWARN_BADQACC].number
-            + w[mujoco.mjtWarning.mjWARN_BADQVEL].number
-            + w[mujoco.mjtWarning.mjWARN_BADQPOS].number
-        )
+        number = self.data.warning.number
+        i, j, k = self._warn_ids
+        return int(number[i] + number[j] + number[k])
+
+    def _references(self, cycle: int) -> tuple[list[float], float, int]:
+        """(p̄, λ̄, phase) at ``cycle`` from ``self.task``, memoised per task object."""
+        task = self.task
+        cache = self._ref_cache
+        if task is not self._ref_task:
+            cache.clear()
+            self._ref_task = task
+        refs = cache.get(cycle)
+        if refs is None:
+            t = cycle * SIM_DT
+            refs = (
+                task.position_reference(t).tolist(),
+                task.force_reference(t),
+                int(task.phase(t)),
+            )
+            if len(cache) < 100_000:
+                cache[cycle] = refs
+        return refs
 
     def _observation(self) -> dict[str, np.ndarray]:
+        """A fresh observation; its arrays are views of one new flat array, never written to
+        by the env after being returned."""
         plant = self._plant
-        t = plant.cycle * SIM_DT
-        task = self.task
-        obs: dict[str, np.ndarray] = {}
-        for key in self.observation_structure:
-            if key == "q":
-                obs[key] = plant.measured_q()
-            elif key == "dq":
-                obs[key] = plant.measured_dq()
-            elif key == "tau":
-                obs[key] = plant.measured_tau()
-            elif key == "force":
-                obs[key] = plant.measured_force()
-            elif key == "time":
-                obs[key] = np.array([t])
-            elif key == "p_ref":
-                obs[key] = self._p_ref.copy()
-            elif key == "force_ref":
-                obs[key] = np.array([self._force_ref])
-            else:
-                obs[key] = np.array([float(self._phase)])
+        cycle = plant.cycle
+        src = {
+            "time": [cycle * SIM_DT],
+            "p_ref": self._p_ref,
+            "force_ref": [self._force_ref],
+            "phase": [float(self._phase)],
+        }
+        if plant._navg == 1:
+            # The delayed samples plus the noise of this instant (as measured_q() etc.).
+            i = (cycle - plant._ds) % _RING
+            j = (cycle - plant._dm) % _RING
+            src["q"] = plant.q_hist[i]
+            src["dq"] = plant.dq_hist[i]
+            src["tau"] = plant.tau_hist[j]
+            src["force"] = plant.force_hist[j]
+            flat: list[float] = []
+            for key in self._obs_keys:
+                flat += src[key]
+            arr = np.array(flat)
+            arr += plant.observation_noise
+        else:
+            src["q"] = plant.measured_q().tolist()
+            src["dq"] = plant.measured_dq().tolist()
+            if self.state_variant == "torque":
+                src["tau"] = plant.measured_tau().tolist()
+            elif self.state_variant == "force":
+                src["force"] = plant.measured_force().tolist()
+            flat = []
+            for key in self._obs_keys:
+                flat += src[key]
+            arr = np.array(flat)
+        obs = {}
+        for key, sl in self._obs_slices:
+            obs[key] = arr[sl]
         return obs
 
     def _ground_truth(self) -> dict[str, Any]:
         """Ground-truth info of the current state; also caches the references at its time."""
         d = self.data
-        nq = self._nq
         plant = self._plant
-        task = self.task
-        t = plant.cycle * SIM_DT
-        self._p_ref = p_ref = task.position_reference(t)
-        self._force_ref = force_ref = task.force_reference(t)
-        self._phase = phase = int(task.phase(t))
-        force = tip_contact_force(self.scene, d, np.zeros(3))
-        n = self._nvec
-        fx, fy, fz = force.tolist()
-        fn = n[0] * fx + n[1] * fy + n[2] * fz
-        p = d.site_xpos[self.scene.contact_site].copy()
-        ex, ey, ez = (p - p_ref).tolist()
+        cycle = plant.cycle
+        t = cycle * SIM_DT
+        self._p_ref, force_ref, phase = self._references(cycle)
+        self._force_ref, self._phase = force_ref, phase
+        if d.ncon:
+            force = tip_contact_force(self.scene, d, np.zeros(3)).tolist()
+        else:
+            force = [0.0, 0.0, 0.0]
+        fx, fy, fz = force
+        n0, n1, n2 = self._nvec
+        fn = n0 * fx + n1 * fy + n2 * fz
+        p = d.site_xpos[self.scene.contact_site].tolist()
+        rx, ry, rz = self._p_ref
+        ex, ey, ez = p[0] - rx, p[1] - ry, p[2] - rz
         t1, t2 = self._tvec
-        e_t = np.array(
-            [t1[0] * ex + t1[1] * ey + t1[2] * ez, t2[0] * ex + t2[1] * ey + t2[2] * ez]
-        )
+        e1 = t1[0] * ex + t1[1] * ey + t1[2] * ez
+        e2 = t2[0] * ex + t2[1] * ey + t2[2] * ez
+        self._e_t = (e1, e2)
         reason = None
         qpos = d.qpos.tolist()
         if self._instability_count() != self._bad_qacc or not (
@@ -560,24 +613,25 @@ class IiwaPolishingEnv(gym.Env):
         ):
             reason = "non_finite_state"
         else:
-            lo, hi = self._jnt_lo, self._jnt_hi
-            for i in range(nq):
-                if qpos[i] < lo[i] or qpos[i] > hi[i]:
+            for x, lo, hi in zip(qpos, self._jnt_lo, self._jnt_hi):
+                if x < lo or x > hi:
                     reason = "joint_limit"
                     break
             else:
                 if fn > self.max_contact_force:
                     reason = "contact_force_limit"
         self._termination_reason = reason
+        arr = np.array(force + p + [e1, e2] + plant.last_tau + self._tau_d)
+        s_f, s_p, s_e, s_a, s_d = self._info_slices
         return {
-            "contact_force": force,
+            "contact_force": arr[s_f],
             "contact_force_normal": fn,
-            "tool_position": p,
-            "tangential_position_error": e_t,
+            "tool_position": arr[s_p],
+            "tangential_position_error": arr[s_e],
             "force_error": fn - force_ref,
             "in_contact": fn > CONTACT_THRESHOLD_N,
-            "applied_torque": np.array(plant.last_tau),
-            "desired_torque": np.array(self._tau_d),
+            "applied_torque": arr[s_a],
+            "desired_torque": arr[s_d],
             "phase": phase,
             "time": t,
             "tilt_deg": self._tilt_deg,

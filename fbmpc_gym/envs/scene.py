@@ -27,9 +27,10 @@ mujoco 4.0.1): ``mj_step`` of this scene takes 6.1 µs; a lean Python penalty fo
 velocity via ``mj_objectVelocity``, normal and anchor-spring friction force, torque about the
 tool's centre of mass, write to ``xfrc_applied``) took 8.4 µs per step on its own, i.e. it
 would more than double the cost of every physics step (4 per env step). Measured with this
-module (``tests/test_contact.py`` asserts them): static stiffness 9.88e3-1.01e4 N/m (0° and
-6° tilt, 10-70 N), sliding friction coefficient 0.500, and 0.0 % / 0.7 % of a joint-torque step
-reaching the contact force in the first / second 0.5 ms step (native soft contact: 98 %). A
+module (``tests/test_contact.py`` asserts them, within ±10 % and ±0.05): static stiffness
+9.50e3-9.62e3 N/m (0° and 6° tilt, 10-70 N, native time constant 8 ms), sliding friction
+coefficient 0.500, and 0.0 % / 0.7 % of a joint-torque step reaching the contact force in the
+first / second 0.5 ms step (native soft contact: 98.6 %). A
 native time constant of 8 ms gave no zero-force samples while sliding at 50 N (4 ms: 38).
 
 ``"mujoco_soft"``: MuJoCo's native soft contact on the rigid ball, calibrated to the same
