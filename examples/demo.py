@@ -1,37 +1,102 @@
-"""A short episode of the polishing env with a gravity-compensation policy.
+"""The short comparison of issue 4 §5: one study through the evaluation harness.
 
-The policy sends τd = g(q̂) (Pinocchio, on the measured joints): it holds nothing but the arm's
-weight, so the actuation bias (a, b), the joint friction and the tilt make the tool drift and
-sag onto the table. The script prints what happened: contact force, position error, torque
-tracking. Run: ``make demo`` (or ``.venv/bin/python examples/demo.py``).
+Controllers classical, torque-feedback and force-feedback MPC; table tilt +4°, seed 0, low-level
+torque PID on. It prints the paper's Table III layout (ours beside the paper's values) and
+writes to ``results/demo/`` (next to this repository's ``examples/``): ``table.md|csv|json``, ``runs.csv``, ``runs/*.json|npz`` and the
+figures ``figures/{bars,vs_tilt,traces_pid-on}.png`` and ``figures/runs/<run>.png`` (force
+against its reference, tangential position error, tool path, per run).
+
+Run: ``make demo`` (or ``.venv/bin/python examples/demo.py``). It is the same as::
+
+    fbmpc study --controllers classical,torque,force --pid on --tilts 4 --seeds 1 \\
+        --run-figures --out results/demo
+
+except that the demo runs its grid again each time (a study resumes, but a demo should show
+what the current code does). Three 10-s episodes on two processes: under a minute here once
+the MPCs' C code is compiled (the first run on a machine compiles it: about 30 s per
+controller, cached on disk).
+
+The Cartesian impedance baseline is left out because it does not keep contact yet (at +4° it
+loses contact and hits a joint limit at 5.1 s); add it with ``--controllers
+classical,torque,force,impedance``.
+
+Options: ``--duration S`` simulated seconds per episode (default 10, the full episode; the
+metrics need the circle phase, t >= 3 s; also read from ``FBMPC_EXAMPLE_DURATION``),
+``--controllers a,b,c`` (registry names, default classical,torque,force), ``--out DIR``,
+``--workers N`` (default: cores, at most one per run).
 """
 
-import gymnasium as gym
-import numpy as np
-import pinocchio as pin
+from __future__ import annotations
 
-import fbmpc_gym  # noqa: F401  (registers fbmpc_gym/IiwaPolishing-v0)
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
 
-env = gym.make("fbmpc_gym/IiwaPolishing-v0", state_variant="force", torque_pid=True)
-robot = env.unwrapped.robot
-model = robot.pinocchio_model()
-data = model.createData()
+from fbmpc_gym.evaluation.studies import StudyConfig, resolve_controller, run_study
 
-obs, info = env.reset(seed=0)
-print(f"tilt {info['tilt_deg']:+.2f} deg, a = {np.round(env.unwrapped.bias_a, 3)}, "
-      f"b = {np.round(env.unwrapped.bias_b, 2)} N·m, {robot.nq} joints")
-print(" time  phase  in contact  λn true  λ̂z meas  λ̄ ref  |e_t| (mm)  |τ̂-τd| (N·m)")
-steps = int(3.0 / env.unwrapped.dt)
-for k in range(steps):
-    action = pin.computeGeneralizedGravity(model, data, obs["q"])
-    obs, reward, terminated, truncated, info = env.step(action)
-    if k % 250 == 249 or terminated:
-        print(f"{info['time']:5.2f}  {info['phase']:5d}  {str(info['in_contact']):>10}  "
-              f"{info['contact_force_normal']:7.2f}  {obs['force'][2]:8.2f}  "
-              f"{obs['force_ref'][0]:6.1f}  "
-              f"{1e3 * np.linalg.norm(info['tangential_position_error']):10.1f}  "
-              f"{np.abs(info['applied_torque'] - info['desired_torque']).mean():12.3f}")
-    if terminated or truncated:
-        print("episode ended:", info["termination_reason"])
-        break
-env.close()
+CONTROLLERS = ("classical", "torque", "force")
+TILT_DEG = 4.0
+SEED = 0
+CONTROL_DT = 0.002  # s, the env's control period
+DEFAULT_OUT = Path(__file__).resolve().parents[1] / "results" / "demo"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float,
+                        default=float(os.environ.get("FBMPC_EXAMPLE_DURATION", 10.0)),
+                        help="simulated seconds per episode (default 10 = the full episode)")
+    parser.add_argument("--controllers", default=",".join(CONTROLLERS),
+                        help="comma-separated controller names (default %(default)s)")
+    parser.add_argument("--out", default=str(DEFAULT_OUT), help="output directory (default %(default)s)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="processes (default: the cores, at most one per run)")
+    args = parser.parse_args(argv)
+    controllers = tuple(c.strip() for c in args.controllers.split(",") if c.strip())
+    if not args.duration > 0:
+        parser.error(f"--duration must be > 0 s, got {args.duration}")
+    steps = round(args.duration / CONTROL_DT)
+    try:
+        config = StudyConfig(
+            out_dir=args.out, controllers=controllers, pid=(True,), tilts=(TILT_DEG,),
+            seeds=(SEED,), workers=args.workers or min(os.cpu_count() or 1, len(controllers)),
+            max_steps=None if steps >= 5000 else steps, run_figures=True,
+        )
+        for name in controllers:
+            resolve_controller(name)
+    except ValueError as exc:
+        parser.error(str(exc))
+    out = Path(args.out)
+    # Run the grid again: drop this grid's saved runs (only them) so that nothing is resumed.
+    for key in config.keys():
+        for path in (out / "runs" / f"{key.stem}.json", out / "runs" / f"{key.stem}.npz",
+                     out / "figures" / "runs" / f"{key.stem}.png"):
+            path.unlink(missing_ok=True)
+    title = (f"fbmpc study --controllers {','.join(controllers)} --pid on --tilts {TILT_DEG:g} "
+             f"--seeds {SEED}, — {args.duration:g} s episodes")
+    print(f"demo: {', '.join(controllers)}, tilt {TILT_DEG:+g}°, seed {SEED}, PID on, "
+          f"{args.duration:g} s each, {config.workers} worker(s) -> {out}", flush=True)
+    start = time.perf_counter()
+    outcome = run_study(config, title=title, progress=sys.stderr.isatty())
+    print(outcome.table.to_markdown())
+    for record in outcome.records:
+        m = record.get("metrics")
+        line = f"  {record['controller']:>10}: {record['status']}"
+        if m:
+            line += (f", E_P {m['position_mae_mm']:.2f} mm, E_λ {m['force_mae_n']:.2f} N, "
+                     f"λ_max {m['force_max_n']:.1f} N, t_break {m['break_pct']:.2f} %, "
+                     f"E_τ {m['torque_mae_nm']:.2f} N·m")
+        else:
+            line += f" ({record.get('reason')})"
+        print(line + f"  [{record['wall_time_s']:.1f} s]")
+    figures = sorted(str(p.relative_to(out)) for p in (out / "figures").rglob("*.png"))
+    print(f"figures in {out}: {', '.join(figures)}")
+    print(f"runs: {outcome.n_new}, failed: {outcome.n_failed}, "
+          f"wall time {time.perf_counter() - start:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

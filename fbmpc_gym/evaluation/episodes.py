@@ -271,6 +271,11 @@ def _stats_fields(stats: Any) -> dict[str, Any]:
     return out
 
 
+def _is_frozen_dataclass(stats: Any) -> bool:
+    params = getattr(type(stats), "__dataclass_params__", None)
+    return bool(params is not None and params.frozen)
+
+
 def _stack_stats(rows: list[dict[str, Any] | None]) -> dict[str, np.ndarray] | None:
     names: dict[str, bool] = {}
     for row in rows:
@@ -381,17 +386,22 @@ def run_episode(
         obs = None
     state = None
     step = 0
+    not_start = np.array([False])
+    not_start.flags.writeable = False  # shared by every call after the first
     while status == "ok" and (max_steps is None or step < max_steps):
         try:
             action, state = policy.predict(
-                obs, state=state, episode_start=np.array([step == 0]), deterministic=deterministic
+                obs, state=state, episode_start=np.array([True]) if step == 0 else not_start,
+                deterministic=deterministic,
             )
         except Exception as exc:  # noqa: BLE001
             fail(f"policy raised {_describe(exc)} at step {step}")
             break
         if has_stats:
             stats = getattr(policy, "solver_stats", None)
-            stats_rows.append(_stats_fields(stats) if stats is not None else None)
+            # An immutable stats object is kept as is and read after the loop (cheaper than
+            # converting it at every step); a mutable one may change later: read it now.
+            stats_rows.append(stats if stats is None or _is_frozen_dataclass(stats) else _stats_fields(stats))
         try:
             action = np.asarray(action, dtype=float)
         except (TypeError, ValueError) as exc:
@@ -476,7 +486,12 @@ def run_episode(
             )
         except ValueError as exc:
             fail(f"metrics could not be computed: {exc}")
-    solver_stats = _stack_stats(stats_rows[: series.n_steps]) if has_stats else None
+    solver_stats = None
+    if has_stats:
+        solver_stats = _stack_stats([
+            row if row is None or isinstance(row, dict) else _stats_fields(row)
+            for row in stats_rows[: series.n_steps]
+        ])
     failures = getattr(policy, "failure_count", None)
     return EpisodeResult(
         series=series,
