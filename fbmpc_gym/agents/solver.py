@@ -18,14 +18,15 @@ The solver of :class:`~fbmpc_gym.agents.ocp.OptimalControlProblem` (paper Sectio
 3. Forward pass of the linear step: du_k = k_k + K_k dx_k, dx_{k+1} = Fx dx_k + Fu du_k + fbar_k
    (a full step closes the gaps of the linearised dynamics), and the QP multipliers
    lambda_k = Vx_k + Vxx_k dx_k.
-4. KKT residual of the current iterate, cost, gaps, and the merit function at the trial points
+4. KKT residual of the current iterate, cost, gaps, and the cost and gaps at the trial points
    (x, u) + alpha (dx, du) for the fixed step lengths of ``SQPOptions.line_search_step_lengths``;
-   the first step length satisfying the Armijo condition is selected, and the new iterate is
+   the first step length passing the line-search test (below) is selected, and the new iterate is
    returned (the old one if none is accepted). The trial points after the first step length
    are a conditional branch of the same compiled function: they are evaluated only when the
    first one is rejected, so the usual warm-started iteration pays for one trial rollout.
 
-Python only reads a few scalars: stop, accept, or raise the regularisation.
+Python only reads a few scalars: stop, accept, or raise the regularisation (and keeps the
+line search's filter, a few (theta, cost) pairs passed back in as an input).
 
 **KKT residual** (the stopping test ``kkt <= SQPOptions.kkt_tolerance``)::
 
@@ -38,12 +39,36 @@ evaluated at the current iterate with the multipliers lambda_k = Vx_k + Vxx_k dx
 backward pass (the QP subproblem's multipliers, as in mim_solvers' SQP). x_0 is fixed, so its
 stationarity (absorbed by the initial-state multiplier lambda_0) is not counted.
 
-**Line search**: backtracking over a fixed set of step lengths on the l1 merit function
-``phi(x, u) = cost + c * sum_k ||fbar_k||_1`` with the Armijo condition
-``phi(alpha) <= phi(0) + eta * alpha * min(Dphi, 0) + 1e-12 (1 + |phi(0)|)``, where
-``Dphi = g^T d - c ||fbar||_1`` is the directional derivative along the step. The penalty is
-``c = max(c_previous, merit_penalty_factor * ||lambda_1..N||_inf, merit_penalty_min)``,
-non-decreasing within a solve (c > ||lambda||_inf makes the step a descent direction of phi).
+**Line search**: backtracking over a fixed set of step lengths; the first trial point
+(x, u) + alpha (dx, du) passing the acceptance test is taken. Two tests
+(``SQPOptions.line_search``):
+
+* ``"merit"``: the Armijo condition on the l1 merit function
+  ``phi(x, u) = cost + c * sum_k ||fbar_k||_1``:
+  ``phi(alpha) <= phi(0) + eta * alpha * min(Dphi, 0) + 1e-12 (1 + |phi(0)|)``, where
+  ``Dphi = g^T d - c ||fbar||_1`` is the directional derivative along the step. The penalty is
+  ``c = max(c_previous, merit_penalty_factor * ||lambda_1..N||_inf, merit_penalty_min)``,
+  non-decreasing within a solve (c > ||lambda||_inf makes the step a descent direction of phi).
+* ``"filter"`` (default): the merit test above, **or** a filter test on the pair
+  (theta, cost), theta = sum_k ||fbar_k||_1 the gaps' l1 norm. A trial passes the filter test
+  if it is inside the bounds ``theta <= theta_max = 1e4 max(1, theta_first)`` and
+  ``cost <= cost_first`` (of the solve's first iterate), is not dominated by a filter entry
+  (entry (theta_e, cost_e) dominates when ``theta >= theta_e and cost >= cost_e``), and either
+  satisfies the Armijo condition on the cost, ``cost(alpha) <= cost(0) + eta alpha g^T d`` with
+  ``g^T d < 0`` (accepted_by "cost"), or reduces the gaps, ``theta(alpha) <= (1 - gamma) theta(0)``
+  (accepted_by "gap"). Every iterate the solve leaves enters the filter as
+  ``((1 - gamma) theta, cost - gamma theta)``, gamma = 1e-5 (entries it dominates are removed;
+  at most ``SQPOptions.filter_size`` entries, the oldest dropped first); the filter starts
+  empty at every solve.
+
+  Why: the multiple-shooting step closes the *linearised* gaps; on the robot OCPs a full
+  Gauss-Newton step from a cold start reopens gaps of second order (0.7 rad/s) while it
+  halves the cost. Their l1 penalty (c ~ ||lambda|| ~ 7) makes the merit reject it, and
+  every rejection costs an iteration and raises mu: 50 iterations did not converge where the
+  filter takes the full steps and converges in 5 (``benchmarks/solver_vs_oracle.py``).
+  The filter cannot cycle (the iterates left are dominated), and the bounds keep cost and
+  gaps within those of the start (a step trading a 3000x cost increase for closed gaps is
+  rejected).
 
 **Levenberg-Marquardt**: mu I is added to Lxx and Luu (a proximal term on the whole step).
 mu is divided by ``regularization_factor`` after an accepted step (down to the minimum) and
@@ -73,6 +98,7 @@ Qxx,Qxu,Quu  nx x nx, ...     Q-function Hessian blocks (Quu includes mu I)
 k, K         nu, nu x nx      feed-forward step and feedback gain: du = k + K dx
 lambda       nx               multiplier of the dynamics constraint entering node k
 c            --               l1 merit penalty
+theta        --               gaps' l1 norm sum_k ||fbar_k||_1 (the filter's infeasibility)
 alpha        --               step length
 ===========  ===============  ==========================================================
 """
@@ -84,7 +110,7 @@ import shutil
 import time
 import warnings
 from dataclasses import dataclass
-from typing import Literal
+from typing import Callable, Literal
 
 import casadi as ca
 import numpy as np
@@ -104,8 +130,17 @@ _OPT_FLAGS = ("-O0", "-O1", "-O2", "-O3", "-Os", "-Ofast")
 # _I_CHECK is a plain sum of every stationarity, gap and step entry: non-finite iff any is
 # (max-norms built on C's fmax skip NaNs, so they cannot carry that information).
 (_I_KKT, _I_STAT, _I_GAP, _I_COST, _I_PENALTY, _I_DPHI, _I_ALPHA, _I_COST_NEW, _I_GAP_NEW, _I_LAM, _I_MERIT,
- _I_CHECK, _I_GAP_L1) = range(13)
-_N_INFO = 13
+ _I_CHECK, _I_GAP_L1, _I_DCOST, _I_ACCEPT, _I_THETA_MAX, _I_COST_MAX) = range(17)
+_N_INFO = 17
+# Which test accepted the step (info[_I_ACCEPT]).
+_ACCEPT_NONE, _ACCEPT_MERIT, _ACCEPT_COST, _ACCEPT_GAP = 0.0, 1.0, 2.0, 3.0
+_ACCEPT_NAMES = {0: "none", 1: "merit", 2: "cost", 3: "gap"}
+_THETA_MAX_FACTOR = 1e4
+_FILTER_MARGIN = 1e-5
+"""gamma of the filter: an iterate (theta, cost) enters the filter as ((1 - gamma) theta,
+cost - gamma theta)."""
+"""Filter line search: a cost-decrease step may raise the gaps' l1 norm up to this times
+max(1, l1 norm at the solve's first iterate)."""
 
 
 @dataclass(frozen=True)
@@ -129,11 +164,18 @@ class SQPOptions:
     always, the others in one branch taken only if the first is rejected).
     Legal: non-empty, strictly decreasing, each in (0, 1]."""
     armijo_coefficient: float = 1e-4
-    """eta of the Armijo sufficient-decrease test on the l1 merit. Legal: 0 < value < 0.5."""
+    """eta of the Armijo sufficient-decrease tests (on the l1 merit, and on the cost in the
+    filter test). Legal: 0 < value < 0.5."""
     merit_penalty_factor: float = 1.1
     """The l1-merit penalty c is at least this times ||lambda||_inf. Legal: float >= 1."""
     merit_penalty_min: float = 1e-6
     """Lower bound of the merit penalty c. Legal: float >= 0."""
+    line_search: Literal["filter", "merit"] = "filter"
+    """Acceptance test of a trial step (module docstring, *Line search*): "merit": Armijo on
+    the l1 merit only; "filter": that, or Armijo on the cost with the gaps bounded and the
+    trial not dominated by the filter of the iterates the solve has left."""
+    filter_size: int = 8
+    """Capacity of the filter (the oldest entry is dropped when it is full). Legal: int >= 1."""
     backend: Literal["compiled", "vm"] = "compiled"
     """"compiled": C code via gcc, cached on disk; "vm": CasADi's virtual machine (slower,
     see :data:`VM_SLOWDOWN`; also the automatic fallback when compilation is impossible)."""
@@ -182,6 +224,10 @@ class SQPOptions:
             fail("merit_penalty_factor", "a finite float >= 1")
         if not is_real(self.merit_penalty_min) or self.merit_penalty_min < 0:
             fail("merit_penalty_min", "a finite float >= 0")
+        if self.line_search not in ("filter", "merit"):
+            fail("line_search", 'one of "filter", "merit"')
+        if not is_int(self.filter_size) or self.filter_size < 1:
+            fail("filter_size", "an int >= 1")
         if self.backend not in ("compiled", "vm"):
             fail("backend", 'one of "compiled", "vm"')
         if self.optimization_flag not in _OPT_FLAGS:
@@ -280,7 +326,9 @@ def _build_iteration(problem: OptimalControlProblem, options: SQPOptions) -> ca.
     """One whole SQP iteration as a CasADi MX function calling SX stage functions.
 
     Inputs: X (nx, N+1), U (nu, N), P (n_params, N+1), mu (1), c (1) (CasADi column-major, i.e.
-    the memory of numpy C-order arrays of shapes (N+1, nx), (N, nu), (N+1, n_params)).
+    the memory of numpy C-order arrays of shapes (N+1, nx), (N, nu), (N+1, n_params)), ls
+    (2 + 2 filter_size: theta_max, cost_max (theta_max <= 0: both from this iterate), then the
+    filter entries (theta_e, cost_e) column by column, +inf padding).
     Outputs: X_new, U_new (the accepted iterate), dX, dU (the step), Lam (nx, N+1, multipliers),
     K0 (nu, nx), info (see ``_I_*``).
     """
@@ -377,29 +425,63 @@ def _build_iteration(problem: OptimalControlProblem, options: SQPOptions) -> ca.
     trial_terminal = ca.Function("sqp_trial_terminal", [x, p], [0.5 * ca.dot(rn, rn)])
 
     eta = float(options.armijo_coefficient)
+    use_filter = options.line_search == "filter"
+    n_filter = options.filter_size
 
     def make_select(group: tuple[float, ...]) -> ca.Function:
-        """SX: first step length of ``group`` passing Armijo on the l1 merit (0 if none)."""
+        """SX: first step length of ``group`` passing the line-search test (0 if none).
+
+        Outputs the step length, the trial's cost and gap max-norm, and which test accepted
+        it (``_ACCEPT_*``).
+        """
         m = len(group)
         s_merit0, s_dphi, s_pen = ca.SX.sym("merit0"), ca.SX.sym("dphi"), ca.SX.sym("c")
+        s_cost0, s_dcost, s_theta0 = ca.SX.sym("cost0"), ca.SX.sym("dcost"), ca.SX.sym("theta0")
+        s_theta_max, s_cost_max = ca.SX.sym("theta_max"), ca.SX.sym("cost_max")
+        s_filter = ca.SX.sym("filter", 2, n_filter)
         s_costs, s_l1, s_inf = (ca.SX.sym(nm, 1, n * m) for nm in ("costs", "l1", "inf"))
         s_tcost = ca.SX.sym("terminal_costs", 1, m)
         slack = 1e-12 * (1 + ca.fabs(s_merit0))
+        slack_cost = 1e-12 * (1 + ca.fabs(s_cost0))
         descent = ca.fmin(s_dphi, 0)
-        alpha_sel, cost_sel, gap_sel = ca.SX(0), ca.SX(0), ca.SX(0)
+        alpha_sel, cost_sel, gap_sel, how_sel = ca.SX(0), ca.SX(0), ca.SX(0), ca.SX(_ACCEPT_NONE)
         for j in reversed(range(m)):
             blk = slice(j * n, (j + 1) * n)
             cost_j = ca.sum2(s_costs[0, blk]) + s_tcost[0, j]
-            merit_j = cost_j + s_pen * ca.sum2(s_l1[0, blk])
+            theta_j = ca.sum2(s_l1[0, blk])
+            merit_j = cost_j + s_pen * theta_j
             ok = merit_j <= s_merit0 + eta * group[j] * descent + slack
+            how = ca.if_else(ok, _ACCEPT_MERIT, _ACCEPT_NONE)
+            if use_filter:
+                # inside the bounds, not dominated by any filter entry (entries: margins
+                # already applied; padding +inf), and Armijo on the cost or less infeasible
+                dominated = ca.SX(0)
+                for e in range(n_filter):
+                    dominated = ca.logic_or(
+                        dominated, ca.logic_and(theta_j >= s_filter[0, e], cost_j >= s_filter[1, e])
+                    )
+                admissible = ca.logic_and(
+                    ca.logic_and(theta_j <= s_theta_max, cost_j <= s_cost_max), ca.logic_not(dominated)
+                )
+                ok_cost = ca.logic_and(s_dcost < 0, cost_j <= s_cost0 + eta * group[j] * s_dcost + slack_cost)
+                ok_gap = theta_j <= (1.0 - _FILTER_MARGIN) * s_theta0
+                how = ca.if_else(ok, _ACCEPT_MERIT, ca.if_else(
+                    admissible, ca.if_else(ok_cost, _ACCEPT_COST, ca.if_else(ok_gap, _ACCEPT_GAP, _ACCEPT_NONE)),
+                    _ACCEPT_NONE))
+                ok = how > _ACCEPT_NONE
             alpha_sel = ca.if_else(ok, group[j], alpha_sel)
             cost_sel = ca.if_else(ok, cost_j, cost_sel)
             gap_sel = ca.if_else(ok, ca.mmax(s_inf[0, blk]), gap_sel)
+            how_sel = ca.if_else(ok, how, how_sel)
         return ca.Function(
-            f"sqp_select_{m}", [s_merit0, s_dphi, s_pen, s_costs, s_l1, s_inf, s_tcost], [alpha_sel, cost_sel, gap_sel]
+            f"sqp_select_{m}",
+            [s_merit0, s_dphi, s_pen, s_cost0, s_dcost, s_theta0, s_theta_max, s_cost_max, s_filter,
+             s_costs, s_l1, s_inf, s_tcost],
+            [alpha_sel, cost_sel, gap_sel, how_sel],
         )
 
-    def line_search(group: tuple[float, ...], X, U, P, dX, dU, merit0, dphi, penalty):  # noqa: N803
+    def line_search(group: tuple[float, ...], X, U, P, dX, dU, merit0, dphi, penalty, cost0, dcost, theta0,  # noqa: N803
+                    theta_max, cost_max, filt):
         """MX: trial costs and gaps of ``group`` by one mapped call, then the selection."""
         m = len(group)
         xa = [X + a * dX for a in group]
@@ -409,7 +491,8 @@ def _build_iteration(problem: OptimalControlProblem, options: SQPOptions) -> ca.
             ca.repmat(P[:, :n], 1, m), ca.horzcat(*[xi[:, 1:] for xi in xa]),
         )
         t_term = trial_terminal.map(m)(ca.horzcat(*[xi[:, n] for xi in xa]), ca.repmat(P[:, n], 1, m))
-        return make_select(group)(merit0, dphi, penalty, t_cost, t_l1, t_inf, t_term)
+        return make_select(group)(merit0, dphi, penalty, cost0, dcost, theta0, theta_max, cost_max, filt,
+                                  t_cost, t_l1, t_inf, t_term)
 
     # The backtracking step lengths are a branch of the compiled function, evaluated only
     # when the first step length is rejected (the common MPC case pays for one trial).
@@ -417,9 +500,10 @@ def _build_iteration(problem: OptimalControlProblem, options: SQPOptions) -> ca.
     if n_alpha > 1:
         b_args = [ca.MX.sym(nm, sh) for nm, sh in (
             ("X", (nx, n + 1)), ("U", (nu, n)), ("P", (npar, n + 1)), ("dX", (nx, n + 1)), ("dU", (nu, n)),
-            ("merit0", (1, 1)), ("dphi", (1, 1)), ("c", (1, 1)))]
+            ("merit0", (1, 1)), ("dphi", (1, 1)), ("c", (1, 1)), ("cost0", (1, 1)), ("dcost", (1, 1)),
+            ("theta0", (1, 1)), ("theta_max", (1, 1)), ("cost_max", (1, 1)), ("filter", (2, n_filter)))]
         b_fn = ca.Function("sqp_backtrack", b_args, list(line_search(alphas[1:], *b_args)))
-        skip_fn = ca.Function("sqp_backtrack_skip", b_args, [ca.MX(0), ca.MX(0), ca.MX(0)])
+        skip_fn = ca.Function("sqp_backtrack_skip", b_args, [ca.MX(0), ca.MX(0), ca.MX(0), ca.MX(_ACCEPT_NONE)])
         backtrack = ca.Function.conditional("sqp_backtrack_switch", [b_fn], skip_fn)
 
     s_z, s_dz, s_a = ca.SX.sym("z", nx * (n + 1) + nu * n), ca.SX.sym("dz", nx * (n + 1) + nu * n), ca.SX.sym("a")
@@ -428,6 +512,7 @@ def _build_iteration(problem: OptimalControlProblem, options: SQPOptions) -> ca.
     # --- assemble the iteration in MX ---
     X, U, P = ca.MX.sym("X", nx, n + 1), ca.MX.sym("U", nu, n), ca.MX.sym("P", npar, n + 1)
     MU, C_IN = ca.MX.sym("mu"), ca.MX.sym("c")
+    LS = ca.MX.sym("ls", 2 + 2 * n_filter)  # [theta_max (<= 0: both bounds from this iterate), cost_max, filter]
     vxx_n, vx_n, cost_n = terminal(X[:, n], P[:, n], MU)
     vxxs, vxs = [None] * (n + 1), [None] * (n + 1)
     vxxs[n], vxs[n] = vxx_n, vx_n
@@ -465,15 +550,21 @@ def _build_iteration(problem: OptimalControlProblem, options: SQPOptions) -> ca.
     penalty = ca.fmax(ca.fmax(C_IN, options.merit_penalty_factor * lam_inf), options.merit_penalty_min)
     merit0 = cost0 + penalty * gap_l1
     dphi = dcost - penalty * gap_l1
+    # filter bounds: theta_max <= 0 on input (first iteration of a solve) -> from this iterate
+    first = LS[0] <= 0
+    theta_max = ca.if_else(first, _THETA_MAX_FACTOR * ca.fmax(1, gap_l1), LS[0])
+    cost_max = ca.if_else(first, cost0, LS[1])
+    filt = ca.reshape(LS[2:], 2, n_filter)
+    ls_args = (X, U, P, dX, dU, merit0, dphi, penalty, cost0, dcost, gap_l1, theta_max, cost_max, filt)
     # trial points: the first step length always, the others only if it is rejected
-    alpha, cost_new, gap_new = line_search(alphas[:1], X, U, P, dX, dU, merit0, dphi, penalty)
+    alpha, cost_new, gap_new, how = line_search(alphas[:1], *ls_args)
     if backtrack is not None:
         # switch index 0 -> backtrack, anything else -> skip
-        b_alpha, b_cost, b_gap = backtrack(alpha > 0, X, U, P, dX, dU, merit0, dphi, penalty)
+        b_alpha, b_cost, b_gap, b_how = backtrack(alpha > 0, *ls_args)
         first_ok = alpha > 0
-        alpha, cost_new, gap_new = (
+        alpha, cost_new, gap_new, how = (
             ca.if_else(first_ok, alpha, b_alpha), ca.if_else(first_ok, cost_new, b_cost),
-            ca.if_else(first_ok, gap_new, b_gap),
+            ca.if_else(first_ok, gap_new, b_gap), ca.if_else(first_ok, how, b_how),
         )
     z = ca.vertcat(ca.vec(X), ca.vec(U))
     dz = ca.vertcat(ca.vec(dX), ca.vec(dU))
@@ -481,11 +572,12 @@ def _build_iteration(problem: OptimalControlProblem, options: SQPOptions) -> ca.
     nxz = nx * (n + 1)
     X_new = ca.reshape(z_new[:nxz], nx, n + 1)
     U_new = ca.reshape(z_new[nxz:], nu, n)
-    info = ca.vertcat(kkt, stat_inf, gap_inf, cost0, penalty, dphi, alpha, cost_new, gap_new, lam_inf, merit0, check, gap_l1)
+    info = ca.vertcat(kkt, stat_inf, gap_inf, cost0, penalty, dphi, alpha, cost_new, gap_new, lam_inf, merit0, check,
+                      gap_l1, dcost, how, theta_max, cost_max)
     return ca.Function(
-        "fbmpc_sqp_iteration", [X, U, P, MU, C_IN],
+        "fbmpc_sqp_iteration", [X, U, P, MU, C_IN, LS],
         [X_new, U_new, dX, dU, lam_mat, outs[0][3], info],
-        ["X", "U", "P", "mu", "c"], ["X_new", "U_new", "dX", "dU", "Lam", "K0", "info"],
+        ["X", "U", "P", "mu", "c", "ls"], ["X_new", "U_new", "dX", "dU", "Lam", "K0", "info"],
     )
 
 
@@ -557,6 +649,7 @@ class GaussNewtonSQP:
         self._p = np.zeros((n + 1, npar))
         self._mu = np.zeros(1)
         self._c = np.zeros(1)
+        self._ls = np.zeros(2 + 2 * options.filter_size)  # [theta_max, cost_max, filter (2, m) column-major]
         self._dx = np.zeros((n + 1, nx))
         self._du = np.zeros((n, nu))
         self._lam = np.zeros((n + 1, nx))
@@ -566,7 +659,7 @@ class GaussNewtonSQP:
         self._buffers = []  # keep the buffer objects alive
         for cur in (0, 1):
             buf, trigger = fn.buffer()
-            for i, arr in enumerate((self._x[cur], self._u[cur], self._p, self._mu, self._c)):
+            for i, arr in enumerate((self._x[cur], self._u[cur], self._p, self._mu, self._c, self._ls)):
                 buf.set_arg(i, memoryview(arr))
             for j, arr in enumerate((self._x[1 - cur], self._u[1 - cur], self._dx, self._du, self._lam, self._k0, self._info)):
                 buf.set_res(j, memoryview(arr))
@@ -616,6 +709,8 @@ class GaussNewtonSQP:
         params: np.ndarray,
         xs_init: np.ndarray | None = None,
         us_init: np.ndarray | None = None,
+        *,
+        callback: Callable[[dict[str, float]], None] | None = None,
     ) -> SolverStats:
         """Solve the OCP from the measured state ``x0``. Never raises for numerical failures.
 
@@ -625,6 +720,13 @@ class GaussNewtonSQP:
             previous solution shifted by one node (x0 repeated if there is none).
         :param us_init: control guess, shape (N, nu). None -> the previous solution shifted by
             one node (zeros if there is none).
+        :param callback: diagnostics only: called after every iteration with a dict of the
+            iteration's scalars: ``iteration``, ``cost``, ``kkt``, ``stationarity``, ``gap_norm``,
+            ``gap_l1`` of the linearised iterate, ``regularization`` used, ``merit_penalty``,
+            ``dphi``, ``dcost`` (directional derivatives of the merit and the cost),
+            ``step_length`` taken (0: none, or converged), ``accepted_by`` ("merit", "cost", "gap"
+            or "none": the line-search test that accepted it), ``cost_new``, ``gap_norm_new`` (of
+            the next iterate).
         :return: :class:`SolverStats` (also in ``self.stats``); the solution is ``xs``/``us``.
         :raises ValueError, TypeError: for wrong shapes or types, or a non-finite x0/guess.
         """
@@ -664,6 +766,12 @@ class GaussNewtonSQP:
         mu_min, mu_max, factor = opts.regularization_min, opts.regularization_max, opts.regularization_factor
         tol = opts.kkt_tolerance
         self._c[0] = opts.merit_penalty_min
+        use_filter = opts.line_search == "filter"
+        ls = self._ls
+        ls[0] = ls[1] = 0.0  # theta_max, cost_max: set by the first iteration from its own iterate
+        ls[2:] = math.inf  # empty filter
+        filter_entries: list[tuple[float, float]] = []
+        filter_size = opts.filter_size
         status, message = "max_iterations", ""
         iterations = 0
         kkt = stat = math.nan
@@ -675,33 +783,63 @@ class GaussNewtonSQP:
             iterations += 1
             cost = info[_I_COST]
             gap = info[_I_GAP]
+            mu_used = mu
+            alpha = 0.0
             if not (math.isfinite(cost) and math.isfinite(info[_I_GAP_L1])):
                 kkt = stat = math.nan
                 status, message = "failed", "non-finite cost or dynamics at the current iterate (check x0, params, guesses)"
-                break
-            finite = math.isfinite(info[_I_CHECK])
-            kkt = info[_I_KKT] if finite else math.nan
-            stat = info[_I_STAT] if finite else math.nan
-            if finite and kkt <= tol:
-                status = "converged"
-                break
-            alpha = info[_I_ALPHA] if finite else 0.0
+            else:
+                finite = math.isfinite(info[_I_CHECK])
+                kkt = info[_I_KKT] if finite else math.nan
+                stat = info[_I_STAT] if finite else math.nan
+                if finite and kkt <= tol:
+                    status = "converged"
+                else:
+                    alpha = info[_I_ALPHA] if finite else 0.0
+                    if alpha > 0.0:
+                        cur = 1 - cur
+                        alpha_last = alpha
+                        self._c[0] = info[_I_PENALTY]
+                        mu = max(mu / factor, mu_min)
+                        if use_filter:
+                            # the iterate just left enters the filter, with its margins
+                            theta, phi = info[_I_GAP_L1], info[_I_COST]
+                            e_theta, e_cost = (1.0 - _FILTER_MARGIN) * theta, phi - _FILTER_MARGIN * theta
+                            filter_entries = [
+                                (t, c) for t, c in filter_entries if not (t >= e_theta and c >= e_cost)
+                            ]
+                            filter_entries.append((e_theta, e_cost))
+                            if len(filter_entries) > filter_size:
+                                del filter_entries[0]
+                            ls[2:] = math.inf
+                            for j, (t, c) in enumerate(filter_entries):
+                                ls[2 + 2 * j] = t
+                                ls[3 + 2 * j] = c
+                    else:
+                        mu *= factor
+                        if mu > mu_max:
+                            status = "failed"
+                            message = (
+                                "non-finite step (singular or non-finite derivatives)" if not math.isfinite(kkt)
+                                else "line search found no acceptable step"
+                            ) + f" at the maximum regularization {mu_max:g}"
+            if iterations == 1:
+                ls[0], ls[1] = info[_I_THETA_MAX], info[_I_COST_MAX]
+            if callback is not None:
+                callback({
+                    "iteration": iterations, "cost": float(info[_I_COST]), "kkt": float(kkt),
+                    "stationarity": float(stat), "gap_norm": float(info[_I_GAP]), "gap_l1": float(info[_I_GAP_L1]),
+                    "regularization": mu_used, "merit_penalty": float(info[_I_PENALTY]),
+                    "dphi": float(info[_I_DPHI]), "dcost": float(info[_I_DCOST]), "step_length": float(alpha),
+                    "accepted_by": _ACCEPT_NAMES.get(int(info[_I_ACCEPT]), "none") if alpha > 0 else "none",
+                    "cost_new": float(info[_I_COST_NEW]) if alpha > 0 else float(info[_I_COST]),
+                    "gap_norm_new": float(info[_I_GAP_NEW]) if alpha > 0 else float(info[_I_GAP]),
+                })
             if alpha > 0.0:
-                cur = 1 - cur
-                alpha_last = alpha
                 cost = info[_I_COST_NEW]
                 gap = info[_I_GAP_NEW]
-                self._c[0] = info[_I_PENALTY]
-                mu = max(mu / factor, mu_min)
-            else:
-                mu *= factor
-                if mu > mu_max:
-                    status = "failed"
-                    message = (
-                        "non-finite step (singular or non-finite derivatives)" if not math.isfinite(kkt)
-                        else "line search found no acceptable step"
-                    ) + f" at the maximum regularization {mu_max:g}"
-                    break
+            if status != "max_iterations":
+                break
         self._cur = cur
         if status == "failed" and not (np.isfinite(self._x[cur]).all() and np.isfinite(self._u[cur]).all()):
             # cannot happen with finite guesses; guard the finiteness promise anyway
@@ -718,23 +856,37 @@ class GaussNewtonSQP:
 
     # ------------------------------------------------------------------ diagnostics
     def evaluate_iteration(
-        self, xs: np.ndarray, us: np.ndarray, params: np.ndarray, regularization: float, merit_penalty: float = 0.0
+        self, xs: np.ndarray, us: np.ndarray, params: np.ndarray, regularization: float, merit_penalty: float = 0.0,
+        filter_entries: list[tuple[float, float]] | None = None, theta_max: float = 0.0, cost_max: float = 0.0,
     ) -> dict[str, np.ndarray | float]:
         """Run one iteration function call outside the solve loop (slow path, for tests).
 
+        :param filter_entries: (theta, cost) filter entries, margins already applied (at most
+            ``options.filter_size``); None: an empty filter, as at the first iteration of a solve.
+        :param theta_max, cost_max: bounds of the filter's steps; theta_max <= 0: both from this
+            iterate, as at the first iteration of a solve.
         :return: dict with ``xs_new``, ``us_new``, ``dxs`` (N+1, nx), ``dus`` (N, nu),
             ``multipliers`` (N+1, nx), ``K0`` (nu, nx) and the scalars ``kkt``, ``stationarity``,
             ``gap_norm``, ``cost``, ``merit_penalty``, ``dphi``, ``step_length``, ``cost_new``,
-            ``gap_norm_new``, ``multiplier_norm``, ``merit``.
+            ``gap_norm_new``, ``multiplier_norm``, ``merit``, ``gap_l1``, ``dcost``,
+            ``accepted_by`` (0 none, 1 merit, 2 cost, 3 gap), ``theta_max``, ``cost_max``.
         """
         n, nx, nu = self._n, self._nx, self._nu
         xs = _check_array(xs, "xs", (n + 1, nx), False)
         us = _check_array(us, "us", (n, nu), False)
         params = _check_array(params, "params", (n + 1, self._np), False)
-        out = self.function(xs.T, us.T, params.T, regularization, merit_penalty)
+        entries = list(filter_entries or [])
+        if len(entries) > self.options.filter_size:
+            raise ValueError(f"filter_entries holds at most {self.options.filter_size} entries, got {len(entries)}")
+        ls = np.full(2 + 2 * self.options.filter_size, math.inf)
+        ls[0], ls[1] = theta_max, cost_max
+        for j, (t, c) in enumerate(entries):
+            ls[2 + 2 * j], ls[3 + 2 * j] = t, c
+        out = self.function(xs.T, us.T, params.T, regularization, merit_penalty, ls)
         info = np.asarray(out[6]).ravel()
         names = ("kkt", "stationarity", "gap_norm", "cost", "merit_penalty", "dphi", "step_length",
-                 "cost_new", "gap_norm_new", "multiplier_norm", "merit", "finite_check", "gap_l1")
+                 "cost_new", "gap_norm_new", "multiplier_norm", "merit", "finite_check", "gap_l1",
+                 "dcost", "accepted_by", "theta_max", "cost_max")
         result: dict[str, np.ndarray | float] = {name: float(info[i]) for i, name in enumerate(names)}
         result.update(
             xs_new=np.asarray(out[0]).T, us_new=np.asarray(out[1]).T, dxs=np.asarray(out[2]).T,

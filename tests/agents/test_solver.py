@@ -504,3 +504,114 @@ def test_rejected_step_raises_regularization(cache_dir):
     np.testing.assert_array_equal(solver.xs, xs)  # nothing accepted: the iterate is unchanged
     more = make_solver(DoubleWellModel(), 3, cache_dir, line_search_step_lengths=(1.0,), max_iterations=50)
     assert more.solve(np.array([0.05]), params, xs, us).status == "converged"
+
+
+# ----------------------------------------------------------------------------- filter line search
+
+
+class SquaredControlModel:
+    """x+ = x + p2 u + p1 u^2 (the full step reopens gaps of order du^2).
+
+    Residuals x - p0, p3 u, terminal 3 (x - p0): with a costly control (p3 not small against
+    the control gain p2) the multipliers, hence the merit penalty, stay large.
+    """
+
+    nx, nu, n_params = 1, 1, 4
+
+    def discrete_dynamics(self, x, u, p):
+        return x + p[2] * u + p[1] * u ** 2
+
+    def running_residual(self, x, u, p):
+        return ca.vertcat(x[0] - p[0], p[3] * u)
+
+    def terminal_residual(self, x, p):
+        return 3.0 * (x[0] - p[0])
+
+
+def _expected_line_search(problem, out, xs, us, params, alphas, entries, theta_max, cost_max, eta=1e-4, gamma=1e-5):
+    """The module docstring's filter line search, in numpy: (step length, accepted_by)."""
+    c, theta0, cost0, dcost = out["merit_penalty"], out["gap_l1"], out["cost"], out["dcost"]
+    for a in alphas:
+        cost, gaps = problem.evaluate(xs + a * out["dxs"], us + a * out["dus"], params)
+        theta = np.abs(gaps).sum()
+        if cost + c * theta <= out["merit"] + eta * a * min(out["dphi"], 0) + 1e-12 * (1 + abs(out["merit"])):
+            return a, 1.0
+        admissible = theta <= theta_max and cost <= cost_max and not any(theta >= t and cost >= k for t, k in entries)
+        if admissible and dcost < 0 and cost <= cost0 + eta * a * dcost + 1e-12 * (1 + abs(cost0)):
+            return a, 2.0
+        if admissible and theta <= (1 - gamma) * theta0:
+            return a, 3.0
+    return 0.0, 0.0
+
+
+def test_filter_line_search_definition(cache_dir):
+    """Step length and accepting test equal the documented rule, over random iterates and filters."""
+    rng = np.random.default_rng(3)
+    seen = set()
+    for model, make_params, cost_scale in (
+        (SquaredControlModel(), lambda: np.tile([rng.normal(), rng.uniform(0.5, 3.0), rng.uniform(0.05, 0.3), rng.uniform(0.1, 1.0)], (4, 1)), 3.0),
+        (DoubleWellModel(), lambda: np.full((4, 1), rng.uniform(1.0, 4.0)), 1e4),  # GN overshoots
+    ):
+        solver = make_solver(model, 3, cache_dir)
+        problem = solver.problem
+        alphas = solver.options.line_search_step_lengths
+        for trial in range(40):
+            params = make_params()
+            xs, us = rng.normal(scale=0.5, size=(4, 1)), rng.normal(scale=0.5, size=(3, 1))
+            if trial % 2:
+                xs, us = np.zeros((4, 1)), np.zeros((3, 1))  # feasible start
+            base = solver.evaluate_iteration(xs, us, params, 1e-9)
+            theta0, cost0 = base["gap_l1"], base["cost"]
+            if trial % 3 == 0:  # the first iteration of a solve: bounds from this iterate, no filter
+                entries, theta_max, cost_max = [], 1e4 * max(1.0, theta0), cost0
+                out = base
+            else:  # later iterations: random filter entries near the iterate, random bounds
+                entries = [(theta0 * rng.uniform(0.0, 2.0), cost0 * rng.uniform(0.0, 1.5)) for _ in range(trial % 4)]
+                theta_max, cost_max = theta0 * rng.uniform(1.0, 20.0) + 1e-3, cost0 * rng.uniform(0.5, cost_scale)
+                out = solver.evaluate_iteration(xs, us, params, 1e-9, 0.0, entries, theta_max, cost_max)
+            assert out["theta_max"] == pytest.approx(theta_max) and out["cost_max"] == pytest.approx(cost_max)
+            alpha, how = _expected_line_search(problem, out, xs, us, params, alphas, entries, theta_max, cost_max)
+            assert (out["step_length"], out["accepted_by"]) == (alpha, how), trial
+            seen.add(how)
+    assert {1.0, 2.0, 3.0} <= seen  # every test of the line search was exercised
+
+
+def test_filter_accepts_cost_decrease_that_reopens_gaps(cache_dir):
+    """The robot OCPs' failure in miniature: the merit rejects the full step, the filter takes it."""
+    params = np.tile([1.0, 2.0, 0.1, 0.3], (4, 1))
+    xs, us = np.zeros((4, 1)), np.zeros((3, 1))  # feasible start, target 1: du ~ 10, gaps ~ 2 du^2
+    filt = make_solver(SquaredControlModel(), 3, cache_dir, max_iterations=50)
+    merit = make_solver(SquaredControlModel(), 3, cache_dir, line_search="merit", max_iterations=50)
+    out_f = filt.evaluate_iteration(xs, us, params, 1e-9)
+    out_m = merit.evaluate_iteration(xs, us, params, 1e-9)
+    np.testing.assert_array_equal(out_f["dxs"], out_m["dxs"])  # same step, another test
+    assert out_f["step_length"] == 1.0 and out_f["accepted_by"] == 2.0
+    assert out_m["step_length"] < 1.0 and out_m["accepted_by"] in (0.0, 1.0)
+    assert out_f["gap_norm_new"] > 1.0  # the full step did reopen the gaps
+    f, m = filt.solve(xs[0], params, xs, us), merit.solve(xs[0], params, xs, us)
+    assert f.status == m.status == "converged" and f.iterations < m.iterations  # measured 11 vs 22
+    assert f.cost == pytest.approx(m.cost, rel=1e-6)
+
+
+def test_filter_rejects_dominated_and_out_of_bounds_trials(cache_dir):
+    solver = make_solver(SquaredControlModel(), 3, cache_dir)
+    params = np.tile([1.0, 2.0, 0.1, 0.3], (4, 1))
+    xs, us = np.zeros((4, 1)), np.zeros((3, 1))
+    free = solver.evaluate_iteration(xs, us, params, 1e-9)
+    assert free["step_length"] == 1.0 and free["accepted_by"] == 2.0
+    cost_full = free["cost_new"]
+    theta_full = np.abs(solver.problem.evaluate(xs + free["dxs"], us + free["dus"], params)[1]).sum()
+    # an entry dominating the full-step trial
+    blocked = solver.evaluate_iteration(xs, us, params, 1e-9, 0.0, [(theta_full * 0.5, cost_full * 0.5)], 1e4, 1e4)
+    assert blocked["step_length"] < 1.0
+    # the gap bound
+    capped = solver.evaluate_iteration(xs, us, params, 1e-9, 0.0, [], theta_full * 0.5, 1e4)
+    assert capped["step_length"] < 1.0
+
+
+def test_line_search_option_validation():
+    with pytest.raises(ValueError, match="SQPOptions.line_search"):
+        SQPOptions(line_search="wolfe")
+    with pytest.raises(ValueError, match="SQPOptions.filter_size"):
+        SQPOptions(filter_size=0)
+    assert SQPOptions().line_search == "filter"
