@@ -59,6 +59,9 @@ __all__ = [
 class MPCWeights:
     """Cost weights c (and per-joint activations Q) of the common cost ℓ⁰ (paper Eq. 25).
 
+    The defaults here are the reference implementation's classical values (DESIGN §4); each
+    controller's subclass holds its tuned values.
+
     Crocoddyl's convention: a term costs c·½Σ(Qᵢrᵢ)², running terms times Δt. Per-joint
     tuples have 7 entries (A1..A7); a robot with locked joints uses the active ones.
     """
@@ -109,33 +112,63 @@ class MPCWeights:
                 raise ValueError(f"{name} must have {len(ALL_JOINTS)} entries (A1..A7)")
 
 
+# Tuning (ours; DESIGN §4 gives the reference implementation's values, which MPCWeights keeps).
+# Measured on 10 s episodes, untilted table, no actuation bias, PID on, default noise and the
+# paper's 5 ms OCP delay with delay compensation (E_λ N / E_P mm over t >= 3 s):
+# - posture_q 20/10 -> 1: with the reference values the posture term held the arm near q0 and
+#   the tool lagged the circle by 25-55 mm (the translation gradient could not beat it).
+# - rotation 20 -> 1000: friction (25 N at the ball, 0.16 m below the wrist) tilted the tool and
+#   modulated the normal force; force-feedback 4.9 -> 2.9 N, classical 15 -> 5.2 N.
+# - translation_circle 60/150/200 -> 1e4: the models have no friction, so the tool lags until
+#   the position term alone pushes 25 N tangentially; E_P 25-50 -> 3.3-5.2 mm.
+# - force-feedback c_λ 6e-7 -> 6e-4 and force 0.01 -> 1: with the 5 ms delay the reference
+#   values bounced the tool at ~10 Hz (contact lost, 300 N peaks); a 1000x force-rate weight
+#   damps the force loop (contact phase E_λ 0.1 N); force/c_λ above ~2e3 is unstable again.
+
+
 @dataclasses.dataclass(frozen=True)
 class ClassicalWeights(MPCWeights):
-    """Classical MPC weights: the reference implementation's values (DESIGN §4)."""
+    """Classical MPC weights: the reference values with our tuning (see the notes above)."""
+
+    posture_q: tuple[float, ...] = (1.0,) * 7
+    rotation: float = 1000.0
+    translation_circle: float = 1e4
 
 
 @dataclasses.dataclass(frozen=True)
 class TorqueFeedbackWeights(MPCWeights):
-    """Torque-feedback MPC weights (DESIGN §4): posture Q, rotation 10, translation 200, c_w."""
+    """Torque-feedback MPC weights: translation 200 in contact, c_w = 1e-9 (DESIGN §4), tuned."""
 
-    posture_q: tuple[float, ...] = (10.0, 10.0, 40.0, 10.0, 10.0, 50.0, 10.0)
-    rotation: float = 10.0
+    posture_q: tuple[float, ...] = (1.0,) * 7
+    rotation: float = 1000.0
     translation_contact: float = 200.0
-    translation_circle: float = 200.0
+    translation_circle: float = 1e4
     track_z_in_contact: bool = False
     extra: float = 1e-9
 
 
 @dataclasses.dataclass(frozen=True)
 class ForceFeedbackWeights(MPCWeights):
-    """Force-feedback MPC weights (DESIGN §4): force 0.01 (terminal 0.05), c_λ = 6e-7."""
+    """Force-feedback MPC weights: force terminal 0.05, translation contact 50 (DESIGN §4), tuned."""
 
-    force: float = 0.01
+    posture_q: tuple[float, ...] = (1.0,) * 7
+    rotation: float = 1000.0
+    force: float = 1.0
     force_terminal: float = 0.05
     translation_contact: float = 50.0
-    translation_circle: float = 150.0
+    translation_circle: float = 1e4
     track_z_in_contact: bool = False
-    extra: float = 6e-7
+    extra: float = 6e-4
+
+
+# One 10 s episode at 500 Hz has 5000 solve times (about 1.6 kB of parameters each).
+_PARAMETER_CACHE_SIZE = 6000
+
+
+def _env_command_delay(base: Any) -> float:
+    """The env's OCP delay δo (s) if it publishes one, else 0."""
+    config = getattr(base, "actuation_config", None)
+    return float(getattr(config, "ocp_delay", 0.0) or 0.0)
 
 
 def _shift(xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -174,12 +207,15 @@ class MPCAgent(BatchedPolicy):
         horizon: int = 5,
         node_dt: float = 0.003,
         solver_options: SQPOptions | None = None,
+        delay_compensation: float | None = None,
     ) -> None:
         if env is not None:
             base = env.unwrapped
             robot, task = base.robot, base.task
             control_dt, torque_limits = base.dt, base.torque_limits
             state_variant = base.state_variant
+            if delay_compensation is None:
+                delay_compensation = _env_command_delay(base)
         missing = [
             name
             for name, value in (
@@ -202,6 +238,13 @@ class MPCAgent(BatchedPolicy):
             raise ValueError(f"horizon must be an int >= 1, got {horizon!r}")
         if not node_dt > 0:
             raise ValueError(f"node_dt must be > 0 s, got {node_dt}")
+        delay_compensation = 0.0 if delay_compensation is None else float(delay_compensation)
+        if not 0.0 <= delay_compensation <= 0.05:
+            raise ValueError(
+                f"delay_compensation must be in [0, 0.05] s, got {delay_compensation}"
+            )
+        self.delay_compensation = delay_compensation
+        """Command delay (s) the agent predicts its measured state over before solving."""
         self.robot = robot
         self.task = task
         self.control_dt = float(control_dt)
@@ -216,13 +259,20 @@ class MPCAgent(BatchedPolicy):
         limits = robot.torque_limits if torque_limits is None else np.asarray(torque_limits, float)
         self.torque_limits = limits
         symbolic = SymbolicRobot(self.pin_model, "contact")
-        self.dynamics = self._make_dynamics(symbolic)
+        self.dynamics = self._make_dynamics(symbolic, self.node_dt)
         self.stage_model = PolishingStageModel(self.dynamics)
         self.problem = OptimalControlProblem(self.stage_model, horizon)
         self.solver = GaussNewtonSQP(self.problem, solver_options or SQPOptions())
         self._joint_index = [ALL_JOINTS.index(j) for j in robot.joint_names]
         self._templates = self._weight_templates()
+        self._parameter_cache: dict[float, np.ndarray] = {}
         self._warm: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._sent: dict[int, list[tuple[float, np.ndarray]]] = {}
+        self._predictor = (
+            _DelayPredictor(self, symbolic, solver_options or SQPOptions())
+            if self.delay_compensation > 0
+            else None
+        )
         self.solver_stats: SolverStats | None = None
         """Statistics of the latest solve (status, iterations, KKT residual, solve time)."""
         self.failure_count = 0
@@ -231,7 +281,7 @@ class MPCAgent(BatchedPolicy):
         """Number of solves since construction."""
 
     # ----------------------------------------------------------- formulation hooks
-    def _make_dynamics(self, robot: SymbolicRobot) -> ContactDynamicsModel:
+    def _make_dynamics(self, robot: SymbolicRobot, dt: float) -> ContactDynamicsModel:
         raise NotImplementedError
 
     def _variant_description(self) -> str:
@@ -244,6 +294,10 @@ class MPCAgent(BatchedPolicy):
 
     def _command(self, obs: Mapping[str, np.ndarray], i: int, xs, us) -> np.ndarray:
         return us[0]
+
+    def _merge_prediction(self, predicted: np.ndarray, measured: np.ndarray) -> np.ndarray:
+        """Initial OCP state from the delay prediction and the measurement (both (nx,))."""
+        return predicted
 
     # ----------------------------------------------------------- weights schedule
     def _weight_templates(self) -> dict[Phase, np.ndarray]:
@@ -289,7 +343,14 @@ class MPCAgent(BatchedPolicy):
         return templates
 
     def node_parameters(self, t: float) -> np.ndarray:
-        """The (N+1, n_params) parameters of a solve at time ``t`` (s)."""
+        """The (N+1, n_params) parameters of a solve at time ``t`` (s), read-only.
+
+        Each node k has its own time t + k·Δt, hence its own phase weights, references and
+        contact flag. Episodes revisit the same times, so results are cached by ``t``.
+        """
+        cached = self._parameter_cache.get(t)
+        if cached is not None:
+            return cached
         layout = self.stage_model.layout
         params = np.empty((self.horizon + 1, layout.size))
         task = self.task
@@ -299,26 +360,42 @@ class MPCAgent(BatchedPolicy):
             params[k, layout["p_ref"]] = task.position_reference(t_k)
             params[k, layout["force_ref"]] = task.force_reference(t_k)
             params[k, layout["contact_active"]] = 1.0 if task.in_contact_phase(t_k) else 0.0
-        # A node after the contact switch must not keep the free model's weights: the phase
-        # of each node is its own, but the contact flag already follows the node time.
+        params.flags.writeable = False
+        if len(self._parameter_cache) < _PARAMETER_CACHE_SIZE:
+            self._parameter_cache[t] = params
         return params
 
     # ----------------------------------------------------------- policy API
     def _forget(self, i: int | None) -> None:
         if i is None:
             self._warm.clear()
+            self._sent.clear()
             self.solver.reset()
         else:
             self._warm.pop(i, None)
+            self._sent.pop(i, None)
 
     def gravity_compensation(self, q: np.ndarray) -> np.ndarray:
         """g(q), N·m: the command sent when no plan exists."""
         return pin.computeGeneralizedGravity(self.pin_model, self._pin_data, q).copy()
 
     def _act(self, obs: Mapping[str, np.ndarray], i: int) -> np.ndarray:
-        x0 = self._state_from_observation(obs, i)
         t = float(obs["time"][i][0])
-        params = self.node_parameters(t)
+        command = self._plan(obs, i, t)
+        if self._predictor is not None:
+            sent = self._sent.setdefault(i, [])
+            sent.append((t, command))
+            # keep what can still act within the next delay window
+            horizon_start = t - self.delay_compensation - 2 * self.control_dt
+            while len(sent) > 1 and sent[1][0] <= horizon_start:
+                sent.pop(0)
+        return command
+
+    def _plan(self, obs: Mapping[str, np.ndarray], i: int, t: float) -> np.ndarray:
+        x0 = self._state_from_observation(obs, i)
+        if self._predictor is not None and np.all(np.isfinite(x0)):
+            x0 = self._predictor.predict(x0, t, self._sent.get(i, ()))
+        params = self.node_parameters(t + self.delay_compensation)
         warm = self._warm.get(i)
         if warm is None:
             xs_init = np.tile(x0, (self.horizon + 1, 1))
@@ -356,14 +433,84 @@ class MPCAgent(BatchedPolicy):
         return np.clip(self.gravity_compensation(q), -self.torque_limits, self.torque_limits)
 
 
+class _DelayPredictor:
+    """Predicts the measured state over the command delay with the agent's own model.
+
+    A command sent at time s acts on the plant during [s + δ, s + δ + control period). Before
+    solving at time t, the state is integrated over [t, t + δ) in sub-steps of at most 1 ms with
+    the commands already sent that act in that window (gravity compensation before the first),
+    so that the plan's first control is computed for the state it will act on. The model is the
+    formulation's own (rigid, low-pass or soft contact), compiled like the solver.
+    """
+
+    def __init__(self, agent: "MPCAgent", robot: SymbolicRobot, options: SQPOptions) -> None:
+        import casadi as ca
+
+        from fbmpc_gym.agents import codegen
+
+        self.agent = agent
+        self.delay = agent.delay_compensation
+        self.substeps = max(1, int(round(self.delay / 1e-3)))
+        self.substep_dt = self.delay / self.substeps
+        dynamics = agent._make_dynamics(robot, self.substep_dt)
+        n, nx = agent.nq, dynamics.nx
+        x = ca.SX.sym("x", nx)
+        torques = ca.SX.sym("torques", n, self.substeps)
+        contact = ca.SX.sym("contact")
+        state = x
+        for j in range(self.substeps):
+            if isinstance(dynamics, DynamicsLowPassActuation):
+                # the plant's torque is the command itself; the filter state follows it
+                state = ca.vertcat(state[: 2 * n], torques[:, j])
+            state = dynamics.step(state, torques[:, j], contact).x_next
+        function = ca.Function("delay_predictor", [x, torques, contact], [state])
+        try:
+            function, _ = codegen.compile_function(
+                function, name="fbmpc_delay", cache_dir=options.cache_dir,
+                optimization_flag=options.optimization_flag, compiler=options.compiler,
+            )
+        except codegen.CompilationError:
+            pass  # the virtual machine evaluates the same function, only slower
+        self._x = np.zeros(nx)
+        self._torques = np.zeros((self.substeps, n))  # (n, substeps) column-major
+        self._contact = np.zeros(1)
+        self._out = np.zeros(nx)
+        self._buffer, self._trigger = function.buffer()
+        for k, array in enumerate((self._x, self._torques, self._contact)):
+            self._buffer.set_arg(k, memoryview(array))
+        self._buffer.set_res(0, memoryview(self._out))
+
+    def predict(self, x0: np.ndarray, t: float, sent) -> np.ndarray:
+        """State (same layout as x0) predicted at t + delay from x0 measured at t (s)."""
+        agent = self.agent
+        fallback = None
+        for j in range(self.substeps):
+            t_j = t + (j + 0.5) * self.substep_dt - self.delay
+            active = None
+            for sent_time, command in sent:
+                if sent_time <= t_j + 1e-9:
+                    active = command
+            if active is None:
+                if fallback is None:
+                    fallback = agent.gravity_compensation(x0[: agent.nq])
+                active = fallback
+            self._torques[j] = active
+        self._x[:] = x0
+        self._contact[0] = 1.0 if agent.task.in_contact_phase(t) else 0.0
+        self._trigger()
+        if not np.all(np.isfinite(self._out)):
+            return x0
+        return agent._merge_prediction(self._out.copy(), x0)
+
+
 class ClassicalMPC(MPCAgent):
     """Classical MPC: state (q, dq), control tau, rigid 1D contact; sends u₀* (paper §III-C)."""
 
     formulation = "classical"
     weights_class = ClassicalWeights
 
-    def _make_dynamics(self, robot):
-        return DynamicsRigidContact(robot, self.node_dt)
+    def _make_dynamics(self, robot, dt):
+        return DynamicsRigidContact(robot, dt)
 
 
 class TorqueFeedbackMPC(MPCAgent):
@@ -375,8 +522,8 @@ class TorqueFeedbackMPC(MPCAgent):
     formulation = "torque"
     weights_class = TorqueFeedbackWeights
 
-    def _make_dynamics(self, robot):
-        return DynamicsLowPassActuation(robot, self.node_dt)
+    def _make_dynamics(self, robot, dt):
+        return DynamicsLowPassActuation(robot, dt)
 
     @property
     def interpolation(self) -> float:
@@ -390,9 +537,11 @@ class TorqueFeedbackMPC(MPCAgent):
         return obs["tau"][i]
 
     def _command(self, obs, i, xs, us):
-        tau_measured = obs["tau"][i]
+        # τ₀* is the plan's initial torque: the measured τ̂ (predicted over the command delay
+        # when delay compensation is on)
+        tau_initial = xs[0, 2 * self.nq : 3 * self.nq]
         tau_next = xs[1, 2 * self.nq : 3 * self.nq]
-        return tau_measured + self.interpolation * (tau_next - tau_measured)
+        return tau_initial + self.interpolation * (tau_next - tau_initial)
 
 
 class ForceFeedbackMPC(MPCAgent):
@@ -412,8 +561,16 @@ class ForceFeedbackMPC(MPCAgent):
         """B of the MPC's soft contact model, N·s/m."""
         super().__init__(env, **kwargs)
 
-    def _make_dynamics(self, robot):
-        return DynamicsSoftContact(robot, self.node_dt, self.contact_stiffness, self.contact_damping)
+    def _make_dynamics(self, robot, dt):
+        return DynamicsSoftContact(robot, dt, self.contact_stiffness, self.contact_damping)
 
     def _state_from_observation(self, obs, i):
         return np.concatenate([obs["q"][i], obs["dq"][i], obs["force"][i][2:3]])
+
+    def _merge_prediction(self, predicted, measured):
+        # The MPC's contact model is deliberately softer than the plant (K = 1e3 against
+        # 1e4 N/m), so its prediction of λ over the delay is poor; the sensed λ̂ is the
+        # freshest information. In the measured-state experiments (tests and benchmarks/),
+        # predicting λ too gave E_λ ≈ 70 N against ≈ 13 N with the measured λ̂.
+        predicted[-1] = measured[-1]
+        return predicted

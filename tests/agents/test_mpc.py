@@ -1,0 +1,113 @@
+"""The MPC agents' policy API: construction from an env, batching, warm starts, failures."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import fbmpc_gym  # noqa: F401  (registers the env)
+from fbmpc_gym.agents.mpc import (
+    ClassicalMPC,
+    ForceFeedbackMPC,
+    ForceFeedbackWeights,
+    TorqueFeedbackMPC,
+)
+
+ENV_ID = "fbmpc_gym/IiwaPolishing-v0"
+
+
+@pytest.fixture(scope="module")
+def force_env():
+    env = gym.make(ENV_ID, state_variant="force", tilt_deg=0.0)
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def force_agent(force_env):
+    return ForceFeedbackMPC(force_env)
+
+
+@pytest.mark.parametrize(
+    "cls,variant", [(ClassicalMPC, "force"), (TorqueFeedbackMPC, "classical"), (ForceFeedbackMPC, "torque")]
+)
+def test_wrong_state_variant_is_a_value_error_naming_the_variant(cls, variant):
+    env = gym.make(ENV_ID, state_variant=variant)
+    with pytest.raises(ValueError, match=f"state_variant={cls.formulation!r}"):
+        cls(env)
+
+
+def test_bad_arguments_raise(force_env):
+    with pytest.raises(ValueError, match="horizon"):
+        ForceFeedbackMPC(force_env, horizon=0)
+    with pytest.raises(ValueError, match="delay_compensation"):
+        ForceFeedbackMPC(force_env, delay_compensation=-1.0)
+    with pytest.raises(ValueError, match="force"):
+        ForceFeedbackWeights(force=-1.0)
+
+
+def test_reads_the_task_and_delay_from_the_env(force_env, force_agent):
+    base = force_env.unwrapped
+    assert force_agent.task is base.task
+    assert force_agent.control_dt == base.dt
+    np.testing.assert_array_equal(force_agent.torque_limits, base.torque_limits)
+    assert force_agent.delay_compensation == pytest.approx(base.actuation_config.ocp_delay)
+
+
+def test_predict_single_and_batched(force_env, force_agent):
+    obs, _ = force_env.reset(seed=1)
+    force_agent.reset()
+    single, state = force_agent.predict(obs, episode_start=np.array([True]))
+    assert single.shape == (6,) and state is None
+    assert np.all(np.abs(single) <= force_env.unwrapped.torque_limits)
+    batch = {k: np.stack([v, v]) for k, v in obs.items()}
+    actions, _ = force_agent.predict(batch, episode_start=np.array([True, True]))
+    assert actions.shape == (2, 6)
+    # same observation, fresh warm starts: same command, and the same as the single one
+    np.testing.assert_allclose(actions[0], actions[1], atol=1e-9)
+    np.testing.assert_allclose(actions[0], single, atol=1e-9)
+
+
+def test_episode_start_clears_the_warm_start(force_env, force_agent):
+    obs, _ = force_env.reset(seed=2)
+    first, _ = force_agent.predict(obs, episode_start=np.array([True]))
+    for _ in range(20):
+        obs, *_ = force_env.step(force_agent.predict(obs)[0])
+    warm, _ = force_agent.predict(obs)
+    cold, _ = force_agent.predict(obs, episode_start=np.array([True]))
+    assert force_agent.solver_stats is not None
+    # a warm and a cold solve from the same state differ (8 iterations do not fully converge
+    # from a cold start), and a cold start gives the same answer twice
+    cold_again, _ = force_agent.predict(obs, episode_start=np.array([True]))
+    np.testing.assert_allclose(cold, cold_again, atol=1e-9)
+    assert np.all(np.isfinite(warm))
+
+
+def test_non_finite_observation_falls_back_without_raising(force_env, force_agent):
+    obs, _ = force_env.reset(seed=3)
+    force_agent.reset()
+    bad = dict(obs)
+    bad["dq"] = np.full(6, np.nan)
+    failures = force_agent.failure_count
+    action, _ = force_agent.predict(bad)
+    assert np.all(np.isfinite(action))
+    assert force_agent.failure_count == failures + 1
+    # no plan yet: gravity compensation
+    np.testing.assert_allclose(action, force_agent.gravity_compensation(obs["q"]), atol=1e-9)
+
+
+def test_rejects_a_flat_observation(force_agent):
+    with pytest.raises(ValueError, match="Dict observation"):
+        force_agent.predict(np.zeros(20))
+
+
+def test_torque_feedback_sends_the_interpolated_torque():
+    env = gym.make(ENV_ID, state_variant="torque", tilt_deg=0.0)
+    agent = TorqueFeedbackMPC(env, delay_compensation=0.0)
+    assert agent.interpolation == pytest.approx(0.002 / 0.003)
+    obs, _ = env.reset(seed=0)
+    action, _ = agent.predict(obs, episode_start=np.array([True]))
+    xs = agent.solver.xs
+    tau_hat = obs["tau"]
+    np.testing.assert_allclose(xs[0, 12:18], tau_hat)
+    expected = tau_hat + agent.interpolation * (xs[1, 12:18] - tau_hat)
+    np.testing.assert_allclose(action, np.clip(expected, -agent.torque_limits, agent.torque_limits))

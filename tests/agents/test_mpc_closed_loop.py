@@ -1,0 +1,56 @@
+"""Closed loop: one full 10 s episode per MPC on the untilted table (default suite).
+
+Untilted table, no actuation bias, torque PID on, the paper's default noise and delays. Each
+controller must keep contact through the circle phase and never fail a solve; the
+force-feedback MPC must also track the force and the circle (issue targets, metrics over
+t >= 3 s from the simulator's ground truth).
+"""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import fbmpc_gym  # noqa: F401
+from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, TorqueFeedbackMPC
+from fbmpc_gym.evaluation import run_episode
+
+NO_BIAS = {"tilt_deg": 0.0, "bias_a": 1.0, "bias_b": 0.0}
+
+
+@pytest.fixture(scope="module", params=[ClassicalMPC, TorqueFeedbackMPC, ForceFeedbackMPC],
+                ids=["classical", "torque", "force"])
+def episode(request):
+    cls = request.param
+    env = gym.make("fbmpc_gym/IiwaPolishing-v0", state_variant=cls.formulation, torque_pid=True)
+    agent = cls(env)
+    result = run_episode(env, agent, seed=0, options=NO_BIAS)
+    env.close()
+    return cls, agent, result
+
+
+def test_full_episode_keeps_contact_without_solver_failure(episode):
+    cls, agent, result = episode
+    assert result.ok, result.reason
+    assert result.series.time[-1] == pytest.approx(10.0, abs=0.01)
+    circle = result.series.time >= 3.0
+    assert np.min(result.series.force_normal[circle]) > 1e-3
+    assert result.metrics.break_pct == 0.0
+    assert agent.failure_count == 0
+    statuses = result.solver_stats["status"]
+    assert not np.any(statuses == "failed")
+
+
+def test_force_feedback_tracks_force_and_circle(episode):
+    cls, _, result = episode
+    if cls is not ForceFeedbackMPC:
+        pytest.skip("force and position targets are the force-feedback MPC's")
+    assert result.metrics.force_mae_n < 3.0
+    assert result.metrics.position_mae_mm < 5.0
+
+
+def test_every_controller_tracks_within_measured_bounds(episode):
+    """Regression bounds from the measured runs (E_λ 2.9 / 5.2 / 4.6 N, E_P 3.5 / 3.3 / 5.2 mm)."""
+    cls, _, result = episode
+    bounds = {"classical": (8.0, 6.0), "torque": (8.0, 8.0), "force": (3.0, 5.0)}[cls.formulation]
+    assert result.metrics.force_mae_n < bounds[0]
+    assert result.metrics.position_mae_mm < bounds[1]
