@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import fbmpc_gym  # noqa: F401  (registers the env ids)
-from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, TorqueFeedbackMPC
+from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, MPCWeights, TorqueFeedbackMPC
 from fbmpc_gym.agents.solver import SQPOptions
 from test_solver import _dense_gauss_newton_qp, ipopt_solve
 
@@ -29,8 +29,14 @@ MEASURED_ITERATIONS = 5
 
 
 def cold_case(formulation: str, seed: int = 0):
+    """A cold solve with the reference implementation's weights (the case the fix was made on;
+    the tuned weights weigh orientation 50x more, which the merit alone happens to accept)."""
     env = gym.make(ENV_ID, state_variant=formulation)
-    agent = AGENTS[formulation](env, solver_options=SQPOptions(max_iterations=50))
+    reference_weights = MPCWeights(extra=AGENTS[formulation].weights_class().extra)
+    agent = AGENTS[formulation](
+        env, solver_options=SQPOptions(max_iterations=50), weights=reference_weights,
+        delay_compensation=0.0,
+    )
     obs, _ = env.reset(seed=seed)
     env.close()
     batch = {k: np.asarray(v)[None] for k, v in obs.items()}
