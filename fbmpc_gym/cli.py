@@ -7,6 +7,8 @@ Usage::
     fbmpc episode --controller force --tilt 4 --pid on --out results/episode
     fbmpc episode --controller force --tilt 4 --video out.mp4
     fbmpc table results/study          # re-aggregate the saved runs, run nothing
+    fbmpc train --algo sac --state-variant force --timesteps 60000 --seed 0 --out runs/sac
+    fbmpc study --controllers force,impedance,sac:runs/sac --pid on --tilts 0 --seeds 1 --out results/rl
 
 ``study`` is resumable: runs saved in ``--out`` are skipped. It prints the tables (paper
 layout, ours beside the paper's values) and writes them as markdown, CSV and JSON, plus the
@@ -23,7 +25,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import argparse  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
-from typing import Sequence  # noqa: E402
+from typing import Any, Sequence  # noqa: E402
 
 __all__ = ["main", "build_parser"]
 
@@ -78,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     table = sub.add_parser("table", help="aggregate the runs saved in a study directory")
     table.add_argument("out", help="study directory")
+    _add_train_parser(sub)
     return parser
 
 
@@ -178,6 +181,70 @@ def _table(args: argparse.Namespace) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- fbmpc train (issue 5)
+def _add_train_parser(sub: Any) -> None:
+    """The ``train`` subcommand: stable-baselines3 training with study-metric evaluations."""
+    train = sub.add_parser("train", help="train an SB3 agent (sac, td3, ppo) on the polishing env")
+    train.add_argument("--algo", default="sac", help="sac (default), td3 or ppo")
+    train.add_argument("--state-variant", default="force", help="classical, torque or force (default)")
+    train.add_argument("--timesteps", type=int, default=None,
+                       help="policy steps (50 Hz by default); default the yaml's n_timesteps")
+    train.add_argument("--seed", type=int, default=0, help="model and env seed (default 0)")
+    train.add_argument("--n-envs", type=int, default=1, help="parallel envs; > 1 uses SubprocVecEnv")
+    train.add_argument("--out", required=True, help="run directory (model.zip, vecnormalize.pkl, config.yaml)")
+    train.add_argument("--pid", default="on", help="low-level torque PID: on (default) or off")
+    train.add_argument("--preset", default="paper", help="env preset: paper (default) or reference")
+    train.add_argument("--hyperparams", default=None, help="yaml of hyperparameters (default: the package's)")
+    train.add_argument("--action", default=None,
+                       help="action parametrization: impedance_residual or torque (default: the yaml's)")
+    train.add_argument("--decimation", type=int, default=None,
+                       help="env steps per policy step (default: the yaml's, 10 = 50 Hz)")
+    train.add_argument("--eval-freq", type=int, default=10_000, help="policy steps between evaluations")
+    train.add_argument("--eval-tilts", default="-4,0,4", help="evaluation tilts, deg (default %(default)s)")
+    train.add_argument("--eval-seed", type=int, default=0, help="reset seed of the evaluation episodes")
+    train.add_argument("--tensorboard", action="store_true", help="TensorBoard logs in OUT/tensorboard")
+    train.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _train(args: argparse.Namespace) -> int:
+    import dataclasses  # noqa: PLC0415
+
+    from fbmpc_gym.agents.rl import TrainConfig, resolve_settings, train  # noqa: PLC0415
+    from fbmpc_gym.evaluation.rl_callbacks import StudyEvalCallback, plot_learning_curve  # noqa: PLC0415
+    from fbmpc_gym.evaluation.studies import StudyConfig  # noqa: PLC0415
+
+    if args.pid not in ("on", "off"):
+        raise ValueError(f"--pid must be on or off, got {args.pid!r}")
+    config = TrainConfig(
+        algo=args.algo, state_variant=args.state_variant, timesteps=args.timesteps, seed=args.seed,
+        n_envs=args.n_envs, out_dir=args.out, torque_pid=args.pid == "on", preset=args.preset,
+        hyperparams_file=args.hyperparams, tensorboard=args.tensorboard,
+        progress_bar=not args.no_progress, n_threads=args.threads,
+    )
+    _, wrapper, _ = resolve_settings(config)
+    changes = {k: v for k, v in (("action", args.action), ("decimation", args.decimation)) if v is not None}
+    if changes:
+        config = dataclasses.replace(config, wrapper=dataclasses.replace(wrapper, **changes))
+    callback = StudyEvalCallback(eval_freq=args.eval_freq, tilts=StudyConfig.parse_tilts(args.eval_tilts),
+                                 seed=args.eval_seed, verbose=1)
+    result = train(config, callbacks=[callback])
+    out = Path(result.out_dir)
+    if (out / "best").is_dir():  # the best checkpoint gets the final config (budget, wall time)
+        import shutil  # noqa: PLC0415
+
+        shutil.copyfile(out / "config.yaml", out / "best" / "config.yaml")
+    png = plot_learning_curve(out / "evaluations.csv", out / "learning_curve.png", out / "baseline.json",
+                              title=f"{args.algo.upper()} {args.state_variant}, seed {args.seed}")
+    last, base = callback.rows[-1], callback.baseline or {}
+    print(f"trained {result.timesteps} policy steps ({result.env_steps} env steps) in "
+          f"{result.wall_time_s:.0f} s; last eval: return {last['return_mean']:.1f} "
+          f"(zero residual {base.get('return_mean', float('nan')):.1f}), E_P {last['position_mae_mm']:.2f} mm, "
+          f"E_λ {last['force_mae_n']:.2f} N; best mean return {callback.best_return:.1f} in {out / 'best'}")
+    print(f"wrote {result.model_path}, {result.stats_path}, {out / 'config.yaml'}, {png}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``fbmpc``; returns the exit code (2 on invalid arguments).
 
@@ -185,7 +252,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     parser = build_parser()
     args = parser.parse_args(argv)
-    handlers = {"study": _study, "episode": _episode, "table": _table}
+    handlers = {"study": _study, "episode": _episode, "table": _table, "train": _train}
     try:
         return handlers[args.command](args)
     except ValueError as exc:

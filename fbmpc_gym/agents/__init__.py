@@ -22,6 +22,15 @@ _LAZY = {
     "SolverStats": "fbmpc_gym.agents.solver",
     "OptimalControlProblem": "fbmpc_gym.agents.ocp",
     "SymbolicRobot": "fbmpc_gym.agents.symbolic",
+    # Baselines (issue 5): the impedance controller, RL wrappers, SB3 training and loading.
+    "ImpedanceController": "fbmpc_gym.agents.baselines",
+    "ImpedanceGains": "fbmpc_gym.agents.baselines",
+    "WrapperConfig": "fbmpc_gym.agents.wrappers",
+    "wrap_env": "fbmpc_gym.agents.wrappers",
+    "TrainConfig": "fbmpc_gym.agents.rl",
+    "train": "fbmpc_gym.agents.rl",
+    "load_policy": "fbmpc_gym.agents.rl",
+    "SB3Policy": "fbmpc_gym.agents.rl",
 }
 
 __all__ = sorted(_LAZY)

@@ -5,12 +5,42 @@ the contact frame towards p̄(t) and the tool axis towards the downward orientat
 is compensated, and from the contact phase on the normal stiffness is dropped and the
 reference force λ̄(t) is commanded open loop along −z (the nominal table normal):
 
-    F = Kp (p̄ − p) + Kd (ṗ̄ − ṗ) − λ̄(t)·e_z          (N, world, force of the tool on the table)
-    M = −Kr·vee(R̄ᵀR − RᵀR̄)/2 − Dr·ω                  (N·m, world)
-    tau = g(q) + Jᵀ (F, M) − D_joint·dq               (N·m)
+    F = Kp (p̄ + Δp − p) + Kd (ṗ̄ − ṗ) − (λ̄(t) + Δλ)·e_z   (N, world, force of the tool on the table)
+    M = −Kr·vee(R̄ᵀR − RᵀR̄)/2 − Dr·ω                      (N·m, world)
+    tau = g(q) + Jᵀ (F, M) + Kq (q0 − q) − D_joint·dq     (N·m)
+
+=========  =======  ======================================================================
+symbol     unit     meaning
+=========  =======  ======================================================================
+p, ṗ       m, m/s   contact-frame position and velocity (world), from the measured q, dq
+p̄, ṗ̄       m, m/s   the task's position reference and its derivative
+R, R̄       -        contact-frame orientation and the reference (tool pointing down)
+ω          rad/s    contact-frame angular velocity (world)
+λ̄          N        the task's normal-force reference
+Δp, Δλ     m, N     offsets to the position target and the force feed-forward (0 for the
+                    plain baseline; the ``impedance_residual`` RL action sets them)
+Kq         N·m/rad  weak joint-space posture stiffness towards the start posture q0
+=========  =======  ======================================================================
 
 It measures only q and dq, so it runs on every state variant. Without force feedback, its
 force error is whatever the unmodelled friction, actuation bias and tilt leave.
+
+Tuning (default gains, paper preset: 5 ms OCP delay, 0.5 ms sensing and actuation delays)
+-----------------------------------------------------------------------------------------
+The delays bound the loop gains on the light wrist: the first draft's rotational damping
+(4 N·m·s/rad) and stiffness (60 N·m/rad) made the wrist chatter and the tool bounce off the
+table (t_break 30-45 %, λ_max 200-265 N); with the OCP delay removed they were stable.
+Measured on the untilted table, seed 0, PID on (E_P mm / E_λ N / t_break %):
+
+* rotational damping 4 → 0.5 N·m·s/rad and stiffness 60 → 30 N·m/rad: 16.6 / 3.4 / 0;
+* translational damping above ~80 N·s/m destabilises again (120 N·s/m: t_break 0.5 %);
+* x-y stiffness 2000 → 6000 N/m lowers the friction lag: E_P 16.6 → 5.6 mm (8000 N/m gives
+  4.1 mm but is closer to the delay limit);
+* a rotational stiffness of 20-30 N·m/rad lets the friction moment tilt the tool and drift
+  the arm to a joint limit within 10 s on some bias draws; the posture term Kq = 10 N·m/rad
+  towards q0 stops the drift without measurable tracking cost.
+
+See ``tests/agents/test_baselines.py`` for the asserted bounds.
 """
 
 from __future__ import annotations
@@ -31,26 +61,31 @@ __all__ = ["ImpedanceGains", "ImpedanceController"]
 
 @dataclasses.dataclass(frozen=True)
 class ImpedanceGains:
-    """Gains of the Cartesian impedance baseline (SI units)."""
+    """Gains of the Cartesian impedance baseline (SI units); defaults tuned for the paper
+    preset (see the module docstring)."""
 
-    stiffness_xy: float = 2000.0
+    stiffness_xy: float = 6000.0
     """Translational stiffness along world x and y, N/m."""
     stiffness_z_free: float = 2000.0
     """Stiffness along z before contact (reach and approach), N/m."""
-    damping_xy: float = 80.0
+    damping_xy: float = 60.0
     """Translational damping along x and y, N·s/m."""
-    damping_z: float = 80.0
+    damping_z: float = 20.0
     """Damping along z (also in contact, where it damps the force), N·s/m."""
-    rotational_stiffness: float = 60.0
+    rotational_stiffness: float = 30.0
     """Orientation stiffness, N·m/rad."""
-    rotational_damping: float = 4.0
+    rotational_damping: float = 0.5
     """Orientation damping, N·m·s/rad."""
-    joint_damping: float = 0.5
+    posture_stiffness: float = 10.0
+    """Joint-space stiffness towards the start posture q0, N·m/rad (stops the arm drifting)."""
+    joint_damping: float = 0.0
     """Extra joint-space damping, N·m·s/rad."""
 
     def __post_init__(self) -> None:
         for field in dataclasses.fields(self):
             value = getattr(self, field.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise TypeError(f"{field.name} must be a real number, got {value!r}")
             if not np.isfinite(value) or value < 0:
                 raise ValueError(f"{field.name} must be finite and >= 0, got {value}")
 
@@ -58,9 +93,16 @@ class ImpedanceGains:
 class ImpedanceController(BatchedPolicy):
     """Cartesian impedance with force feed-forward, as a policy with the agents' API.
 
+    ``predict(obs, state, episode_start, deterministic)`` takes the env's Dict observation
+    (one or a batch; only ``q``, ``dq`` and ``time`` are read) and returns the desired joint
+    torques, N·m, shape (nq,) or (n_envs, nq). It is memoryless.
+
     :param env: a polishing env (robot, task and torque limits are read from
         ``env.unwrapped``), or None with ``robot`` and ``task``.
-    :param gains: the impedance gains.
+    :param robot: the robot (when ``env`` is None).
+    :param task: the task schedule (when ``env`` is None).
+    :param torque_limits: τmax, N·m, shape (nq,); default the robot's.
+    :param gains: the impedance gains; default :class:`ImpedanceGains()` (tuned).
     """
 
     def __init__(
@@ -86,6 +128,7 @@ class ImpedanceController(BatchedPolicy):
         self.data = self.model.createData()
         self.frame_id = self.model.getFrameId("contact")
         self.nq = self.model.nq
+        self.q_posture = np.asarray(robot.q0, dtype=float)[: self.nq]
         self.torque_limits = (
             robot.torque_limits if torque_limits is None else np.asarray(torque_limits, float)
         )
@@ -97,8 +140,28 @@ class ImpedanceController(BatchedPolicy):
             return np.zeros(self.nq)
         return self.torque(q, dq, t)
 
-    def torque(self, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        """The commanded joint torque (N·m, (nq,)) at state (q rad, dq rad/s) and time t (s)."""
+    def gravity(self, q: np.ndarray) -> np.ndarray:
+        """Gravity compensation g(q), N·m, shape (nq,), at joint positions ``q`` (rad)."""
+        return pin.computeGeneralizedGravity(self.model, self.data, np.asarray(q, float)).copy()
+
+    def torque(
+        self,
+        q: np.ndarray,
+        dq: np.ndarray,
+        t: float,
+        position_offset: np.ndarray | None = None,
+        force_offset: float = 0.0,
+    ) -> np.ndarray:
+        """The commanded joint torque, N·m, shape (nq,), clipped to ±τmax.
+
+        :param q: joint positions, rad, shape (nq,).
+        :param dq: joint velocities, rad/s, shape (nq,).
+        :param t: time since reset, s (selects the references and the contact phase).
+        :param position_offset: Δp added to the position target p̄(t), m, world, shape (3,)
+            (its z component only acts before contact, where z is stiff); None = 0.
+        :param force_offset: Δλ added to the force feed-forward λ̄(t) from the contact phase
+            on, N (positive pushes harder).
+        """
         model, data, g = self.model, self.data, self.gains
         pin.computeJointJacobians(model, data, q)
         pin.framesForwardKinematics(model, data, q)
@@ -110,10 +173,14 @@ class ImpedanceController(BatchedPolicy):
             [g.stiffness_xy, g.stiffness_xy, 0.0 if in_contact else g.stiffness_z_free]
         )
         damping = np.array([g.damping_xy, g.damping_xy, g.damping_z])
-        position_error = self.task.position_reference(t) - placement.translation
+        target = self.task.position_reference(t)
+        if position_offset is not None:
+            target = target + np.asarray(position_offset, dtype=float)
+        position_error = target - placement.translation
         velocity_error = self.task.velocity_reference(t) - twist[:3]
         force = stiffness * position_error + damping * velocity_error
-        force[2] -= self.task.force_reference(t)
+        if in_contact:
+            force[2] -= self.task.force_reference(t) + float(force_offset)
         rotation = placement.rotation
         error = ROTATION_REFERENCE.T @ rotation - rotation.T @ ROTATION_REFERENCE
         rotation_error = rotation @ (0.5 * np.array([error[2, 1], error[0, 2], error[1, 0]]))
@@ -121,6 +188,7 @@ class ImpedanceController(BatchedPolicy):
         tau = (
             pin.computeGeneralizedGravity(model, data, q)
             + jacobian.T @ np.concatenate([force, moment])
+            + g.posture_stiffness * (self.q_posture - q)
             - g.joint_damping * dq
         )
         return np.clip(tau, -self.torque_limits, self.torque_limits)

@@ -28,6 +28,7 @@ import concurrent.futures as futures
 from concurrent.futures.process import BrokenProcessPool
 import csv
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -688,3 +689,17 @@ def iter_run_results(out_dir: str | os.PathLike, records: Iterable[Mapping[str, 
         path = Path(out_dir) / "runs" / f"{key.stem}.json"
         if path.with_suffix(".npz").exists():
             yield r, EpisodeResult.load(path)
+
+
+# --------------------------------------------------------------------------- RL baselines (issue 5)
+def _sb3_controller(algo: str, argument: str) -> ControllerSpec:
+    """``"<algo>:PATH"``: a trained SB3 run (directory or model.zip, or ``pretrained``)."""
+    from fbmpc_gym.agents.rl import SB3PolicyLoader  # noqa: PLC0415 - SB3/torch only when used
+
+    loader = SB3PolicyLoader.from_argument(algo, argument)
+    return ControllerSpec(f"{algo}:{argument}", loader.state_variant, loader, (),
+                          f"{algo.upper()} policy from {loader.path}")
+
+
+for _algo in ("sac", "td3", "ppo"):
+    register_controller_prefix(_algo, functools.partial(_sb3_controller, _algo))

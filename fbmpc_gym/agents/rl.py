@@ -1,0 +1,549 @@
+"""Learned baselines: train stable-baselines3 SAC, TD3 or PPO on the polishing env, and load
+a trained model back as a policy with the agents' ``predict`` API.
+
+Training (:func:`train`, or ``fbmpc train``)::
+
+    config = TrainConfig(algo="sac", state_variant="force", timesteps=60_000, seed=0,
+                         out_dir="runs/sac")
+    result = train(config)
+
+builds ``n_envs`` copies of ``gym.make("fbmpc_gym/IiwaPolishing-v0", state_variant=...,
+torque_pid=..., preset=...)`` wrapped by :func:`fbmpc_gym.agents.wrappers.wrap_env` and
+``Monitor(info_keywords=EPISODE_REWARD_KEYS)`` (the reward terms of every episode in
+``monitor.csv``), in a ``DummyVecEnv`` (``n_envs == 1``) or a ``SubprocVecEnv``, under
+``VecNormalize``. The reward is the env's documented tracking reward, summed over the held
+steps. Hyperparameters come from one yaml per algorithm (``fbmpc_gym/agents/hyperparams/
+<algo>.yaml``, rl-baselines3-zoo layout: a section per env id). Periodic evaluation with the
+study metrics is passed in as an SB3 callback by the caller (it lives in
+:mod:`fbmpc_gym.evaluation.rl_callbacks`: agents never import the evaluation layer).
+
+Files written in ``out_dir``:
+
+================== ==========================================================================
+``model.zip``      the SB3 model at the end of training
+``vecnormalize.pkl`` its VecNormalize statistics (observation mean/variance)
+``config.yaml``    training configuration, hyperparameters, budget, seed, wall time, versions
+``monitor*.csv``   one row per training episode: return, length, reward terms
+``tensorboard/``   TensorBoard logs if ``TrainConfig.tensorboard`` (needs ``tensorboard``)
+================== ==========================================================================
+
+Loading (:func:`load_policy`, ``fbmpc study --controllers sac:DIR``): :class:`SB3Policy`
+reads the three files, rebuilds the same action map, decimation and observation transform
+from ``config.yaml``, and maps the *raw* env's Dict observation to the raw desired torque
+(N·m), so it is scored by the study harness like any other agent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import pickle
+import platform
+import time
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal, Mapping, Sequence
+
+import gymnasium as gym
+import numpy as np
+
+from fbmpc_gym.agents.policy import BatchedPolicy
+from fbmpc_gym.agents.wrappers import (
+    EPISODE_REWARD_KEYS,
+    ActionMap,
+    WrapperConfig,
+    wrap_env,
+)
+
+__all__ = [
+    "ALGOS",
+    "STATE_VARIANTS",
+    "ENV_ID",
+    "MODEL_FILE",
+    "STATS_FILE",
+    "CONFIG_FILE",
+    "TrainConfig",
+    "TrainResult",
+    "load_hyperparams",
+    "make_training_env",
+    "make_vec_env",
+    "train",
+    "SB3Policy",
+    "SB3PolicyLoader",
+    "load_policy",
+    "read_run_config",
+    "pretrained_dir",
+]
+
+Algo = Literal["sac", "td3", "ppo"]
+ALGOS: tuple[str, ...] = ("sac", "td3", "ppo")
+"""Legal values of :attr:`TrainConfig.algo`."""
+STATE_VARIANTS: tuple[str, ...] = ("classical", "torque", "force")
+"""Legal values of :attr:`TrainConfig.state_variant`."""
+PRESETS: tuple[str, ...] = ("paper", "reference")
+"""Legal values of :attr:`TrainConfig.preset`."""
+ENV_ID = "fbmpc_gym/IiwaPolishing-v0"
+"""The env id; also the section of the hyperparameter yaml files."""
+MODEL_FILE = "model.zip"
+"""Name of the SB3 model file in a run directory."""
+STATS_FILE = "vecnormalize.pkl"
+"""Name of the VecNormalize statistics file, next to the model."""
+CONFIG_FILE = "config.yaml"
+"""Name of the training-configuration file, next to the model."""
+
+_HYPERPARAM_KEYS = {"n_timesteps", "policy", "normalize", "wrapper", "model"}
+
+
+def _yaml() -> Any:
+    try:
+        import yaml  # noqa: PLC0415
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise ImportError("training needs pyyaml: pip install 'fbmpc-gym[rl]'") from exc
+    return yaml
+
+
+def load_hyperparams(algo: str, path: str | os.PathLike | None = None,
+                     env_id: str = ENV_ID) -> dict[str, Any]:
+    """The hyperparameters of ``algo`` for ``env_id`` from a yaml file.
+
+    The file has one section per env id (rl-baselines3-zoo style) with the keys
+    ``n_timesteps`` (default budget), ``policy`` ("MlpPolicy" / "MultiInputPolicy"),
+    ``normalize`` (VecNormalize arguments), ``wrapper`` (:class:`WrapperConfig` fields) and
+    ``model`` (keyword arguments of the SB3 algorithm; ``policy_kwargs.activation_fn`` is a
+    name: "relu" or "tanh"; TD3's ``action_noise`` is ``{type: normal, sigma: s}``).
+
+    :param algo: "sac", "td3" or "ppo".
+    :param path: a yaml file; default the package's ``agents/hyperparams/<algo>.yaml``.
+    :param env_id: the section to read.
+    :return: the section as a dict.
+    :raises ValueError: for an unknown algo, a missing section or unknown keys.
+    """
+    if algo not in ALGOS:
+        raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
+    if path is None:
+        text = resources.files("fbmpc_gym.agents").joinpath("hyperparams", f"{algo}.yaml").read_text()
+        source = f"fbmpc_gym/agents/hyperparams/{algo}.yaml"
+    else:
+        text = Path(path).read_text()
+        source = str(path)
+    data = _yaml().safe_load(text) or {}
+    if env_id not in data:
+        raise ValueError(f"hyperparams: {source} has no section {env_id!r} (sections: {sorted(data)})")
+    section = dict(data[env_id])
+    unknown = set(section) - _HYPERPARAM_KEYS
+    if unknown:
+        raise ValueError(
+            f"hyperparams: {source} section {env_id!r} has unknown keys {sorted(unknown)}; "
+            f"allowed: {sorted(_HYPERPARAM_KEYS)}"
+        )
+    return section
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """One training run (what ``fbmpc train`` builds from its arguments)."""
+
+    algo: Algo = "sac"
+    """SB3 algorithm: "sac", "td3" or "ppo"."""
+    state_variant: str = "force"
+    """The env's observation variant: "classical", "torque" or "force"."""
+    timesteps: int | None = None
+    """Policy steps to train for (each = ``decimation`` env steps); None = the yaml's
+    ``n_timesteps``."""
+    seed: int = 0
+    """Seed of the model and of the envs (env k gets seed + k)."""
+    n_envs: int = 1
+    """Parallel envs; > 1 uses a ``SubprocVecEnv`` (one process each)."""
+    out_dir: str = "runs/rl"
+    """Directory of the model, statistics, config and logs (created)."""
+    torque_pid: bool = True
+    """The env's low-level torque PID."""
+    preset: str = "paper"
+    """The env's perturbation preset: "paper" or "reference"."""
+    tilt_deg: float | tuple[float, float] | None = None
+    """The env's training tilt: fixed, a (low, high) range, or None for (−6, 6) deg."""
+    hyperparams_file: str | None = None
+    """A yaml of hyperparameters; None = the package's ``<algo>.yaml``."""
+    wrapper: WrapperConfig | None = None
+    """Wrapper settings; None = the yaml's ``wrapper`` section over :class:`WrapperConfig`."""
+    tensorboard: bool = False
+    """Write TensorBoard logs to ``out_dir/tensorboard`` (needs the tensorboard package)."""
+    progress_bar: bool = True
+    """Show SB3's progress bar (needs tqdm and rich)."""
+    n_threads: int = 1
+    """torch threads (``torch.set_num_threads``); 1 suits a shared machine."""
+    verbose: int = 0
+    """SB3 verbosity (0, 1 or 2)."""
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+        if self.state_variant not in STATE_VARIANTS:
+            raise ValueError(f"state_variant must be one of {STATE_VARIANTS}, got {self.state_variant!r}")
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {PRESETS}, got {self.preset!r}")
+        for name, low in (("seed", 0), ("n_envs", 1), ("n_threads", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+        if self.timesteps is not None and (
+            isinstance(self.timesteps, bool) or not isinstance(self.timesteps, int) or self.timesteps < 1
+        ):
+            raise ValueError(f"timesteps must be an int >= 1 or None, got {self.timesteps!r}")
+        if self.wrapper is not None and not isinstance(self.wrapper, WrapperConfig):
+            raise TypeError(f"wrapper must be a WrapperConfig or None, got {type(self.wrapper).__name__}")
+        if not isinstance(self.torque_pid, bool):
+            raise TypeError(f"torque_pid must be a bool, got {self.torque_pid!r}")
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of ``gym.make`` for the training env."""
+        kwargs: dict[str, Any] = {
+            "state_variant": self.state_variant, "torque_pid": self.torque_pid, "preset": self.preset,
+        }
+        if self.tilt_deg is not None:
+            kwargs["tilt_deg"] = self.tilt_deg
+        return kwargs
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainResult:
+    """What :func:`train` produced."""
+
+    out_dir: str
+    """The run directory."""
+    model_path: str
+    """The saved model (``model.zip``)."""
+    stats_path: str
+    """The saved VecNormalize statistics."""
+    timesteps: int
+    """Policy steps trained (SB3's ``num_timesteps``)."""
+    env_steps: int
+    """Env steps simulated (timesteps × decimation), 2 ms each."""
+    wall_time_s: float
+    """Training wall time, s (model construction to the end of ``learn``)."""
+
+
+def make_training_env(env_kwargs: Mapping[str, Any], wrapper: WrapperConfig,
+                      monitor_file: str | None = None) -> gym.Env:
+    """One training env: ``gym.make`` → :func:`wrap_env` → ``Monitor`` logging the reward
+    terms. Module-level so that ``SubprocVecEnv`` can pickle it (via functools.partial)."""
+    from stable_baselines3.common.monitor import Monitor  # noqa: PLC0415
+
+    import fbmpc_gym  # noqa: F401, PLC0415 - registers the env id
+
+    env = wrap_env(gym.make(ENV_ID, **dict(env_kwargs)), wrapper)
+    return Monitor(env, filename=monitor_file, info_keywords=EPISODE_REWARD_KEYS)
+
+
+def make_vec_env(config: TrainConfig, wrapper: WrapperConfig, normalize: Mapping[str, Any],
+                 monitor_dir: str | None = None) -> Any:
+    """``n_envs`` training envs in a Dummy/SubprocVecEnv under ``VecNormalize(**normalize)``,
+    seeded ``config.seed + k``."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize  # noqa: PLC0415
+
+    fns = [
+        functools.partial(
+            make_training_env, config.env_kwargs(), wrapper,
+            None if monitor_dir is None else os.path.join(monitor_dir, f"monitor_{k}"),
+        )
+        for k in range(config.n_envs)
+    ]
+    venv = SubprocVecEnv(fns, start_method="spawn") if config.n_envs > 1 else DummyVecEnv(fns)
+    venv.seed(config.seed)
+    return VecNormalize(venv, **dict(normalize))
+
+
+def _model_kwargs(algo: str, model: Mapping[str, Any], n_actions: int) -> dict[str, Any]:
+    kwargs = {k: v for k, v in dict(model).items()}
+    policy_kwargs = dict(kwargs.pop("policy_kwargs", None) or {})
+    if "activation_fn" in policy_kwargs:
+        import torch  # noqa: PLC0415
+
+        names = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh, "elu": torch.nn.ELU}
+        name = policy_kwargs["activation_fn"]
+        if name not in names:
+            raise ValueError(f"policy_kwargs.activation_fn must be one of {sorted(names)}, got {name!r}")
+        policy_kwargs["activation_fn"] = names[name]
+    if policy_kwargs:
+        kwargs["policy_kwargs"] = policy_kwargs
+    noise = kwargs.pop("action_noise", None)
+    if noise is not None:
+        from stable_baselines3.common.noise import NormalActionNoise  # noqa: PLC0415
+
+        if algo == "ppo" or not isinstance(noise, Mapping) or noise.get("type") != "normal":
+            raise ValueError(
+                f"action_noise must be {{type: normal, sigma: s}} for sac/td3, got {noise!r} for {algo}"
+            )
+        kwargs["action_noise"] = NormalActionNoise(np.zeros(n_actions), float(noise["sigma"]) * np.ones(n_actions))
+    return kwargs
+
+
+def _algo_class(algo: str) -> Any:
+    import stable_baselines3 as sb3  # noqa: PLC0415
+
+    return {"sac": sb3.SAC, "td3": sb3.TD3, "ppo": sb3.PPO}[algo]
+
+
+def _write_yaml(path: Path, data: Mapping[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(_yaml().safe_dump(dict(data), sort_keys=False))
+    os.replace(tmp, path)
+
+
+def resolve_settings(config: TrainConfig) -> tuple[dict[str, Any], WrapperConfig, int]:
+    """The yaml section, the effective :class:`WrapperConfig` and the budget of ``config``."""
+    hp = load_hyperparams(config.algo, config.hyperparams_file)
+    wrapper = config.wrapper
+    if wrapper is None:
+        wrapper = WrapperConfig(**dict(hp.get("wrapper") or {}))
+    timesteps = config.timesteps if config.timesteps is not None else int(hp.get("n_timesteps", 10_000))
+    return hp, wrapper, timesteps
+
+
+def train(config: TrainConfig, callbacks: Sequence[Any] = ()) -> TrainResult:
+    """Train one model and save it with its statistics and configuration (module docstring).
+
+    :param config: the run.
+    :param callbacks: extra SB3 callbacks (e.g. the study-metrics evaluation of
+        :mod:`fbmpc_gym.evaluation.rl_callbacks`); each may read ``train_info`` (a dict with
+        ``out_dir``, ``wrapper``, ``config``) set on it before training.
+    :return: paths, budget and wall time.
+    :raises ValueError: for bad hyperparameters, or ``tensorboard=True`` without tensorboard.
+    """
+    import torch  # noqa: PLC0415
+    from stable_baselines3.common.callbacks import CallbackList  # noqa: PLC0415
+
+    import stable_baselines3  # noqa: PLC0415
+
+    torch.set_num_threads(config.n_threads)
+    hp, wrapper, timesteps = resolve_settings(config)
+    out = Path(config.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tb_dir = None
+    if config.tensorboard:
+        try:
+            import tensorboard  # noqa: F401, PLC0415
+        except ImportError:
+            raise ValueError(
+                "tensorboard=True needs the tensorboard package (pip install tensorboard)"
+            ) from None
+        tb_dir = str(out / "tensorboard")
+    normalize = {"norm_obs": True, "norm_reward": True, **dict(hp.get("normalize") or {})}
+    venv = make_vec_env(config, wrapper, normalize, monitor_dir=str(out))
+    n_actions = int(np.prod(venv.action_space.shape))
+    policy = hp.get("policy", "MlpPolicy" if wrapper.observation == "flat" else "MultiInputPolicy")
+    model_kwargs = _model_kwargs(config.algo, hp.get("model") or {}, n_actions)
+    record: dict[str, Any] = {
+        "algo": config.algo,
+        "env_id": ENV_ID,
+        "env_kwargs": {k: list(v) if isinstance(v, tuple) else v for k, v in config.env_kwargs().items()},
+        "state_variant": config.state_variant,
+        "seed": config.seed,
+        "n_envs": config.n_envs,
+        "timesteps": timesteps,
+        "env_steps": timesteps * wrapper.decimation,
+        "policy_rate_hz": 500.0 / wrapper.decimation,
+        "wrapper": wrapper.as_dict(),
+        "policy": policy,
+        "normalize": normalize,
+        "model": dict(hp.get("model") or {}),
+        "hyperparams_file": config.hyperparams_file or f"fbmpc_gym/agents/hyperparams/{config.algo}.yaml",
+        "n_threads": config.n_threads,
+        "versions": {
+            "python": platform.python_version(),
+            "stable_baselines3": str(stable_baselines3.__version__),
+            "torch": str(torch.__version__),
+            "gymnasium": str(gym.__version__),
+        },
+        "status": "training",
+    }
+    _write_yaml(out / CONFIG_FILE, record)
+    for cb in callbacks:
+        cb.train_info = {"out_dir": str(out), "wrapper": wrapper, "config": config}
+    start = time.perf_counter()
+    try:
+        model = _algo_class(config.algo)(
+            policy, venv, seed=config.seed, verbose=config.verbose, tensorboard_log=tb_dir,
+            device="cpu", **model_kwargs,
+        )
+        model.learn(
+            total_timesteps=timesteps, callback=CallbackList(list(callbacks)) if callbacks else None,
+            progress_bar=config.progress_bar, tb_log_name=config.algo,
+        )
+        wall = time.perf_counter() - start
+        model.save(out / MODEL_FILE)
+        venv.save(str(out / STATS_FILE))
+    finally:
+        venv.close()
+    record.update({
+        "status": "done",
+        "wall_time_s": round(wall, 1),
+        "trained_timesteps": int(model.num_timesteps),
+        "trained_env_steps": int(model.num_timesteps) * wrapper.decimation,
+    })
+    _write_yaml(out / CONFIG_FILE, record)
+    return TrainResult(str(out), str(out / MODEL_FILE), str(out / STATS_FILE),
+                       int(model.num_timesteps), int(model.num_timesteps) * wrapper.decimation, wall)
+
+
+# --------------------------------------------------------------------------- loading
+def pretrained_dir(name: str = "ppo_force") -> Path:
+    """Directory of a pretrained agent shipped with the package (``fbmpc_gym/pretrained``).
+
+    :raises ValueError: naming the shipped agents if ``name`` is not one.
+    """
+    root = Path(str(resources.files("fbmpc_gym").joinpath("pretrained")))
+    path = root / name
+    if not (path / MODEL_FILE).exists():
+        shipped = sorted(p.name for p in root.iterdir() if (p / MODEL_FILE).exists()) if root.exists() else []
+        raise ValueError(f"name must be a shipped pretrained agent {shipped}, got {name!r}")
+    return path
+
+
+def _run_dir(path: str | os.PathLike) -> Path:
+    p = Path(path)
+    if p.suffix == ".zip":
+        p = p.parent
+    if not (p / MODEL_FILE).exists():
+        raise ValueError(
+            f"path must be a training run directory (with {MODEL_FILE}, {STATS_FILE} and "
+            f"{CONFIG_FILE}) or its {MODEL_FILE}, got {str(path)!r}"
+        )
+    return p
+
+
+def read_run_config(path: str | os.PathLike) -> dict[str, Any]:
+    """The ``config.yaml`` of a run directory (or of the directory of a ``model.zip``)."""
+    return dict(_yaml().safe_load((_run_dir(path) / CONFIG_FILE).read_text()))
+
+
+class SB3Policy(BatchedPolicy):
+    """A trained SB3 model as a policy of the *raw* polishing env, with the agents' API.
+
+    ``predict(obs, state, episode_start, deterministic)`` takes the raw env's Dict
+    observation (one or a batch) and returns desired joint torques, N·m, shape (nq,) or
+    (n_envs, nq). Every ``decimation`` env steps (counted from ``episode_start``) it
+    transforms the observation as in training (flatten, VecNormalize statistics with
+    ``training=False``), queries the model, and holds that normalized action; at every env
+    step the :class:`~fbmpc_gym.agents.wrappers.ActionMap` turns the held action into τd
+    from the current observation.
+
+    :param model: the SB3 model (``SAC``, ``TD3`` or ``PPO``).
+    :param vecnormalize: the ``VecNormalize`` whose statistics normalize observations, or
+        None for none.
+    :param wrapper: the wrapper configuration used in training.
+    :param env: the raw polishing env it will run on (robot, task, spaces).
+    :param algo: name for humans ("sac", "td3", "ppo").
+    """
+
+    def __init__(self, model: Any, vecnormalize: Any, wrapper: WrapperConfig, env: Any,
+                 algo: str = "") -> None:
+        self.model = model
+        self.vecnormalize = vecnormalize
+        self.wrapper = wrapper
+        self.algo = algo
+        self.action_map = ActionMap(env, wrapper)
+        self.nq = self.action_map.nq
+        self.observation_space = env.unwrapped.observation_space
+        self._held: dict[int, tuple[int, np.ndarray]] = {}
+        self._deterministic = True
+
+    def _forget(self, i: int | None) -> None:
+        if i is None:
+            self._held.clear()
+        else:
+            self._held.pop(i, None)
+
+    def _model_input(self, obs_i: Mapping[str, np.ndarray]) -> Any:
+        if self.wrapper.observation == "flat":
+            x: Any = gym.spaces.flatten(self.observation_space, obs_i)[None, :]
+        else:
+            x = {k: np.asarray(v, dtype=float)[None, :] for k, v in obs_i.items()}
+        if self.vecnormalize is not None:
+            x = self.vecnormalize.normalize_obs(x)
+        return x
+
+    def _act(self, obs: Mapping[str, np.ndarray], i: int) -> np.ndarray:
+        obs_i = {k: v[i] for k, v in obs.items()}
+        count, action = self._held.get(i, (0, None))
+        if action is None or count % self.wrapper.decimation == 0:
+            out, _ = self.model.predict(self._model_input(obs_i), deterministic=self._deterministic)
+            action = np.asarray(out, dtype=float).reshape(-1)
+        self._held[i] = (count + 1, action)
+        return self.action_map.torque(obs_i, action)
+
+    def predict(self, observation: Mapping[str, np.ndarray], state: Any = None,
+                episode_start: np.ndarray | None = None, deterministic: bool = True
+                ) -> tuple[np.ndarray, Any]:
+        """See :meth:`BatchedPolicy.predict`; ``deterministic`` selects the model's mean action."""
+        self._deterministic = bool(deterministic)
+        return super().predict(observation, state, episode_start, deterministic)
+
+
+def load_policy(path: str | os.PathLike, env: Any, algo: str | None = None) -> SB3Policy:
+    """Load a training run (``model.zip`` + ``vecnormalize.pkl`` + ``config.yaml``) as an
+    :class:`SB3Policy` for the raw ``env``.
+
+    :param path: the run directory or its ``model.zip``.
+    :param env: the raw polishing env (its ``state_variant`` must match the training one).
+    :param algo: "sac", "td3" or "ppo"; None = the one in ``config.yaml``.
+    :raises ValueError: if the files are missing, ``algo`` disagrees with the run, or the env's
+        state variant differs from the training one.
+    """
+    import torch  # noqa: PLC0415
+
+    torch.set_num_threads(1)
+    run = _run_dir(path)
+    config = read_run_config(run)
+    trained = config.get("algo")
+    if algo is not None and algo != trained:
+        raise ValueError(f"algo must match the run's algorithm {trained!r}, got {algo!r} for {str(run)!r}")
+    variant = getattr(env.unwrapped, "state_variant", None)
+    if variant != config["state_variant"]:
+        raise ValueError(
+            f"env: the model was trained on state_variant={config['state_variant']!r}, the env has "
+            f"{variant!r}; make the env with state_variant={config['state_variant']!r}"
+        )
+    model = _algo_class(trained).load(str(run / MODEL_FILE), device="cpu")
+    vecnormalize = None
+    stats = run / STATS_FILE
+    if stats.exists():
+        with open(stats, "rb") as handle:
+            vecnormalize = pickle.load(handle)
+        vecnormalize.training = False
+        vecnormalize.norm_reward = False
+    return SB3Policy(model, vecnormalize, WrapperConfig(**config["wrapper"]), env, algo=trained)
+
+
+@dataclasses.dataclass(frozen=True)
+class SB3PolicyLoader:
+    """A picklable ``factory(env) -> SB3Policy`` for the study harness (controller names
+    ``"sac:PATH"``; ``PATH`` = a run directory, its ``model.zip``, or ``pretrained`` /
+    ``pretrained/NAME`` for an agent shipped with the package)."""
+
+    algo: str
+    """"sac", "td3" or "ppo"."""
+    path: str
+    """The run directory."""
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+
+    @classmethod
+    def from_argument(cls, algo: str, argument: str) -> "SB3PolicyLoader":
+        """Resolve ``argument`` (a path, ``pretrained`` or ``pretrained/NAME``)."""
+        if argument == "pretrained" or argument.startswith("pretrained/"):
+            name = argument.partition("/")[2] or f"{algo}_force"
+            return cls(algo, str(pretrained_dir(name)))
+        return cls(algo, str(_run_dir(argument)))
+
+    @property
+    def state_variant(self) -> str:
+        """The state variant the model was trained on."""
+        return str(read_run_config(self.path)["state_variant"])
+
+    def __call__(self, env: Any) -> SB3Policy:
+        return load_policy(self.path, env, algo=self.algo)
+
