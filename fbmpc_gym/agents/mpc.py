@@ -124,6 +124,8 @@ class MPCWeights:
 # - force-feedback c_λ 6e-7 -> 6e-4 and force 0.01 -> 1: with the 5 ms delay the reference
 #   values bounced the tool at ~10 Hz (contact lost, 300 N peaks); a 1000x force-rate weight
 #   damps the force loop (contact phase E_λ 0.1 N); force/c_λ above ~2e3 is unstable again.
+# - torque-feedback rotation 200 and c_w 1e-9 -> 1e-6: with rotation 1000 the tool lost contact
+#   for a few cycles in the circle (min force 0 N); now E_λ 4.1 N, E_P 5.3 mm, min force 34 N.
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,11 +142,11 @@ class TorqueFeedbackWeights(MPCWeights):
     """Torque-feedback MPC weights: translation 200 in contact, c_w = 1e-9 (DESIGN §4), tuned."""
 
     posture_q: tuple[float, ...] = (1.0,) * 7
-    rotation: float = 1000.0
+    rotation: float = 200.0
     translation_contact: float = 200.0
     translation_circle: float = 1e4
     track_z_in_contact: bool = False
-    extra: float = 1e-9
+    extra: float = 1e-6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -296,8 +298,17 @@ class MPCAgent(BatchedPolicy):
         return us[0]
 
     def _merge_prediction(self, predicted: np.ndarray, measured: np.ndarray) -> np.ndarray:
-        """Initial OCP state from the delay prediction and the measurement (both (nx,))."""
-        return predicted
+        """Initial OCP state: (q, dq) predicted over the delay, the sensed τ̂ or λ̂ as measured.
+
+        The augmented state is what makes these MPCs torque- or force-*feedback*: replacing it
+        by a model prediction would cut the feedback. For the force, the prediction would also
+        be poor: the MPC's contact model is deliberately softer than the plant (K = 1e3 against
+        1e4 N/m); predicting λ too gave E_λ ≈ 70 N against ≈ 13 N with the measured λ̂ in our
+        first delay-compensated runs.
+        """
+        merged = predicted.copy()
+        merged[2 * self.nq :] = measured[2 * self.nq :]
+        return merged
 
     # ----------------------------------------------------------- weights schedule
     def _weight_templates(self) -> dict[Phase, np.ndarray]:
@@ -537,8 +548,7 @@ class TorqueFeedbackMPC(MPCAgent):
         return obs["tau"][i]
 
     def _command(self, obs, i, xs, us):
-        # τ₀* is the plan's initial torque: the measured τ̂ (predicted over the command delay
-        # when delay compensation is on)
+        # τ₀* is the plan's initial torque, the measured τ̂ (Eq. 15)
         tau_initial = xs[0, 2 * self.nq : 3 * self.nq]
         tau_next = xs[1, 2 * self.nq : 3 * self.nq]
         return tau_initial + self.interpolation * (tau_next - tau_initial)
@@ -567,10 +577,3 @@ class ForceFeedbackMPC(MPCAgent):
     def _state_from_observation(self, obs, i):
         return np.concatenate([obs["q"][i], obs["dq"][i], obs["force"][i][2:3]])
 
-    def _merge_prediction(self, predicted, measured):
-        # The MPC's contact model is deliberately softer than the plant (K = 1e3 against
-        # 1e4 N/m), so its prediction of λ over the delay is poor; the sensed λ̂ is the
-        # freshest information. In the measured-state experiments (tests and benchmarks/),
-        # predicting λ too gave E_λ ≈ 70 N against ≈ 13 N with the measured λ̂.
-        predicted[-1] = measured[-1]
-        return predicted
