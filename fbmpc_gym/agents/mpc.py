@@ -124,10 +124,12 @@ class MPCWeights:
 # - force-feedback c_λ 6e-7 -> 6e-4 and force 0.01 -> 1: with the 5 ms delay the reference
 #   values bounced the tool at ~10 Hz (contact lost, 300 N peaks); a 1000x force-rate weight
 #   damps the force loop (contact phase E_λ 0.1 N); force/c_λ above ~2e3 is unstable again.
-# - classical and force-feedback torque 1e-4 -> 1e-3, translation_circle 1e4 -> 3e4: with the
-#   paper's sensor noise (1 mrad on q) the high gains made the commanded torque chatter (mean
-#   |Δτd| 13-14 N·m per 2 ms step, E_τ 18 N·m); now 7.4 N·m, E_τ 11 N·m, at E_P 3.5 -> 4.3 mm
-#   (force-feedback) and 3.3 -> 4.1 mm (classical), E_λ unchanged (2.9, 5.2 N).
+# - classical torque 1e-4 -> 1e-3, translation_circle 1e4 -> 3e4: with the paper's sensor
+#   noise (1 mrad on q) the high gains made the commanded torque chatter (mean |Δτd| 13 N·m
+#   per 2 ms step, E_τ 19 N·m); now 7.3 N·m, E_τ 11 N·m, E_P 3.3 -> 4.1 mm, E_λ 5.2 N as before.
+#   The same change on the force-feedback MPC (E_λ 2.9 N, E_P 4.3 mm, |Δτd| 7.4 N·m) made it hit
+#   the 500 N force limit at the start of the circle without the PID (5 of 70 study runs), so
+#   it keeps torque 1e-4 and translation_circle 1e4 (|Δτd| 13 N·m, E_τ 19 N·m with the PID).
 # - torque-feedback rotation 200 and c_w 1e-9 -> 1e-6: with rotation 1000 the tool lost contact
 #   for a few cycles in the circle (min force 0 N); now E_λ 4.1 N, E_P 5.3 mm, min force 34 N.
 
@@ -159,12 +161,11 @@ class ForceFeedbackWeights(MPCWeights):
     """Force-feedback MPC weights: force terminal 0.05, translation contact 50 (DESIGN §4), tuned."""
 
     posture_q: tuple[float, ...] = (1.0,) * 7
-    torque: float = 1e-3
     rotation: float = 1000.0
     force: float = 1.0
     force_terminal: float = 0.05
     translation_contact: float = 50.0
-    translation_circle: float = 3e4
+    translation_circle: float = 1e4
     track_z_in_contact: bool = False
     extra: float = 6e-4
 

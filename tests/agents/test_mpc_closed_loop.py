@@ -49,7 +49,7 @@ def test_force_feedback_tracks_force_and_circle(episode):
 
 
 def test_every_controller_tracks_within_measured_bounds(episode):
-    """Regression bounds from the measured runs (E_λ 2.9 / 5.2 / 4.1 N, E_P 4.3 / 4.1 / 5.3 mm)."""
+    """Regression bounds from the measured runs (E_λ 2.9 / 5.2 / 4.1 N, E_P 3.5 / 4.1 / 5.3 mm)."""
     cls, _, result = episode
     bounds = {"classical": (8.0, 6.0), "torque": (8.0, 8.0), "force": (3.0, 5.0)}[cls.formulation]
     assert result.metrics.force_mae_n < bounds[0]
