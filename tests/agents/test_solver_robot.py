@@ -65,7 +65,8 @@ def _check_cold_solve(agent, x0, params, xs_init, us_init):
 
 
 def test_classical_cold_solve_converges_in_full_steps(classical):
-    _check_cold_solve(*classical)
+    stats = _check_cold_solve(*classical)
+    assert stats.iterations <= MEASURED_ITERATIONS + 1
 
 
 def test_classical_cold_solve_matches_ipopt(classical):
@@ -107,4 +108,5 @@ def test_classical_full_step_is_accepted_by_the_filter_not_the_merit(classical):
 @pytest.mark.slow
 @pytest.mark.parametrize("formulation", ["torque", "force"])
 def test_cold_solve_converges_in_full_steps(formulation):
-    _check_cold_solve(*cold_case(formulation))
+    stats = _check_cold_solve(*cold_case(formulation))
+    assert stats.status == "converged"
