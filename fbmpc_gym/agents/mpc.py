@@ -197,6 +197,10 @@ class MPCAgent(BatchedPolicy):
     :param horizon: number of OCP running nodes N.
     :param node_dt: OCP node duration Δt, s.
     :param solver_options: SQP options (max 8 iterations, KKT tolerance 1e-4 by default).
+    :param delay_compensation: command delay δ (s, in [0, 0.05]) over which (q, dq) are
+        predicted with the agent's own model before each solve; None reads the env's OCP
+        delay δo (``env.unwrapped.actuation_config.ocp_delay``), or 0 without an env. 0 is the
+        paper's literal scheme.
     :raises ValueError: if the env's state variant is not the one this formulation needs.
     """
 
