@@ -73,6 +73,42 @@ def _motion_transform(rotation, translation) -> ca.SX:
     )
 
 
+def _symmetric(a) -> ca.SX:
+    """The symmetric matrix of ``a``'s upper triangle (its lower one is not used)."""
+    n = a.shape[0]
+    rows = [[a[min(i, j), max(i, j)] for j in range(n)] for i in range(n)]
+    return ca.vertcat(*[ca.horzcat(*row) for row in rows])
+
+
+def _motion_to_child(rotation, translation, m) -> ca.SX:
+    """``_motion_transform(rotation, translation) @ m`` without the 6x6 product."""
+    rt = rotation.T
+    return ca.vertcat(rt @ (m[:3] - ca.cross(translation, m[3:])), rt @ m[3:])
+
+
+def _force_to_parent(rotation, translation, f) -> ca.SX:
+    """``_motion_transform(rotation, translation).T @ f`` without the 6x6 product."""
+    linear = rotation @ f[:3]
+    return ca.vertcat(linear, ca.cross(translation, linear) + rotation @ f[3:])
+
+
+def _inertia_to_parent(rotation, translation, inertia) -> ca.SX:
+    """``X.T @ inertia @ X`` for the symmetric 6x6 ``inertia``, X = ``_motion_transform(...)``.
+
+    X.T = [[1, 0], [P, 1]] blockdiag(R, R), P = translation x: the rotation of the three 3x3
+    blocks, then the shift of the reference point, upper triangles only.
+    """
+    r = rotation
+    a, b, c = inertia[:3, :3], inertia[:3, 3:], inertia[3:, 3:]
+    a_r = _symmetric(r @ _symmetric(a) @ r.T)
+    b_r = r @ b @ r.T
+    c_r = _symmetric(r @ _symmetric(c) @ r.T)
+    skew_p = _skew(translation)
+    b_new = b_r - a_r @ skew_p
+    c_new = _symmetric(c_r + skew_p @ b_r - b_new.T @ skew_p)
+    return ca.vertcat(ca.horzcat(a_r, b_new), ca.horzcat(b_new.T, c_new))
+
+
 def _motion_cross(m) -> ca.SX:
     """6x6 matrix of ``m ×`` acting on motion vectors."""
     v_skew, w_skew = _skew(m[:3]), _skew(m[3:])
@@ -268,14 +304,16 @@ class SymbolicRobot:
         if include_damping:
             tau = tau - ca.DM(self.damping) * dq
         n = self.nq
-        transforms = [_motion_transform(r, p) for r, p in self.joint_transforms(q)]
+        # (R, p) of each joint in its parent; the spatial transforms are applied in structured
+        # form (rotation, then shift) instead of as 6x6 products
+        transforms = self.joint_transforms(q)
         velocities, bias_accelerations = [], []
         articulated_inertias, bias_forces = [], []
         for i in range(n):
             s = ca.DM(self.motion_subspace[i])
             parent = self._parents[i] - 1
             v_parent = ca.SX.zeros(6) if parent < 0 else velocities[parent]
-            v = transforms[i] @ v_parent + s * dq[i]
+            v = (s * dq[i]) if parent < 0 else _motion_to_child(*transforms[i], v_parent) + s * dq[i]
             inertia = ca.DM(self._inertias[i])
             velocities.append(v)
             bias_accelerations.append(_motion_cross(v) @ (s * dq[i]))
@@ -296,9 +334,10 @@ class SymbolicRobot:
                     + projected @ bias_accelerations[i]
                     + u_vectors[i] * (u_scalars[i] / d_scalars[i])
                 )
-                x = transforms[i]
-                articulated_inertias[parent] = articulated_inertias[parent] + x.T @ projected @ x
-                bias_forces[parent] = bias_forces[parent] + x.T @ projected_bias
+                articulated_inertias[parent] = articulated_inertias[parent] + _inertia_to_parent(
+                    *transforms[i], projected
+                )
+                bias_forces[parent] = bias_forces[parent] + _force_to_parent(*transforms[i], projected_bias)
         base_acceleration = ca.vertcat(
             -ca.DM(self.gravity) if include_gravity else ca.DM.zeros(3), ca.DM.zeros(3)
         )
@@ -307,7 +346,7 @@ class SymbolicRobot:
             s = ca.DM(self.motion_subspace[i])
             parent = self._parents[i] - 1
             a_parent = base_acceleration if parent < 0 else accelerations[parent]
-            a = transforms[i] @ a_parent + bias_accelerations[i]
+            a = _motion_to_child(*transforms[i], a_parent) + bias_accelerations[i]
             ddq[i] = (u_scalars[i] - ca.dot(u_vectors[i], a)) / d_scalars[i]
             accelerations[i] = a + ca.DM(self.motion_subspace[i]) * ddq[i]
         return ca.vertcat(*ddq)
