@@ -51,6 +51,7 @@ from typing import Any, Mapping
 import numpy as np
 import pinocchio as pin
 
+from fbmpc_gym.agents._config import check_nonnegative_fields
 from fbmpc_gym.agents.costs import ROTATION_REFERENCE
 from fbmpc_gym.agents.policy import BatchedPolicy
 from fbmpc_gym.envs.task import PolishingTask
@@ -82,12 +83,7 @@ class ImpedanceGains:
     """Extra joint-space damping, N·m·s/rad."""
 
     def __post_init__(self) -> None:
-        for field in dataclasses.fields(self):
-            value = getattr(self, field.name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise TypeError(f"{field.name} must be a real number, got {value!r}")
-            if not np.isfinite(value) or value < 0:
-                raise ValueError(f"{field.name} must be finite and >= 0, got {value}")
+        check_nonnegative_fields(self)
 
 
 class ImpedanceController(BatchedPolicy):

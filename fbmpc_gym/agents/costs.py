@@ -27,11 +27,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from fbmpc_gym.agents.dynamics import (
-    ContactDynamicsModel,
-    DynamicsLowPassActuation,
-    DynamicsSoftContact,
-)
+from fbmpc_gym.agents.dynamics import ContactDynamicsModel
 
 __all__ = ["ParameterLayout", "PolishingStageModel", "ROTATION_REFERENCE"]
 
@@ -86,13 +82,7 @@ class PolishingStageModel:
         self.nx = dynamics.nx
         self.nu = dynamics.nu
         self.nq = dynamics.nq
-        if isinstance(dynamics, DynamicsLowPassActuation):
-            extra_size = self.nq
-        elif isinstance(dynamics, DynamicsSoftContact):
-            extra_size = 1
-        else:
-            extra_size = 0
-        self.layout = ParameterLayout(self.nq, extra_size)
+        self.layout = ParameterLayout(self.nq, dynamics.extra_size)
         self.n_params = self.layout.size
 
     def _param(self, p, name):
@@ -135,19 +125,13 @@ class PolishingStageModel:
         tau_gravity = self._gravity_under_contact(q, out.force, contact_active)
         blocks = self._state_residuals(x, p, out.force)
         blocks.append(self._param(p, "w_torque") * (out.tau - tau_gravity))
-        if isinstance(self.dynamics, DynamicsLowPassActuation):
-            blocks.append(self._param(p, "w_extra") * (u - tau_gravity))
-        elif isinstance(self.dynamics, DynamicsSoftContact):
-            blocks.append(self._param(p, "w_extra") * out.force_rate)
+        extra = self.dynamics.extra_residual(u, out, tau_gravity)
+        if extra is not None:
+            blocks.append(self._param(p, "w_extra") * extra)
         return ca.vertcat(*blocks)
 
     def terminal_residual(self, x: ca.SX, p: ca.SX) -> ca.SX:
         """Weighted terminal residual r_N (state terms only)."""
-        if isinstance(self.dynamics, DynamicsSoftContact):
-            force = x[2 * self.nq]
-        elif isinstance(self.dynamics, DynamicsLowPassActuation):
-            zero_control = ca.SX.zeros(self.nu)
-            force = self.dynamics.step(x, zero_control, self._param(p, "contact_active")).force
-        else:
-            force = None  # the classical model's force depends on a control the last node lacks
+        # None for the classical model: its force depends on a control the last node lacks
+        force = self.dynamics.terminal_force(x, self._param(p, "contact_active"))
         return ca.vertcat(*self._state_residuals(x, p, force))

@@ -103,9 +103,24 @@ class ContactDynamicsModel:
         force = -contact_active * free_acc_z / (jz @ minv_jzt)
         return ddq_free + minv_jzt * force, force
 
+    extra_size: int = 0
+    """Size of the formulation's extra cost residual (Eq. 28/29); 0 for none."""
+
     def step(self, x: ca.SX, u: ca.SX, contact_active: ca.SX) -> StepOutputs:
         """Symbolic next state and cost quantities; ``contact_active`` is 0 or 1."""
         raise NotImplementedError
+
+    def extra_residual(self, u: ca.SX, out: StepOutputs, tau_gravity: ca.SX) -> ca.SX | None:
+        """Unweighted extra cost residual of the formulation, or None (classical)."""
+        return None
+
+    def terminal_force(self, x: ca.SX, contact_active: ca.SX) -> ca.SX | None:
+        """Predicted normal force at a node without control, or None if it needs one."""
+        return None
+
+    def with_plant_torque(self, x: ca.SX, torque: ca.SX) -> ca.SX:
+        """The state with the torque acting on the plant set to ``torque`` (delay prediction)."""
+        return x
 
 
 class DynamicsRigidContact(ContactDynamicsModel):
@@ -157,6 +172,21 @@ class DynamicsLowPassActuation(ContactDynamicsModel):
         tau_next = self.alpha * tau + (1.0 - self.alpha) * u
         return StepOutputs(ca.vertcat(self._integrate(q, dq, ddq), tau_next), tau, force, None)
 
+    @property
+    def extra_size(self) -> int:
+        return self.nq
+
+    def extra_residual(self, u, out, tau_gravity):
+        """w − τg (Eq. 28)."""
+        return u - tau_gravity
+
+    def terminal_force(self, x, contact_active):
+        # λʳ(x) does not depend on the control: evaluate it with w = 0
+        return self.step(x, ca.SX.zeros(self.nu), contact_active).force
+
+    def with_plant_torque(self, x, torque):
+        return ca.vertcat(x[: 2 * self.nq], torque)
+
 
 class DynamicsSoftContact(ContactDynamicsModel):
     """Force-feedback MPC: x = (q, dq, lam), u = tau, visco-elastic 1D contact along world z.
@@ -191,3 +221,12 @@ class DynamicsSoftContact(ContactDynamicsModel):
         force_rate = contact_active * (-self.stiffness * velocity_z - self.damping * acceleration_z)
         x_next = ca.vertcat(self._integrate(q, dq, ddq), force + self.dt * force_rate)
         return StepOutputs(x_next, u, force, force_rate)
+
+    extra_size = 1
+
+    def extra_residual(self, u, out, tau_gravity):
+        """laṁ (Eq. 29)."""
+        return out.force_rate
+
+    def terminal_force(self, x, contact_active):
+        return x[2 * self.nq]

@@ -29,6 +29,7 @@ from typing import Any, ClassVar, Mapping
 import numpy as np
 import pinocchio as pin
 
+from fbmpc_gym.agents._config import check_nonnegative_fields
 from fbmpc_gym.agents.costs import PolishingStageModel
 from fbmpc_gym.agents.dynamics import (
     ContactDynamicsModel,
@@ -38,7 +39,7 @@ from fbmpc_gym.agents.dynamics import (
 )
 from fbmpc_gym.agents.ocp import OptimalControlProblem
 from fbmpc_gym.agents.policy import BatchedPolicy
-from fbmpc_gym.agents.solver import GaussNewtonSQP, SolverStats, SQPOptions
+from fbmpc_gym.agents.solver import GaussNewtonSQP, SolverStats, SQPOptions, shift_trajectory
 from fbmpc_gym.agents.symbolic import SymbolicRobot
 from fbmpc_gym.envs.task import Phase, PolishingTask
 from fbmpc_gym.robot import ALL_JOINTS, Robot
@@ -100,13 +101,7 @@ class MPCWeights:
     """c of the formulation's extra term: c_w (Eq. 28) or c_λ (Eq. 29)."""
 
     def __post_init__(self) -> None:
-        for field in dataclasses.fields(self):
-            value = getattr(self, field.name)
-            values = value if isinstance(value, tuple) else (value,)
-            if field.name == "track_z_in_contact":
-                continue
-            if any((not np.isfinite(v)) or v < 0 for v in values):
-                raise ValueError(f"{field.name} must be finite and >= 0, got {value}")
+        check_nonnegative_fields(self, skip=("track_z_in_contact",))
         for name in ("posture_q", "posture_dq"):
             if len(getattr(self, name)) != len(ALL_JOINTS):
                 raise ValueError(f"{name} must have {len(ALL_JOINTS)} entries (A1..A7)")
@@ -178,11 +173,6 @@ def _env_command_delay(base: Any) -> float:
     """The env's OCP delay δo (s) if it publishes one, else 0."""
     config = getattr(base, "actuation_config", None)
     return float(getattr(config, "ocp_delay", 0.0) or 0.0)
-
-
-def _shift(xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Warm start shifted by one node, the last node repeated."""
-    return np.vstack([xs[1:], xs[-1:]]), np.vstack([us[1:], us[-1:]])
 
 
 class MPCAgent(BatchedPolicy):
@@ -271,6 +261,7 @@ class MPCAgent(BatchedPolicy):
         self.nq = self.pin_model.nq
         limits = robot.torque_limits if torque_limits is None else np.asarray(torque_limits, float)
         self.torque_limits = limits
+        self._torque_lower = -limits
         symbolic = SymbolicRobot(self.pin_model, "contact")
         self.dynamics = self._make_dynamics(symbolic, self.node_dt)
         self.stage_model = PolishingStageModel(self.dynamics)
@@ -414,29 +405,32 @@ class MPCAgent(BatchedPolicy):
         return command
 
     def _plan(self, obs: Mapping[str, np.ndarray], i: int, t: float) -> np.ndarray:
+        self.solve_count += 1
+        warm = self._warm.get(i)
         x0 = self._state_from_observation(obs, i)
-        if self._predictor is not None and np.all(np.isfinite(x0)):
+        if not np.all(np.isfinite(x0)):
+            self.failure_count += 1
+            return self._fallback(obs, i, warm)
+        if self._predictor is not None:
             x0 = self._predictor.predict(x0, t, self._sent.get(i, ()))
         params = self.node_parameters(t + self.delay_compensation)
-        warm = self._warm.get(i)
         if warm is None:
             xs_init = np.tile(x0, (self.horizon + 1, 1))
             us_init = np.tile(self._initial_control(obs, i), (self.horizon, 1))
         else:
-            xs_init, us_init = _shift(*warm)
-        self.solve_count += 1
-        if not np.all(np.isfinite(x0)):
-            self.failure_count += 1
-            return self._fallback(obs, i, warm)
+            xs_init, us_init = shift_trajectory(*warm)
         stats = self.solver.solve(x0, params, xs_init, us_init)
         self.solver_stats = stats
-        xs, us = self.solver.xs, self.solver.us
-        if stats.status == "failed" or not (np.all(np.isfinite(xs)) and np.all(np.isfinite(us))):
+        if stats.status == "failed":
+            # the solver keeps its last finite iterate, but a failed plan is not sent
             self.failure_count += 1
             return self._fallback(obs, i, warm)
-        self._warm[i] = (xs.copy(), us.copy())
-        command = self._command(obs, i, xs, us)
-        return np.clip(command, -self.torque_limits, self.torque_limits)
+        xs, us = self.solver.xs, self.solver.us  # copies, finite by the solver's contract
+        self._warm[i] = (xs, us)
+        return self._clip(self._command(obs, i, xs, us))
+
+    def _clip(self, torque: np.ndarray) -> np.ndarray:
+        return np.minimum(np.maximum(torque, self._torque_lower), self.torque_limits)
 
     def _initial_control(self, obs, i) -> np.ndarray:
         return self.gravity_compensation(obs["q"][i])
@@ -444,15 +438,15 @@ class MPCAgent(BatchedPolicy):
     def _fallback(self, obs, i, warm) -> np.ndarray:
         """The shifted previous plan's first command, else gravity compensation."""
         if warm is not None:
-            xs, us = _shift(*warm)
+            xs, us = shift_trajectory(*warm)
             self._warm[i] = (xs, us)
             command = self._command(obs, i, xs, us)
             if np.all(np.isfinite(command)):
-                return np.clip(command, -self.torque_limits, self.torque_limits)
+                return self._clip(command)
         q = obs["q"][i]
         if not np.all(np.isfinite(q)):
             return np.zeros(self.nq)
-        return np.clip(self.gravity_compensation(q), -self.torque_limits, self.torque_limits)
+        return self._clip(self.gravity_compensation(q))
 
 
 class _DelayPredictor:
@@ -481,9 +475,8 @@ class _DelayPredictor:
         contact = ca.SX.sym("contact")
         state = x
         for j in range(self.substeps):
-            if isinstance(dynamics, DynamicsLowPassActuation):
-                # the plant's torque is the command itself; the filter state follows it
-                state = ca.vertcat(state[: 2 * n], torques[:, j])
+            # the torque on the plant is the command in flight
+            state = dynamics.with_plant_torque(state, torques[:, j])
             state = dynamics.step(state, torques[:, j], contact).x_next
         function = ca.Function("delay_predictor", [x, torques, contact], [state])
         try:

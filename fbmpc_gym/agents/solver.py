@@ -592,6 +592,15 @@ def _build_iteration(problem: OptimalControlProblem, options: SQPOptions) -> ca.
     )
 
 
+def shift_trajectory(xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A trajectory shifted by one node, the last node repeated (the MPC warm start).
+
+    :param xs: states, shape (N + 1, nx). :param us: controls, shape (N, nu).
+    :return: new arrays of the same shapes.
+    """
+    return np.concatenate([xs[1:], xs[-1:]]), np.concatenate([us[1:], us[-1:]])
+
+
 def _check_array(value: object, name: str, shape: tuple[int, ...], finite: bool) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
@@ -710,8 +719,7 @@ class GaussNewtonSQP:
 
         :return: (xs, us) of shapes (N + 1, nx), (N, nu) (new arrays). Zeros if never solved.
         """
-        xs, us = self._x[self._cur], self._u[self._cur]
-        return np.concatenate([xs[1:], xs[-1:]]), np.concatenate([us[1:], us[-1:]])
+        return shift_trajectory(self._x[self._cur], self._u[self._cur])
 
     # ------------------------------------------------------------------ solve
     def solve(
