@@ -11,23 +11,16 @@ from fbmpc_gym.agents.dynamics import (
     DynamicsRigidContact,
     DynamicsSoftContact,
 )
-from fbmpc_gym.agents.symbolic import SymbolicRobot
 from fbmpc_gym.robot import load_robot
 
 DT = 0.003
 
 
-@pytest.fixture(scope="module")
-def setup():
-    model = load_robot().pinocchio_model()
-    return model, SymbolicRobot(model, "contact")
-
-
 @pytest.mark.parametrize(
     "cls,extra", [(DynamicsRigidContact, 0), (DynamicsLowPassActuation, 6), (DynamicsSoftContact, 1)]
 )
-def test_residual_blocks_follow_the_weights(setup, cls, extra):
-    model, sym = setup
+def test_residual_blocks_follow_the_weights(robot, cls, extra):
+    model, sym = robot
     stage = PolishingStageModel(cls(sym, DT))
     layout = stage.layout
     assert layout["w_extra"].stop - layout["w_extra"].start == extra
@@ -58,8 +51,8 @@ def test_residual_blocks_follow_the_weights(setup, cls, extra):
     assert np.count_nonzero(np.abs(residual) > 1e-12) == 2
 
 
-def test_rotation_residual_vanishes_at_reference_and_grows_with_error(setup):
-    model, sym = setup
+def test_rotation_residual_vanishes_at_reference_and_grows_with_error(robot):
+    model, sym = robot
     stage = PolishingStageModel(DynamicsSoftContact(sym, DT))
     x = ca.SX.sym("x", stage.nx)
     p = ca.SX.sym("p", stage.n_params)
@@ -79,8 +72,8 @@ def test_rotation_residual_vanishes_at_reference_and_grows_with_error(setup):
         assert norm == pytest.approx(np.sin(angle), abs=1e-9)
 
 
-def test_soft_extra_term_is_the_force_rate(setup):
-    model, sym = setup
+def test_soft_extra_term_is_the_force_rate(robot):
+    model, sym = robot
     dynamics = DynamicsSoftContact(sym, DT)
     stage = PolishingStageModel(dynamics)
     x = ca.SX.sym("x", stage.nx)

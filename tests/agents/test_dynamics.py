@@ -10,16 +10,9 @@ from fbmpc_gym.agents.dynamics import (
     DynamicsRigidContact,
     DynamicsSoftContact,
 )
-from fbmpc_gym.agents.symbolic import SymbolicRobot
 from fbmpc_gym.robot import load_robot
 
 DT = 0.003
-
-
-@pytest.fixture(scope="module")
-def robot():
-    model = load_robot().pinocchio_model()
-    return model, SymbolicRobot(model, "contact")
 
 
 MODEL_FACTORY = {
