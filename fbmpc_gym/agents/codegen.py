@@ -17,6 +17,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -88,6 +89,35 @@ def _compiler_identity(compiler_path: str) -> str:
         return compiler_path
 
 
+@functools.lru_cache(maxsize=8)
+def cpu_identity(compiler_path: str) -> str:
+    """What ``-march=native`` resolves to on this machine: the compiler's target CPU and the
+    CPU's feature flags (from /proc/cpuinfo where it exists).
+
+    Part of the cache key of native builds, so that a cache directory shared between machines
+    (a network home) never hands one CPU a library with another CPU's instructions.
+    """
+    parts = [platform.machine()]
+    try:
+        out = subprocess.run(
+            [compiler_path, "-march=native", "-Q", "--help=target"],
+            capture_output=True, text=True, timeout=30, check=False,
+        )
+        parts += [line.split()[-1] for line in out.stdout.splitlines()
+                  if line.strip().startswith(("-march=", "-mtune=")) and len(line.split()) > 1]
+    except (OSError, subprocess.SubprocessError):
+        pass
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as cpuinfo:
+            for line in cpuinfo:
+                if line.startswith(("flags", "Features")):
+                    parts.append(hashlib.sha256(line.encode()).hexdigest()[:16])
+                    break
+    except OSError:
+        pass
+    return "|".join(parts)
+
+
 def function_key(fn: ca.Function, *, compiler_id: str, flags: tuple[str, ...]) -> str:
     """SHA-256 hex key of a function + CasADi version + compiler + flags + cache format.
 
@@ -109,6 +139,7 @@ def compile_function(
     cache_dir: str | os.PathLike[str] | None = None,
     optimization_flag: str = "-O1",
     compiler: str = "gcc",
+    native_cpu: bool = False,
 ) -> tuple[ca.Function, CompiledLibrary]:
     """Compile ``fn`` (or load it from the cache) and return it as a ``casadi.external``.
 
@@ -117,6 +148,8 @@ def compile_function(
     :param cache_dir: directory of the cache; None -> :func:`default_cache_dir`.
     :param optimization_flag: e.g. ``"-O1"``; passed to the compiler.
     :param compiler: compiler executable name or path (gcc-compatible command line).
+    :param native_cpu: add ``-march=native`` (the cache key then includes :func:`cpu_identity`).
+        If the compiler rejects it, the library is built without it.
     :return: (the loaded external function, a :class:`CompiledLibrary` record).
     :raises CompilationError: if the compiler is missing or fails, or the library cannot load.
     """
@@ -124,8 +157,12 @@ def compile_function(
     compiler_path = shutil.which(compiler)
     if compiler_path is None:
         raise CompilationError(f"C compiler {compiler!r} not found on PATH")
-    flags = (optimization_flag, "-shared", "-fPIC")
-    key = function_key(fn, compiler_id=_compiler_identity(compiler_path), flags=flags)
+    flags: tuple[str, ...] = (optimization_flag, "-shared", "-fPIC")
+    compiler_id = _compiler_identity(compiler_path)
+    if native_cpu:
+        flags += ("-march=native",)
+        compiler_id += "|" + cpu_identity(compiler_path)
+    key = function_key(fn, compiler_id=compiler_id, flags=flags)
     symbol = f"{name}_{key[:16]}"
     directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     library = directory / f"{symbol}.so"
@@ -149,6 +186,10 @@ def compile_function(
         command = [compiler_path, *flags, "-o", str(output), str(source), "-lm"]
         try:
             result = subprocess.run(command, capture_output=True, text=True, check=False)
+            if result.returncode != 0 and native_cpu:
+                # a compiler without -march=native (or one that cannot probe this CPU)
+                command.remove("-march=native")
+                result = subprocess.run(command, capture_output=True, text=True, check=False)
         except OSError as exc:
             raise CompilationError(f"could not run {command[0]}: {exc}") from exc
         if result.returncode != 0 or not output.is_file():

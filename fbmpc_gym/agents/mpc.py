@@ -483,6 +483,7 @@ class _DelayPredictor:
             function, _ = codegen.compile_function(
                 function, name="fbmpc_delay", cache_dir=options.cache_dir,
                 optimization_flag=options.optimization_flag, compiler=options.compiler,
+                native_cpu=options.native_cpu,
             )
         except codegen.CompilationError:
             pass  # the virtual machine evaluates the same function, only slower

@@ -122,7 +122,8 @@ __all__ = ["GaussNewtonSQP", "SQPOptions", "SolverStats", "VM_SLOWDOWN"]
 
 VM_SLOWDOWN = "about 7x (measured 0.57 ms against 0.08 ms per solve, toy model nx=18, nu=6, N=5)"
 """Measured slowdown of the CasADi virtual machine against the -O1 compiled iteration
-(toy arm nx=18, nu=6, N=5, 2 iterations per solve: ``benchmarks/solver_speed.py``)."""
+(toy arm nx=18, nu=6, N=5, 2 iterations per solve: ``benchmarks/solver_speed.py``); the
+default -O2 -march=native build is faster still."""
 
 _OPT_FLAGS = ("-O0", "-O1", "-O2", "-O3", "-Os", "-Ofast")
 
@@ -179,8 +180,14 @@ class SQPOptions:
     backend: Literal["compiled", "vm"] = "compiled"
     """"compiled": C code via gcc, cached on disk; "vm": CasADi's virtual machine (slower,
     see :data:`VM_SLOWDOWN`; also the automatic fallback when compilation is impossible)."""
-    optimization_flag: str = "-O1"
-    """Compiler optimisation flag. Legal: "-O0", "-O1", "-O2", "-O3", "-Os", "-Ofast"."""
+    optimization_flag: str = "-O2"
+    """Compiler optimisation flag. Legal: "-O0", "-O1", "-O2", "-O3", "-Os", "-Ofast".
+    -O2 with :attr:`native_cpu`: one iteration 33 % (classical) and 31 % (torque-feedback)
+    faster than -O1 without it; -O2 or -O3 alone gain 1-3 % (``benchmarks/solver_flags.py``)."""
+    native_cpu: bool = True
+    """Compile for this machine's CPU (``-march=native``: fused multiply-add and vector units).
+    The library is cached per CPU (:func:`fbmpc_gym.agents.codegen.cpu_identity`), and built
+    without the flag by a compiler that rejects it. Legal: bool."""
     compiler: str = "gcc"
     """C compiler executable (gcc-compatible command line). Legal: non-empty string."""
     cache_dir: str | None = None
@@ -232,6 +239,8 @@ class SQPOptions:
             fail("backend", 'one of "compiled", "vm"')
         if self.optimization_flag not in _OPT_FLAGS:
             fail("optimization_flag", "one of " + ", ".join(f'"{f}"' for f in _OPT_FLAGS))
+        if not isinstance(self.native_cpu, (bool, np.bool_)):
+            fail("native_cpu", "a bool")
         if not isinstance(self.compiler, str) or not self.compiler:
             fail("compiler", "a non-empty string")
         if self.cache_dir is not None and not isinstance(self.cache_dir, str):
@@ -653,6 +662,7 @@ class GaussNewtonSQP:
                     fn, self.library = codegen.compile_function(
                         self.function_vm, name="fbmpc_sqp", cache_dir=options.cache_dir,
                         optimization_flag=options.optimization_flag, compiler=options.compiler,
+                        native_cpu=options.native_cpu,
                     )
                     self.backend = "compiled"
                 except codegen.CompilationError as exc:

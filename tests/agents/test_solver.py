@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import platform
+import shutil
 import subprocess
 import sys
 import warnings
@@ -92,7 +94,7 @@ def ipopt_solve(problem: OptimalControlProblem, x0, params, xs_init, us_init) ->
         ("regularization_factor", 1.0), ("line_search_step_lengths", ()), ("line_search_step_lengths", (0.5, 1.0)),
         ("line_search_step_lengths", (1.5,)), ("armijo_coefficient", 0.5), ("merit_penalty_factor", 0.5),
         ("merit_penalty_min", -1.0), ("backend", "gpu"), ("optimization_flag", "-O9"), ("compiler", ""),
-        ("cache_dir", 3),
+        ("cache_dir", 3), ("native_cpu", "yes"),
     ],
 )
 def test_options_validation_names_the_field(field, value):
@@ -296,6 +298,34 @@ def test_cache_hit_on_second_construction(tmp_path):
     # a different graph (another horizon) is another library
     third = make_solver(model, 4, str(tmp_path))
     assert not third.library.from_cache and third.library.path != first.library.path
+
+
+def test_native_build_is_its_own_cache_entry_and_agrees(tmp_path):
+    model = ToyArmModel(n_joints=2)
+    native = make_solver(model, 3, str(tmp_path))
+    portable = make_solver(model, 3, str(tmp_path), native_cpu=False)
+    assert native.options.native_cpu and native.backend == portable.backend == "compiled"
+    assert native.library.path != portable.library.path
+    assert codegen.cpu_identity(shutil.which("gcc")).startswith(platform.machine())
+    params = model.default_params(3)
+    a, b = native.solve(start_state(model), params), portable.solve(start_state(model), params)
+    assert a.iterations == b.iterations
+    # fused multiply-add changes rounding only
+    np.testing.assert_allclose(native.us, portable.us, rtol=1e-8, atol=1e-10)
+
+
+def test_compiler_rejecting_march_native_builds_without_it(tmp_path):
+    wrapper = tmp_path / "cc-no-native"
+    wrapper.write_text(
+        "#!/bin/sh\n"
+        'for a in "$@"; do [ "$a" = "-march=native" ] && { echo "unknown -march=native" >&2; exit 1; }; done\n'
+        'exec gcc "$@"\n'
+    )
+    wrapper.chmod(0o755)
+    solver = make_solver(ToyArmModel(n_joints=1), 3, str(tmp_path / "cache"), compiler=str(wrapper))
+    assert solver.backend == "compiled"
+    stats = solver.solve(start_state(ToyArmModel(n_joints=1)), ToyArmModel(n_joints=1).default_params(3))
+    assert stats.status == "converged"
 
 
 @pytest.mark.parametrize("compiler", ["fbmpc-no-such-compiler", "false"])
