@@ -118,15 +118,16 @@ def cpu_identity(compiler_path: str) -> str:
     return "|".join(parts)
 
 
-def function_key(fn: ca.Function, *, compiler_id: str, flags: tuple[str, ...]) -> str:
+def function_key(fn: ca.Function, *, compiler_id: str, flags: tuple[str, ...], extra_source: str = "") -> str:
     """SHA-256 hex key of a function + CasADi version + compiler + flags + cache format.
 
     :param fn: the CasADi function (its serialization is hashed).
-    :param compiler_id: compiler path and version line.
+    :param compiler_id: compiler path and version line (and the CPU for native builds).
     :param flags: compiler flags.
+    :param extra_source: hand-written C compiled with it.
     """
     h = hashlib.sha256()
-    for part in (CACHE_FORMAT, ca.__version__, compiler_id, " ".join(flags), fn.serialize()):
+    for part in (CACHE_FORMAT, ca.__version__, compiler_id, " ".join(flags), extra_source, fn.serialize()):
         h.update(part.encode())
         h.update(b"\0")
     return h.hexdigest()
@@ -140,6 +141,7 @@ def compile_function(
     optimization_flag: str = "-O1",
     compiler: str = "gcc",
     native_cpu: bool = False,
+    extra_source: str = "",
 ) -> tuple[ca.Function, CompiledLibrary]:
     """Compile ``fn`` (or load it from the cache) and return it as a ``casadi.external``.
 
@@ -150,6 +152,8 @@ def compile_function(
     :param compiler: compiler executable name or path (gcc-compatible command line).
     :param native_cpu: add ``-march=native`` (the cache key then includes :func:`cpu_identity`).
         If the compiler rejects it, the library is built without it.
+    :param extra_source: hand-written C appended to the generated code (part of the key); every
+        ``@SYMBOL@`` in it is replaced by the exported symbol, so it can call the function.
     :return: (the loaded external function, a :class:`CompiledLibrary` record).
     :raises CompilationError: if the compiler is missing or fails, or the library cannot load.
     """
@@ -162,7 +166,7 @@ def compile_function(
     if native_cpu:
         flags += ("-march=native",)
         compiler_id += "|" + cpu_identity(compiler_path)
-    key = function_key(fn, compiler_id=compiler_id, flags=flags)
+    key = function_key(fn, compiler_id=compiler_id, flags=flags, extra_source=extra_source)
     symbol = f"{name}_{key[:16]}"
     directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     library = directory / f"{symbol}.so"
@@ -178,7 +182,7 @@ def compile_function(
     named = ca.Function(symbol, args, fn.call(args), fn.name_in(), fn.name_out())
     generator = ca.CodeGenerator(f"{symbol}.c", {"with_header": False})
     generator.add(named)
-    code = generator.dump()
+    code = generator.dump() + extra_source.replace("@SYMBOL@", symbol)
     with tempfile.TemporaryDirectory(dir=directory, prefix=".build_") as tmp:
         source = Path(tmp) / f"{symbol}.c"
         source.write_text(code)

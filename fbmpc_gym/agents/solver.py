@@ -25,8 +25,11 @@ The solver of :class:`~fbmpc_gym.agents.ocp.OptimalControlProblem` (paper Sectio
    are a conditional branch of the same compiled function: they are evaluated only when the
    first one is rejected, so the usual warm-started iteration pays for one trial rollout.
 
-Python only reads a few scalars: stop, accept, or raise the regularisation (and keeps the
-line search's filter, a few (theta, cost) pairs passed back in as an input).
+**The loop around the iterations** (stop, accept, or raise the regularisation, and keep the
+line search's filter, a few (theta, cost) pairs passed back in as an input) is C too
+(``sqp_driver.c``, compiled into the same library): a solve is one call from Python. The same
+loop in Python serves the virtual-machine backend and solves with a diagnostics callback; the
+tests check that both give bit-identical iterates and statistics.
 
 **KKT residual** (the stopping test ``kkt <= SQPOptions.kkt_tolerance``)::
 
@@ -105,11 +108,13 @@ alpha        --               step length
 
 from __future__ import annotations
 
+import ctypes
 import math
 import shutil
 import time
 import warnings
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Literal
 
 import casadi as ca
@@ -136,6 +141,18 @@ _N_INFO = 17
 # Which test accepted the step (info[_I_ACCEPT]).
 _ACCEPT_NONE, _ACCEPT_MERIT, _ACCEPT_COST, _ACCEPT_GAP = 0.0, 1.0, 2.0, 3.0
 _ACCEPT_NAMES = {0: "none", 1: "merit", 2: "cost", 3: "gap"}
+# The compiled solve loop (sqp_driver.c): its options and result layouts, status and failure codes.
+_DRIVER_SOURCE = Path(__file__).with_name("sqp_driver.c")
+(_O_MAX_ITER, _O_TOL, _O_MU_INIT, _O_MU_MIN, _O_MU_MAX, _O_FACTOR, _O_PENALTY_MIN, _O_USE_FILTER, _O_FILTER_SIZE,
+ _O_MARGIN) = range(10)
+(_R_STATUS, _R_FAILURE, _R_ITERATIONS, _R_KKT, _R_STAT, _R_COST, _R_GAP, _R_MU, _R_ALPHA, _R_CUR) = range(10)
+_DRIVER_STATUS = ("max_iterations", "converged", "failed")
+_DRIVER_FAILURES = (
+    "",
+    "non-finite cost or dynamics at the current iterate (check x0, params, guesses)",
+    "non-finite step (singular or non-finite derivatives)",
+    "line search found no acceptable step",
+)
 _THETA_MAX_FACTOR = 1e4
 _FILTER_MARGIN = 1e-5
 """gamma of the filter: an iterate (theta, cost) enters the filter as ((1 - gamma) theta,
@@ -662,7 +679,7 @@ class GaussNewtonSQP:
                     fn, self.library = codegen.compile_function(
                         self.function_vm, name="fbmpc_sqp", cache_dir=options.cache_dir,
                         optimization_flag=options.optimization_flag, compiler=options.compiler,
-                        native_cpu=options.native_cpu,
+                        native_cpu=options.native_cpu, extra_source=_DRIVER_SOURCE.read_text(),
                     )
                     self.backend = "compiled"
                 except codegen.CompilationError as exc:
@@ -698,6 +715,49 @@ class GaussNewtonSQP:
         self._cur = 0
         self._has_solution = False
         self.stats: SolverStats | None = None
+        self._driver: Callable[[int], int] | None = None
+        if self.library is not None:
+            self._driver = self._load_driver(self.library)
+
+    def _load_driver(self, library: codegen.CompiledLibrary) -> Callable[[int], int]:
+        """Bind the compiled solve loop of ``library`` to this solver's buffers.
+
+        :return: ``driver(cur) -> 0``: runs the iterations from buffer ``cur``; the outcome is
+            in ``self._driver_result`` (layout ``_R_*``).
+        """
+        lib = ctypes.CDLL(str(library.path))
+        sizes = [ctypes.c_longlong() for _ in range(4)]
+        getattr(lib, library.symbol + "_work")(*(ctypes.byref(v) for v in sizes))
+        sz_arg, sz_res, sz_iw, sz_w = (max(int(v.value), 1) for v in sizes)
+        # the pointer arrays of the two ping-pong buffers, as set up for the CasADi buffers
+        pointers = []
+        for cur in (0, 1):
+            arg = (ctypes.c_void_p * sz_arg)()
+            res = (ctypes.c_void_p * sz_res)()
+            for i, a in enumerate((self._x[cur], self._u[cur], self._p, self._mu, self._c, self._ls)):
+                arg[i] = a.ctypes.data
+            for j, a in enumerate((self._x[1 - cur], self._u[1 - cur], self._dx, self._du, self._lam, self._k0,
+                                   self._info)):
+                res[j] = a.ctypes.data
+            pointers += [arg, res]
+        self._work_int = np.zeros(sz_iw, dtype=np.int64)
+        self._work_real = np.zeros(sz_w)
+        opts = self.options
+        self._driver_options = np.array([
+            opts.max_iterations, opts.kkt_tolerance, opts.regularization_initial, opts.regularization_min,
+            opts.regularization_max, opts.regularization_factor, opts.merit_penalty_min,
+            1.0 if opts.line_search == "filter" else 0.0, opts.filter_size, _FILTER_MARGIN,
+        ], dtype=np.float64)
+        self._driver_result = np.zeros(10)
+        self._driver_pointers = pointers  # keep alive
+        solve = getattr(lib, library.symbol + "_solve")
+        solve.restype = ctypes.c_int
+        fixed = [ctypes.c_void_p(ctypes.addressof(p)) for p in pointers] + [
+            ctypes.c_void_p(a.ctypes.data) for a in (self._work_int, self._work_real, self._mu, self._c, self._ls, self._info,
+                                    self._driver_options, self._driver_result)
+        ]
+        self._driver_lib = lib
+        return lambda cur: solve(*fixed, cur)
 
     # ------------------------------------------------------------------ public state
     @property
@@ -788,6 +848,35 @@ class GaussNewtonSQP:
         xs[0] = x0
         self._p[:] = params
 
+        if self._driver is not None and callback is None:
+            status, message, iterations, kkt, stat, cost, gap, mu, alpha_last, cur = self._iterate_compiled(cur)
+        else:
+            status, message, iterations, kkt, stat, cost, gap, mu, alpha_last, cur = self._iterate_python(
+                cur, callback
+            )
+        self._cur = cur
+        if status == "failed" and not (np.isfinite(self._x[cur]).all() and np.isfinite(self._u[cur]).all()):
+            # cannot happen with finite guesses; guard the finiteness promise anyway
+            self._x[cur][:] = x0
+            self._u[cur][:] = 0.0
+        self._has_solution = True
+        stats = SolverStats(
+            status=status, message=message, iterations=iterations, kkt=float(kkt), stationarity=float(stat),
+            gap_norm=float(gap), cost=float(cost), solve_time_s=time.perf_counter() - t0,
+            regularization=float(mu), step_length=float(alpha_last),
+        )
+        self.stats = stats
+        return stats
+
+    def _iterate_python(
+        self, cur: int, callback: Callable[[dict[str, float]], None] | None
+    ) -> tuple[str, str, int, float, float, float, float, float, float, int]:
+        """The SQP iterations from the iterate in buffer ``cur`` (Python loop: the VM backend,
+        and any solve with a callback). ``sqp_driver.c`` is the same loop in C.
+
+        :return: (status, message, iterations, kkt, stationarity, cost, gap, mu, last step
+            length, buffer of the final iterate).
+        """
         opts = self.options
         info = self._info
         triggers = self._triggers
@@ -816,7 +905,7 @@ class GaussNewtonSQP:
             alpha = 0.0
             if not (math.isfinite(cost) and math.isfinite(info[_I_GAP_L1])):
                 kkt = stat = math.nan
-                status, message = "failed", "non-finite cost or dynamics at the current iterate (check x0, params, guesses)"
+                status, message = "failed", _DRIVER_FAILURES[1]
             else:
                 finite = math.isfinite(info[_I_CHECK])
                 kkt = info[_I_KKT] if finite else math.nan
@@ -849,8 +938,7 @@ class GaussNewtonSQP:
                         if mu > mu_max:
                             status = "failed"
                             message = (
-                                "non-finite step (singular or non-finite derivatives)" if not math.isfinite(kkt)
-                                else "line search found no acceptable step"
+                                _DRIVER_FAILURES[2] if not math.isfinite(kkt) else _DRIVER_FAILURES[3]
                             ) + f" at the maximum regularization {mu_max:g}"
             if iterations == 1:
                 ls[0], ls[1] = info[_I_THETA_MAX], info[_I_COST_MAX]
@@ -869,19 +957,18 @@ class GaussNewtonSQP:
                 gap = info[_I_GAP_NEW]
             if status != "max_iterations":
                 break
-        self._cur = cur
-        if status == "failed" and not (np.isfinite(self._x[cur]).all() and np.isfinite(self._u[cur]).all()):
-            # cannot happen with finite guesses; guard the finiteness promise anyway
-            self._x[cur][:] = x0
-            self._u[cur][:] = 0.0
-        self._has_solution = True
-        stats = SolverStats(
-            status=status, message=message, iterations=iterations, kkt=float(kkt), stationarity=float(stat),
-            gap_norm=float(gap), cost=float(cost), solve_time_s=time.perf_counter() - t0,
-            regularization=float(mu), step_length=float(alpha_last),
-        )
-        self.stats = stats
-        return stats
+        return status, message, iterations, kkt, stat, cost, gap, mu, alpha_last, cur
+
+    def _iterate_compiled(self, cur: int) -> tuple[str, str, int, float, float, float, float, float, float, int]:
+        """:meth:`_iterate_python` without a callback, as one call of the compiled driver."""
+        self._driver(cur)
+        r = self._driver_result
+        status = _DRIVER_STATUS[int(r[_R_STATUS])]
+        message = _DRIVER_FAILURES[int(r[_R_FAILURE])]
+        if r[_R_FAILURE] > 1:
+            message += f" at the maximum regularization {self.options.regularization_max:g}"
+        return (status, message, int(r[_R_ITERATIONS]), r[_R_KKT], r[_R_STAT], r[_R_COST], r[_R_GAP], r[_R_MU],
+                r[_R_ALPHA], int(r[_R_CUR]))
 
     # ------------------------------------------------------------------ diagnostics
     def evaluate_iteration(

@@ -644,3 +644,56 @@ def test_line_search_option_validation():
     with pytest.raises(ValueError, match="SQPOptions.filter_size"):
         SQPOptions(filter_size=0)
     assert SQPOptions().line_search == "filter"
+
+
+# ----------------------------------------------------------------------------- compiled solve loop
+
+
+def _solve_both(a, b, x0, params, xs=None, us=None):
+    """Solve with the compiled driver (a) and the Python loop (b, forced by a callback)."""
+    sa = a.solve(x0, params, xs, us)
+    rows: list[dict] = []
+    sb = b.solve(x0, params, xs, us, callback=rows.append)
+    assert a._driver is not None and len(rows) == sb.iterations
+    np.testing.assert_array_equal(a.xs, b.xs)
+    np.testing.assert_array_equal(a.us, b.us)
+    fields = [f.name for f in dataclasses.fields(SolverStats) if f.name != "solve_time_s"]
+    for f in fields:  # identical, NaN included
+        va, vb = getattr(sa, f), getattr(sb, f)
+        assert va == vb or (isinstance(va, float) and np.isnan(va) and np.isnan(vb)), (f, va, vb)
+    return sa
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"line_search": "merit"}, {"filter_size": 1}, {"filter_size": 2, "max_iterations": 30},
+     {"line_search_step_lengths": (1.0,), "max_iterations": 3}],
+)
+def test_compiled_loop_equals_python_loop(cache_dir, options):
+    # a closed-loop-like sequence on the toy arm, then the cold double well (backtracking,
+    # rejected steps, a full filter), bit for bit
+    model = ToyArmModel(n_joints=3, lowpass=True, dt=0.005)
+    a, b = (make_solver(model, 5, cache_dir, **options) for _ in range(2))
+    rng = np.random.default_rng(1)
+    x0, params = start_state(model), model.default_params(5)
+    statuses = set()
+    for _ in range(30):
+        x0 = x0 + 0.05 * rng.standard_normal(model.nx)
+        statuses.add(_solve_both(a, b, x0, params).status)
+    assert "converged" in statuses
+    well = [make_solver(DoubleWellModel(), 3, cache_dir, **options) for _ in range(2)]
+    for start in (0.05, 0.3, 2.0):
+        _solve_both(*well, np.array([start]), np.full((4, 1), 3.0), np.full((4, 1), start), np.zeros((3, 1)))
+
+
+def test_compiled_loop_reports_failures_like_python_loop(cache_dir):
+    kink = [make_solver(KinkModel(), 3, cache_dir, regularization_max=1e-5) for _ in range(2)]
+    stats = _solve_both(*kink, np.zeros(1), np.zeros((4, 0)))
+    assert stats.status == "failed" and stats.message.startswith("non-finite step") and "1e-05" in stats.message
+    model = ToyArmModel(n_joints=2)
+    a, b = (make_solver(model, 5, cache_dir) for _ in range(2))
+    params = model.default_params(5)
+    _solve_both(a, b, start_state(model), params)
+    params[3, 2] = np.nan
+    stats = _solve_both(a, b, start_state(model), params)
+    assert stats.status == "failed" and stats.message.startswith("non-finite cost")
