@@ -111,3 +111,23 @@ def test_torque_feedback_sends_the_interpolated_torque():
     np.testing.assert_allclose(xs[0, 12:18], tau_hat)
     expected = tau_hat + agent.interpolation * (xs[1, 12:18] - tau_hat)
     np.testing.assert_allclose(action, np.clip(expected, -agent.torque_limits, agent.torque_limits))
+
+
+def test_node_parameters_follow_the_task_node_by_node(force_agent):
+    # each node k of a solve at t carries the task's phase weights, references and contact
+    # flag at t + k·Δt, also across phase boundaries inside the horizon
+    agent, task = force_agent, force_agent.task
+    layout = agent.stage_model.layout
+    n = agent.horizon
+    for t in (0.0, 0.4912, task.approach_end - 0.004, 1.5, task.circle_start - 0.007, 3.0, 7.2345):
+        params = agent.node_parameters(t)
+        assert params.shape == (n + 1, layout.size) and not params.flags.writeable
+        for k in range(n + 1):
+            t_k = t + k * agent.node_dt
+            expected = agent._weight_templates()[task.phase(t_k)][k].copy()
+            expected[layout["p_ref"]] = task.position_reference(t_k)
+            expected[layout["force_ref"]] = task.force_reference(t_k)
+            expected[layout["contact_active"]] = float(task.in_contact_phase(t_k))
+            np.testing.assert_array_equal(params[k], expected)
+    phases = {int(task.phase(t + k * agent.node_dt)) for t in (task.circle_start - 0.007,) for k in range(n + 1)}
+    assert phases == {2, 3}  # the boundary case above does straddle two phases
