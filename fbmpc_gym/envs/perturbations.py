@@ -33,19 +33,33 @@ initial state, as if the robot had been held still. Measurements may be averaged
 
 All noise is drawn from the generator given at reset, in batches of ``NOISE_CHUNK`` cycles in
 a fixed order, so that a seed reproduces a trajectory exactly.
+
+Implementation. The per-cycle loop of a control period and the observation run in C
+(``_step.c``, compiled with gcc at first use and cached on disk by :mod:`fbmpc_gym._compile`),
+which calls MuJoCo's ``mj_step`` directly: the Python version costs about 20 µs per 2 ms period
+on top of the 4 ``mj_step`` calls (about 24 µs). The Python version stays as the fallback
+without a compiler (with a ``RuntimeWarning``) and is selectable with :data:`LOOP_ENV_VAR`; both
+do the same floating-point operations in the same order and give bit-identical trajectories.
 """
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import math
-from typing import Sequence
+import os
+import warnings
+from pathlib import Path
+from typing import Any, NamedTuple, Sequence
 
 import mujoco
 import numpy as np
 
+from fbmpc_gym._compile import CompilationError, compile_shared_library
+
 __all__ = [
     "ActuationConfig",
+    "LOOP_ENV_VAR",
     "PRESETS",
     "PerturbedPlant",
     "SensingConfig",
@@ -228,14 +242,151 @@ def preset(name: str) -> tuple[SensingConfig, ActuationConfig, TorqueControlConf
 
 
 _RING = 128  # history length, cycles; > MAX_DELAY_CYCLES + cycles per period
+_CMD_RING = 16  # command history length, control periods; > largest OCP delay (40 cycles) / 4 + 1
+
+LOOP_ENV_VAR = "FBMPC_GYM_PLANT_LOOP"
+"""Environment variable choosing the per-cycle loop when :class:`PerturbedPlant` gets no
+``loop``: ``"auto"`` (default), ``"c"`` or ``"python"``."""
+LOOPS: tuple[str, ...] = ("auto", "c", "python")
+C_COMPILER = "gcc"
+"""Compiler of the C loop: executable name or path, gcc command line."""
+C_FLAGS: tuple[str, ...] = ("-O2", "-std=c99", "-fno-fast-math", "-ffp-contract=off")
+"""Flags of the C loop: no reassociation and no fused multiply-add, so that its arithmetic is
+Python's, operation by operation."""
+PYTHON_LOOP_SLOWDOWN = (
+    "env steps about 2x slower (measured 62-77 us against 31-37 us per 2 ms step, "
+    "benchmarks/env_speed.py)"
+)
+"""Measured cost of the pure-Python path (plant loop, observation, ground truth) against the
+C one, on the 2-core development machine."""
+_C_SOURCE = "_step.c"
+
+
+class CFunctions(NamedTuple):
+    """The compiled functions of ``_step.c`` and the MuJoCo functions they call."""
+
+    run_period: Any
+    """``fbmpc_plant_run_period(plant*, cycle)``."""
+    observe: Any
+    """``fbmpc_plant_observe(plant*, T)``."""
+    truth: Any
+    """``fbmpc_truth_eval(truth*, plant*, T, rx, ry, rz) -> status`` (the env's)."""
+    truth_size: int
+    """``sizeof(fbmpc_truth)`` in C, bytes."""
+    mj_step: int
+    """Address of ``mj_step``."""
+    mj_kinematics: int
+    """Address of ``mj_kinematics``."""
+
+
+class _CPlant(ctypes.Structure):
+    """ctypes mirror of ``fbmpc_plant`` in ``_step.c`` (same fields, same order)."""
+
+    _fields_ = (
+        [(name, ctypes.c_void_p) for name in (
+            "mj_step", "mj_kinematics", "model", "data", "qpos", "qvel", "ctrl", "ft_sens",
+            "ft_xmat", "tool_weight", "lim", "a", "tau_init", "need_force", "q_hist", "dq_hist",
+            "tau_hist", "force_hist", "taum_hist", "cmd_hist", "integral", "err_prev",
+            "noise_dq_act", "noise_tau", "obs_noise", "obs_kind", "obs_index", "obs_extra",
+            "obs_out",
+        )]
+        + [(name, ctypes.c_int64) for name in (
+            "noise_base", "nq", "cpp", "period", "pid", "tau_noise", "ds", "dm", "da", "do_",
+            "ring", "cmd_ring", "kinematics", "navg", "obs_width",
+        )]
+        + [(name, ctypes.c_double) for name in ("kp", "ki", "kd", "mus", "muv")]
+    )
+
+
+_C_LOOPS: dict[str, CFunctions | CompilationError] = {}
+
+
+def _mujoco_library() -> ctypes.CDLL:
+    """The libmujoco the bindings use: the wheel ships it next to them, and dlopen of a file
+    already loaded returns that library (the C loop must step the very library that owns the
+    mjModel/mjData)."""
+    directory = Path(mujoco.__file__).parent
+    version = mujoco.mj_versionString()
+    for pattern in ("libmujoco.so*", "libmujoco*.dylib", "mujoco.dll"):
+        for path in sorted(directory.glob(pattern)):
+            try:
+                lib = ctypes.CDLL(str(path))
+                lib.mj_versionString.restype = ctypes.c_char_p
+                if lib.mj_versionString().decode() == version:
+                    return lib
+            except (OSError, AttributeError):
+                continue
+    raise CompilationError(f"no MuJoCo {version} library found in {directory}")
+
+
+def c_functions(compiler: str | None = None) -> CFunctions:
+    """The functions of ``_step.c`` (built or loaded once per process and compiler).
+
+    :param compiler: None: :data:`C_COMPILER`.
+
+    :raises CompilationError: if it cannot be compiled or loaded (remembered: not retried).
+    """
+    compiler = C_COMPILER if compiler is None else compiler
+    hit = _C_LOOPS.get(compiler)
+    if hit is None:
+        try:
+            try:
+                source = Path(__file__).with_name(_C_SOURCE).read_text()
+            except OSError as exc:
+                raise CompilationError(f"C source {_C_SOURCE} missing: {exc}") from None
+            lib = compile_shared_library(
+                source, name="fbmpc_step", flags=C_FLAGS, compiler=compiler
+            ).library
+            size = lib.fbmpc_plant_size
+            size.argtypes, size.restype = [], ctypes.c_size_t
+            if size() != ctypes.sizeof(_CPlant):
+                raise CompilationError(
+                    f"fbmpc_plant is {size()} bytes in C but {ctypes.sizeof(_CPlant)} in ctypes"
+                )
+            run = lib.fbmpc_plant_run_period
+            run.argtypes, run.restype = [ctypes.c_void_p, ctypes.c_int64], None
+            observe = lib.fbmpc_plant_observe
+            observe.argtypes, observe.restype = [ctypes.c_void_p, ctypes.c_int64], None
+            truth = lib.fbmpc_truth_eval
+            truth.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_double,
+                              ctypes.c_double, ctypes.c_double]
+            truth.restype = ctypes.c_int64
+            truth_size = lib.fbmpc_truth_size
+            truth_size.argtypes, truth_size.restype = [], ctypes.c_size_t
+            mj = _mujoco_library()
+            address = ctypes.c_void_p
+            hit = CFunctions(
+                run, observe, truth, truth_size(),
+                ctypes.cast(mj.mj_step, address).value,
+                ctypes.cast(mj.mj_kinematics, address).value,
+            )
+        except CompilationError as exc:
+            hit = exc
+        _C_LOOPS[compiler] = hit
+    if isinstance(hit, CompilationError):
+        raise hit
+    return hit
+
+
+def _address(array: np.ndarray) -> int:
+    """Address of a C-contiguous float64/int64 array's data (checked: the C loop relies on it)."""
+    if not array.flags.c_contiguous or array.dtype.itemsize != 8:
+        raise ValueError(f"the C loop needs C-contiguous 8-byte arrays, got {array.dtype} "
+                         f"strides {array.strides}")
+    return array.ctypes.data
 
 
 class PerturbedPlant:
     """The robot as the controller sees it: MuJoCo plus Eq. 30-33, stepped one control period
     at a time.
 
-    The hot loop works on Python floats and preallocated lists (6-vectors are faster that way
-    than with numpy); noise is pre-drawn in batches.
+    The per-cycle loop (Eq. 31, 33, delays, F/T conversion, ``mj_step``) runs in C
+    (``_step.c``, compiled with :data:`C_COMPILER` at first use and cached on disk, see
+    :mod:`fbmpc_gym._compile`), calling MuJoCo directly on the same ``model``/``data``. Without
+    a working compiler it runs as Python with the same arithmetic in the same order (results
+    are bit-identical; the cost is :data:`PYTHON_LOOP_SLOWDOWN`), with a ``RuntimeWarning``.
+    Both loops write the same histories: rings of ``_RING`` cycles, numpy float64 rows
+    (row ``k % _RING`` holds instant k). Noise is pre-drawn in batches.
 
     :param model: compiled MuJoCo scene; its first ``nq`` dofs are the robot joints, with one
         motor each (``ctrl`` in N·m).
@@ -246,6 +397,12 @@ class PerturbedPlant:
     :param ft_site: site id of the F/T sensor; ``ft_force_adr`` its force's ``sensordata``
         address; ``tool_mass`` the mass it carries (kg), removed from the reading.
     :param cycles_per_period: simulation cycles per control period (4 for 2 ms).
+    :param measure_force: whether the force history is needed (else it is not updated).
+    :param kinematics: run ``mj_kinematics`` after each period (``data``'s positions, e.g.
+        ``site_xpos``, then describe the state at the end of the period, not one cycle before).
+    :param loop: ``"c"`` (the compiled loop, or a :class:`CompilationError`), ``"python"`` or
+        ``"auto"`` (C if it compiles, else Python with a warning); None: the environment
+        variable :data:`LOOP_ENV_VAR`, default ``"auto"``. The loop in use is :attr:`loop`.
     """
 
     def __init__(
@@ -263,6 +420,8 @@ class PerturbedPlant:
         tool_mass: float,
         cycles_per_period: int = 4,
         measure_force: bool = True,
+        kinematics: bool = False,
+        loop: str | None = None,
     ) -> None:
         self.model = model
         self.data = data
@@ -277,6 +436,7 @@ class PerturbedPlant:
         self.ft_force_adr = ft_force_adr
         self.tool_weight = [-tool_mass * float(g) for g in model.opt.gravity]
         self.measure_force = measure_force
+        self.kinematics = bool(kinematics)
         ds = sensing.delay_steps
         dm = max(ds, 1)
         self._ds, self._dm = ds, dm
@@ -292,34 +452,129 @@ class PerturbedPlant:
         self._need_force = [False] * cycles_per_period
         for k in range(self._navg):
             self._need_force[(-dm - k) % cycles_per_period] = True
-        self._views()
+        if not measure_force:
+            self._need_force = [False] * cycles_per_period
         self._obs_layout: tuple[tuple[str, int], ...] | None = None
         self._obs_noise: np.ndarray | None = None
         self._noise: dict[str, np.ndarray] = {}
+        self._noise_base = 0
+        self._noise_end = 0
+        self._rng: np.random.Generator | None = None
         self.a = [1.0] * nq
         self.b = [0.0] * nq
+        self.tau_init = [0.0] * nq
         self.cycle = 0
+        # The state both loops read and write; allocated once (the C loop holds their
+        # addresses), filled by reset.
+        self.q_hist = np.zeros((_RING, nq))
+        """q at instant k in row k % _RING, rad."""
+        self.dq_hist = np.zeros((_RING, nq))
+        """dq at instant k in row k % _RING, rad/s."""
+        self.tau_hist = np.zeros((_RING, nq))
+        """τ̂ applied during cycle k (from instant k) in row k % _RING, N·m."""
+        self.force_hist = np.zeros((_RING, 3))
+        """λ (no noise) of cycle k in row k % _RING, N; only the rows observations need."""
+        self.taum_hist = np.zeros((_RING, nq))
+        """τm of PID tick j in row j % _RING, N·m."""
+        self.cmd_hist = np.zeros((_CMD_RING, nq))
+        """τd of control period j in row j % _CMD_RING, N·m."""
+        self.integral = np.zeros(nq)
+        """PID error sum Σe, N·m."""
+        self.err_prev = np.zeros(nq)
+        """PID error of the previous tick, N·m."""
+        self._a = np.ones(nq)
+        self._tau_init = np.zeros(nq)
+        self._lim = np.array(self.torque_limits)
+        self._tool_weight = np.array(self.tool_weight)
+        self._need_force_flags = np.array(self._need_force, dtype=np.int64)
+        if loop is None:
+            loop = os.environ.get(LOOP_ENV_VAR, "auto") or "auto"
+        if loop not in LOOPS:
+            raise ValueError(f"loop (or ${LOOP_ENV_VAR}) must be one of {LOOPS}, got {loop!r}")
+        self._loop_request = loop
+        self.loop = "python"
+        """The loop in use: ``"c"`` or ``"python"``."""
+        self._bind()
 
-    _VIEWS = ("_qpos", "_qvel", "_ctrl", "_ft_sens", "_ft_xmat")
+    _UNPICKLED = ("_qpos", "_qvel", "_ctrl", "_ft_sens", "_ft_xmat", "_c_plant", "_c_address",
+                  "_c_run", "_c_observe")
 
-    def _views(self) -> None:
-        """Views into ``data`` used by the hot loop (rebuilt after unpickling)."""
+    def _bind(self) -> None:
+        """Views into ``data`` and the C loop's state (rebuilt after unpickling)."""
         d, nq, a = self.data, self.nq, self.ft_force_adr
         self._qpos = d.qpos[:nq]
         self._qvel = d.qvel[:nq]
         self._ctrl = d.ctrl[:nq]
         self._ft_sens = d.sensordata[a : a + 3]
         self._ft_xmat = d.site_xmat[self.ft_site]
+        self._c_plant = self._c_address = self._c_run = self._c_observe = None
+        self.loop = "python"
+        if self._loop_request == "python":
+            return
+        try:
+            fns = c_functions()
+        except CompilationError as exc:
+            if self._loop_request == "c":
+                raise
+            warnings.warn(
+                f"PerturbedPlant: the C loop is unavailable ({exc}); using the Python loop, "
+                f"{PYTHON_LOOP_SLOWDOWN}",
+                RuntimeWarning, stacklevel=3,
+            )
+            return
+        tc, act = self.torque_control, self.actuation
+        s = _CPlant(
+            mj_step=fns.mj_step, mj_kinematics=fns.mj_kinematics,
+            model=self.model._address, data=d._address,
+            qpos=_address(self._qpos), qvel=_address(self._qvel), ctrl=_address(self._ctrl),
+            ft_sens=_address(self._ft_sens), ft_xmat=_address(self._ft_xmat),
+            tool_weight=_address(self._tool_weight), lim=_address(self._lim),
+            a=_address(self._a), tau_init=_address(self._tau_init),
+            need_force=_address(self._need_force_flags),
+            q_hist=_address(self.q_hist), dq_hist=_address(self.dq_hist),
+            tau_hist=_address(self.tau_hist), force_hist=_address(self.force_hist),
+            taum_hist=_address(self.taum_hist), cmd_hist=_address(self.cmd_hist),
+            integral=_address(self.integral), err_prev=_address(self.err_prev),
+            nq=nq, cpp=self.cycles_per_period, period=tc.period_steps, pid=int(tc.enabled),
+            tau_noise=int(self.sensing.torque_noise_std > 0), ds=self._ds, dm=self._dm,
+            da=self._da, do_=self._do, ring=_RING, cmd_ring=_CMD_RING,
+            kinematics=int(self.kinematics), navg=self._navg, kp=tc.kp, ki=tc.ki, kd=tc.kd,
+            mus=act.static_friction, muv=act.viscous_friction,
+        )
+        self._c_plant = s
+        self._c_address = ctypes.addressof(s)
+        self._c_run = fns.run_period
+        self._c_observe = fns.observe
+        self.loop = "c"
+        self._bind_noise()
+
+    def _bind_noise(self) -> None:
+        """Point the C loop at the current noise arrays and observation layout."""
+        s = self._c_plant
+        if s is None:
+            return
+        if self._noise:
+            s.noise_dq_act = _address(self._noise["dq_act"])
+            s.noise_tau = _address(self._noise["tau"])
+            s.noise_base = self._noise_base
+        if self._obs_layout is not None:
+            s.obs_kind = _address(self._obs_kind)
+            s.obs_index = _address(self._obs_index)
+            s.obs_extra = _address(self._obs_extra)
+            s.obs_out = _address(self._obs_out)
+            s.obs_width = len(self._obs_kind)
+            if self._obs_noise is not None:
+                s.obs_noise = _address(self._obs_noise)
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        for key in self._VIEWS:  # views into data: rebuilt after unpickling
+        for key in self._UNPICKLED:  # views into data and ctypes objects: rebuilt after unpickling
             state.pop(key)
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
-        self._views()
+        self._bind()
 
     # ---------------------------------------------------------------- reset and noise
     def reset(self, rng: np.random.Generator, a: np.ndarray, b: np.ndarray) -> None:
@@ -328,32 +583,28 @@ class PerturbedPlant:
         :param rng: generator all noise is drawn from.
         :param a: actuation gains (nq,); ``b``: offsets (nq,) N·m.
         """
-        nq = self.nq
         self.a = [float(v) for v in a]
         self.b = [float(v) for v in b]
+        self._a[:] = self.a
         self._rng = rng
         self.cycle = 0
         # Gravity-compensation torque of the initial state (dq = 0): qfrc_bias. Hold it in the
         # motors and recompute, so that the first F/T reading is that of a robot held still.
-        self.tau_init = [float(v) for v in self.data.qfrc_bias[:nq]]
+        self.tau_init = [float(v) for v in self.data.qfrc_bias[: self.nq]]
+        self._tau_init[:] = self.tau_init
         self._ctrl[:] = self.tau_init
         mujoco.mj_forward(self.model, self.data)
-        q = self._qpos.tolist()
-        dq = self._qvel.tolist()
-        self.q_hist = [q] * _RING
-        self.dq_hist = [dq] * _RING
-        self.tau_hist = [list(self.tau_init)] * _RING
-        f0 = self._ft_force()
-        self.force_hist = [f0] * _RING
-        self.cmd_hist = [self.tau_init] * 16
-        self.taum_hist = [self.tau_init] * _RING
-        self.integral = [0.0] * nq
-        self.err_prev = [0.0] * nq
-        self.last_taum = list(self.tau_init)
-        self.last_tau = list(self.tau_init)
+        self.q_hist[:] = self._qpos
+        self.dq_hist[:] = self._qvel
+        self.tau_hist[:] = self._tau_init
+        self.force_hist[:] = self._ft_force()
+        self.cmd_hist[:] = self._tau_init
+        self.taum_hist[:] = self._tau_init
+        self.integral[:] = 0.0
+        self.err_prev[:] = 0.0
         self._noise_base = 0
         self._noise_end = 0
-        self._noise: dict[str, np.ndarray] = {}
+        self._noise = {}
         self._ensure_noise(self.cycles_per_period + 1)
 
     def _ensure_noise(self, upto: int) -> None:
@@ -362,6 +613,8 @@ class PerturbedPlant:
         Streams (rows per instant): ``"dq_act"`` = (νdq | b + ντ) (2·nq), ``"q"`` (nq),
         ``"tau"`` (nq), ``"force"`` (3). Drawn in this order, NOISE_CHUNK rows at a time.
         """
+        if self._rng is None:
+            raise RuntimeError("PerturbedPlant.reset must be called before run_period")
         while self._noise_end <= upto:
             rng, n, nq = self._rng, NOISE_CHUNK, self.nq
             s = self.sensing
@@ -382,13 +635,36 @@ class PerturbedPlant:
                 self._noise_base = self._noise_end - keep
             self._noise_end = self._noise_base + len(self._noise["q"])
             self._build_observation_noise()
+        self._bind_noise()
+
+    _MEASUREMENTS = ("q", "dq", "tau", "force")
 
     def set_observation_layout(self, layout: Sequence[tuple[str, int]]) -> None:
         """Declare the flat observation layout, ``(key, size)`` in order, for
-        :attr:`observation_noise`: keys ``"q"``, ``"dq"``, ``"tau"``, ``"force"`` are the noisy
-        measurements, any other key is noise-free."""
+        :meth:`observation` and :attr:`observation_noise`: keys ``"q"``, ``"dq"``, ``"tau"``,
+        ``"force"`` are the noisy measurements (their first ``size`` components), any other key
+        is noise-free (given to :meth:`observation`)."""
         self._obs_layout = tuple((str(k), int(n)) for k, n in layout)
+        kind: list[int] = []
+        index: list[int] = []
+        n_extra = 0
+        for key, n in self._obs_layout:
+            if key in self._MEASUREMENTS:
+                width = 3 if key == "force" else self.nq
+                if not 0 <= n <= width:
+                    raise ValueError(f"observation entry {key!r} has {width} components, got {n}")
+                kind += [self._MEASUREMENTS.index(key)] * n
+                index += range(n)
+            else:
+                kind += [len(self._MEASUREMENTS)] * n
+                index += range(n_extra, n_extra + n)
+                n_extra += n
+        self._obs_kind = np.array(kind, dtype=np.int64)
+        self._obs_index = np.array(index, dtype=np.int64)
+        self._obs_extra = np.zeros(n_extra)
+        self._obs_out = np.zeros(len(kind))
         self._build_observation_noise()
+        self._bind_noise()
 
     def _build_observation_noise(self) -> None:
         if self._obs_layout is None or not self._noise:
@@ -410,6 +686,56 @@ class PerturbedPlant:
         delayed sample (:attr:`q_hist` ... at the instants of :meth:`measured_q` ...) plus this."""
         return self._obs_noise[self.cycle - self._noise_base]
 
+    def observation(self, extra: Sequence[float]) -> np.ndarray:
+        """The observation at the current instant in the layout of
+        :meth:`set_observation_layout`, a fresh array (width,): the measurements q̂, dq̂, τ̂, λ̂
+        (as :meth:`measured_q` ...), and the noise-free entries taken from ``extra`` (their
+        values concatenated in layout order)."""
+        if self._obs_noise is None:
+            raise RuntimeError("PerturbedPlant.observation needs set_observation_layout and reset")
+        if self._c_observe is not None:
+            self._obs_extra[:] = extra
+            self._c_observe(self._c_address, self.cycle)
+            return self._obs_out.copy()
+        return self._observation_python(extra)
+
+    def _observation_python(self, extra: Sequence[float]) -> np.ndarray:
+        """:meth:`observation` in Python (``fbmpc_plant_observe`` in ``_step.c``)."""
+        T = self.cycle
+        if self._navg == 1:
+            # The delayed samples plus the noise of this instant, on every entry.
+            i, j = (T - self._ds) % _RING, (T - self._dm) % _RING
+            rows = {"q": self.q_hist[i], "dq": self.dq_hist[i], "tau": self.tau_hist[j],
+                    "force": self.force_hist[j]}
+        else:
+            rows = {"q": self.measured_q, "dq": self.measured_dq, "tau": self.measured_tau,
+                    "force": self.measured_force}
+        extra = list(extra)
+        flat: list[float] = []
+        k = 0
+        for key, n in self._obs_layout:
+            if key in rows:
+                row = rows[key]
+                flat += (row if self._navg == 1 else row())[:n].tolist()
+            else:
+                flat += extra[k : k + n]
+                k += n
+        arr = np.array(flat)
+        if self._navg == 1:
+            arr += self.observation_noise
+        return arr
+
+    @property
+    def last_tau(self) -> np.ndarray:
+        """τ̂ applied in the last simulation cycle, N·m, shape (nq,) (a copy)."""
+        return self.tau_hist[(self.cycle - 1) % _RING].copy()
+
+    @property
+    def last_taum(self) -> np.ndarray:
+        """τm used in the last simulation cycle, N·m, shape (nq,) (a copy)."""
+        ke = (self.cycle - 1 - self._da) // self.torque_control.period_steps
+        return self.taum_hist[ke % _RING].copy() if ke >= 0 else self._tau_init.copy()
+
     def _ft_force(self) -> list[float]:
         """Contact force from the F/T sensor of the current ``data`` (no noise), N, world.
 
@@ -427,8 +753,25 @@ class PerturbedPlant:
         ]
 
     # ---------------------------------------------------------------- one control period
-    def run_period(self, tau_d: list[float]) -> None:
+    def run_period(self, tau_d: Sequence[float]) -> None:
         """Simulate one control period with the new desired torque ``tau_d`` (nq floats, N·m)."""
+        c = self.cycle
+        cpp = self.cycles_per_period
+        if c + cpp + 1 >= self._noise_end:
+            self._ensure_noise(c + cpp + 1)
+        self.cmd_hist[(c // cpp) % _CMD_RING] = tau_d
+        if self._c_run is not None:
+            self._c_run(self._c_address, c)
+            self.cycle = c + cpp
+        else:
+            self._run_period_python()
+
+    def _run_period_python(self) -> None:
+        """The loop of ``_step.c`` in Python (same operations in the same order).
+
+        Rows are read as lists and written back whole: per-element numpy access would be
+        several times slower than list arithmetic on 6-vectors.
+        """
         m, d = self.model, self.data
         nq = self.nq
         P = self.torque_control.period_steps
@@ -440,27 +783,24 @@ class PerturbedPlant:
         a = self.a
         cpp = self.cycles_per_period
         c = self.cycle
-        if c + cpp + 1 >= self._noise_end:
-            self._ensure_noise(c + cpp + 1)
         base = self._noise_base
         n_dqa, n_tau = self._noise["dq_act"], self._noise["tau"]
         tau_noise = self.sensing.torque_noise_std > 0
         q_hist, dq_hist, tau_hist = self.q_hist, self.dq_hist, self.tau_hist
         force_hist, taum_hist, cmd_hist = self.force_hist, self.taum_hist, self.cmd_hist
-        need_force = self._need_force if self.measure_force else (False,) * cpp
-        integral, err_prev = self.integral, self.err_prev
+        need_force = self._need_force
+        integral, err_prev = self.integral.tolist(), self.err_prev.tolist()
         tau_init = self.tau_init
         qpos, qvel, ctrl = self._qpos, self._qvel, self._ctrl
         tanh = math.tanh
         rng_idx = range(nq)
-        cmd_hist[(c // cpp) % 16] = tau_d
         for _ in range(cpp):
             if c % P == 0:
                 jd = (c - do) // cpp
-                td = cmd_hist[jd % 16] if jd >= 0 else tau_init
+                td = cmd_hist[jd % _CMD_RING].tolist() if jd >= 0 else tau_init
                 taum = [0.0] * nq
                 if pid:
-                    meas = tau_hist[(c - dm) % _RING]
+                    meas = tau_hist[(c - dm) % _RING].tolist()
                     if tau_noise:
                         nz = n_tau[c - base].tolist()
                         meas = [meas[i] + nz[i] for i in rng_idx]
@@ -478,8 +818,8 @@ class PerturbedPlant:
                         taum[i] = li if u > li else (-li if u < -li else u)
                 taum_hist[(c // P) % _RING] = taum
             ke = (c - da) // P
-            tm = taum_hist[ke % _RING] if ke >= 0 else tau_init
-            dqs = dq_hist[(c - ds) % _RING]
+            tm = taum_hist[ke % _RING].tolist() if ke >= 0 else tau_init
+            dqs = dq_hist[(c - ds) % _RING].tolist()
             nz = n_dqa[c - base].tolist()  # (νdq | b + ντ)
             tau = [0.0] * nq
             for i in rng_idx:
@@ -493,18 +833,20 @@ class PerturbedPlant:
             if need_force[c % cpp]:
                 force_hist[c % _RING] = self._ft_force()
             c += 1
-            q_hist[c % _RING] = qpos.tolist()
-            dq_hist[c % _RING] = qvel.tolist()
+            q_hist[c % _RING] = qpos
+            dq_hist[c % _RING] = qvel
+        self.integral[:] = integral
+        self.err_prev[:] = err_prev
         self.cycle = c
-        self.last_tau = tau
-        self.last_taum = tm
+        if self.kinematics:
+            mujoco.mj_kinematics(m, d)
 
     # ---------------------------------------------------------------- measurements
-    def _average(self, hist: list, noise: np.ndarray, delay: int, width: int) -> np.ndarray:
+    def _average(self, hist: np.ndarray, noise: np.ndarray, delay: int, width: int) -> np.ndarray:
         T = self.cycle
         base = self._noise_base
         if self._navg == 1:
-            return np.array(hist[(T - delay) % _RING]) + noise[T - base, :width]
+            return hist[(T - delay) % _RING] + noise[T - base, :width]
         acc = np.zeros(width)
         for k in range(self._navg):
             acc += hist[(T - k - delay) % _RING]

@@ -3,7 +3,9 @@ drawing a circle (paper Section VI)."""
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
+import itertools
 import math
 from typing import Any, Sequence
 
@@ -19,6 +21,7 @@ from fbmpc_gym.envs.perturbations import (
     PerturbedPlant,
     SensingConfig,
     TorqueControlConfig,
+    c_functions,
     preset as get_preset,
 )
 from fbmpc_gym.envs.scene import (
@@ -41,6 +44,26 @@ CONTROL_DT = 0.002
 CYCLES_PER_STEP = int(round(CONTROL_DT / SIM_DT))
 CONTACT_THRESHOLD_N = 1e-3
 """Normal force above which the tool counts as in contact, N (the paper's γ)."""
+_REF_BLOCK = 250
+"""Control steps (0.5 s) of references computed at once when the cache misses."""
+_REF_CACHE_SIZE = 100_000
+"""Most cached reference instants (200 s of control steps)."""
+_STATUS_REASONS = (None, "non_finite_state", "joint_limit")
+"""Termination reason of each status code of ``fbmpc_truth_eval``."""
+
+
+class _CTruth(ctypes.Structure):
+    """ctypes mirror of ``fbmpc_truth`` in ``_step.c`` (same fields, same order)."""
+
+    _fields_ = (
+        [(name, ctypes.c_void_p) for name in (
+            "site_pos", "qpos", "qvel", "jnt_lo", "jnt_hi", "warn_number", "tangents",
+            "inv_lim2", "out",
+        )]
+        + [(name, ctypes.c_int64) for name in (
+            "nq", "nq_all", "nv_all", "warn_stride", "warn0", "warn1", "warn2", "warn_base",
+        )]
+    )
 
 # Perturbation arguments of the constructor -> (config, field).
 _PERTURBATION_ARGS: dict[str, tuple[str, str]] = {
@@ -318,11 +341,18 @@ class IiwaPolishingEnv(gym.Env):
             self.torque_limits, self.sensing_config, self.actuation_config,
             self.torque_control_config, self.scene.ft_site, self.scene.ft_force_adr,
             self.scene.tool_mass, CYCLES_PER_STEP, measure_force=state_variant == "force",
+            kinematics=True,
         )
         self._lim = self.torque_limits.tolist()
         self._jnt_lo = self.model.jnt_range[:nq, 0].tolist()
         self._jnt_hi = self.model.jnt_range[:nq, 1].tolist()
         self._inv_lim2 = [1.0 / (v * v) for v in self._lim]
+        # Inputs and output of the C ground truth (fbmpc_truth_eval), allocated once.
+        self._jnt_range = np.array([self._jnt_lo, self._jnt_hi])
+        self._inv_lim2_arr = np.array(self._inv_lim2)
+        self._tangent_arr = np.zeros(6)
+        self._truth_out = np.zeros(8 + 2 * nq + 2)
+        """Info numbers in the layout of ``_info_slices``, then ‖e_t‖ (m) and Σ (τd,i/τmax,i)²."""
 
         self.action_space = spaces.Box(
             low=-self.torque_limits, high=self.torque_limits, dtype=np.float64
@@ -352,12 +382,16 @@ class IiwaPolishingEnv(gym.Env):
         for key, size in self.observation_structure.items():
             self._obs_slices.append((key, slice(start, start + size)))
             start += size
-        self._obs_keys = tuple(self.observation_structure)
         self._plant.set_observation_layout(list(self.observation_structure.items()))
         s3, s8 = 3 + 3, 3 + 3 + 2
         self._info_slices = (slice(0, 3), slice(3, s3), slice(s3, s8), slice(s8, s8 + nq),
                              slice(s8 + nq, s8 + 2 * nq))
-        self._ref_cache: dict[int, tuple[list[float], float, int]] = {}
+        self._reward_index = s8 + 2 * nq
+        # Noise-free observation entries, filled per instant by _references (layout order).
+        self._obs_extra_keys = tuple(
+            key for key in self.observation_structure if key not in ("q", "dq", "tau", "force")
+        )
+        self._ref_cache: dict[int, tuple[tuple[float, ...], float, int, tuple[float, ...]]] = {}
         self._ref_task: PolishingTask | None = None
         self._warn_ids = (
             int(mujoco.mjtWarning.mjWARN_BADQACC),
@@ -372,6 +406,45 @@ class IiwaPolishingEnv(gym.Env):
         self._clipped = 0
         self._tau_d = [0.0] * nq
         self._last_info: dict[str, Any] = {}
+        self._force_buf = np.zeros(3)
+        self._bind_views()
+
+    _VIEWS = ("_qpos_all", "_qvel_all", "_site_pos", "_warn_number", "_c_truth",
+              "_c_truth_state", "_c_truth_address")
+
+    def _bind_views(self) -> None:
+        """Views into ``data`` read by every step, and the C ground truth's state when the
+        plant runs its C loop (rebuilt after unpickling: a pickled view would come back as a
+        copy, and ctypes objects do not pickle)."""
+        d = self.data
+        self._qpos_all = d.qpos
+        self._qvel_all = d.qvel
+        self._site_pos = d.site_xpos[self.scene.contact_site]
+        self._warn_number = d.warning.number
+        self._c_truth = self._c_truth_state = self._c_truth_address = None
+        if self._plant.loop != "c":
+            return
+        fns = c_functions()  # already loaded by the plant
+        if fns.truth_size != ctypes.sizeof(_CTruth):
+            raise RuntimeError(
+                f"fbmpc_truth is {fns.truth_size} bytes in C but {ctypes.sizeof(_CTruth)} in ctypes"
+            )
+        warn = self._warn_number
+        if warn.dtype != np.int32:
+            raise RuntimeError(f"mjData.warning.number is {warn.dtype}, expected int32")
+        ids = self._warn_ids
+        state = _CTruth(
+            site_pos=self._site_pos.ctypes.data, qpos=d.qpos.ctypes.data,
+            qvel=d.qvel.ctypes.data, jnt_lo=self._jnt_range[0].ctypes.data,
+            jnt_hi=self._jnt_range[1].ctypes.data, warn_number=warn.ctypes.data,
+            tangents=self._tangent_arr.ctypes.data, inv_lim2=self._inv_lim2_arr.ctypes.data,
+            out=self._truth_out.ctypes.data, nq=self._nq, nq_all=self.model.nq,
+            nv_all=self.model.nv, warn_stride=warn.strides[0], warn0=ids[0], warn1=ids[1],
+            warn2=ids[2], warn_base=getattr(self, "_bad_qacc", 0),
+        )
+        self._c_truth_state = state
+        self._c_truth_address = ctypes.addressof(state)
+        self._c_truth = fns.truth
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(
@@ -425,10 +498,12 @@ class IiwaPolishingEnv(gym.Env):
         self.bias_b = b.copy()
         """Actuation offsets b of the episode, N·m, shape (nq,)."""
         self._bad_qacc = self._instability_count()
+        self._tangent_arr[:] = self._tangents.ravel()
+        if self._c_truth_state is not None:
+            self._c_truth_state.warn_base = self._bad_qacc
         self._termination_reason = None
         self._clipped = 0
         self._tau_d = list(self._plant.tau_init)
-        self._force_buf = np.zeros(3)
         info = self._ground_truth()
         return self._observation(), info
 
@@ -441,21 +516,14 @@ class IiwaPolishingEnv(gym.Env):
         """
         tau_d = self._check_action(action)
         self._tau_d = tau_d
-        self._plant.run_period(tau_d)
-        mujoco.mj_kinematics(self.model, self.data)
+        self._plant.run_period(tau_d)  # ends with mj_kinematics: site positions at `time`
         info = self._ground_truth()
         reason = info["termination_reason"]
-
-        ex, ey = self._e_t
-        r_pos = -self.position_weight * math.sqrt(ex * ex + ey * ey)
+        r_pos, r_ctrl = self._rewards
         if info["time"] >= self.task.approach_end:
             r_force = -self.force_weight * abs(info["force_error"])
         else:
             r_force = 0.0
-        acc = 0
-        for v, w in zip(tau_d, self._inv_lim2):
-            acc += v * v * w
-        r_ctrl = -self.ctrl_cost_weight * acc
         reward = r_pos + r_force + r_ctrl
         if not math.isfinite(reward):
             reward = 0.0
@@ -487,7 +555,13 @@ class IiwaPolishingEnv(gym.Env):
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_renderer"] = None
+        for key in self._VIEWS:
+            state.pop(key, None)
         return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._bind_views()
 
     # ------------------------------------------------------------------ internals
     def _check_action(self, action: Any) -> list[float]:
@@ -521,12 +595,13 @@ class IiwaPolishingEnv(gym.Env):
 
     def _instability_count(self) -> int:
         """MuJoCo's count of unstable-state warnings (it resets the data when they fire)."""
-        number = self.data.warning.number
+        number = self._warn_number
         i, j, k = self._warn_ids
         return int(number[i] + number[j] + number[k])
 
-    def _references(self, cycle: int) -> tuple[list[float], float, int]:
-        """(p̄, λ̄, phase) at ``cycle`` from ``self.task``, memoised per task object."""
+    def _references(self, cycle: int) -> tuple[tuple[float, ...], float, int, tuple[float, ...]]:
+        """(p̄, λ̄, phase, noise-free observation entries) at ``cycle`` from ``self.task``,
+        memoised per task object."""
         task = self.task
         cache = self._ref_cache
         if task is not self._ref_task:
@@ -534,82 +609,123 @@ class IiwaPolishingEnv(gym.Env):
             self._ref_task = task
         refs = cache.get(cycle)
         if refs is None:
-            t = cycle * SIM_DT
-            refs = (
-                task.position_reference(t).tolist(),
-                task.force_reference(t),
-                int(task.phase(t)),
-            )
-            if len(cache) < 100_000:
-                cache[cycle] = refs
+            refs = self._compute_references(cycle)
         return refs
+
+    def _compute_references(
+        self, cycle: int
+    ) -> tuple[tuple[float, ...], float, int, tuple[float, ...]]:
+        """Fill the reference cache for the next :data:`_REF_BLOCK` control steps from
+        ``cycle`` at once and return the entry of ``cycle`` (one scalar evaluation costs
+        several µs, a good part of a step; a block costs about 0.5 µs per step)."""
+        cycles = cycle + CYCLES_PER_STEP * np.arange(_REF_BLOCK)
+        times = cycles * SIM_DT  # the doubles of cycle * SIM_DT in Python
+        # The references are the task's scalar methods: PolishingTask.references evaluates
+        # them vectorised when they are PolishingTask's own (bit for bit), else one by one.
+        p_refs, force_refs, phases = PolishingTask.references(self.task, times)
+        columns = {"time": times[:, None], "p_ref": p_refs, "force_ref": force_refs[:, None],
+                   "phase": phases[:, None].astype(float)}
+        extras = np.hstack([columns[key] for key in self._obs_extra_keys]).tolist()
+        cache = self._ref_cache
+        # Tuples of floats only: the garbage collector stops tracking them, so a full cache
+        # (a hundred thousand entries) costs the collections nothing.
+        entries = zip(map(tuple, p_refs.tolist()), force_refs.tolist(), phases.tolist(),
+                      map(tuple, extras))
+        first = next(entries)
+        room = max(_REF_CACHE_SIZE - len(cache), 1)
+        cache.update(zip(cycles[:room].tolist(), itertools.chain((first,), entries)))
+        return first
 
     def _observation(self) -> dict[str, np.ndarray]:
         """A fresh observation; its arrays are views of one new flat array, never written to
-        by the env after being returned."""
-        plant = self._plant
-        cycle = plant.cycle
-        src = {
-            "time": [cycle * SIM_DT],
-            "p_ref": self._p_ref,
-            "force_ref": [self._force_ref],
-            "phase": [float(self._phase)],
-        }
-        if plant._navg == 1:
-            # The delayed samples plus the noise of this instant (as measured_q() etc.).
-            i = (cycle - plant._ds) % _RING
-            j = (cycle - plant._dm) % _RING
-            src["q"] = plant.q_hist[i]
-            src["dq"] = plant.dq_hist[i]
-            src["tau"] = plant.tau_hist[j]
-            src["force"] = plant.force_hist[j]
-            flat: list[float] = []
-            for key in self._obs_keys:
-                flat += src[key]
-            arr = np.array(flat)
-            arr += plant.observation_noise
-        else:
-            src["q"] = plant.measured_q().tolist()
-            src["dq"] = plant.measured_dq().tolist()
-            if self.state_variant == "torque":
-                src["tau"] = plant.measured_tau().tolist()
-            elif self.state_variant == "force":
-                src["force"] = plant.measured_force().tolist()
-            flat = []
-            for key in self._obs_keys:
-                flat += src[key]
-            arr = np.array(flat)
+        by the env after being returned. Call after :meth:`_ground_truth` (which caches the
+        references of the instant)."""
+        arr = self._plant.observation(self._refs[3])
         obs = {}
         for key, sl in self._obs_slices:
             obs[key] = arr[sl]
         return obs
 
     def _ground_truth(self) -> dict[str, Any]:
-        """Ground-truth info of the current state; also caches the references at its time."""
-        d = self.data
+        """Ground-truth info of the current state; also caches the references at its time
+        (``_refs``) and the reward terms that need no contact force (``_rewards``: position,
+        control)."""
         plant = self._plant
         cycle = plant.cycle
-        t = cycle * SIM_DT
-        self._p_ref, force_ref, phase = self._references(cycle)
-        self._force_ref, self._phase = force_ref, phase
+        refs = self._ref_cache.get(cycle) if self.task is self._ref_task else None
+        if refs is None:
+            refs = self._references(cycle)
+        self._refs = refs
+        if self._c_truth is None:
+            return self._ground_truth_python(cycle, refs)
+        p_ref, force_ref, phase, _ = refs
+        status = self._c_truth(self._c_truth_address, plant._c_address, cycle, *p_ref)
+        arr = self._truth_out.copy()
+        d = self.data
         if d.ncon:
-            force = tip_contact_force(self.scene, d, np.zeros(3)).tolist()
+            force = tip_contact_force(self.scene, d, self._force_buf)
+            arr[:3] = force
+            fx, fy, fz = force.tolist()
+        else:
+            fx = fy = fz = 0.0
+        n0, n1, n2 = self._nvec
+        fn = n0 * fx + n1 * fy + n2 * fz
+        reason = _STATUS_REASONS[status]
+        if reason is None and fn > self.max_contact_force:
+            reason = "contact_force_limit"
+        self._termination_reason = reason
+        k = self._reward_index
+        self._rewards = (
+            -self.position_weight * arr.item(k), -self.ctrl_cost_weight * arr.item(k + 1)
+        )
+        s_f, s_p, s_e, s_a, s_d = self._info_slices
+        return {
+            "contact_force": arr[s_f],
+            "contact_force_normal": fn,
+            "tool_position": arr[s_p],
+            "tangential_position_error": arr[s_e],
+            "force_error": fn - force_ref,
+            "in_contact": fn > CONTACT_THRESHOLD_N,
+            "applied_torque": arr[s_a],
+            "desired_torque": arr[s_d],
+            "phase": phase,
+            "time": cycle * SIM_DT,
+            "tilt_deg": self._tilt_deg,
+            "clipped_action": self._clipped,
+            "termination_reason": reason,
+        }
+
+    def _ground_truth_python(self, cycle: int, refs: tuple) -> dict[str, Any]:
+        """:meth:`_ground_truth` in Python (``fbmpc_truth_eval`` in ``_step.c`` computes the
+        same numbers)."""
+        d = self.data
+        plant = self._plant
+        t = cycle * SIM_DT
+        p_ref, force_ref, phase, _ = refs
+        if d.ncon:
+            force = tip_contact_force(self.scene, d, self._force_buf).tolist()
         else:
             force = [0.0, 0.0, 0.0]
         fx, fy, fz = force
         n0, n1, n2 = self._nvec
         fn = n0 * fx + n1 * fy + n2 * fz
-        p = d.site_xpos[self.scene.contact_site].tolist()
-        rx, ry, rz = self._p_ref
+        p = self._site_pos.tolist()
+        rx, ry, rz = p_ref
         ex, ey, ez = p[0] - rx, p[1] - ry, p[2] - rz
         t1, t2 = self._tvec
         e1 = t1[0] * ex + t1[1] * ey + t1[2] * ez
         e2 = t2[0] * ex + t2[1] * ey + t2[2] * ez
-        self._e_t = (e1, e2)
+        acc = 0
+        for v, w in zip(self._tau_d, self._inv_lim2):
+            acc += v * v * w
+        self._rewards = (
+            -self.position_weight * math.sqrt(e1 * e1 + e2 * e2),
+            -self.ctrl_cost_weight * acc,
+        )
         reason = None
-        qpos = d.qpos.tolist()
+        qpos = self._qpos_all.tolist()
         if self._instability_count() != self._bad_qacc or not (
-            math.isfinite(sum(qpos)) and math.isfinite(sum(d.qvel.tolist()))
+            math.isfinite(sum(qpos)) and math.isfinite(sum(self._qvel_all.tolist()))
         ):
             reason = "non_finite_state"
         else:
@@ -621,7 +737,9 @@ class IiwaPolishingEnv(gym.Env):
                 if fn > self.max_contact_force:
                     reason = "contact_force_limit"
         self._termination_reason = reason
-        arr = np.array(force + p + [e1, e2] + plant.last_tau + self._tau_d)
+        arr = np.array(
+            force + p + [e1, e2] + plant.tau_hist[(cycle - 1) % _RING].tolist() + self._tau_d
+        )
         s_f, s_p, s_e, s_a, s_d = self._info_slices
         return {
             "contact_force": arr[s_f],

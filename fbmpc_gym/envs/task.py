@@ -143,12 +143,42 @@ class PolishingTask:
         return float(self.force_initial + ramp * (self.force_target - self.force_initial))
 
     def references(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Vectorised references at ``times`` (s, shape (T,)).
+        """Vectorised references at ``times`` (s, shape (T,)), equal bit for bit to
+        :meth:`position_reference`, :meth:`force_reference` and :meth:`phase` at each time.
 
         :return: ``(p_ref, force_ref, phase)`` of shapes (T, 3) m, (T,) N and (T,) int.
         """
         times = np.asarray(times, dtype=float)
+        cls = type(self)
+        if times.ndim == 1 and (
+            cls.position_reference is PolishingTask.position_reference
+            and cls.force_reference is PolishingTask.force_reference
+            and cls.phase is PolishingTask.phase
+        ):
+            return self._references_vectorised(times)
+        # A subclass overriding the scalar references: evaluate them one time at a time.
         p_ref = np.array([self.position_reference(t) for t in times]).reshape(-1, 3)
         force_ref = np.array([self.force_reference(t) for t in times])
         phase = np.array([int(self.phase(t)) for t in times], dtype=int)
+        return p_ref, force_ref, phase
+
+    def _references_vectorised(
+        self, t: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`references` with numpy: the scalar methods' operations, in the same order,
+        elementwise (so the same doubles), for both branches, then selected per time."""
+        angle = self.circle_angular_speed * (t - self.circle_start)
+        offset = self.circle_radius * np.stack([np.cos(angle), np.sin(angle), np.zeros_like(t)], 1)
+        p_ref = np.where((t < self.circle_start)[:, None], self.contact_target,
+                         self.circle_center - offset)
+        ramp = (t - self.approach_end) / max(self.force_ramp_end - self.approach_end, 1e-12)
+        force_ref = np.where(
+            t < self.approach_end, 0.0,
+            np.where(t >= self.force_ramp_end, float(self.force_target),
+                     self.force_initial + ramp * (self.force_target - self.force_initial)),
+        ).astype(float)
+        phase = np.select(
+            [t < self.reach_end, t < self.approach_end, t < self.circle_start],
+            [int(Phase.REACH), int(Phase.APPROACH), int(Phase.CONTACT)], int(Phase.CIRCLE),
+        ).astype(int)
         return p_ref, force_ref, phase

@@ -1,0 +1,236 @@
+/* The hot paths of one env step in C, twins of Python code that stays as the fallback:
+ *
+ *   fbmpc_plant_run_period  PerturbedPlant._run_period_python (perturbations.py): one control
+ *                           period, Eq. 31 and 33, delays, F/T conversion, mj_step;
+ *   fbmpc_plant_observe     PerturbedPlant._observation_python: the flat observation;
+ *   fbmpc_truth_eval        IiwaPolishingEnv._ground_truth_python (polishing_env.py): the
+ *                           ground-truth numbers of the info dict, checks and reward terms.
+ *
+ * Each does the same operations on the same doubles in the same order as its twin, so that
+ * both give bit-identical trajectories (tests compare them). The file is compiled with
+ * -O2 -fno-fast-math -ffp-contract=off (no reassociation, no fused multiply-add) and uses
+ * libm's tanh and sqrt, which Python's math module calls too. Keep every expression
+ * parenthesised exactly as in the Python code when editing either.
+ *
+ * MuJoCo is reached through function pointers taken from the libmujoco the Python bindings
+ * loaded (no MuJoCo headers or link step: the library must be the very one that owns the
+ * mjModel/mjData), and mjData's buffers through pointers of numpy views of them.
+ */
+#include <math.h>
+#include <stddef.h>
+#include <stdint.h>
+
+typedef void (*mj_fn)(const void *model, void *data);
+
+/* Mirrored field by field by perturbations._CPlant (ctypes): every field is 8 bytes. Arrays are
+ * C-contiguous float64 (int64 for need_force); histories are rings of `ring` rows. */
+typedef struct {
+    mj_fn mj_step;
+    mj_fn mj_kinematics;
+    const void *model;
+    void *data;
+    double *qpos;            /* (nq,) views into mjData */
+    double *qvel;
+    double *ctrl;
+    const double *ft_sens;   /* (3,) F/T force in the sensor frame, N */
+    const double *ft_xmat;   /* (9,) sensor site rotation, row-major */
+    const double *tool_weight;  /* (3,) -m_tool * g, N */
+    const double *lim;       /* (nq,) torque limits, N m */
+    const double *a;         /* (nq,) actuation gains */
+    const double *tau_init;  /* (nq,) gravity-compensation torque of the initial state, N m */
+    const int64_t *need_force;  /* (cpp,) whether the force sample of cycle c % cpp is needed */
+    double *q_hist;          /* (ring, nq) */
+    double *dq_hist;         /* (ring, nq) */
+    double *tau_hist;        /* (ring, nq) */
+    double *force_hist;      /* (ring, 3) */
+    double *taum_hist;       /* (ring, nq), indexed by PID tick */
+    double *cmd_hist;        /* (cmd_ring, nq), indexed by control period */
+    double *integral;        /* (nq,) */
+    double *err_prev;        /* (nq,) */
+    const double *noise_dq_act;  /* (rows, 2 nq): (nu_dq | b + nu_tau) */
+    const double *noise_tau;     /* (rows, nq) */
+    const double *obs_noise;     /* (rows, obs_width): observation noise, zero off measurements */
+    const int64_t *obs_kind;     /* (obs_width,) source of each entry: 0 q, 1 dq, 2 tau, 3 force,
+                                    4 extra */
+    const int64_t *obs_index;    /* (obs_width,) component in that source */
+    const double *obs_extra;     /* the noise-free entries (time, references), in layout order */
+    double *obs_out;             /* (obs_width,) the observation */
+    int64_t noise_base;      /* instant of noise row 0 */
+    int64_t nq, cpp, period, pid, tau_noise, ds, dm, da, do_, ring, cmd_ring, kinematics;
+    int64_t navg, obs_width;
+    double kp, ki, kd, mus, muv;
+} fbmpc_plant;
+
+/* Checked against ctypes.sizeof(_CPlant) when the library is loaded. */
+size_t fbmpc_plant_size(void) { return sizeof(fbmpc_plant); }
+
+/* Python's floor division and modulo (the cycle offsets may be negative). */
+static inline int64_t floordiv(int64_t a, int64_t b) {
+    int64_t q = a / b;
+    return (a % b != 0 && ((a < 0) != (b < 0))) ? q - 1 : q;
+}
+static inline int64_t pymod(int64_t a, int64_t b) {
+    int64_t r = a % b;
+    return (r != 0 && ((r < 0) != (b < 0))) ? r + b : r;
+}
+static inline double clip(double u, double li) {
+    return u > li ? li : (u < -li ? -li : u);
+}
+
+/* Simulate one control period from cycle `c`; the new command is already in cmd_hist.
+ * PerturbedPlant._run_period_python. */
+void fbmpc_plant_run_period(const fbmpc_plant *p, int64_t c) {
+    const int64_t nq = p->nq, R = p->ring;
+    for (int64_t k = 0; k < p->cpp; ++k, ++c) {
+        if (pymod(c, p->period) == 0) {
+            const int64_t jd = floordiv(c - p->do_, p->cpp);
+            const double *td = jd >= 0 ? p->cmd_hist + pymod(jd, p->cmd_ring) * nq : p->tau_init;
+            double *taum = p->taum_hist + pymod(floordiv(c, p->period), R) * nq;
+            if (p->pid) {
+                const double *meas = p->tau_hist + pymod(c - p->dm, R) * nq;
+                const double *nz = p->noise_tau + (c - p->noise_base) * nq;
+                for (int64_t i = 0; i < nq; ++i) {
+                    const double m = p->tau_noise ? meas[i] + nz[i] : meas[i];
+                    const double e = m - td[i];
+                    p->integral[i] += e;
+                    const double u = td[i] - p->kp * e - p->ki * p->integral[i]
+                                     - p->kd * (e - p->err_prev[i]);
+                    p->err_prev[i] = e;
+                    taum[i] = clip(u, p->lim[i]);
+                }
+            } else {
+                for (int64_t i = 0; i < nq; ++i) taum[i] = clip(td[i], p->lim[i]);
+            }
+        }
+        const int64_t ke = floordiv(c - p->da, p->period);
+        const double *tm = ke >= 0 ? p->taum_hist + pymod(ke, R) * nq : p->tau_init;
+        const double *dqs = p->dq_hist + pymod(c - p->ds, R) * nq;
+        const double *nz = p->noise_dq_act + (c - p->noise_base) * 2 * nq;
+        double *tau = p->tau_hist + pymod(c, R) * nq;
+        for (int64_t i = 0; i < nq; ++i) {
+            const double v = dqs[i] + nz[i];
+            const double t = p->a[i] * tm[i] + nz[nq + i] - p->mus * tanh(10.0 * v) - p->muv * v;
+            tau[i] = clip(t, p->lim[i]);
+            p->ctrl[i] = tau[i];
+        }
+        p->mj_step(p->model, p->data);
+        if (p->need_force[pymod(c, p->cpp)]) {
+            /* PerturbedPlant._ft_force: lambda = -R f - m_tool g */
+            const double *f = p->ft_sens, *r = p->ft_xmat, *w = p->tool_weight;
+            double *out = p->force_hist + pymod(c, R) * 3;
+            out[0] = -(r[0] * f[0] + r[1] * f[1] + r[2] * f[2]) + w[0];
+            out[1] = -(r[3] * f[0] + r[4] * f[1] + r[5] * f[2]) + w[1];
+            out[2] = -(r[6] * f[0] + r[7] * f[1] + r[8] * f[2]) + w[2];
+        }
+        double *q = p->q_hist + pymod(c + 1, R) * nq, *dq = p->dq_hist + pymod(c + 1, R) * nq;
+        for (int64_t i = 0; i < nq; ++i) {
+            q[i] = p->qpos[i];
+            dq[i] = p->qvel[i];
+        }
+    }
+    if (p->kinematics) p->mj_kinematics(p->model, p->data);
+}
+
+/* The observation at instant T into obs_out: PerturbedPlant._observation_python. */
+void fbmpc_plant_observe(const fbmpc_plant *p, int64_t T) {
+    const int64_t W = p->obs_width, R = p->ring, nq = p->nq, navg = p->navg;
+    const int64_t delay[4] = {p->ds, p->ds, p->dm, p->dm};
+    const int64_t width[4] = {nq, nq, nq, 3};
+    const double *hist[4] = {p->q_hist, p->dq_hist, p->tau_hist, p->force_hist};
+    if (navg == 1) {
+        /* The delayed sample plus the noise of this instant; the noise row (zero there) is
+         * added to the noise-free entries too, as numpy adds the whole row. */
+        const double *noise = p->obs_noise + (T - p->noise_base) * W;
+        for (int64_t j = 0; j < W; ++j) {
+            const int64_t k = p->obs_kind[j], i = p->obs_index[j];
+            const double v = k == 4 ? p->obs_extra[i]
+                                    : hist[k][pymod(T - delay[k], R) * width[k] + i];
+            p->obs_out[j] = v + noise[j];
+        }
+        return;
+    }
+    /* Mean of the last navg samples: (((0 + x_T) + x_T-1) + ...) + (sum of the navg noise
+     * rows, oldest first), divided by navg (PerturbedPlant._average). Within navg - 1 cycles
+     * of reset, the Python slice of noise rows has a negative start and is empty: no noise. */
+    const int64_t first = T - p->noise_base - navg + 1;
+    const double *noise = p->obs_noise + (first >= 0 ? first : 0) * W;
+    for (int64_t j = 0; j < W; ++j) {
+        const int64_t k = p->obs_kind[j], i = p->obs_index[j];
+        if (k == 4) {
+            p->obs_out[j] = p->obs_extra[i];
+            continue;
+        }
+        double acc = 0.0;
+        for (int64_t s = 0; s < navg; ++s)
+            acc += hist[k][pymod(T - s - delay[k], R) * width[k] + i];
+        double nz = 0.0;
+        if (first >= 0) {
+            nz = noise[j];
+            for (int64_t r = 1; r < navg; ++r) nz += noise[r * W + j];
+        }
+        acc += nz;
+        p->obs_out[j] = acc / (double)navg;
+    }
+}
+
+/* Mirrored by polishing_env._CTruth (ctypes): every field is 8 bytes. */
+typedef struct {
+    const double *site_pos;  /* (3,) world position of the contact site, m */
+    const double *qpos;      /* (nq_all,) all of mjData.qpos */
+    const double *qvel;      /* (nv_all,) */
+    const double *jnt_lo;    /* (nq,) robot joint ranges, rad */
+    const double *jnt_hi;
+    const char *warn_number; /* mjData.warning[0].number; entries warn_stride bytes apart */
+    const double *tangents;  /* (6,) the tilted table's tangent axes t1, t2 */
+    const double *inv_lim2;  /* (nq,) 1 / torque limit^2 */
+    double *out;             /* force (3), tool position (3), e (2), applied torque (nq),
+                                desired torque (nq), |e|, sum of (tau_d / limit)^2 */
+    int64_t nq, nq_all, nv_all, warn_stride, warn0, warn1, warn2, warn_base;
+} fbmpc_truth;
+
+size_t fbmpc_truth_size(void) { return sizeof(fbmpc_truth); }
+
+static inline int64_t warning(const fbmpc_truth *t, int64_t i) {
+    return *(const int32_t *)(t->warn_number + i * t->warn_stride);
+}
+
+/* The ground truth at instant T (the plant's cycle) with reference position (rx, ry, rz); the
+ * contact force is left at zero (the caller adds it when MuJoCo has contacts). Returns 1 for
+ * a non-finite state or a new instability warning, 2 for a joint out of its range, else 0.
+ * IiwaPolishingEnv._ground_truth_python and the reward terms of IiwaPolishingEnv.step. */
+int64_t fbmpc_truth_eval(const fbmpc_truth *t, const fbmpc_plant *p, int64_t T,
+                         double rx, double ry, double rz) {
+    const int64_t nq = t->nq;
+    double *out = t->out;
+    out[0] = out[1] = out[2] = 0.0;
+    const double px = t->site_pos[0], py = t->site_pos[1], pz = t->site_pos[2];
+    out[3] = px;
+    out[4] = py;
+    out[5] = pz;
+    const double ex = px - rx, ey = py - ry, ez = pz - rz;
+    const double *t1 = t->tangents, *t2 = t->tangents + 3;
+    const double e1 = t1[0] * ex + t1[1] * ey + t1[2] * ez;
+    const double e2 = t2[0] * ex + t2[1] * ey + t2[2] * ez;
+    out[6] = e1;
+    out[7] = e2;
+    const double *tau = p->tau_hist + pymod(T - 1, p->ring) * nq;
+    const double *tau_d = p->cmd_hist + pymod(floordiv(T, p->cpp) - 1, p->cmd_ring) * nq;
+    double acc = 0.0;
+    for (int64_t i = 0; i < nq; ++i) {
+        out[8 + i] = tau[i];
+        out[8 + nq + i] = tau_d[i];
+        acc += tau_d[i] * tau_d[i] * t->inv_lim2[i];
+    }
+    /* The reward terms without their weights (env attributes, applied in Python). */
+    out[8 + 2 * nq] = sqrt(e1 * e1 + e2 * e2);
+    out[9 + 2 * nq] = acc;
+    /* Python: math.isfinite(sum(qpos)) and the same for qvel (a sequential sum from 0). */
+    double sq = 0.0, sv = 0.0;
+    for (int64_t i = 0; i < t->nq_all; ++i) sq += t->qpos[i];
+    for (int64_t i = 0; i < t->nv_all; ++i) sv += t->qvel[i];
+    const int64_t warnings = warning(t, t->warn0) + warning(t, t->warn1) + warning(t, t->warn2);
+    if (warnings != t->warn_base || !(isfinite(sq) && isfinite(sv))) return 1;
+    for (int64_t i = 0; i < nq; ++i)
+        if (t->qpos[i] < t->jnt_lo[i] || t->qpos[i] > t->jnt_hi[i]) return 2;
+    return 0;
+}

@@ -1,0 +1,293 @@
+"""The compiled step (``fbmpc_gym/envs/_step.c``) against its pure-Python twin (issue 2).
+
+The C loop must give bit-identical trajectories to the Python loop (observations, rewards,
+flags and info, down to the sign of zeros), be the default when gcc works, and fall back to
+Python with a warning when it does not.
+"""
+
+from __future__ import annotations
+
+import copy
+import pickle
+import shutil
+
+import gymnasium as gym
+import numpy as np
+import pinocchio as pin
+import pytest
+
+import fbmpc_gym  # noqa: F401
+from fbmpc_gym import _compile
+from fbmpc_gym.envs import IiwaPolishingEnv, perturbations
+from fbmpc_gym.envs.perturbations import (
+    LOOP_ENV_VAR,
+    PRESETS,
+    PerturbedPlant,
+    TorqueControlConfig,
+)
+from fbmpc_gym.envs.task import PolishingTask
+
+ENV_ID = "fbmpc_gym/IiwaPolishing-v0"
+needs_gcc = pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc not available")
+
+
+class _Pusher:
+    """Ground-truth Cartesian PD plus gravity onto the table and a few mm into it, with noise
+    and an out-of-range component now and then (to exercise clipping)."""
+
+    def __init__(self, env: gym.Env, seed: int, depth: float = 0.01) -> None:
+        self.env = env.unwrapped
+        self.model = self.env.robot.pinocchio_model()
+        self.data = self.model.createData()
+        self.frame = self.model.getFrameId("contact")
+        self.rng = np.random.default_rng(seed)
+        self.depth = depth
+        self.k = 0
+
+    def __call__(self) -> np.ndarray:
+        m, d, env = self.model, self.data, self.env
+        nq = env.robot.nq
+        q, dq = env.data.qpos[:nq].copy(), env.data.qvel[:nq].copy()
+        pin.forwardKinematics(m, d, q, dq)
+        pin.updateFramePlacements(m, d)
+        J = pin.computeFrameJacobian(m, d, q, self.frame, pin.LOCAL_WORLD_ALIGNED)
+        v = J @ dq
+        target = env.task.contact_target + np.array([0.0, 0.0, -self.depth])
+        force = 1500.0 * (target - d.oMf[self.frame].translation) - 50.0 * v[:3]
+        R = d.oMf[self.frame].rotation
+        R_des = np.diag([-1.0, 1.0, -1.0])
+        e_rot = 0.5 * sum(np.cross(R[:, i], R_des[:, i]) for i in range(3))
+        torque = 40.0 * e_rot - 2.0 * v[3:]
+        tau = pin.computeGeneralizedGravity(m, d, q) + J[:3].T @ force + J[3:].T @ torque - dq
+        tau = tau + self.rng.normal(0.0, 0.5, nq)
+        self.k += 1
+        if self.k % 53 == 0:
+            tau[-1] = 1.5 * env.torque_limits[-1]
+        return tau
+
+
+def _make(monkeypatch: pytest.MonkeyPatch, loop: str, **kwargs) -> IiwaPolishingEnv:
+    monkeypatch.setenv(LOOP_ENV_VAR, loop)
+    env = gym.make(ENV_ID, **kwargs).unwrapped
+    assert env._plant.loop == loop
+    assert (env._c_truth is not None) == (loop == "c")
+    return env
+
+
+def _same(a, b, what: str) -> None:
+    """Bit-identical: same type, and for arrays the same dtype, shape and bytes."""
+    assert type(a) is type(b), (what, type(a), type(b))
+    if isinstance(a, np.ndarray):
+        assert a.dtype == b.dtype and a.shape == b.shape, what
+        assert a.tobytes() == b.tobytes(), (what, a, b)
+    elif isinstance(a, float):
+        assert np.float64(a).tobytes() == np.float64(b).tobytes(), (what, a, b)
+    else:
+        assert a == b, (what, a, b)
+
+
+def _compare(c_out, py_out, k: int) -> None:
+    obs_c, obs_p = c_out[0], py_out[0]
+    assert list(obs_c) == list(obs_p)
+    for key in obs_c:
+        _same(obs_c[key], obs_p[key], f"step {k} obs[{key}]")
+    if len(c_out) == 5:  # a step (a reset returns obs, info)
+        for i, name in enumerate(("reward", "terminated", "truncated"), start=1):
+            _same(c_out[i], py_out[i], f"step {k} {name}")
+    info_c, info_p = c_out[-1], py_out[-1]
+    assert list(info_c) == list(info_p)
+    for key in info_c:
+        _same(info_c[key], info_p[key], f"step {k} info[{key}]")
+
+
+# name -> (gym.make kwargs, reset options, steps, steps after a second reset, push depth m)
+CASES = {
+    "paper_force_pid": ({}, None, 600, 50, 0.01),
+    "pid_off_tilt": (dict(torque_pid=False, tilt_deg=8.0), None, 500, 0, 0.01),
+    "no_delays_torque_noise": (
+        dict(state_variant="torque", sensing_delay=0, actuation_delay=0, ocp_delay=0.0,
+             torque_noise_std=0.05),
+        None, 400, 0, 0.01,
+    ),
+    "long_delays": (
+        dict(sensing_delay=5, actuation_delay=4, ocp_delay=0.007), {"tilt_deg": -4.0}, 400, 0, 0.01,
+    ),
+    "reference_torque": (dict(state_variant="torque", preset="reference"), None, 500, 30, 0.01),
+    "reference_force_avg8": (
+        dict(preset="reference", measurement_averaging=8, sensing_delay=2), None, 400, 0, 0.01,
+    ),
+    "classical_7dof": (
+        dict(state_variant="classical", locked_joints=(), tilt_deg=(-6, 6)),
+        {"bias_a": 1.1, "noise_seed": 5}, 400, 0, 0.005,
+    ),
+    # the native contact takes the pusher's impact harder (about 850 N)
+    "soft_contact": (dict(contact="mujoco_soft", max_contact_force=5000.0), None, 400, 0, 0.005),
+    "force_limit_termination": (dict(max_contact_force=30.0), None, 600, 0, 0.03),
+}
+
+
+@needs_gcc
+@pytest.mark.parametrize("name", list(CASES))
+def test_c_and_python_loops_are_bit_identical(monkeypatch: pytest.MonkeyPatch, name: str) -> None:
+    kwargs, options, n1, n2, depth = CASES[name]
+    env_c = _make(monkeypatch, "c", **kwargs)
+    env_p = _make(monkeypatch, "python", **kwargs)
+    policy = _Pusher(env_c, seed=7, depth=depth)
+    seed = 3
+    out_c = env_c.reset(seed=seed, options=options)
+    out_p = env_p.reset(seed=seed, options=options)
+    _compare(out_c, out_p, 0)
+    terminated = False
+    contact_steps = clipped = k = 0
+    for n, reset_before in ((n1, False), (n2, True)):
+        if reset_before and n:
+            _compare(env_c.reset(), env_p.reset(), k)
+        for _ in range(n):
+            action = policy()  # from the C env's state; replayed on the Python env
+            out_c, out_p = env_c.step(action), env_p.step(action)
+            k += 1
+            _compare(out_c, out_p, k)
+            contact_steps += out_c[-1]["in_contact"]
+            clipped += out_c[-1]["clipped_action"]
+            if out_c[2]:
+                terminated = True
+                break
+    if name == "force_limit_termination":
+        assert terminated and out_c[-1]["termination_reason"] == "contact_force_limit"
+    else:
+        assert not terminated
+        # the contact-force path and the clipping were exercised
+        assert contact_steps > 20 and clipped > 0
+
+
+@needs_gcc
+@pytest.mark.parametrize("fault", ["nan_velocity", "joint_limit"])
+def test_terminations_are_bit_identical(
+    monkeypatch: pytest.MonkeyPatch, tmp_path, fault: str
+) -> None:
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT into the working directory
+    env_c = _make(monkeypatch, "c")
+    env_p = _make(monkeypatch, "python")
+    for env in (env_c, env_p):  # weights read at every step, also by the C path
+        env.position_weight, env.ctrl_cost_weight = 30.0, 0.01
+    policy = _Pusher(env_c, seed=5)
+    _compare(env_c.reset(seed=1), env_p.reset(seed=1), 0)
+    for k in range(20):
+        action = policy()
+        _compare(env_c.step(action), env_p.step(action), k + 1)
+    action = policy()
+    for env in (env_c, env_p):
+        if fault == "nan_velocity":
+            env.data.qvel[2] = np.nan
+        else:
+            env.data.qpos[0] = env.model.jnt_range[0, 1] + 0.2
+    out_c, out_p = env_c.step(action), env_p.step(action)
+    _compare(out_c, out_p, 21)
+    expected = "non_finite_state" if fault == "nan_velocity" else "joint_limit"
+    assert out_c[2] and out_c[-1]["termination_reason"] == expected
+
+
+@needs_gcc
+@pytest.mark.parametrize("period", [1, 3])
+def test_pid_periods_are_bit_identical(monkeypatch: pytest.MonkeyPatch, period: int) -> None:
+    sensing, actuation, _ = PRESETS["paper"]
+    torque_control = TorqueControlConfig(period_steps=period)
+    monkeypatch.setitem(PRESETS, "paper", (sensing, actuation, torque_control))
+    env_c = _make(monkeypatch, "c")
+    env_p = _make(monkeypatch, "python")
+    assert env_c._plant.torque_control.period_steps == period
+    policy = _Pusher(env_c, seed=1)
+    _compare(env_c.reset(seed=0), env_p.reset(seed=0), 0)
+    for k in range(300):
+        action = policy()
+        _compare(env_c.step(action), env_p.step(action), k + 1)
+
+
+def test_fallback_without_compiler_warns(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv(LOOP_ENV_VAR, raising=False)
+    monkeypatch.setattr(perturbations, "C_COMPILER", "fbmpc-no-such-compiler")
+    message = "(?s)C loop is unavailable.*not found.*Python loop.*slower"
+    with pytest.warns(RuntimeWarning, match=message):
+        env = IiwaPolishingEnv()
+    assert env._plant.loop == "python" and env._c_truth is None
+    obs, _ = env.reset(seed=0)
+    for _ in range(5):
+        obs, reward, terminated, truncated, info = env.step(np.zeros(6))
+    assert np.isfinite(reward) and not terminated
+    # an explicit request for the C loop raises instead
+    monkeypatch.setenv(LOOP_ENV_VAR, "c")
+    with pytest.raises(_compile.CompilationError, match="not found"):
+        IiwaPolishingEnv()
+
+
+def test_fallback_when_compilation_fails(monkeypatch: pytest.MonkeyPatch) -> None:
+    if shutil.which("false") is None:
+        pytest.skip("no `false` executable")
+    monkeypatch.delenv(LOOP_ENV_VAR, raising=False)
+    monkeypatch.setattr(perturbations, "C_COMPILER", "false")  # runs and fails
+    with pytest.warns(RuntimeWarning, match="(?s)C loop is unavailable.*failed.*Python loop"):
+        env = IiwaPolishingEnv()
+    assert env._plant.loop == "python"
+
+
+def test_loop_choice_is_validated(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(LOOP_ENV_VAR, "fortran")
+    with pytest.raises(ValueError, match=LOOP_ENV_VAR):
+        IiwaPolishingEnv()
+
+
+@needs_gcc
+def test_c_loop_is_the_default(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv(LOOP_ENV_VAR, raising=False)
+    env = IiwaPolishingEnv()
+    assert isinstance(env._plant, PerturbedPlant)
+    assert env._plant.loop == "c" and env._c_truth is not None
+
+
+@needs_gcc
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_copies_keep_the_c_loop_and_continue_identically(
+    monkeypatch: pytest.MonkeyPatch, how: str
+) -> None:
+    env = _make(monkeypatch, "c")
+    policy = _Pusher(env, seed=2)
+    env.reset(seed=4)
+    for _ in range(100):
+        env.step(policy())
+    clone = copy.deepcopy(env) if how == "deepcopy" else pickle.loads(pickle.dumps(env))
+    assert clone._plant.loop == "c" and clone._c_truth is not None
+    assert clone._plant._c_address != env._plant._c_address
+    for k in range(150):
+        action = policy()  # from the original's state; both must stay identical
+        _compare(env.step(action), clone.step(action), k)
+    # the clone owns its data: stepping it leaves the original alone
+    qpos = env.data.qpos.copy()
+    clone.step(policy())
+    np.testing.assert_array_equal(env.data.qpos, qpos)
+
+
+def test_vector_references_match_scalar_ones() -> None:
+    times = np.concatenate([np.arange(0, 25000) * 0.002, [np.nan, -1.0, 1e4]])
+    other = PolishingTask(force_initial=5, force_ramp_end=1.0, circle_start=2.0)
+    for task in (PolishingTask(), other):
+        p, f, phase = task.references(times)
+        expected_p = np.array([task.position_reference(t) for t in times.tolist()])
+        expected_f = np.array([task.force_reference(t) for t in times.tolist()])
+        expected_phase = np.array([int(task.phase(t)) for t in times.tolist()])
+        assert p.tobytes() == expected_p.tobytes()
+        assert f.tobytes() == expected_f.tobytes()
+        assert phase.dtype == expected_phase.dtype and np.array_equal(phase, expected_phase)
+
+
+def test_shared_library_cache(tmp_path) -> None:
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc not available")
+    source = "double fbmpc_twice(double x) { return 2.0 * x; }\n"
+    first, second = (
+        _compile.compile_shared_library(source, name="twice", flags=("-O2",), cache_dir=tmp_path)
+        for _ in range(2)
+    )
+    assert not first.from_cache and second.from_cache and first.path == second.path
+    assert len(list(tmp_path.glob("*.so"))) == 1
+    with pytest.raises(_compile.CompilationError, match="failed"):
+        _compile.compile_shared_library("not C", name="bad", flags=(), cache_dir=tmp_path)
