@@ -1,15 +1,14 @@
-"""Compile a small C source to a shared library, cached on disk (the env's C helpers).
+"""Compile C source to shared libraries, cached on disk: the one build-and-cache core of the
+package (the env's C helpers here, the CasADi-generated solvers in :mod:`fbmpc_gym.agents.codegen`).
 
-The library is keyed by the SHA-256 of :data:`CACHE_FORMAT`, the compiler's identity (path and
-version line), the compiler flags and the source text, and lives at
-``<cache_dir>/<name>_<key16>.so`` (``cache_dir`` defaults to the user cache dir, the same one
-as :mod:`fbmpc_gym.agents.codegen`). A second request, in this or any other process, only loads
-the file. Writes are atomic (compile into a temporary directory inside the cache directory, then
-``os.replace``), so concurrent processes building the same library at worst compile it twice.
+A library is keyed by the SHA-256 of its parts (:func:`cache_key`: a format tag, the compiler's
+identity (path and version line), the flags and the source text, plus whatever else the caller
+adds) and lives at ``<cache_dir>/<name>_<key16>.so`` (``cache_dir`` defaults to the user cache
+dir). A second request, in this or any other process, only loads the file. Writes are atomic
+(compile into a temporary directory inside the cache directory, then ``os.replace``), so
+concurrent processes building the same library at worst compile it twice.
 
-This follows the scheme of :mod:`fbmpc_gym.agents.codegen` (which compiles CasADi functions);
-the few shared lines are duplicated rather than imported, because importing the agents package
-from the env would pull in CasADi and the agents' modules for every env user.
+No CasADi or agents import here: the env uses it without pulling them in.
 """
 
 from __future__ import annotations
@@ -18,6 +17,7 @@ import ctypes
 import functools
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -25,7 +25,18 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["CACHE_FORMAT", "CompilationError", "SharedLibrary", "compile_shared_library"]
+__all__ = [
+    "CACHE_FORMAT",
+    "CompilationError",
+    "SharedLibrary",
+    "build_library",
+    "cache_key",
+    "compile_shared_library",
+    "compiler_identity",
+    "cpu_identity",
+    "default_cache_dir",
+    "find_compiler",
+]
 
 CACHE_FORMAT = "fbmpc-c-1"
 """Bumped whenever the way libraries are built or named changes."""
@@ -65,7 +76,8 @@ def default_cache_dir() -> Path:
 
 
 @functools.lru_cache(maxsize=8)
-def _compiler_identity(compiler_path: str) -> str:
+def compiler_identity(compiler_path: str) -> str:
+    """The compiler's path and the first line of its ``--version`` (part of every cache key)."""
     try:
         out = subprocess.run(
             [compiler_path, "--version"], capture_output=True, text=True, timeout=30, check=False
@@ -73,6 +85,90 @@ def _compiler_identity(compiler_path: str) -> str:
         return compiler_path + "|" + out.stdout.splitlines()[0] if out.stdout else compiler_path
     except (OSError, subprocess.SubprocessError):
         return compiler_path
+
+
+@functools.lru_cache(maxsize=8)
+def cpu_identity(compiler_path: str) -> str:
+    """What ``-march=native`` resolves to on this machine: the compiler's target CPU and the
+    CPU's feature flags (from /proc/cpuinfo where it exists).
+
+    Part of the cache key of native builds, so that a cache directory shared between machines
+    (a network home) never hands one CPU a library with another CPU's instructions.
+    """
+    parts = [platform.machine()]
+    try:
+        out = subprocess.run(
+            [compiler_path, "-march=native", "-Q", "--help=target"],
+            capture_output=True, text=True, timeout=30, check=False,
+        )
+        parts += [line.split()[-1] for line in out.stdout.splitlines()
+                  if line.strip().startswith(("-march=", "-mtune=")) and len(line.split()) > 1]
+    except (OSError, subprocess.SubprocessError):
+        pass
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as cpuinfo:
+            for line in cpuinfo:
+                if line.startswith(("flags", "Features")):
+                    parts.append(hashlib.sha256(line.encode()).hexdigest()[:16])
+                    break
+    except OSError:
+        pass
+    return "|".join(parts)
+
+
+def cache_key(*parts: str) -> str:
+    """SHA-256 hex digest of the parts (each terminated by a NUL byte)."""
+    h = hashlib.sha256()
+    for part in parts:
+        h.update(part.encode())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def find_compiler(compiler: str) -> str:
+    """Full path of ``compiler``. :raises CompilationError: if it is not on PATH."""
+    path = shutil.which(compiler)
+    if path is None:
+        raise CompilationError(f"C compiler {compiler!r} not found on PATH")
+    return path
+
+
+def build_library(
+    source: str, path: Path, compiler_path: str, flags: tuple[str, ...], optional_flags: tuple[str, ...] = ()
+) -> float:
+    """Compile ``source`` into the shared library ``path`` (atomically replaced).
+
+    :param flags: compiler flags (``-shared -fPIC`` included by the caller).
+    :param optional_flags: flags also passed, but dropped (one retry) if the compiler fails
+        with them, e.g. ``-march=native`` on a compiler that cannot probe the CPU.
+    :return: the wall time, s.
+    :raises CompilationError: if the compiler fails or the directory is unwritable.
+    """
+    t0 = time.perf_counter()
+    name = path.stem
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=path.parent, prefix=".build_") as tmp:
+            src = Path(tmp) / f"{name}.c"
+            src.write_text(source)
+            out = Path(tmp) / f"{name}.so"
+            command = [compiler_path, *flags, *optional_flags, "-o", str(out), str(src), "-lm"]
+            try:
+                result = subprocess.run(command, capture_output=True, text=True, check=False)
+                if result.returncode != 0 and optional_flags:
+                    command = [compiler_path, *flags, "-o", str(out), str(src), "-lm"]
+                    result = subprocess.run(command, capture_output=True, text=True, check=False)
+            except OSError as exc:
+                raise CompilationError(f"could not run {command[0]}: {exc}") from exc
+            if result.returncode != 0 or not out.is_file():
+                raise CompilationError(
+                    f"{' '.join(command)} failed with code {result.returncode}:\n"
+                    f"{result.stderr[-2000:]}"
+                )
+            os.replace(out, path)
+    except OSError as exc:  # unwritable cache directory and the like
+        raise CompilationError(f"could not build in {path.parent}: {exc}") from exc
+    return time.perf_counter() - t0
 
 
 def _load(path: Path) -> ctypes.CDLL:
@@ -101,15 +197,9 @@ def compile_shared_library(
     :param cache_dir: cache directory; None -> :func:`default_cache_dir`.
     :raises CompilationError: if the compiler is missing or fails, or the library cannot load.
     """
-    compiler_path = shutil.which(compiler)
-    if compiler_path is None:
-        raise CompilationError(f"C compiler {compiler!r} not found on PATH")
+    compiler_path = find_compiler(compiler)
     all_flags = (*flags, "-shared", "-fPIC")
-    h = hashlib.sha256()
-    for part in (CACHE_FORMAT, _compiler_identity(compiler_path), " ".join(all_flags), source):
-        h.update(part.encode())
-        h.update(b"\0")
-    key = h.hexdigest()
+    key = cache_key(CACHE_FORMAT, compiler_identity(compiler_path), " ".join(all_flags), source)
     directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     path = directory / f"{name}_{key[:16]}.so"
     if path.is_file():
@@ -117,27 +207,7 @@ def compile_shared_library(
             return SharedLibrary(path, _load(path), key, True, 0.0)
         except OSError:
             pass  # a corrupt or foreign file: rebuild it below
-    t0 = time.perf_counter()
-    try:
-        directory.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=directory, prefix=".build_") as tmp:
-            src = Path(tmp) / f"{name}.c"
-            src.write_text(source)
-            out = Path(tmp) / f"{name}.so"
-            command = [compiler_path, *all_flags, "-o", str(out), str(src), "-lm"]
-            try:
-                result = subprocess.run(command, capture_output=True, text=True, check=False)
-            except OSError as exc:
-                raise CompilationError(f"could not run {command[0]}: {exc}") from exc
-            if result.returncode != 0 or not out.is_file():
-                raise CompilationError(
-                    f"{' '.join(command)} failed with code {result.returncode}:\n"
-                    f"{result.stderr[-2000:]}"
-                )
-            os.replace(out, path)
-    except OSError as exc:  # unwritable cache directory and the like
-        raise CompilationError(f"could not build in {directory}: {exc}") from exc
-    elapsed = time.perf_counter() - t0
+    elapsed = build_library(source, path, compiler_path, all_flags)
     _LOADED.pop(str(path), None)  # a rebuilt file: load the new one
     try:
         return SharedLibrary(path, _load(path), key, False, elapsed)
