@@ -326,6 +326,23 @@ def test_noise_statistics() -> None:
         assert diff.std() == pytest.approx(std, rel=0.1), key
 
 
+def test_averaged_observations_average_noise_from_the_first_step() -> None:
+    """Mean-of-4 measurements (reference preset, δs = 0): at reset and on the next step the
+    noise of q̂ is the mean of 4 samples, std σq/2 (the first cycles too)."""
+    per_step: dict[int, list[np.ndarray]] = {0: [], 1: []}
+    for seed in range(150):
+        env = IiwaPolishingEnv(preset="reference", state_variant="classical", tilt_deg=0.0)
+        obs, _ = env.reset(seed=seed)
+        q0 = env.data.qpos[: env.robot.nq].copy()  # the arm is held still before any command
+        per_step[0].append(obs["q"] - q0)
+        obs, *_ = env.step(GravityPolicy(env)(obs))
+        per_step[1].append(obs["q"] - np.mean(env._plant.q_hist[[(env._plant.cycle - k) % 128 for k in range(4)]], 0))
+    for step, diffs in per_step.items():
+        diffs = np.array(diffs)
+        assert diffs.std() == pytest.approx(1e-3 / 2, rel=0.1), step
+        assert np.abs(diffs.mean()) < 1e-4
+
+
 def test_actuation_noise_and_bias() -> None:
     """PID off, no delays, no friction: τ̂ = a·τd + b + ντ with ντ of the configured std."""
     std = (0.3, 0.3, 0.2, 0.2, 0.1, 0.1, 0.1)

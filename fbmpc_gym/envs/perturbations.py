@@ -602,8 +602,11 @@ class PerturbedPlant:
         self.taum_hist[:] = self._tau_init
         self.integral[:] = 0.0
         self.err_prev[:] = 0.0
-        self._noise_base = 0
-        self._noise_end = 0
+        # Noise rows start at instant 1 - averaging, so that the averaged observations of the
+        # first cycles also average `averaging` noise samples (the history before instant 0
+        # is the initial state). Averaging 1: rows start at instant 0.
+        self._noise_base = 1 - self._navg
+        self._noise_end = self._noise_base
         self._noise = {}
         self._ensure_noise(self.cycles_per_period + 1)
 

@@ -405,7 +405,6 @@ class IiwaPolishingEnv(gym.Env):
         self._termination_reason: str | None = None
         self._clipped = 0
         self._tau_d = [0.0] * nq
-        self._last_info: dict[str, Any] = {}
         self._force_buf = np.zeros(3)
         self._bind_views()
 
