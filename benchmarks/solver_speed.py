@@ -4,7 +4,7 @@ A closed-loop-like sequence: each solve starts from a slowly moving measured sta
 started from the previous solution shifted by one node (the MPC pattern). Reports compile /
 load time, median / p95 / max solve time, mean iterations and the time of one iteration call.
 
-    .venv/bin/python benchmarks/solver_speed.py                      # compiled, -O1
+    .venv/bin/python benchmarks/solver_speed.py                      # compiled, -O2 -march=native
     .venv/bin/python benchmarks/solver_speed.py --backend vm         # CasADi virtual machine
     .venv/bin/python benchmarks/solver_speed.py --flag -O3 --cache-dir /tmp/x
 """
@@ -29,7 +29,7 @@ def main() -> None:
     parser.add_argument("--no-lowpass", action="store_true", help="state (q, dq) only (nx = 2 n_joints)")
     parser.add_argument("--horizon", type=int, default=5)
     parser.add_argument("--backend", choices=("compiled", "vm"), default="compiled")
-    parser.add_argument("--flag", default="-O1", help="optimisation flag")
+    parser.add_argument("--flag", default="-O2", help="optimisation flag (with -march=native)")
     parser.add_argument("--cache-dir", default=None, help="default: a fresh temporary directory (forces a compile)")
     parser.add_argument("--solves", type=int, default=3000)
     parser.add_argument("--steps", type=float, nargs="+", default=[1.0, 0.5, 0.25, 0.125], help="line-search step lengths")

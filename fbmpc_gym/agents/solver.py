@@ -125,10 +125,9 @@ from fbmpc_gym.agents.ocp import OptimalControlProblem
 
 __all__ = ["GaussNewtonSQP", "SQPOptions", "SolverStats", "VM_SLOWDOWN"]
 
-VM_SLOWDOWN = "about 7x (measured 0.57 ms against 0.08 ms per solve, toy model nx=18, nu=6, N=5)"
-"""Measured slowdown of the CasADi virtual machine against the -O1 compiled iteration
-(toy arm nx=18, nu=6, N=5, 2 iterations per solve: ``benchmarks/solver_speed.py``); the
-default -O2 -march=native build is faster still."""
+VM_SLOWDOWN = "about 10x (measured 0.57 ms against 0.056 ms per solve, toy model nx=18, nu=6, N=5)"
+"""Measured slowdown of the CasADi virtual machine against the default compiled build
+(-O2 -march=native; toy arm nx=18, nu=6, N=5, 2 iterations per solve: ``benchmarks/solver_speed.py``)."""
 
 _OPT_FLAGS = ("-O0", "-O1", "-O2", "-O3", "-Os", "-Ofast")
 
