@@ -343,6 +343,18 @@ def test_averaged_observations_average_noise_from_the_first_step() -> None:
         assert np.abs(diffs.mean()) < 1e-4
 
 
+def test_configs_store_python_floats() -> None:
+    # a numpy float32 would make the Python plant loop compute in single precision
+    from fbmpc_gym.envs.perturbations import ActuationConfig, SensingConfig, TorqueControlConfig
+
+    s = SensingConfig(q_noise_std=np.float32(2e-3), delay_steps=np.int64(2))
+    a = ActuationConfig(static_friction=np.float32(1.1), torque_noise_std=np.float32(0.02))
+    t = TorqueControlConfig(kp=np.float32(0.7), period_steps=np.int64(2))
+    assert type(s.q_noise_std) is float and type(s.delay_steps) is int
+    assert type(a.static_friction) is float and type(a.torque_noise_std) is float
+    assert type(t.kp) is float and t.kp == float(np.float32(0.7)) and type(t.period_steps) is int
+
+
 def test_actuation_noise_and_bias() -> None:
     """PID off, no delays, no friction: τ̂ = a·τd + b + ντ with ντ of the configured std."""
     std = (0.3, 0.3, 0.2, 0.2, 0.1, 0.1, 0.1)

@@ -291,3 +291,77 @@ def test_shared_library_cache(tmp_path) -> None:
     assert len(list(tmp_path.glob("*.so"))) == 1
     with pytest.raises(_compile.CompilationError, match="failed"):
         _compile.compile_shared_library("not C", name="bad", flags=(), cache_dir=tmp_path)
+
+
+_ARENA_OVERFLOW = '''
+import mujoco, numpy as np
+from fbmpc_gym.envs.perturbations import (ActuationConfig, PerturbedPlant, SensingConfig,
+                                          TorqueControlConfig)
+boxes = "".join(f'<body pos="{(i % 10) * 0.05} {(i // 10) * 0.05} 0.3"><freejoint/>'
+                '<geom type="box" size=".03 .03 .03"/></body>' for i in range(100))
+xml = f"""<mujoco><size memory="250K"/><option timestep="0.0005"/><worldbody>
+<geom type="plane" size="5 5 .1"/>{boxes}
+<body pos="0 0 1"><joint type="hinge" axis="0 1 0"/>
+<geom type="capsule" fromto="0 0 0 0.5 0 0" size="0.05"/><site name="ft" pos="0.5 0 0"/></body>
+</worldbody><actuator><motor joint="j0"/></actuator><sensor><force site="ft"/></sensor></mujoco>"""
+xml = xml.replace('<joint type', '<joint name="j0" type')
+m = mujoco.MjModel.from_xml_string(xml)
+d = mujoco.MjData(m)
+mujoco.mj_forward(m, d)
+plant = PerturbedPlant(m, d, 1, [0], np.array([50.0]), SensingConfig(), ActuationConfig(),
+                       TorqueControlConfig(), 0, 0, 0.1, loop=LOOP)
+plant.reset(np.random.default_rng(0), np.ones(1), np.zeros(1))
+try:
+    for _ in range(100):
+        plant.run_period([0.0])
+    print("no error")
+except mujoco.FatalError as exc:
+    print("FatalError:", exc)
+print("alive")
+'''
+
+
+@needs_gcc
+def test_mujoco_error_raises_fatal_error_on_both_paths() -> None:
+    # the arena overflows in the first step: MuJoCo's default handler would exit the process
+    import subprocess
+    import sys
+
+    outputs = {}
+    for loop in ("c", "python"):
+        out = subprocess.run([sys.executable, "-c", _ARENA_OVERFLOW.replace("LOOP", repr(loop))],
+                             capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, (loop, out.stderr[-2000:])
+        assert out.stdout.rstrip().endswith("alive")
+        assert "FatalError: mj_stackAlloc: out of memory" in out.stdout, (loop, out.stdout)
+        outputs[loop] = out.stdout
+    assert outputs["c"] == outputs["python"]
+
+
+@needs_gcc
+def test_one_joint_with_averaging_is_bit_identical(monkeypatch: pytest.MonkeyPatch) -> None:
+    # one joint: each measurement column is one wide, which numpy would sum in another order
+    kwargs = dict(preset="reference", measurement_averaging=8, state_variant="classical",
+                  locked_joints=("A2", "A3", "A4", "A5", "A6", "A7"))
+    env_c, env_p = _make(monkeypatch, "c", **kwargs), _make(monkeypatch, "python", **kwargs)
+    _compare(env_c.reset(seed=2), env_p.reset(seed=2), 0)
+    rng = np.random.default_rng(0)
+    for k in range(1, 301):  # past a noise refill (1000 cycles)
+        action = rng.uniform(-20.0, 20.0, 1)
+        _compare(env_c.step(action), env_p.step(action), k)
+
+
+def test_reference_cache_stays_bounded_and_correct(monkeypatch: pytest.MonkeyPatch) -> None:
+    from fbmpc_gym.envs import polishing_env
+
+    monkeypatch.setattr(polishing_env, "_REF_CACHE_SIZE", 600)
+    env = IiwaPolishingEnv(tilt_deg=0.0)
+    obs, _ = env.reset(seed=0)
+    hold = np.array(env._plant.tau_init)
+    sizes = []
+    for _ in range(1600):  # the references of 1600 steps do not fit: the cache starts over
+        obs, *_ = env.step(hold)
+        sizes.append(len(env._ref_cache))
+        t = float(obs["time"][0])
+        np.testing.assert_array_equal(obs["p_ref"], env.task.position_reference(t))
+    assert max(sizes) <= 600 and min(sizes[300:]) >= 250

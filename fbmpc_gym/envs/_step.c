@@ -17,16 +17,21 @@
  * mjModel/mjData), and mjData's buffers through pointers of numpy views of them.
  */
 #include <math.h>
+#include <setjmp.h>
 #include <stddef.h>
 #include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
 
 typedef void (*mj_fn)(const void *model, void *data);
+typedef void (*mj_error_fn)(const char *message);
 
 /* Mirrored field by field by perturbations._CPlant (ctypes): every field is 8 bytes. Arrays are
  * C-contiguous float64 (int64 for need_force); histories are rings of `ring` rows. */
 typedef struct {
     mj_fn mj_step;
     mj_fn mj_kinematics;
+    mj_error_fn *user_error; /* &mju_user_error of that libmujoco */
     const void *model;
     void *data;
     double *qpos;            /* (nq,) views into mjData */
@@ -77,9 +82,55 @@ static inline double clip(double u, double li) {
     return u > li ? li : (u < -li ? -li : u);
 }
 
+/* mju_error inside mj_step: MuJoCo's default handler prints and exits the process, and the
+ * bindings' handler only guards calls made through the bindings. While the loop runs, its thread
+ * traps the error instead (longjmp back to fbmpc_plant_run_period, which returns 1), so that
+ * Python raises mujoco.FatalError as the Python loop does. Errors of other threads go to the
+ * handler that was installed before (or MuJoCo's default behaviour). */
+static _Thread_local jmp_buf *trap_jump = NULL;
+static _Thread_local char trap_message[1024];
+static mj_error_fn previous_handler = NULL;
+
+static void trap_error(const char *message) {
+    if (trap_jump != NULL) {
+        snprintf(trap_message, sizeof trap_message, "%s", message);
+        longjmp(*trap_jump, 1);
+    }
+    if (previous_handler != NULL) {
+        previous_handler(message);
+        return;
+    }
+    fprintf(stderr, "ERROR: %s\n", message);
+    exit(EXIT_FAILURE);
+}
+
+/* The message of this thread's last trapped MuJoCo error. */
+const char *fbmpc_plant_error(void) { return trap_message; }
+
+static void run_period(const fbmpc_plant *p, int64_t c);
+
+/* One control period (run_period below) with MuJoCo errors trapped: 0, or 1 after an error
+ * (message: fbmpc_plant_error; mjData is then in MuJoCo's post-error state). */
+int64_t fbmpc_plant_run_period(const fbmpc_plant *p, int64_t c) {
+    jmp_buf jump;
+    mj_error_fn *volatile slot = p->user_error;
+    if (*slot != trap_error) {
+        previous_handler = *slot;
+        *slot = trap_error;
+    }
+    if (setjmp(jump) != 0) {
+        trap_jump = NULL;
+        return 1;
+    }
+    trap_jump = &jump;
+    run_period(p, c);
+    trap_jump = NULL;
+    return 0;
+}
+
 /* Simulate one control period from cycle `c`; the new command is already in cmd_hist.
  * PerturbedPlant._run_period_python. */
-void fbmpc_plant_run_period(const fbmpc_plant *p, int64_t c) {
+static void run_period(const fbmpc_plant *p, int64_t c) {
     const int64_t nq = p->nq, R = p->ring;
     for (int64_t k = 0; k < p->cpp; ++k, ++c) {
         if (pymod(c, p->period) == 0) {
@@ -150,10 +201,9 @@ void fbmpc_plant_observe(const fbmpc_plant *p, int64_t T) {
         return;
     }
     /* Mean of the last navg samples: (((0 + x_T) + x_T-1) + ...) + (sum of the navg noise
-     * rows, oldest first), divided by navg (PerturbedPlant._average). Within navg - 1 cycles
-     * of reset, the Python slice of noise rows has a negative start and is empty: no noise. */
-    const int64_t first = T - p->noise_base - navg + 1;
-    const double *noise = p->obs_noise + (first >= 0 ? first : 0) * W;
+     * rows, oldest first), divided by navg (PerturbedPlant._average). Noise rows start at
+     * instant 1 - navg (reset), so all navg rows exist from the first observation on. */
+    const double *noise = p->obs_noise + (T - p->noise_base - navg + 1) * W;
     for (int64_t j = 0; j < W; ++j) {
         const int64_t k = p->obs_kind[j], i = p->obs_index[j];
         if (k == 4) {
@@ -163,11 +213,8 @@ void fbmpc_plant_observe(const fbmpc_plant *p, int64_t T) {
         double acc = 0.0;
         for (int64_t s = 0; s < navg; ++s)
             acc += hist[k][pymod(T - s - delay[k], R) * width[k] + i];
-        double nz = 0.0;
-        if (first >= 0) {
-            nz = noise[j];
-            for (int64_t r = 1; r < navg; ++r) nz += noise[r * W + j];
-        }
+        double nz = noise[j];
+        for (int64_t r = 1; r < navg; ++r) nz += noise[r * W + j];
         acc += nz;
         p->obs_out[j] = acc / (double)navg;
     }

@@ -84,6 +84,15 @@ def _check_nonneg(name: str, value: float) -> None:
         raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
 
 
+def _as_python_numbers(config: object, floats: Sequence[str], ints: Sequence[str] = ()) -> None:
+    """Store the validated fields of a frozen config as Python float/int: a numpy float32
+    would make the Python loop compute in single precision, the C loop in double."""
+    for name in floats:
+        object.__setattr__(config, name, float(getattr(config, name)))
+    for name in ints:
+        object.__setattr__(config, name, int(getattr(config, name)))
+
+
 def _check_int(name: str, value: int, low: int, high: int) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise TypeError(f"{name} must be an int in [{low}, {high}], got {value!r}")
@@ -128,6 +137,8 @@ class SensingConfig:
         for name in ("q_noise_std", "dq_noise_std", "torque_noise_std", "force_noise_std"):
             _check_nonneg(name, getattr(self, name))
         _check_int("averaging", self.averaging, 1, 8)
+        _as_python_numbers(self, ("q_noise_std", "dq_noise_std", "torque_noise_std", "force_noise_std"),
+                           ("delay_steps", "averaging"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -179,6 +190,9 @@ class ActuationConfig:
         _check_nonneg("viscous_friction", self.viscous_friction)
         _check_int("delay_steps", self.delay_steps, 0, 32)
         _check_nonneg("ocp_delay", self.ocp_delay)
+        _as_python_numbers(self, ("static_friction", "viscous_friction", "ocp_delay"), ("delay_steps",))
+        if not isinstance(self.torque_noise_std, tuple):
+            _as_python_numbers(self, ("torque_noise_std",))
         cycles = self.ocp_delay / SIM_DT
         if self.ocp_delay > 0.02 or abs(cycles - round(cycles)) > 1e-6:
             raise ValueError(
@@ -220,6 +234,8 @@ class TorqueControlConfig:
         for name in ("kp", "ki", "kd"):
             _check_nonneg(name, getattr(self, name))
         _check_int("period_steps", self.period_steps, 1, 4)
+        _as_python_numbers(self, ("kp", "ki", "kd"), ("period_steps",))
+        object.__setattr__(self, "enabled", bool(self.enabled))
 
 
 PRESETS: dict[str, tuple[SensingConfig, ActuationConfig, TorqueControlConfig]] = {
@@ -277,6 +293,10 @@ class CFunctions(NamedTuple):
     """Address of ``mj_step``."""
     mj_kinematics: int
     """Address of ``mj_kinematics``."""
+    user_error: int
+    """Address of the ``mju_user_error`` handler slot."""
+    error_message: Any
+    """``fbmpc_plant_error() -> const char*``: the last trapped MuJoCo error."""
 
 
 class _CPlant(ctypes.Structure):
@@ -284,7 +304,7 @@ class _CPlant(ctypes.Structure):
 
     _fields_ = (
         [(name, ctypes.c_void_p) for name in (
-            "mj_step", "mj_kinematics", "model", "data", "qpos", "qvel", "ctrl", "ft_sens",
+            "mj_step", "mj_kinematics", "user_error", "model", "data", "qpos", "qvel", "ctrl", "ft_sens",
             "ft_xmat", "tool_weight", "lim", "a", "tau_init", "need_force", "q_hist", "dq_hist",
             "tau_hist", "force_hist", "taum_hist", "cmd_hist", "integral", "err_prev",
             "noise_dq_act", "noise_tau", "obs_noise", "obs_kind", "obs_index", "obs_extra",
@@ -344,7 +364,9 @@ def c_functions(compiler: str | None = None) -> CFunctions:
                     f"fbmpc_plant is {size()} bytes in C but {ctypes.sizeof(_CPlant)} in ctypes"
                 )
             run = lib.fbmpc_plant_run_period
-            run.argtypes, run.restype = [ctypes.c_void_p, ctypes.c_int64], None
+            run.argtypes, run.restype = [ctypes.c_void_p, ctypes.c_int64], ctypes.c_int64
+            error_message = lib.fbmpc_plant_error
+            error_message.argtypes, error_message.restype = [], ctypes.c_char_p
             observe = lib.fbmpc_plant_observe
             observe.argtypes, observe.restype = [ctypes.c_void_p, ctypes.c_int64], None
             truth = lib.fbmpc_truth_eval
@@ -359,6 +381,8 @@ def c_functions(compiler: str | None = None) -> CFunctions:
                 run, observe, truth, truth_size(),
                 ctypes.cast(mj.mj_step, address).value,
                 ctypes.cast(mj.mj_kinematics, address).value,
+                ctypes.addressof(ctypes.c_void_p.in_dll(mj, "mju_user_error")),
+                error_message,
             )
         except CompilationError as exc:
             hit = exc
@@ -497,7 +521,7 @@ class PerturbedPlant:
         self._bind()
 
     _UNPICKLED = ("_qpos", "_qvel", "_ctrl", "_ft_sens", "_ft_xmat", "_c_plant", "_c_address",
-                  "_c_run", "_c_observe")
+                  "_c_run", "_c_error", "_c_observe")
 
     def _bind(self) -> None:
         """Views into ``data`` and the C loop's state (rebuilt after unpickling)."""
@@ -507,7 +531,7 @@ class PerturbedPlant:
         self._ctrl = d.ctrl[:nq]
         self._ft_sens = d.sensordata[a : a + 3]
         self._ft_xmat = d.site_xmat[self.ft_site]
-        self._c_plant = self._c_address = self._c_run = self._c_observe = None
+        self._c_plant = self._c_address = self._c_run = self._c_error = self._c_observe = None
         self.loop = "python"
         if self._loop_request == "python":
             return
@@ -524,7 +548,7 @@ class PerturbedPlant:
             return
         tc, act = self.torque_control, self.actuation
         s = _CPlant(
-            mj_step=fns.mj_step, mj_kinematics=fns.mj_kinematics,
+            mj_step=fns.mj_step, mj_kinematics=fns.mj_kinematics, user_error=fns.user_error,
             model=self.model._address, data=d._address,
             qpos=_address(self._qpos), qvel=_address(self._qvel), ctrl=_address(self._ctrl),
             ft_sens=_address(self._ft_sens), ft_xmat=_address(self._ft_xmat),
@@ -544,6 +568,7 @@ class PerturbedPlant:
         self._c_plant = s
         self._c_address = ctypes.addressof(s)
         self._c_run = fns.run_period
+        self._c_error = fns.error_message
         self._c_observe = fns.observe
         self.loop = "c"
         self._bind_noise()
@@ -764,7 +789,9 @@ class PerturbedPlant:
             self._ensure_noise(c + cpp + 1)
         self.cmd_hist[(c // cpp) % _CMD_RING] = tau_d
         if self._c_run is not None:
-            self._c_run(self._c_address, c)
+            if self._c_run(self._c_address, c):
+                # as mujoco.mj_step raises in the Python loop
+                raise mujoco.FatalError(self._c_error().decode(errors="replace"))
             self.cycle = c + cpp
         else:
             self._run_period_python()
@@ -853,7 +880,12 @@ class PerturbedPlant:
         acc = np.zeros(width)
         for k in range(self._navg):
             acc += hist[(T - k - delay) % _RING]
-        acc += noise[T - base - self._navg + 1 : T - base + 1, :width].sum(axis=0)
+        # the noise rows summed oldest first, one by one: numpy's sum reorders a single column
+        rows = noise[T - base - self._navg + 1 : T - base + 1, :width]
+        nz = rows[0].copy()
+        for row in rows[1:]:
+            nz += row
+        acc += nz
         return acc / self._navg
 
     def measured_q(self) -> np.ndarray:

@@ -631,8 +631,11 @@ class IiwaPolishingEnv(gym.Env):
         entries = zip(map(tuple, p_refs.tolist()), force_refs.tolist(), phases.tolist(),
                       map(tuple, extras))
         first = next(entries)
-        room = max(_REF_CACHE_SIZE - len(cache), 1)
-        cache.update(zip(cycles[:room].tolist(), itertools.chain((first,), entries)))
+        if len(cache) + _REF_BLOCK > _REF_CACHE_SIZE:
+            # full (a run of more than 200 s with one task): start over rather than miss on
+            # every later step
+            cache.clear()
+        cache.update(zip(cycles.tolist(), itertools.chain((first,), entries)))
         return first
 
     def _observation(self) -> dict[str, np.ndarray]:
