@@ -77,14 +77,16 @@ def default_cache_dir() -> Path:
 
 @functools.lru_cache(maxsize=8)
 def compiler_identity(compiler_path: str) -> str:
-    """The compiler's path and the first line of its ``--version`` (part of every cache key)."""
+    """The machine, the compiler's path and the first line of its ``--version`` (part of
+    every cache key: a home directory shared by x86 and ARM hosts keeps one build of each)."""
+    prefix = platform.machine() + "|" + compiler_path
     try:
         out = subprocess.run(
             [compiler_path, "--version"], capture_output=True, text=True, timeout=30, check=False
         )
-        return compiler_path + "|" + out.stdout.splitlines()[0] if out.stdout else compiler_path
+        return prefix + "|" + out.stdout.splitlines()[0] if out.stdout else prefix
     except (OSError, subprocess.SubprocessError):
-        return compiler_path
+        return prefix
 
 
 @functools.lru_cache(maxsize=8)
@@ -140,7 +142,8 @@ def build_library(
 
     :param flags: compiler flags (``-shared -fPIC`` included by the caller).
     :param optional_flags: flags also passed, but dropped (one retry) if the compiler fails
-        with them, e.g. ``-march=native`` on a compiler that cannot probe the CPU.
+        naming them in its error output (``march`` for ``-march=native``), e.g. on a compiler
+        that cannot probe the CPU.
     :return: the wall time, s.
     :raises CompilationError: if the compiler fails or the directory is unwritable.
     """
@@ -155,7 +158,11 @@ def build_library(
             command = [compiler_path, *flags, *optional_flags, "-o", str(out), str(src), "-lm"]
             try:
                 result = subprocess.run(command, capture_output=True, text=True, check=False)
-                if result.returncode != 0 and optional_flags:
+                if result.returncode != 0 and any(
+                    flag.lstrip("-").split("=")[0] in result.stderr for flag in optional_flags
+                ):
+                    # rejected an optional flag (not any other failure, such as running out of
+                    # memory, which must not leave a build without it under this key)
                     command = [compiler_path, *flags, "-o", str(out), str(src), "-lm"]
                     result = subprocess.run(command, capture_output=True, text=True, check=False)
             except OSError as exc:

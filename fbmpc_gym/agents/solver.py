@@ -165,7 +165,7 @@ class SQPOptions:
     """Options of :class:`GaussNewtonSQP`. Every field is validated at construction."""
 
     max_iterations: int = 8
-    """Maximum SQP iterations (linearisations) per solve. Legal: int >= 1."""
+    """Maximum SQP iterations (linearisations) per solve. Legal: int in [1, 100000]."""
     kkt_tolerance: float = 1e-4
     """Stop when the KKT residual (module docstring) is <= this. Legal: float > 0."""
     regularization_initial: float = 1e-9
@@ -192,7 +192,8 @@ class SQPOptions:
     the l1 merit only; "filter": that, or Armijo on the cost with the gaps bounded and the
     trial not dominated by the filter of the iterates the solve has left."""
     filter_size: int = 8
-    """Capacity of the filter (the oldest entry is dropped when it is full). Legal: int >= 1."""
+    """Capacity of the filter (the oldest entry is dropped when it is full); it sizes an input
+    of the compiled iteration. Legal: int in [1, 64]."""
     backend: Literal["compiled", "vm"] = "compiled"
     """"compiled": C code via gcc, cached on disk; "vm": CasADi's virtual machine (slower,
     see :data:`VM_SLOWDOWN`; also the automatic fallback when compilation is impossible)."""
@@ -219,8 +220,8 @@ class SQPOptions:
         def is_real(v: object) -> bool:
             return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
 
-        if not is_int(self.max_iterations) or self.max_iterations < 1:
-            fail("max_iterations", "an int >= 1")
+        if not is_int(self.max_iterations) or not 1 <= self.max_iterations <= 100_000:
+            fail("max_iterations", "an int in [1, 100000]")
         if not is_real(self.kkt_tolerance) or self.kkt_tolerance <= 0:
             fail("kkt_tolerance", "a finite float > 0")
         if not is_real(self.regularization_min) or self.regularization_min <= 0:
@@ -249,8 +250,8 @@ class SQPOptions:
             fail("merit_penalty_min", "a finite float >= 0")
         if self.line_search not in ("filter", "merit"):
             fail("line_search", 'one of "filter", "merit"')
-        if not is_int(self.filter_size) or self.filter_size < 1:
-            fail("filter_size", "an int >= 1")
+        if not is_int(self.filter_size) or not 1 <= self.filter_size <= 64:
+            fail("filter_size", "an int in [1, 64]")
         if self.backend not in ("compiled", "vm"):
             fail("backend", 'one of "compiled", "vm"')
         if self.optimization_flag not in _OPT_FLAGS:
@@ -261,6 +262,14 @@ class SQPOptions:
             fail("compiler", "a non-empty string")
         if self.cache_dir is not None and not isinstance(self.cache_dir, str):
             fail("cache_dir", "None or a str path")
+        # Python numbers: a numpy float32 would make the Python loop round differently from the C one
+        for name in ("kkt_tolerance", "regularization_initial", "regularization_min", "regularization_max",
+                     "regularization_factor", "armijo_coefficient", "merit_penalty_factor", "merit_penalty_min"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        for name in ("max_iterations", "filter_size"):
+            object.__setattr__(self, name, int(getattr(self, name)))
+        object.__setattr__(self, "line_search_step_lengths", tuple(float(a) for a in self.line_search_step_lengths))
+        object.__setattr__(self, "native_cpu", bool(self.native_cpu))
 
 
 @dataclass

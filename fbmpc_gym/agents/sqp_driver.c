@@ -1,13 +1,14 @@
 /* The solve loop of GaussNewtonSQP in C, compiled into the same library as the iteration.
  *
- * It is GaussNewtonSQP._solve_python line for line (stopping test, Levenberg-Marquardt update,
+ * It is GaussNewtonSQP._iterate_python line for line (stopping test, Levenberg-Marquardt update,
  * filter bookkeeping), so that a solve costs one call from Python instead of one call plus a few
  * microseconds of Python per iteration. tests/agents/test_solver.py checks that both give
  * bit-identical iterates and statistics. @SYMBOL@ is replaced by the iteration's C symbol.
  *
- * Floating-point contraction is off in this function: a fused multiply-add would round
- * differently from the Python loop.
+ * Floating-point contraction is off in this function (the attribute for gcc, the pragma for
+ * clang): a fused multiply-add would round differently from the Python loop.
  */
+#pragma STDC FP_CONTRACT OFF
 
 /* Layout of the iteration's info output: keep in sync with solver._I_*. */
 #define FB_KKT 0

@@ -89,7 +89,7 @@ def ipopt_solve(problem: OptimalControlProblem, x0, params, xs_init, us_init) ->
 @pytest.mark.parametrize(
     ("field", "value"),
     [
-        ("max_iterations", 0), ("max_iterations", 2.5), ("kkt_tolerance", 0.0), ("kkt_tolerance", float("nan")),
+        ("max_iterations", 0), ("max_iterations", 2.5), ("max_iterations", 2**31), ("filter_size", 65), ("kkt_tolerance", 0.0), ("kkt_tolerance", float("nan")),
         ("regularization_min", 0.0), ("regularization_max", 1e-12), ("regularization_initial", 1e12),
         ("regularization_factor", 1.0), ("line_search_step_lengths", ()), ("line_search_step_lengths", (0.5, 1.0)),
         ("line_search_step_lengths", (1.5,)), ("armijo_coefficient", 0.5), ("merit_penalty_factor", 0.5),
@@ -312,6 +312,12 @@ def test_native_build_is_its_own_cache_entry_and_agrees(tmp_path):
     assert a.iterations == b.iterations
     # fused multiply-add changes rounding only
     np.testing.assert_allclose(native.us, portable.us, rtol=1e-8, atol=1e-10)
+    if shutil.which("objdump") is not None:
+        # the flag reached the compiler: the two builds use different instructions
+        def mnemonics(path):
+            out = subprocess.run(["objdump", "-d", str(path)], capture_output=True, text=True, check=True)
+            return {line.split("\t")[2].split()[0] for line in out.stdout.splitlines() if line.count("\t") >= 2}
+        assert mnemonics(native.library.path) != mnemonics(portable.library.path)
 
 
 def test_compiler_rejecting_march_native_builds_without_it(tmp_path):
@@ -326,6 +332,21 @@ def test_compiler_rejecting_march_native_builds_without_it(tmp_path):
     assert solver.backend == "compiled"
     stats = solver.solve(start_state(ToyArmModel(n_joints=1)), ToyArmModel(n_joints=1).default_params(3))
     assert stats.status == "converged"
+
+
+def test_other_failures_with_march_native_are_not_retried_without_it(tmp_path):
+    # a failure that does not name the flag (here: the compiler "runs out of memory") must not
+    # cache a portable build under the native key: the solver falls back to the VM instead
+    wrapper = tmp_path / "cc-dies-native"
+    wrapper.write_text(
+        "#!/bin/sh\n"
+        'for a in "$@"; do [ "$a" = "-march=native" ] && { echo "cc1: out of memory" >&2; exit 1; }; done\n'
+        'exec gcc "$@"\n'
+    )
+    wrapper.chmod(0o755)
+    with pytest.warns(RuntimeWarning, match="virtual machine"):
+        solver = make_solver(ToyArmModel(n_joints=1), 3, str(tmp_path / "cache"), compiler=str(wrapper))
+    assert solver.backend == "vm" and not list((tmp_path / "cache").glob("*.so"))
 
 
 @pytest.mark.parametrize("compiler", ["fbmpc-no-such-compiler", "false"])
@@ -697,3 +718,12 @@ def test_compiled_loop_reports_failures_like_python_loop(cache_dir):
     params[3, 2] = np.nan
     stats = _solve_both(a, b, start_state(model), params)
     assert stats.status == "failed" and stats.message.startswith("non-finite cost")
+
+
+def test_options_store_python_numbers():
+    # numpy scalars (float32 above all) would round differently in the Python loop than in C
+    opts = SQPOptions(kkt_tolerance=np.float32(1e-4), regularization_initial=np.float32(1e-6),
+                      max_iterations=np.int64(5), line_search_step_lengths=(np.float32(1.0), 0.5))
+    assert type(opts.kkt_tolerance) is float and opts.kkt_tolerance == float(np.float32(1e-4))
+    assert type(opts.regularization_initial) is float and type(opts.max_iterations) is int
+    assert all(type(a) is float for a in opts.line_search_step_lengths)
