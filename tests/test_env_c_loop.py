@@ -13,10 +13,10 @@ import shutil
 
 import gymnasium as gym
 import numpy as np
-import pinocchio as pin
 import pytest
 
 import fbmpc_gym  # noqa: F401
+from pushers import DownPusher
 from fbmpc_gym import _compile
 from fbmpc_gym.envs import IiwaPolishingEnv, perturbations
 from fbmpc_gym.envs.perturbations import (
@@ -29,41 +29,6 @@ from fbmpc_gym.envs.task import PolishingTask
 
 ENV_ID = "fbmpc_gym/IiwaPolishing-v0"
 needs_gcc = pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc not available")
-
-
-class _Pusher:
-    """Ground-truth Cartesian PD plus gravity onto the table and a few mm into it, with noise
-    and an out-of-range component now and then (to exercise clipping)."""
-
-    def __init__(self, env: gym.Env, seed: int, depth: float = 0.01) -> None:
-        self.env = env.unwrapped
-        self.model = self.env.robot.pinocchio_model()
-        self.data = self.model.createData()
-        self.frame = self.model.getFrameId("contact")
-        self.rng = np.random.default_rng(seed)
-        self.depth = depth
-        self.k = 0
-
-    def __call__(self) -> np.ndarray:
-        m, d, env = self.model, self.data, self.env
-        nq = env.robot.nq
-        q, dq = env.data.qpos[:nq].copy(), env.data.qvel[:nq].copy()
-        pin.forwardKinematics(m, d, q, dq)
-        pin.updateFramePlacements(m, d)
-        J = pin.computeFrameJacobian(m, d, q, self.frame, pin.LOCAL_WORLD_ALIGNED)
-        v = J @ dq
-        target = env.task.contact_target + np.array([0.0, 0.0, -self.depth])
-        force = 1500.0 * (target - d.oMf[self.frame].translation) - 50.0 * v[:3]
-        R = d.oMf[self.frame].rotation
-        R_des = np.diag([-1.0, 1.0, -1.0])
-        e_rot = 0.5 * sum(np.cross(R[:, i], R_des[:, i]) for i in range(3))
-        torque = 40.0 * e_rot - 2.0 * v[3:]
-        tau = pin.computeGeneralizedGravity(m, d, q) + J[:3].T @ force + J[3:].T @ torque - dq
-        tau = tau + self.rng.normal(0.0, 0.5, nq)
-        self.k += 1
-        if self.k % 53 == 0:
-            tau[-1] = 1.5 * env.torque_limits[-1]
-        return tau
 
 
 def _make(monkeypatch: pytest.MonkeyPatch, loop: str, **kwargs) -> IiwaPolishingEnv:
@@ -132,7 +97,7 @@ def test_c_and_python_loops_are_bit_identical(monkeypatch: pytest.MonkeyPatch, n
     kwargs, options, n1, n2, depth = CASES[name]
     env_c = _make(monkeypatch, "c", **kwargs)
     env_p = _make(monkeypatch, "python", **kwargs)
-    policy = _Pusher(env_c, seed=7, depth=depth)
+    policy = DownPusher(env_c, seed=7, depth=depth, spike_every=53)
     seed = 3
     out_c = env_c.reset(seed=seed, options=options)
     out_p = env_p.reset(seed=seed, options=options)
@@ -170,7 +135,7 @@ def test_terminations_are_bit_identical(
     env_p = _make(monkeypatch, "python")
     for env in (env_c, env_p):  # weights read at every step, also by the C path
         env.position_weight, env.ctrl_cost_weight = 30.0, 0.01
-    policy = _Pusher(env_c, seed=5)
+    policy = DownPusher(env_c, seed=5, spike_every=53)
     _compare(env_c.reset(seed=1), env_p.reset(seed=1), 0)
     for k in range(20):
         action = policy()
@@ -196,7 +161,7 @@ def test_pid_periods_are_bit_identical(monkeypatch: pytest.MonkeyPatch, period: 
     env_c = _make(monkeypatch, "c")
     env_p = _make(monkeypatch, "python")
     assert env_c._plant.torque_control.period_steps == period
-    policy = _Pusher(env_c, seed=1)
+    policy = DownPusher(env_c, seed=1, spike_every=53)
     _compare(env_c.reset(seed=0), env_p.reset(seed=0), 0)
     for k in range(300):
         action = policy()
@@ -250,7 +215,7 @@ def test_copies_keep_the_c_loop_and_continue_identically(
     monkeypatch: pytest.MonkeyPatch, how: str
 ) -> None:
     env = _make(monkeypatch, "c")
-    policy = _Pusher(env, seed=2)
+    policy = DownPusher(env, seed=2, spike_every=53)
     env.reset(seed=4)
     for _ in range(100):
         env.step(policy())

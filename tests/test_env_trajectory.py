@@ -21,10 +21,10 @@ import sys
 
 import gymnasium as gym
 import numpy as np
-import pinocchio as pin
 import pytest
 
 import fbmpc_gym  # noqa: F401
+from pushers import DownPusher
 
 ENV_ID = "fbmpc_gym/IiwaPolishing-v0"
 GOLDEN = pathlib.Path(__file__).parent / "data" / "env_golden.npz"
@@ -46,45 +46,10 @@ CASES: dict[str, tuple[dict, int, dict | None, int, int]] = {
 }
 
 
-class _Pusher:
-    """Ground-truth Cartesian PD plus gravity: goes down onto the table and pushes; used only to
-    generate the recorded action sequence (replayed open-loop by the test)."""
-
-    def __init__(self, env: gym.Env, seed: int) -> None:
-        self.env = env.unwrapped
-        self.model = self.env.robot.pinocchio_model()
-        self.data = self.model.createData()
-        self.frame = self.model.getFrameId("contact")
-        self.rng = np.random.default_rng(seed)
-        self.k = 0
-
-    def __call__(self) -> np.ndarray:
-        m, d, env = self.model, self.data, self.env
-        nq = env.robot.nq
-        q = env.data.qpos[:nq].copy()
-        dq = env.data.qvel[:nq].copy()
-        pin.forwardKinematics(m, d, q, dq)
-        pin.updateFramePlacements(m, d)
-        J = pin.computeFrameJacobian(m, d, q, self.frame, pin.LOCAL_WORLD_ALIGNED)
-        v = J @ dq
-        e = env.task.contact_target + np.array([0.0, 0.0, -0.01]) - d.oMf[self.frame].translation
-        force = 1500.0 * e - 50.0 * v[:3]
-        R = d.oMf[self.frame].rotation
-        R_des = np.diag([-1.0, 1.0, -1.0])
-        e_rot = 0.5 * sum(np.cross(R[:, i], R_des[:, i]) for i in range(3))
-        torque = 40.0 * e_rot - 2.0 * v[3:]
-        tau = pin.computeGeneralizedGravity(m, d, q) + J[:3].T @ force + J[3:].T @ torque - dq
-        tau = tau + self.rng.normal(0.0, 0.5, nq)
-        self.k += 1
-        if self.k % 97 == 0:  # exercise the clipping
-            tau[-1] = 1.5 * env.torque_limits[-1]
-        return tau
-
-
 def _rollout(name: str, actions: np.ndarray | None = None):
     kwargs, seed, options, n1, n2 = CASES[name]
     env = gym.make(ENV_ID, **kwargs).unwrapped  # unwrapped: the checker wrapper copies nothing
-    policy = _Pusher(env, seed)
+    policy = DownPusher(env, seed)
     obs_list, info_list, rewards, flags, acts = [], [], [], [], []
     obs, info = env.reset(seed=seed, options=options)
     obs_list.append(obs)

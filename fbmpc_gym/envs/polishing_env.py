@@ -680,22 +680,7 @@ class IiwaPolishingEnv(gym.Env):
         self._rewards = (
             -self.position_weight * arr.item(k), -self.ctrl_cost_weight * arr.item(k + 1)
         )
-        s_f, s_p, s_e, s_a, s_d = self._info_slices
-        return {
-            "contact_force": arr[s_f],
-            "contact_force_normal": fn,
-            "tool_position": arr[s_p],
-            "tangential_position_error": arr[s_e],
-            "force_error": fn - force_ref,
-            "in_contact": fn > CONTACT_THRESHOLD_N,
-            "applied_torque": arr[s_a],
-            "desired_torque": arr[s_d],
-            "phase": phase,
-            "time": cycle * SIM_DT,
-            "tilt_deg": self._tilt_deg,
-            "clipped_action": self._clipped,
-            "termination_reason": reason,
-        }
+        return self._info(arr, fn, force_ref, phase, cycle * SIM_DT, reason)
 
     def _ground_truth_python(self, cycle: int, refs: tuple) -> dict[str, Any]:
         """:meth:`_ground_truth` in Python (``fbmpc_truth_eval`` in ``_step.c`` computes the
@@ -742,6 +727,13 @@ class IiwaPolishingEnv(gym.Env):
         arr = np.array(
             force + p + [e1, e2] + plant.tau_hist[(cycle - 1) % _RING].tolist() + self._tau_d
         )
+        return self._info(arr, fn, force_ref, phase, t, reason)
+
+    def _info(self, arr: np.ndarray, fn: float, force_ref: float, phase: int, t: float,
+              reason: str | None) -> dict[str, Any]:
+        """The info dict: ``arr`` holds contact force, tool position, tangential error, applied
+        and desired torque (laid out by ``_info_slices``); ``fn`` the normal force (N),
+        ``force_ref`` λ̄ (N), ``t`` the time (s)."""
         s_f, s_p, s_e, s_a, s_d = self._info_slices
         return {
             "contact_force": arr[s_f],
