@@ -24,6 +24,7 @@ Files written in ``out_dir``:
 ``vecnormalize.pkl`` its VecNormalize statistics (observation mean/variance)
 ``config.yaml``    training configuration, hyperparameters, budget, seed, wall time, versions
 ``monitor*.csv``   one row per training episode: return, length, reward terms
+``progress.csv``   SB3's training statistics per log interval (losses, fps; without TensorBoard)
 ``tensorboard/``   TensorBoard logs if ``TrainConfig.tensorboard`` (needs ``tensorboard``)
 ================== ==========================================================================
 
@@ -367,6 +368,11 @@ def train(config: TrainConfig, callbacks: Sequence[Any] = ()) -> TrainResult:
             policy, venv, seed=config.seed, verbose=config.verbose, tensorboard_log=tb_dir,
             device="cpu", **model_kwargs,
         )
+        if tb_dir is None:
+            # SB3's default logger makes a /tmp/SB3-<date> folder per run; log into out_dir
+            from stable_baselines3.common.logger import configure  # noqa: PLC0415
+
+            model.set_logger(configure(str(out), ["csv"] + (["stdout"] if config.verbose else [])))
         model.learn(
             total_timesteps=timesteps, callback=CallbackList(list(callbacks)) if callbacks else None,
             progress_bar=config.progress_bar, tb_log_name=config.algo,

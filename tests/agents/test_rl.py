@@ -130,6 +130,9 @@ def test_small_sac_run_is_saved_with_its_statistics_and_config(sac_run):
     assert config["algo"] == "sac" and config["seed"] == 0 and config["wall_time_s"] > 0
     header = (sac_run / "monitor_0.monitor.csv").read_text().splitlines()[1]
     assert all(k in header for k in EPISODE_REWARD_KEYS)
+    # SB3's own statistics land in the run directory, not in a /tmp/SB3-* folder
+    progress = (sac_run / "progress.csv").read_text().splitlines()
+    assert "time/total_timesteps" in progress[0] and len(progress) > 1
 
 
 def test_loaded_sac_policy_predicts_valid_torques(sac_run):
