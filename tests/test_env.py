@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import ast
 import inspect
+import math
 import pickle
 import re
 import warnings
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -553,3 +555,28 @@ def test_phase_in_observation() -> None:
             break
     assert obs["phase"][0] == Phase.CONTACT
     assert obs["force_ref"][0] == pytest.approx(5.0)
+
+
+@pytest.mark.parametrize("loop", ["c", "python"])
+def test_mujoco_error_ends_the_episode_without_raising(monkeypatch, loop: str) -> None:
+    """A MuJoCo error inside mj_step ends the episode (reason and message in info, a finite
+    observation), and the env resets normally afterwards."""
+    monkeypatch.setenv("FBMPC_GYM_PLANT_LOOP", loop)
+    env = IiwaPolishingEnv(tilt_deg=0.0)
+    obs, _ = env.reset(seed=0)
+    policy = GravityPolicy(env)
+    env.step(policy(obs))
+
+    def overflow(tau_d):
+        raise mujoco.FatalError("mj_stackAlloc: out of memory (simulated)")
+
+    monkeypatch.setattr(env._plant, "run_period", overflow)
+    obs, reward, terminated, truncated, info = env.step(policy(obs))
+    assert terminated and not truncated and math.isfinite(reward)
+    assert info["termination_reason"] == "simulation_error"
+    assert "out of memory" in info["simulation_error"]
+    assert all(np.isfinite(v).all() for v in obs.values())
+    monkeypatch.undo()
+    obs, info = env.reset(seed=1)
+    obs, _, terminated, _, info = env.step(policy(obs))
+    assert not terminated and info["termination_reason"] is None

@@ -147,9 +147,11 @@ class IiwaPolishingEnv(gym.Env):
 
     ## Episode End
     Termination (``info["termination_reason"]``): ``"non_finite_state"`` (NaN/inf, or MuJoCo
-    detected an unstable acceleration), ``"joint_limit"`` (a joint outside its range) or
-    ``"contact_force_limit"`` (true normal force above ``max_contact_force``, default 500 N,
-    about 2.4× the paper's largest observed force). Truncation: ``gym.make`` adds a 10 s time
+    detected an unstable acceleration), ``"simulation_error"`` (MuJoCo raised inside
+    ``mj_step``, e.g. its arena overflowed; the message is ``info["simulation_error"]``),
+    ``"joint_limit"`` (a joint outside its range) or ``"contact_force_limit"`` (true normal
+    force above ``max_contact_force``, default 500 N, about 2.4× the paper's largest observed
+    force). Truncation: ``gym.make`` adds a 10 s time
     limit (``max_episode_steps=5000``).
 
     ## Arguments
@@ -515,8 +517,17 @@ class IiwaPolishingEnv(gym.Env):
         """
         tau_d = self._check_action(action)
         self._tau_d = tau_d
-        self._plant.run_period(tau_d)  # ends with mj_kinematics: site positions at `time`
+        try:
+            self._plant.run_period(tau_d)  # ends with mj_kinematics: site positions at `time`
+            simulation_error = None
+        except mujoco.FatalError as exc:
+            # MuJoCo gave up inside mj_step (e.g. its arena overflowed): the episode ends here,
+            # as for a non-finite state, instead of the exception ending a long evaluation
+            simulation_error = str(exc)
         info = self._ground_truth()
+        if simulation_error is not None:
+            info["termination_reason"] = self._termination_reason = "simulation_error"
+            info["simulation_error"] = simulation_error
         reason = info["termination_reason"]
         r_pos, r_ctrl = self._rewards
         if info["time"] >= self.task.approach_end:
@@ -530,7 +541,7 @@ class IiwaPolishingEnv(gym.Env):
         info["reward_force"] = r_force
         info["reward_ctrl"] = r_ctrl
         obs = self._observation()
-        if reason == "non_finite_state":
+        if reason in ("non_finite_state", "simulation_error"):
             obs = {k: np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0) for k, v in obs.items()}
         return obs, float(reward), reason is not None, False, info
 
