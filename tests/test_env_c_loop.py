@@ -287,15 +287,16 @@ print("alive")
 
 
 @needs_gcc
-def test_mujoco_error_raises_fatal_error_on_both_paths() -> None:
+def test_mujoco_error_raises_fatal_error_on_both_paths(tmp_path) -> None:
     # the arena overflows in the first step: MuJoCo's default handler would exit the process
     import subprocess
     import sys
 
     outputs = {}
     for loop in ("c", "python"):
+        # in tmp_path: MuJoCo writes its warnings to MUJOCO_LOG.TXT in the working directory
         out = subprocess.run([sys.executable, "-c", _ARENA_OVERFLOW.replace("LOOP", repr(loop))],
-                             capture_output=True, text=True, timeout=300)
+                             capture_output=True, text=True, timeout=300, cwd=tmp_path)
         assert out.returncode == 0, (loop, out.stderr[-2000:])
         assert out.stdout.rstrip().endswith("alive")
         assert "FatalError: mj_stackAlloc: out of memory" in out.stdout, (loop, out.stdout)
