@@ -310,11 +310,20 @@ def test_one_joint_with_averaging_is_bit_identical(monkeypatch: pytest.MonkeyPat
     kwargs = dict(preset="reference", measurement_averaging=8, state_variant="classical",
                   locked_joints=("A2", "A3", "A4", "A5", "A6", "A7"))
     env_c, env_p = _make(monkeypatch, "c", **kwargs), _make(monkeypatch, "python", **kwargs)
+    assert env_c.robot.nq == 1 and env_c._plant._navg == 8
     _compare(env_c.reset(seed=2), env_p.reset(seed=2), 0)
     rng = np.random.default_rng(0)
+    noise = []
     for k in range(1, 301):  # past a noise refill (1000 cycles)
         action = rng.uniform(-20.0, 20.0, 1)
-        _compare(env_c.step(action), env_p.step(action), k)
+        out_c, out_p = env_c.step(action), env_p.step(action)
+        _compare(out_c, out_p, k)
+        assert out_c[0]["q"].tobytes() == out_p[0]["q"].tobytes(), k
+        plant = env_c._plant
+        true_mean = np.mean(plant.q_hist[[(plant.cycle - j) % 128 for j in range(8)]], 0)
+        noise.append(out_c[0]["q"] - true_mean)
+    # the case exercises the averaged noise: std of a mean of 8 samples of 1 mrad
+    assert np.std(noise) == pytest.approx(1e-3 / np.sqrt(8), rel=0.25)
 
 
 def test_reference_cache_stays_bounded_and_correct(monkeypatch: pytest.MonkeyPatch) -> None:
