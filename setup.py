@@ -2,8 +2,14 @@
 metadata is in pyproject.toml).
 
 The flags keep the arithmetic exactly as written (no reassociation, no fused multiply-add), so
-that the loop matches its Python oracle in ``tests/plant_oracle.py`` bit for bit.
+that the loop matches its Python oracle in ``tests/plant_oracle.py`` bit for bit. The loop reads
+mjData and mjContact through the headers that ship with the ``mujoco`` wheel of the build
+environment (a build requirement in pyproject.toml); at run time the package checks that they
+are those of the MuJoCo it loads.
 """
+
+import importlib.util
+from pathlib import Path
 
 from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
@@ -21,6 +27,28 @@ COMPILER_HELP = (
 )
 
 
+MUJOCO_HELP = (
+    "fbmpc-gym: building the env's plant loop (fbmpc_gym/envs/_step.c) needs the MuJoCo C "
+    "headers of the mujoco Python package (its include/mujoco/mujoco.h), and {problem}. Install "
+    "mujoco first (`python -m pip install mujoco`); a build without isolation "
+    "(`pip install --no-build-isolation -e .`) then uses the mujoco of the environment."
+)
+
+
+def mujoco_include_dir() -> str:
+    """The ``include`` directory of the importable ``mujoco`` package (not imported: only its
+    location is looked up)."""
+    spec = importlib.util.find_spec("mujoco")
+    if spec is None or not spec.submodule_search_locations:
+        raise SystemExit(MUJOCO_HELP.format(problem="no mujoco package is installed here"))
+    for location in spec.submodule_search_locations:
+        include = Path(location) / "include"
+        if (include / "mujoco" / "mujoco.h").is_file():
+            return str(include)
+    raise SystemExit(MUJOCO_HELP.format(
+        problem=f"the mujoco package at {list(spec.submodule_search_locations)} has none"))
+
+
 class BuildPlantLoop(build_ext):
     """``build_ext`` that names the fix when there is no working C compiler."""
 
@@ -31,6 +59,8 @@ class BuildPlantLoop(build_ext):
             raise SystemExit(COMPILER_HELP.format(error=exc)) from None
 
     def build_extension(self, ext: Extension) -> None:
+        # looked up here, not at import: `setup.py --help` and sdists need no MuJoCo
+        ext.include_dirs = [*ext.include_dirs, mujoco_include_dir()]
         try:
             super().build_extension(ext)
         except (CCompilerError, CompileError, ExecError, LinkError, PlatformError) as exc:

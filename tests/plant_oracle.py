@@ -5,7 +5,7 @@ the same numbers in Python, operation by operation in the same order (each expre
 C code writes it, IEEE doubles, libm's tanh and sqrt), so that the tests can require the C loop
 to match it bit for bit: ``run_period`` (Eq. 31, 33, delays, F/T conversion, ``mj_step``),
 ``observation`` (Eq. 30, 32, averaging), ``truth_numbers`` (the info numbers, checks and
-reward terms) and ``advance`` (one env step: the action check and clip, then those). It reads
+reward terms), ``tip_force`` (the contact force on the tip) and ``advance`` (one env step: the action check and clip, then those). It reads
 and writes the same state arrays as the C code, those of a
 :class:`~fbmpc_gym.envs.perturbations.PerturbedPlant`; :func:`install` makes an env use it.
 """
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import types
+from fractions import Fraction
 from typing import Sequence
 
 import mujoco
@@ -247,9 +248,40 @@ def ft_force(self: PerturbedPlant) -> list[float]:
     ]
 
 
+def _fma(a: float, b: float, c: float) -> float:
+    """a·b + c rounded once, as C's fma: exact rational arithmetic, then CPython's correctly
+    rounded int division (``math.fma`` from Python 3.13 on)."""
+    if not (math.isfinite(a) and math.isfinite(b) and math.isfinite(c)):
+        return a * b + c
+    return float(Fraction(a) * Fraction(b) + Fraction(c))
+
+
+def tip_force(model: mujoco.MjModel, data: mujoco.MjData, tip: int) -> list[float]:
+    """``fbmpc_tip_force``: the force on geom ``tip`` (N, world) from ``mujoco.mj_contactForce``
+    of each of its contacts in the constraint set, through the rows of the contact frame
+    (fma(f2, r2, fma(f1, r1, f0·r0)) for condim >= 3), summed in contact order."""
+    out = [0.0, 0.0, 0.0]
+    con = data.contact
+    buf = np.zeros(6)
+    for i in range(data.ncon):
+        g1, g2 = con.geom[i].tolist()
+        if (g1 != tip and g2 != tip) or int(con.efc_address[i]) < 0:
+            continue
+        mujoco.mj_contactForce(model, data, i, buf)
+        f = buf.tolist()
+        r = con.frame[i].tolist()
+        for j in range(3):
+            if int(con.dim[i]) >= 3:
+                w = _fma(f[2], r[6 + j], _fma(f[1], r[3 + j], f[0] * r[j]))
+            else:
+                w = f[0] * r[j]
+            out[j] = out[j] + w if g2 == tip else out[j] - w
+    return out
+
+
 def truth_numbers(self: IiwaPolishingEnv, ref: Reference) -> tuple[int, list[float]]:
     """``fbmpc_truth_eval``: the status (0, 1 non-finite or unstable, 2 joint limit) and the
-    numbers of ``IiwaPolishingEnv._truth_out`` (the contact force left at zero)."""
+    numbers of ``IiwaPolishingEnv._truth_out``."""
     plant = self._plant
     cycle = plant.cycle
     p = self._site_pos.tolist()
@@ -274,7 +306,7 @@ def truth_numbers(self: IiwaPolishingEnv, ref: Reference) -> tuple[int, list[flo
             if x < lo or x > hi:
                 status = 2
                 break
-    numbers = ([0.0, 0.0, 0.0] + p + [e1, e2] + plant.tau_hist[(cycle - 1) % _RING].tolist()
+    numbers = (tip_force(self.model, self.data, self.scene.tip_geom) + p + [e1, e2] + plant.tau_hist[(cycle - 1) % _RING].tolist()
                + tau_d + [math.sqrt(e1 * e1 + e2 * e2), acc] + ratio)
     return status, numbers
 

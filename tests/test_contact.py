@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from contact_probe import Probe
-from fbmpc_gym.envs.scene import ContactParams, build_scene, tip_contact_force
+from fbmpc_gym.envs.perturbations import tip_contact_force
+from fbmpc_gym.envs.scene import ContactParams, build_scene
 from fbmpc_gym.robot import load_robot
 
 CONTACTS = ["viscoelastic", "mujoco_soft"]

@@ -10,6 +10,7 @@ fix.
 from __future__ import annotations
 
 import copy
+import ctypes
 import os
 import pickle
 import shutil
@@ -18,6 +19,7 @@ import sys
 from pathlib import Path
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 
@@ -380,3 +382,68 @@ def test_reference_cache_stays_bounded_and_correct(monkeypatch: pytest.MonkeyPat
         t = float(obs["time"][0])
         np.testing.assert_array_equal(obs["p_ref"], env.task.position_reference(t))
     assert max(sizes) <= 600 and min(sizes[300:]) >= 250
+
+
+@pytest.mark.parametrize("cone", ["elliptic", "pyramidal"])
+@pytest.mark.parametrize("condim", [1, 3, 4, 6])
+def test_tip_force_is_mj_contact_force_bit_for_bit(cone: str, condim: int) -> None:
+    # every condim gives the contact's dim (the tip has the priority), both cones the two
+    # branches of mj_contactForce; the C force must equal the Python twin on mj_contactForce
+    from fbmpc_gym.envs.perturbations import tip_contact_force
+
+    env = IiwaPolishingEnv(max_contact_force=5000.0)
+    m, d, tip = env.model, env.data, env.scene.tip_geom
+    m.opt.cone = (mujoco.mjtCone.mjCONE_ELLIPTIC if cone == "elliptic"
+                  else mujoco.mjtCone.mjCONE_PYRAMIDAL)
+    m.geom_condim[tip] = condim
+    policy = DownPusher(env, seed=5, depth=0.01)
+    env.reset(seed=1)
+    contact_steps, dims = 0, set()
+    for k in range(500):
+        info = env.step(policy())[-1]
+        expected = np.array(plant_oracle.tip_force(m, d, tip))
+        _same(info["contact_force"], expected, f"step {k} info['contact_force']")
+        _same(tip_contact_force(env.scene, d), expected, f"step {k} tip_contact_force")
+        dims.update(d.contact.dim[d.contact.efc_address >= 0].tolist())
+        contact_steps += info["contact_force_normal"] > 1.0
+    assert contact_steps > 300 and dims == {condim}
+
+
+def test_tip_force_sign_and_excluded_contacts() -> None:
+    from fbmpc_gym.envs.perturbations import tip_contact_force
+
+    env = IiwaPolishingEnv()
+    d, tip = env.data, env.scene.tip_geom
+    policy = DownPusher(env, seed=5, depth=0.01)
+    env.reset(seed=1)
+    for _ in range(300):
+        env.step(policy())
+    assert d.ncon == 1 and tip in d.contact.geom[0].tolist()
+    force = tip_contact_force(env.scene, d)
+    n = env._normal @ force
+    assert 5.0 < n < 500.0, n  # the table pushes back on the tip
+    # the frame's force is geom1's on geom2: with the geoms swapped, the tip gets its opposite
+    d.contact.geom[0] = d.contact.geom[0][::-1].copy()
+    np.testing.assert_array_equal(tip_contact_force(env.scene, d), -force)
+    # a contact outside the constraint set (efc_address -1) exerts nothing
+    d.contact.efc_address[0] = -1
+    np.testing.assert_array_equal(tip_contact_force(env.scene, d), np.zeros(3))
+    out = np.full(3, 7.0)
+    assert tip_contact_force(env.scene, d, out) is out and not out.any()
+    with pytest.raises(ValueError, match=r"out must be a writable C-contiguous float64 array of "
+                                         r"shape \(3,\), got float32 \(3,\)"):
+        tip_contact_force(env.scene, d, np.zeros(3, dtype=np.float32))
+
+
+def test_mujoco_header_mismatch_names_the_fix() -> None:
+    from fbmpc_gym.envs import _step
+    from fbmpc_gym.envs.perturbations import check_mujoco_headers
+
+    lib = ctypes.CDLL(_step.__file__)
+    lib.fbmpc_mujoco_header_version.restype = ctypes.c_int64
+    assert lib.fbmpc_mujoco_header_version() == mujoco.mj_version()  # this build's headers
+    check_mujoco_headers(mujoco.mj_version(), mujoco.mj_version())
+    with pytest.raises(ImportError, match=r"compiled against the MuJoCo headers of version "
+                                          r"3002007 \(mjVERSION_HEADER\), but the loaded MuJoCo "
+                                          r"is version 4000001 .*--no-build-isolation"):
+        check_mujoco_headers(3002007, 4000001)

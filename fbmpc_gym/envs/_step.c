@@ -5,6 +5,7 @@
  *   fbmpc_plant_observe     the flat observation (Eq. 30, 32, averaging);
  *   fbmpc_plant_force       the F/T reading as the table's force on the tool;
  *   fbmpc_truth_eval        the ground-truth numbers of the info dict, checks and reward terms;
+ *   fbmpc_tip_force         the contact force on the tool tip (from MuJoCo's contacts);
  *   fbmpc_env_step          one env step: the action checked and clipped, then the three above.
  *
  * Built by setuptools as the extension module fbmpc_gym.envs._step when the package is
@@ -13,8 +14,11 @@
  * The module has no Python functions; perturbations.py loads the same file with ctypes.
  *
  * MuJoCo is reached through function pointers taken from the libmujoco the Python bindings
- * loaded (no MuJoCo headers or link step: the library must be the very one that owns the
- * mjModel/mjData), and mjData's buffers through pointers of numpy views of them.
+ * loaded (no link step: the library must be the very one that owns the mjModel/mjData), and
+ * mjData's buffers through pointers of numpy views of them. The headers of the mujoco wheel
+ * give the layouts of mjData and mjContact (ncon, contact, efc_address, frame): they are
+ * those of the loaded library only if the versions match, which perturbations.c_functions
+ * checks (fbmpc_mujoco_header_version) before anything runs.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -26,8 +30,15 @@
 #include <stdio.h>
 #include <stdlib.h>
 
-typedef void (*mj_fn)(const void *model, void *data);
+#include <mujoco/mujoco.h>
+
+typedef void (*mj_fn)(const mjModel *model, mjData *data);
 typedef void (*mj_error_fn)(const char *message);
+typedef void (*mj_contact_force_fn)(const mjModel *model, const mjData *data, int id,
+                                    mjtNum result[6]);
+
+/* The mjVERSION_HEADER this file was compiled with (the layouts it assumes). */
+int64_t fbmpc_mujoco_header_version(void) { return mjVERSION_HEADER; }
 
 /* The struct layouts, declared once: each X(type, kind, name) line is a field of the C struct
  * and a row of the layout table the Python side builds its ctypes mirror from (kind: p a
@@ -39,8 +50,8 @@ typedef void (*mj_error_fn)(const char *message);
     X(mj_fn, p, mj_step)                                                                        \
     X(mj_fn, p, mj_kinematics)                                                                  \
     X(mj_error_fn *, p, user_error)     /* &mju_user_error of that libmujoco */                \
-    X(const void *, p, model)                                                                   \
-    X(void *, p, data)                                                                          \
+    X(const mjModel *, p, model)                                                                \
+    X(mjData *, p, data)                                                                        \
     X(double *, p, qpos)                /* (nq,) views into mjData */                           \
     X(double *, p, qvel)                                                                        \
     X(double *, p, ctrl)                                                                        \
@@ -117,6 +128,8 @@ typedef void (*mj_error_fn)(const char *message);
     X(const double *, p, inv_lim2)      /* (nq,) 1 / torque limit^2 */                          \
     X(const double *, p, inv_vel_lim)   /* (nq,) 1 / joint velocity limit, s/rad */             \
     X(double *, p, out)                 /* see fbmpc_truth_eval */                              \
+    X(mj_contact_force_fn, p, contact_force) /* mj_contactForce of that libmujoco */           \
+    X(int64_t, i, tip_geom)             /* the geom whose contact force is the ground truth */  \
     X(int64_t, i, nq)                                                                           \
     X(int64_t, i, nq_all)                                                                       \
     X(int64_t, i, nv_all)                                                                       \
@@ -358,19 +371,45 @@ void fbmpc_plant_observe(const fbmpc_plant *p, int64_t T) {
 }
 
 
+/* The force of everything touching geom `tip` on it, N, world, into out[3], summed over the
+ * contacts of `data` that involve it and are in the constraint set (efc_address >= 0). Each
+ * contact's force (mj_contactForce: normal, then the two tangential components of condim >= 3)
+ * acts on geom[1]; it goes to world through the rows of the contact frame. That product is
+ * fma(f2, r2j, fma(f1, r1j, f0 * r0j)), the order and rounding of numpy's `f @ frame` on an
+ * FMA machine (OpenBLAS's gemv), with which the golden trajectories were recorded. */
+void fbmpc_tip_force(mj_contact_force_fn contact_force, const mjModel *m, const mjData *d,
+                     int64_t tip, double *out) {
+    out[0] = out[1] = out[2] = 0.0;
+    for (int i = 0; i < d->ncon; ++i) {
+        const mjContact *con = d->contact + i;
+        const int64_t g1 = con->geom[0], g2 = con->geom[1];
+        if ((g1 != tip && g2 != tip) || con->efc_address < 0) continue;
+        mjtNum f[6];
+        contact_force(m, d, i, f);
+        const mjtNum *r = con->frame;
+        for (int j = 0; j < 3; ++j) {
+            const double w = con->dim >= 3 ? fma(f[2], r[6 + j], fma(f[1], r[3 + j], f[0] * r[j]))
+                                           : f[0] * r[j];
+            /* the force of geom1 on geom2: on the tip as is when the tip is geom2 */
+            out[j] = g2 == tip ? out[j] + w : out[j] - w;
+        }
+    }
+}
+
 static inline int64_t warning(const fbmpc_truth *t, int64_t i) {
     return *(const int32_t *)(t->warn_number + i * t->warn_stride);
 }
 
-/* The ground truth at instant T (the plant's cycle) with reference position (rx, ry, rz); the
- * contact force is left at zero (the caller adds it when MuJoCo has contacts). Returns 1 for
- * a non-finite state or a new instability warning, 2 for a joint out of its range, else 0.
+/* The ground truth at instant T (the plant's cycle) with reference position (rx, ry, rz): out
+ * holds the contact force on the tip, its position, tangential error, applied and desired
+ * torque, the reward terms and the joint velocity ratios. Returns 1 for a non-finite state or
+ * a new instability warning, 2 for a joint out of its range, else 0.
  * The reward terms are those of IiwaPolishingEnv.step without their weights. */
 int64_t fbmpc_truth_eval(const fbmpc_truth *t, const fbmpc_plant *p, int64_t T,
                          double rx, double ry, double rz) {
     const int64_t nq = t->nq;
     double *out = t->out;
-    out[0] = out[1] = out[2] = 0.0;
+    fbmpc_tip_force(t->contact_force, p->model, p->data, t->tip_geom, out);
     const double px = t->site_pos[0], py = t->site_pos[1], pz = t->site_pos[2];
     out[3] = px;
     out[4] = py;

@@ -56,6 +56,7 @@ import mujoco
 import numpy as np
 
 from fbmpc_gym.envs.disturbances import PUSH_COLUMNS
+from fbmpc_gym.envs.scene import Scene
 from fbmpc_gym.validation import check_int, check_pair, check_real
 
 __all__ = [
@@ -71,6 +72,7 @@ __all__ = [
     "parameter_table",
     "plant_config",
     "preset",
+    "tip_contact_force",
 ]
 
 SIM_DT = 0.0005
@@ -385,6 +387,12 @@ EXTENSION_MISSING = (
     "source tree, which needs a C compiler and the Python headers (Debian/Ubuntu: "
     "`apt-get install gcc python3-dev`)"
 )
+MUJOCO_MISMATCH = (
+    "the env's plant loop {extension} was compiled against the MuJoCo headers of version "
+    "{built} (mjVERSION_HEADER), but the loaded MuJoCo is version {loaded} (mujoco.mj_version()):"
+    " their mjData layouts may differ. Rebuild the extension against the installed mujoco: "
+    "`python -m pip install --no-build-isolation -e .` in the source tree"
+)
 
 
 class CFunctions(NamedTuple):
@@ -412,6 +420,10 @@ class CFunctions(NamedTuple):
     """Address of the ``mju_user_error`` handler slot."""
     error_message: Any
     """``fbmpc_plant_error() -> const char*``: the last trapped MuJoCo error."""
+    tip_force: Any
+    """``fbmpc_tip_force(mj_contactForce, model*, data*, tip, out*)``."""
+    mj_contact_force: int
+    """Address of ``mj_contactForce``."""
 
 
 class _CField(ctypes.Structure):
@@ -465,6 +477,17 @@ def _mujoco_library() -> ctypes.CDLL:
     raise RuntimeError(f"no MuJoCo {version} library found in {directory}")
 
 
+def check_mujoco_headers(built: int, loaded: int) -> None:
+    """Check that the plant loop was compiled against the headers of the loaded MuJoCo
+    (``mjVERSION_HEADER`` against ``mujoco.mj_version()``): it reads mjData and mjContact with
+    their layout.
+
+    :raises ImportError: if the versions differ (the message names the fix).
+    """
+    if built != loaded:
+        raise ImportError(MUJOCO_MISMATCH.format(extension=EXTENSION, built=built, loaded=loaded))
+
+
 @functools.lru_cache(maxsize=None)
 def c_functions() -> CFunctions:
     """The functions of the extension module :data:`EXTENSION`, loaded once per process.
@@ -476,6 +499,9 @@ def c_functions() -> CFunctions:
     except ImportError as exc:
         raise ImportError(f"{EXTENSION_MISSING} ({exc})") from exc
     lib = ctypes.CDLL(module.__file__)  # the library the import loaded (same handle)
+    header_version = lib.fbmpc_mujoco_header_version
+    header_version.argtypes, header_version.restype = [], ctypes.c_int64
+    check_mujoco_headers(header_version(), mujoco.mj_version())
     run = lib.fbmpc_plant_run_period
     run.argtypes, run.restype = [ctypes.c_void_p, ctypes.c_int64], ctypes.c_int64
     error_message = lib.fbmpc_plant_error
@@ -492,6 +518,10 @@ def c_functions() -> CFunctions:
     env_step.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p,
                          ctypes.c_double, ctypes.c_double, ctypes.c_double]
     env_step.restype = ctypes.c_int64
+    tip_force = lib.fbmpc_tip_force
+    tip_force.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64,
+                          ctypes.c_void_p]
+    tip_force.restype = None
     mj = _mujoco_library()
     address = ctypes.c_void_p
     return CFunctions(
@@ -500,8 +530,35 @@ def c_functions() -> CFunctions:
         ctypes.cast(mj.mj_step, address).value,
         ctypes.cast(mj.mj_kinematics, address).value,
         ctypes.addressof(ctypes.c_void_p.in_dll(mj, "mju_user_error")),
-        error_message,
+        error_message, tip_force, ctypes.cast(mj.mj_contactForce, address).value,
     )
+
+
+def tip_contact_force(scene: Scene, data: mujoco.MjData, out: np.ndarray | None = None) -> np.ndarray:
+    """Force exerted by the table (and anything else touching it) on the ball tip, N, world frame.
+
+    Sums MuJoCo's contact forces (``mj_contactForce``) over the contacts involving the tip
+    geom. MuJoCo computes them at the start of a step: after ``mj_step`` this is the force of
+    the step just taken. Its component along the table normal is positive while the tool pushes
+    on the table. This is the plant loop's C function (``fbmpc_tip_force`` in ``_step.c``), the
+    one the env's ground truth (``info["contact_force"]``) comes from.
+
+    :param data: an ``MjData`` of ``scene.model``.
+    :param out: optional preallocated output, C-contiguous float64 of shape (3,).
+    :return: force, shape (3,), N (``out`` when given).
+    :raises ValueError: if ``out`` is not a C-contiguous float64 array of shape (3,).
+    """
+    if out is None:
+        out = np.empty(3)
+    elif not (isinstance(out, np.ndarray) and out.shape == (3,) and out.dtype == np.float64
+              and out.flags.c_contiguous and out.flags.writeable):
+        raise ValueError("out must be a writable C-contiguous float64 array of shape (3,), got "
+                         f"{getattr(out, 'dtype', type(out).__name__)} "
+                         f"{getattr(out, 'shape', '')}")
+    fns = c_functions()
+    fns.tip_force(fns.mj_contact_force, scene.model._address, data._address, scene.tip_geom,
+                  out.ctypes.data)
+    return out
 
 
 def _address(array: np.ndarray) -> int:

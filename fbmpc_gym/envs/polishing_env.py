@@ -39,7 +39,6 @@ from fbmpc_gym.envs.scene import (
     set_table_tilt,
     table_normal,
     table_tangents,
-    tip_contact_force,
 )
 from fbmpc_gym.envs.task import Phase, PolishingTask, Reference
 from fbmpc_gym.robot import ALL_JOINTS, TIP_RADIUS_M, load_robot
@@ -392,7 +391,6 @@ PLANT_PARAMETER_ROWS
         self._tilt_deg = 0.0
         self._normal = table_normal(0.0)
         self._tangents = table_tangents(0.0)
-        self._force_buf = np.zeros(3)
         self._bind_views()
 
     _VIEWS = ("_qpos_all", "_qvel_all", "_site_pos", "_warn_number", "_c_truth",
@@ -418,7 +416,8 @@ PLANT_PARAMETER_ROWS
             jnt_hi=self._jnt_range[1].ctypes.data, warn_number=warn.ctypes.data,
             tangents=self._tangent_arr.ctypes.data, inv_lim2=self._inv_lim2.ctypes.data,
             inv_vel_lim=self._inv_velocity_limits.ctypes.data,
-            out=self._truth_out.ctypes.data, nq=self._nq, nq_all=self.model.nq,
+            out=self._truth_out.ctypes.data, contact_force=fns.mj_contact_force,
+            tip_geom=self.scene.tip_geom, nq=self._nq, nq_all=self.model.nq,
             nv_all=self.model.nv, warn_stride=warn.strides[0], warn0=ids[0], warn1=ids[1],
             warn2=ids[2], warn_base=getattr(self, "_bad_qacc", 0),
         )
@@ -584,7 +583,7 @@ PLANT_PARAMETER_ROWS
         t = self._plant.cycle * SIM_DT
         if not (self._viewer.due(t) or first):
             return
-        force = tip_contact_force(self.scene, self.data) if self.data.ncon else np.zeros(3)
+        force = self._truth_out[:3].copy()  # the ground truth of this instant
         ref = self.task.reference_at(self._plant.cycle, SIM_DT, CYCLES_PER_STEP)
         self._viewer.sync(
             t, float(self._normal @ force), ref.force_ref, phase=Phase(ref.phase).name.lower(),
@@ -723,17 +722,11 @@ PLANT_PARAMETER_ROWS
         return obs
 
     def _ground_truth(self, ref: Reference, clipped: int, status: int) -> GroundTruth:
-        """The ground truth from the numbers in ``_truth_out`` (status ``status``) and the
-        contact force, with the references ``ref`` of its instant, ``clipped`` the action
-        components clipped in this step, and the reward terms that need no contact force."""
+        """The ground truth from the numbers in ``_truth_out`` (status ``status``), with the
+        references ``ref`` of its instant, ``clipped`` the action components clipped in this
+        step, and the reward terms that need no contact force."""
         arr = self._truth_out.copy()
-        d = self.data
-        if d.ncon:
-            force = tip_contact_force(self.scene, d, self._force_buf)
-            arr[:3] = force
-            fx, fy, fz = force.tolist()
-        else:
-            fx = fy = fz = 0.0
+        fx, fy, fz = arr[:3].tolist()
         n0, n1, n2 = self._nvec
         fn = n0 * fx + n1 * fy + n2 * fz
         reason = _STATUS_REASONS[status]
