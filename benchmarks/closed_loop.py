@@ -13,7 +13,9 @@ All figures are medians and means over the episode in microseconds, printed with
 to baselines measured in the same process just before: an empty Python function call, and
 the raw ``mujoco.mj_step`` calls of one env step on the same scene. A second,
 instrumented pass of the same episode times the agent's stages one by one (each wrapped in a
-timer, which adds about one empty call each) to show where the overhead goes.
+timer, which adds about one empty call each) to show where the overhead goes, and splits
+``env.step`` into its one C call (``fbmpc_env_step``: the plant period with its 4 ``mj_step``,
+the ground truth with the contact force, the observation) and the Python around it.
 
 Goal: agent overhead <= 30 us per step (median). On a shared machine, run ``--repeat 3`` and
 read the range (the summary gives each figure's median over the episode, min-max over repeats).
@@ -93,7 +95,9 @@ def _wrap(owner: Any, name: str, totals: dict[str, float], label: str) -> None:
     setattr(owner, name, timed)
 
 
-# (where, attribute, label): the agent's stages outside the solve, timed in the second pass
+_ENV_C = "env.step: C call"
+# (where, attribute, label): the agent's stages outside the solve and the env step's C call,
+# timed in the second pass
 _STAGES = (
     ("agent", "_state_from_observation", "measured state"),
     ("estimator", "update", "estimator"),
@@ -101,6 +105,7 @@ _STAGES = (
     ("agent", "solve_parameters", "node parameters + reference"),
     ("agent", "_command", "command rule"),
     ("agent", "_clip", "clip"),
+    ("plant", "_c_step", _ENV_C),
 )
 
 
@@ -110,7 +115,8 @@ def run(formulation: str, steps: int, preset: str, tilt: float, seed: int, instr
     agent = _agent_class(formulation)(env)
     stage_totals: dict[str, float] = {}
     if instrument:
-        owners = {"agent": agent, "estimator": agent.estimator, "predictor": getattr(agent, "_predictor", None)}
+        owners = {"agent": agent, "estimator": agent.estimator,
+                  "predictor": getattr(agent, "_predictor", None), "plant": env.unwrapped._plant}
         for where, name, label in _STAGES:
             owner = owners[where]
             if owner is not None and hasattr(owner, name):
@@ -167,11 +173,19 @@ def print_result(result: dict, base: dict[str, float]) -> None:
 
 
 def print_stages(result: dict) -> None:
-    """The instrumented pass: mean time per step of each stage outside the solve."""
+    """The instrumented pass: mean time per step of each stage outside the solve, and of the
+    env step's C call and the Python around it."""
     print(f"  {result['formulation']} stages (instrumented pass, mean us per step):")
-    for label, seconds in result["stages_s"].items():
+    stages = dict(result["stages_s"])
+    env_c = stages.pop(_ENV_C, None)
+    for label, seconds in stages.items():
         print(f"    {label:30s} {_us(seconds)}")
     print(f"    {'agent overhead (this pass)':30s} {_us(float(np.mean(result['overhead_s'])))}")
+    env_s = float(np.mean(result["env_s"]))
+    print(f"    {'env.step (this pass)':30s} {_us(env_s)}")
+    if env_c is not None:
+        print(f"    {'  C call (fbmpc_env_step)':30s} {_us(env_c)}")
+        print(f"    {'  Python and wrappers':30s} {_us(env_s - env_c)}")
 
 
 def main(argv: list[str] | None = None) -> int:
