@@ -257,3 +257,21 @@ def test_compare_equal_problems_without_common_converged_solves_reports_counts(c
     assert cmp["agreement"]["within_goal"] == 0
     assert cmp["agreement"]["u0_relative_max"] == pytest.approx(1e-3, rel=1e-6)
     assert cmp["agreement"]["cost_relative_max"] < 1e-12
+
+
+def test_closed_loop_splits_the_env_step(capsys):
+    import closed_loop
+
+    result = closed_loop.run("classical", 40, "paper", 2.0, 0, instrument=True)
+    stages = result["stages_s"]
+    env_c, env_mean = stages[closed_loop._ENV_C], float(np.mean(result["env_s"]))
+    # the C call is a part of env.step, and holds its 4 mj_step (tens of microseconds)
+    assert 0.0 < env_c < env_mean and result["steps"] == 40
+    closed_loop.print_stages(result)
+    out = capsys.readouterr().out
+    c_row = re.search(r"C call \(fbmpc_env_step\)\s+([\d.]+)", out)
+    py_row = re.search(r"Python and wrappers\s+([\d.]+)", out)
+    assert c_row and py_row, out
+    assert float(c_row.group(1)) == pytest.approx(1e6 * env_c, abs=0.06)
+    assert float(py_row.group(1)) == pytest.approx(1e6 * (env_mean - env_c), abs=0.06)
+    assert closed_loop._ENV_C not in out  # printed as the env step's split, not as an agent stage
