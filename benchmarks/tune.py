@@ -120,6 +120,11 @@ def search_space(trial: Any, formulation: str) -> tuple[dict[str, Any], dict[str
                                                                log=True)
         else:
             estimator["extra_cutoff_hz"] = None
+    if trial.suggest_categorical("observe_disturbance", [True, False]):
+        estimator["disturbance_cutoff_hz"] = trial.suggest_float("disturbance_cutoff_hz", 0.2,
+                                                                 5.0, log=True)
+    else:
+        estimator["disturbance_cutoff_hz"] = None
     return weights, estimator
 
 
@@ -137,6 +142,9 @@ def default_parameters(formulation: str) -> dict[str, Any]:
         params["filter_extra"] = e.extra_cutoff_hz is not None
         if e.extra_cutoff_hz is not None:
             params["extra_cutoff_hz"] = e.extra_cutoff_hz
+    params["observe_disturbance"] = e.disturbance_cutoff_hz is not None
+    if e.disturbance_cutoff_hz is not None:
+        params["disturbance_cutoff_hz"] = e.disturbance_cutoff_hz
     return params
 
 
@@ -269,6 +277,69 @@ def _agent_settings(formulation: str, params: dict[str, Any]) -> tuple[Any, Esti
     return dataclasses.replace(cls.weights_class(), **weights), EstimatorConfig(**estimator)
 
 
+def score_validation(cls: type[MPCAgent], envs: dict[bool, Any], weights: Any,
+                     estimator: EstimatorConfig) -> tuple[float, list[float], int, list[dict]]:
+    """Score one setting on :data:`VALIDATION_RUNS`: the objective, each run's share, the
+    failed-run count and each run's metrics row."""
+    agents = {pid: cls(envs[pid], weights=weights, estimator=estimator) for pid in envs}
+    values, failures, rows = [], 0, []
+    for tilt, seed, pid, gain in VALIDATION_RUNS:
+        options = {"tilt_deg": tilt} if gain is None else {"tilt_deg": tilt, "bias_a": gain}
+        result = run_episode(envs[pid], agents[pid], seed=seed, options=options)
+        value, scored = score_run(result)
+        failures += scored["status"] != "ok"
+        values.append(value)
+        rows.append({"tilt_deg": tilt, "seed": seed, "pid": pid, **scored})
+    objective = float(np.mean(values)) + FAILURE_PENALTY * failures / len(values)
+    return objective, values, failures, rows
+
+
+def scan(field: str, values: list[float | None], controllers: list[str], out: Path) -> None:
+    """Score each controller's shipped settings with one :class:`MPCWeights` or
+    :class:`EstimatorConfig` ``field`` set to each of ``values`` on :data:`VALIDATION_RUNS`;
+    print and write ``OUT/scan_<field>.csv``."""
+    rows = []
+    for formulation in controllers:
+        cls = AGENTS[formulation]
+        envs = {pid: gym.make("fbmpc_gym/IiwaPolishing-v0", state_variant=formulation,
+                              torque_pid=pid) for pid in (True, False)}
+        for value in values:
+            weights, estimator = cls.weights_class(), cls.default_estimator
+            if field in _field_names(type(weights)):
+                weights = dataclasses.replace(weights, **{field: value})
+            else:
+                estimator = dataclasses.replace(estimator, **{field: value})
+            objective, shares, failures, runs = score_validation(cls, envs, weights, estimator)
+            ok = [r for r in runs if r["status"] == "ok"]
+
+            def mean(key: str, pid: bool) -> float:
+                return float(np.mean([r[key] for r in ok if r["pid"] == pid and r.get(key) is not None]))
+
+            row = {
+                "controller": formulation, field: value, "objective": objective,
+                "failed": failures, "worst_run": max(shares),
+                "force_mae_n_pid": mean("force_mae_n", True),
+                "force_mae_n_no_pid": mean("force_mae_n", False),
+                "position_mae_mm_pid": mean("position_mae_mm", True),
+                "chatter_nm": float(np.mean([r["chatter_nm"] for r in ok])),
+                "velocity_ratio_max": max(r["velocity_ratio_max"] for r in ok),
+            }
+            rows.append(row)
+            print(", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
+                            for k, v in row.items()), flush=True)
+        for env in envs.values():
+            env.close()
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / f"scan_{field}.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def _field_names(cls: type) -> set[str]:
+    return {f.name for f in dataclasses.fields(cls)}
+
+
 def validate(out: Path, controllers: list[str], candidates: int = 3) -> None:
     """Score trial 0 and the best trials of each controller on :data:`VALIDATION_RUNS`."""
     for formulation in controllers:
@@ -283,16 +354,7 @@ def validate(out: Path, controllers: list[str], candidates: int = 3) -> None:
         results = []
         for row in chosen:
             weights, estimator = _agent_settings(formulation, _params_from_row(row))
-            agents = {pid: cls(envs[pid], weights=weights, estimator=estimator) for pid in envs}
-            values, failures = [], 0
-            for tilt, seed, pid, gain in VALIDATION_RUNS:
-                options = {"tilt_deg": tilt} if gain is None else {"tilt_deg": tilt,
-                                                                     "bias_a": gain}
-                result = run_episode(envs[pid], agents[pid], seed=seed, options=options)
-                value, scored = score_run(result)
-                failures += scored["status"] != "ok"
-                values.append(value)
-            objective = float(np.mean(values)) + FAILURE_PENALTY * failures / len(values)
+            objective, values, failures, _ = score_validation(cls, envs, weights, estimator)
             results.append((objective, row["trial"], float(row["objective"]), max(values)))
             print(f"{formulation}: trial {row['trial']}: tuning J {float(row['objective']):.3f}, "
                   f"validation J {objective:.3f} (worst run {max(values):.2f}, failed {failures})",
@@ -317,6 +379,9 @@ def as_code(formulation: str, params: dict[str, Any]) -> str:
     if "filter_extra" in params:
         cutoff = params.get("extra_cutoff_hz") if params["filter_extra"] else None
         estimator.append(f"extra_cutoff_hz={'None' if cutoff is None else f'{cutoff:.3g}'}")
+    if "observe_disturbance" in params:
+        cutoff = params.get("disturbance_cutoff_hz") if params["observe_disturbance"] else None
+        estimator.append(f"disturbance_cutoff_hz={'None' if cutoff is None else f'{cutoff:.3g}'}")
     return (f"{formulation}: weights ({weights})\n"
             f"{' ' * len(formulation)}  EstimatorConfig({', '.join(estimator)})")
 
@@ -333,6 +398,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--validate", metavar="DIR", default=None,
                         help="score trial 0 and the 3 best trials of an earlier run in DIR on "
                              "the validation runs instead of tuning")
+    parser.add_argument("--scan", metavar="FIELD=V1,V2,...", default=None,
+                        help="score the shipped settings with one MPCWeights or EstimatorConfig "
+                             "field set to each value (a number, or none) on the validation runs "
+                             "instead of tuning")
     args = parser.parse_args(argv)
     try:
         import optuna  # noqa: F401
@@ -348,6 +417,21 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--duration must lie in [3.5, 10] s, got {args.duration}")
     if args.validate is not None:
         validate(Path(args.validate), controllers)
+        return 0
+    if args.scan is not None:
+        field, _, text = args.scan.partition("=")
+        names = _field_names(AGENTS[controllers[0]].weights_class) | _field_names(EstimatorConfig)
+        names.discard("kind")
+        if field not in names:
+            parser.error(f"--scan: unknown field {field!r}; choose from {sorted(names)}")
+        try:
+            values = [None if v.strip() == "none" else float(v) for v in text.split(",")
+                      if v.strip()]
+        except ValueError:
+            parser.error(f"--scan: values must be numbers or none, got {text!r}")
+        if not values:
+            parser.error("--scan needs FIELD=V1,V2,...")
+        scan(field, values, controllers, Path(args.out))
         return 0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

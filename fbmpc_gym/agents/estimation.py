@@ -55,7 +55,14 @@ import numpy as np
 
 from fbmpc_gym.agents._config import check_nonnegative_fields
 
-__all__ = ["ESTIMATOR_KINDS", "EstimatorConfig", "StateEstimator", "steady_state_kalman_gain"]
+__all__ = [
+    "DISTURBANCE_LIMIT_FRACTION",
+    "DisturbanceObserver",
+    "ESTIMATOR_KINDS",
+    "EstimatorConfig",
+    "StateEstimator",
+    "steady_state_kalman_gain",
+]
 
 EstimatorKind = Literal["none", "lowpass", "kalman"]
 ESTIMATOR_KINDS: tuple[str, ...] = ("none", "lowpass", "kalman")
@@ -79,19 +86,22 @@ class EstimatorConfig:
     """Cutoff of the ``"lowpass"`` kind's first-order filter on q and dq, Hz."""
     extra_cutoff_hz: float | None = None
     """Cutoff of the first-order low-pass on τ̂ or λ̂, Hz; None passes them as measured."""
+    disturbance_cutoff_hz: float | None = None
+    """Cutoff of the input-disturbance observer (:class:`DisturbanceObserver`), Hz; None
+    turns it off (no integral action: the paper's scheme)."""
 
     def __post_init__(self) -> None:
         if self.kind not in ESTIMATOR_KINDS:
             raise ValueError(f"kind must be one of {ESTIMATOR_KINDS}, got {self.kind!r}")
-        check_nonnegative_fields(self, skip=("kind", "extra_cutoff_hz"))
+        check_nonnegative_fields(self, skip=("kind", "extra_cutoff_hz", "disturbance_cutoff_hz"))
         for name in ("position_noise_std", "velocity_noise_std", "acceleration_std",
                      "lowpass_cutoff_hz"):
             if not 0.0 < getattr(self, name) < math.inf:
                 raise ValueError(f"{name} must be finite and > 0, got {getattr(self, name)!r}")
-        if self.extra_cutoff_hz is not None and not 0.0 < self.extra_cutoff_hz < math.inf:
-            raise ValueError(
-                f"extra_cutoff_hz must be None or finite and > 0 Hz, got {self.extra_cutoff_hz!r}"
-            )
+        for name in ("extra_cutoff_hz", "disturbance_cutoff_hz"):
+            value = getattr(self, name)
+            if value is not None and not 0.0 < value < math.inf:
+                raise ValueError(f"{name} must be None or finite and > 0 Hz, got {value!r}")
 
 
 def _lowpass_gain(cutoff_hz: float, dt: float) -> float:
@@ -236,3 +246,63 @@ class StateEstimator:
         out += gains.B.dot(measured)
         return out
 
+
+
+DISTURBANCE_LIMIT_FRACTION = 0.2
+"""|d̂ᵢ| is kept within this fraction of joint i's torque limit: the observer corrects model
+errors, it does not take over the command."""
+
+
+class DisturbanceObserver:
+    """Estimates the joint torque d (N·m) that the agent's own model misses: integral action.
+
+    Without the low-level PID, the plant applies a·τ + b (a ∈ [0.8, 1.2], b ∈ [−2, 2] N·m per
+    joint) and no MPC formulation models it, so a steady force offset remains that grows with
+    the gravity load. The observer compares the estimated joint velocity with the velocity the
+    formulation's own model (its dynamics, contact model and sensed τ̂ or λ̂) predicts from the
+    previous estimate and the torque that acted, and explains the difference as a torque:
+
+        r = M(q)·(dq − dq_model) / dt,        d̂⁺ = d̂ + β·(r − d̂)
+
+    with β the first-order low-pass gain of :attr:`EstimatorConfig.disturbance_cutoff_hz`
+    (β = 1 − exp(−2π·f_c·dt)), d̂ clipped to ±:data:`DISTURBANCE_LIMIT_FRACTION`·τmax. The
+    agent then plans with the torque that acts, command + d̂, and sends command − d̂. It is one
+    stage shared by the three formulations; only the residual's model is the formulation's.
+
+    :param config: the estimator settings (``disturbance_cutoff_hz`` not None).
+    :param residual: ``residual(x_previous, torque, contact, dq) -> r`` (nq,) N·m: the model's
+        velocity mismatch over one control period as a torque.
+    :param torque_limits: τmax, N·m, shape (nq,).
+    :param dt: the control period, s.
+    """
+
+    def __init__(self, config: EstimatorConfig, residual, torque_limits: np.ndarray,
+                 dt: float) -> None:
+        if config.disturbance_cutoff_hz is None:
+            raise ValueError("DisturbanceObserver needs EstimatorConfig.disturbance_cutoff_hz")
+        self.config = config
+        self.dt = float(dt)
+        self.gain = _lowpass_gain(config.disturbance_cutoff_hz, self.dt)
+        """β of the observer's low-pass."""
+        self.limit = DISTURBANCE_LIMIT_FRACTION * np.asarray(torque_limits, dtype=float)
+        self._residual = residual
+
+    def update(self, disturbance: np.ndarray, x_previous: np.ndarray, torque: np.ndarray,
+               contact: bool, dq: np.ndarray, dt: float) -> np.ndarray:
+        """d̂ after one control period (a new array).
+
+        :param disturbance: the previous d̂, N·m, shape (nq,).
+        :param x_previous: the previous state estimate (q, dq, extra) in the formulation's layout.
+        :param torque: the torque the model applies over the interval, N·m (what was sent).
+        :param contact: whether the model's contact is active over the interval.
+        :param dq: the new velocity estimate, rad/s.
+        :param dt: the interval, s; an interval other than the control period (a policy queried
+            at another rate) leaves d̂ unchanged, since the residual's model step is one period.
+        """
+        if abs(dt - self.dt) > 1e-9:
+            return disturbance.copy()
+        r = self._residual(x_previous, torque, contact, dq)
+        if not np.all(np.isfinite(r)):
+            return disturbance.copy()
+        out = disturbance + self.gain * (r - disturbance)
+        return np.clip(out, -self.limit, self.limit, out=out)

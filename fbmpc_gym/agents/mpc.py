@@ -55,7 +55,7 @@ from fbmpc_gym.agents.dynamics import (
     DynamicsRigidContact,
     DynamicsSoftContact,
 )
-from fbmpc_gym.agents.estimation import EstimatorConfig, StateEstimator
+from fbmpc_gym.agents.estimation import DisturbanceObserver, EstimatorConfig, StateEstimator
 from fbmpc_gym.agents.ocp import OptimalControlProblem
 from fbmpc_gym.agents.policy import BatchedPolicy, single_env
 from fbmpc_gym.agents.reach import REACH_PROFILES, ReachProfile, ReachReference
@@ -105,6 +105,11 @@ class MPCWeights:
     """c₄ in the contact phase."""
     translation_circle: float = 60.0
     """c₄ in the circle phase."""
+    translation_circle_ramp: float = 0.0
+    """Time, s, over which c₄ rises linearly from ``translation_contact`` to
+    ``translation_circle`` at the start of the circle (node times in [circle_start,
+    circle_start + ramp)); 0 is a step. The circle's reference starts at full speed, so a step
+    to a high c₄ asks for the whole speed at once."""
     track_z_in_contact: bool = True
     """Whether the position term keeps its z axis in contact (False: x, y only)."""
     velocity: float = 0.05
@@ -142,6 +147,7 @@ class ClassicalWeights(MPCWeights):
     rotation: float = 2870.0
     translation_contact: float = 200.0
     translation_circle: float = 1.25e4
+    translation_circle_ramp: float = 0.1
     track_z_in_contact: bool = False
     velocity: float = 0.196
     force: float = 2720.0
@@ -157,6 +163,7 @@ class TorqueFeedbackWeights(MPCWeights):
     rotation: float = 2260.0
     translation_contact: float = 200.0
     translation_circle: float = 2.95e4
+    translation_circle_ramp: float = 0.1
     track_z_in_contact: bool = False
     velocity: float = 0.0537
     force: float = 328.0
@@ -175,6 +182,7 @@ class ForceFeedbackWeights(MPCWeights):
     force_terminal: float = 0.05
     translation_contact: float = 50.0
     translation_circle: float = 6.01e4
+    translation_circle_ramp: float = 0.1
     track_z_in_contact: bool = False
     velocity: float = 0.273
     extra: float = 3.75e-4
@@ -193,13 +201,17 @@ _ROTATION_REFERENCE_PARAMETER = rotation_parameter(ROTATION_REFERENCE)
 
 class _Estimate(NamedTuple):
     """One env's estimator memory: the estimate at ``time`` (s), the measurement it used, and
-    the estimate and interval (s) it was updated from (to redo an update for a repeated call)."""
+    the estimate and interval (s) it was updated from (to redo an update for a repeated call);
+    with a disturbance observer, the disturbance estimate d̂ (N·m) at ``time`` and the one it
+    was updated from."""
 
     time: float
     estimate: np.ndarray
     measured: np.ndarray
     previous: np.ndarray | None
     dt: float | None
+    disturbance: np.ndarray | None = None
+    previous_disturbance: np.ndarray | None = None
 
 
 _JOINT_KEYS = frozenset(("q", "dq", "tau"))
@@ -349,8 +361,9 @@ class MPCAgent(BatchedPolicy):
         self._last_time: dict[int, float] = {}
         self._solver_env: int | None = None
         """The env whose plan the solver's buffers hold (its warm start is the solver's own shift)."""
-        # The commands that can still act within the next delay window, and no more.
-        self._sent_capacity = int(math.ceil(self.delay_compensation / self.control_dt - 1e-9)) + 2
+        # The commands that can still act within the next delay window (and over the interval
+        # the disturbance observer looks back on), and no more.
+        self._sent_capacity = int(math.ceil(self.delay_compensation / self.control_dt - 1e-9)) + 3
         self._sent: dict[int, collections.deque[tuple[float, np.ndarray]]] = {}
         self._init_args: dict[str, Any] = dict(
             robot=robot, task=task, control_dt=self.control_dt, torque_limits=limits.copy(),
@@ -364,6 +377,13 @@ class MPCAgent(BatchedPolicy):
             if self.delay_compensation > 0
             else None
         )
+        self.disturbance_observer: DisturbanceObserver | None = None
+        """The input-disturbance observer, when ``estimator.disturbance_cutoff_hz`` is set."""
+        if self.estimator.config.disturbance_cutoff_hz is not None:
+            residual = _ModelResidual(self, symbolic, solver_options or SQPOptions())
+            self.disturbance_observer = DisturbanceObserver(
+                self.estimator.config, residual, limits, self.control_dt)
+        self._records_sent = self._predictor is not None or self.disturbance_observer is not None
         self.solver_stats: SolverStats | None = None
         """Statistics of the latest solve (status, iterations, KKT residual, solve time)."""
         self.failure_count = 0
@@ -392,6 +412,16 @@ class MPCAgent(BatchedPolicy):
 
     def _command(self, row: Mapping[str, np.ndarray], xs, us) -> np.ndarray:
         return us[0]
+
+    def _model_torque(self, x_previous: np.ndarray, sent: np.ndarray) -> np.ndarray:
+        """The torque (N·m) the formulation's model takes as acting over a control period that
+        started at state ``x_previous`` while ``sent`` was the command acting: the command."""
+        return sent
+
+    def _with_disturbance(self, x0: np.ndarray, disturbance: np.ndarray) -> np.ndarray:
+        """The OCP's initial state once the disturbance d̂ (N·m) is known: unchanged for a
+        state without a torque (the plan's torques are then command + d̂ by construction)."""
+        return x0
 
     def _merge_prediction(self, predicted: np.ndarray, measured: np.ndarray) -> np.ndarray:
         """Initial OCP state (a new array): (q, dq) predicted over the delay, the sensed τ̂ or λ̂
@@ -478,10 +508,33 @@ class MPCAgent(BatchedPolicy):
             params[k, layout["p_ref"]] = task.position_reference(t_k)
             params[k, layout["force_ref"]] = task.force_reference(t_k)
             params[k, layout["contact_active"]] = 1.0 if task.in_contact_phase(t_k) else 0.0
+        self._ramp_translation(params, t + np.arange(self.horizon + 1) * self.node_dt,
+                               np.arange(self.horizon + 1))
         params.flags.writeable = False
         if len(self._parameter_cache) < _PARAMETER_CACHE_SIZE:
             self._parameter_cache[t] = params
         return params
+
+    def _ramp_translation(self, params: np.ndarray, node_times: np.ndarray,
+                          nodes: np.ndarray) -> None:
+        """Overwrite, in ``params`` (rows of node parameters at ``node_times`` s, node indices
+        ``nodes``), the translation weights of the nodes inside the circle's weight ramp
+        (:attr:`MPCWeights.translation_circle_ramp`); elementwise, so one row at a time and a
+        block give the same doubles."""
+        w = self.weights
+        ramp = w.translation_circle_ramp
+        if ramp <= 0.0:
+            return
+        start = self.task.circle_start
+        inside = np.flatnonzero((node_times >= start) & (node_times < start + ramp))
+        if inside.size == 0:
+            return
+        fraction = (node_times[inside] - start) / ramp
+        c = w.translation_contact + (w.translation_circle - w.translation_contact) * fraction
+        scale = np.where(nodes[inside] == self.horizon, 1.0, self.node_dt)
+        columns = self.stage_model.layout["w_translation"]
+        axes = params[inside, columns] > 0.0  # the template's tracked axes
+        params[inside, columns] = np.sqrt(c * scale)[:, None] * axes
 
     def _parameter_block(self, block: int) -> np.ndarray:
         """Node parameters of the solve times m·control_dt + delay_compensation for the
@@ -505,6 +558,7 @@ class MPCAgent(BatchedPolicy):
         params[:, layout["p_ref"]] = p_ref
         params[:, layout["force_ref"]] = force_ref[:, None]
         params[:, layout["contact_active"]] = contact.astype(float)[:, None]
+        self._ramp_translation(params, flat, nodes)
         table = params.reshape(_PARAMETER_BLOCK, self.horizon + 1, layout.size)
         table.flags.writeable = False
         self._parameter_blocks[block] = table
@@ -605,7 +659,7 @@ class MPCAgent(BatchedPolicy):
                     repeated = True  # the same observation again: plan again, do not advance
         self._last_time[i] = t
         command = self._plan(row, i, t, measured, repeated)
-        if self._predictor is not None:
+        if self._records_sent:
             sent = self._sent.get(i)
             if sent is None:
                 sent = self._sent[i] = collections.deque(maxlen=self._sent_capacity)
@@ -630,11 +684,19 @@ class MPCAgent(BatchedPolicy):
         else:
             previous, dt = None, None
         x0 = self.estimator.update(previous, measured, dt)
-        self._estimates[i] = _Estimate(t, x0, measured, previous, dt)
+        disturbance = previous_disturbance = None
+        if self.disturbance_observer is not None:
+            if memory is not None:
+                previous_disturbance = memory.previous_disturbance if repeated else memory.disturbance
+            disturbance = self._observe_disturbance(previous_disturbance, previous, x0, t, dt, i)
+        self._estimates[i] = _Estimate(t, x0, measured, previous, dt, disturbance,
+                                       previous_disturbance)
         if previous is None:
             self._start_reach(i, x0[: self.nq], t)
+        if disturbance is not None:
+            x0 = self._with_disturbance(x0, disturbance)
         if self._predictor is not None:
-            x0 = self._predictor.predict(x0, t, self._sent.get(i, ()))
+            x0 = self._predictor.predict(x0, t, self._sent.get(i, ()), disturbance)
         params = self.solve_parameters(t + self.delay_compensation, i)
         solver = self.solver
         if warm is None:
@@ -655,7 +717,32 @@ class MPCAgent(BatchedPolicy):
         self._solver_env = i
         xs, us = solver.xs, solver.us  # copies, finite by the solver's contract
         self._warm[i] = (xs, us)
-        return self._clip(self._command(row, xs, us))
+        command = self._command(row, xs, us)
+        if disturbance is not None:
+            command = command - disturbance  # the plan's torque is what acts: command + d
+        return self._clip(command)
+
+    def _observe_disturbance(self, disturbance: np.ndarray | None, previous: np.ndarray | None,
+                             estimate: np.ndarray, t: float, dt: float | None,
+                             i: int) -> np.ndarray:
+        """d̂ (N·m) at time ``t`` (s) from the previous d̂ and state estimate (None at an
+        episode start: d̂ = 0) and the new estimate; unchanged when the command that acted over
+        the interval is not known yet."""
+        if disturbance is None or previous is None or dt is None:
+            return np.zeros(self.nq)
+        # the command acting at the middle of [t − dt, t) was sent δ earlier
+        acting_time = t - 0.5 * dt - self.delay_compensation + 1e-9
+        acting = None
+        for sent_time, command in self._sent.get(i, ()):
+            if sent_time > acting_time:
+                break
+            acting = command
+        if acting is None:
+            return disturbance
+        contact = self.task.in_contact_phase(t - dt)
+        return self.disturbance_observer.update(
+            disturbance, previous, self._model_torque(previous, acting), contact,
+            estimate[self.nq : 2 * self.nq], dt)
 
     def _clip(self, torque: np.ndarray) -> np.ndarray:
         """``torque`` (N·m) clipped to the torque limits, a new array."""
@@ -727,9 +814,11 @@ class _DelayPredictor:
         # sent times)
         self._offsets = tuple((j + 0.5) * self.substep_dt - self.delay + 1e-9 for j in range(self.substeps))
 
-    def predict(self, x0: np.ndarray, t: float, sent) -> np.ndarray:
+    def predict(self, x0: np.ndarray, t: float, sent,
+                disturbance: np.ndarray | None = None) -> np.ndarray:
         """State (same layout as x0, a new array) predicted at t + delay from x0 measured at
-        t (s), with ``sent`` the (time s, command N·m) pairs sent so far, oldest first."""
+        t (s), with ``sent`` the (time s, command N·m) pairs sent so far, oldest first, and the
+        disturbance estimate d̂ (N·m) added to each (None: no observer)."""
         agent = self.agent
         torques = self._torques
         # the last command sent by the middle of sub-step j acts during it; ``sent`` is in time
@@ -745,12 +834,59 @@ class _DelayPredictor:
             if active is None:
                 active = agent.gravity_compensation(x0[: agent.nq])
             torques[j] = active
+        if disturbance is not None:
+            torques += disturbance
         self._x[:] = x0
         self._contact[0] = 1.0 if agent.task.in_contact_phase(t) else 0.0
         self._trigger()
         if not all_finite(self._out):
             return x0
         return agent._merge_prediction(self._out, x0)
+
+
+class _ModelResidual:
+    """r = M(q)·(dq − dq_model)/dt (N·m): the formulation's one-period velocity mismatch as a
+    joint torque, compiled like the solver; the disturbance observer's model."""
+
+    def __init__(self, agent: "MPCAgent", robot: SymbolicRobot, options: SQPOptions) -> None:
+        import casadi as ca
+
+        from fbmpc_gym.agents import codegen
+
+        dt = agent.control_dt
+        dynamics = agent._make_dynamics(robot, dt)
+        n, nx = agent.nq, dynamics.nx
+        x = ca.SX.sym("x", nx)
+        torque = ca.SX.sym("torque", n)
+        contact = ca.SX.sym("contact")
+        dq = ca.SX.sym("dq", n)
+        state = dynamics.with_plant_torque(x, torque)
+        predicted = dynamics.step(state, torque, contact).x_next[n : 2 * n]
+        residual = ca.mtimes(robot.mass_matrix(x[:n]), dq - predicted) / dt
+        function = ca.Function("model_residual", [x, torque, contact, dq], [residual], {"cse": True})
+        function, _ = codegen.compile_function(
+            function, name="fbmpc_residual", cache_dir=options.cache_dir,
+            optimization_flag=options.optimization_flag, compiler=options.compiler,
+            native_cpu=options.native_cpu,
+        )
+        self._x = np.zeros(nx)
+        self._torque = np.zeros(n)
+        self._contact = np.zeros(1)
+        self._dq = np.zeros(n)
+        self._out = np.zeros(n)
+        self._buffer, self._trigger = function.buffer()
+        for k, array in enumerate((self._x, self._torque, self._contact, self._dq)):
+            self._buffer.set_arg(k, memoryview(array))
+        self._buffer.set_res(0, memoryview(self._out))
+
+    def __call__(self, x_previous: np.ndarray, torque: np.ndarray, contact: bool,
+                 dq: np.ndarray) -> np.ndarray:
+        self._x[:] = x_previous
+        self._torque[:] = torque
+        self._contact[0] = 1.0 if contact else 0.0
+        self._dq[:] = dq
+        self._trigger()
+        return self._out.copy()
 
 
 class ClassicalMPC(MPCAgent):
@@ -793,6 +929,16 @@ class TorqueFeedbackMPC(MPCAgent):
 
     def _initial_control(self, row):
         return row["tau"]
+
+    def _model_torque(self, x_previous, sent):
+        # the model's joint torque is its state: the sensed τ̂ already holds the actuation's
+        # gain and bias, so the residual is what τ̂ does not explain
+        return x_previous[2 * self.nq : 3 * self.nq]
+
+    def _with_disturbance(self, x0, disturbance):
+        x0 = x0.copy()
+        x0[2 * self.nq : 3 * self.nq] += disturbance  # the torque that acts is τ̂ + d
+        return x0
 
     def _command(self, row, xs, us):
         # τ₀* is the plan's initial torque, the measured τ̂ (Eq. 15)

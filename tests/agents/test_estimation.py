@@ -3,7 +3,13 @@
 import numpy as np
 import pytest
 
-from fbmpc_gym.agents.estimation import EstimatorConfig, StateEstimator, steady_state_kalman_gain
+from fbmpc_gym.agents.estimation import (
+    DISTURBANCE_LIMIT_FRACTION,
+    DisturbanceObserver,
+    EstimatorConfig,
+    StateEstimator,
+    steady_state_kalman_gain,
+)
 
 DT = 0.002  # s, the control period
 OMEGA = 3.0  # rad/s, the circle's angular speed
@@ -118,6 +124,8 @@ def test_kalman_gain_is_the_riccati_fixed_point():
         (dict(acceleration_std=-1.0), "acceleration_std"),
         (dict(lowpass_cutoff_hz=float("inf")), "lowpass_cutoff_hz"),
         (dict(extra_cutoff_hz=0.0), "extra_cutoff_hz"),
+        (dict(disturbance_cutoff_hz=-1.0), "disturbance_cutoff_hz"),
+        (dict(disturbance_cutoff_hz=float("nan")), "disturbance_cutoff_hz"),
     ],
 )
 def test_bad_settings_name_the_field(kwargs, word):
@@ -125,3 +133,78 @@ def test_bad_settings_name_the_field(kwargs, word):
         EstimatorConfig(**kwargs)
     with pytest.raises(TypeError, match="EstimatorConfig"):
         StateEstimator("kalman", NQ, 2 * NQ, DT)
+
+
+# A two-joint plant with a constant inertia: M·ddq = τ + d, integrated like the model (Euler).
+INERTIA = np.array([2.0, 0.5])  # kg·m²
+
+
+def _double_integrator_residual(x_previous, torque, contact, dq):
+    predicted = x_previous[2:4] + DT * torque / INERTIA
+    return INERTIA * (dq - predicted) / DT
+
+
+def _observe(cutoff_hz, disturbance, steps, noise_std=0.0, limits=(100.0, 100.0), seed=0):
+    """d̂ over ``steps`` periods of the plant driven by a sine command plus ``disturbance``
+    (N·m), the velocity measured with ``noise_std`` (rad/s) of noise."""
+    rng = np.random.default_rng(seed)
+    observer = DisturbanceObserver(EstimatorConfig(disturbance_cutoff_hz=cutoff_hz),
+                                   _double_integrator_residual, np.array(limits), DT)
+    q, dq = np.zeros(2), np.zeros(2)
+    estimate = np.zeros(2)
+    history = []
+    for k in range(steps):
+        torque = 3.0 * np.sin(2 * np.pi * 0.7 * k * DT) * np.ones(2)
+        x_previous = np.concatenate((q, dq + noise_std * rng.standard_normal(2)))
+        dq = dq + DT * (torque + disturbance(k * DT)) / INERTIA
+        q = q + DT * dq
+        measured = dq + noise_std * rng.standard_normal(2)
+        estimate = observer.update(estimate, x_previous, torque, False, measured, DT)
+        history.append(estimate.copy())
+    return observer, np.array(history)
+
+
+def test_disturbance_observer_recovers_a_constant_torque_with_its_time_constant():
+    # a first-order filter of the exact residual: 1 − e⁻¹ of a step after one time constant,
+    # within 0.1 % after seven, whatever the command does
+    bias = np.array([4.0, -1.5])
+    cutoff = 2.0
+    tau = 1.0 / (2 * np.pi * cutoff)
+    _, history = _observe(cutoff, lambda t: bias, steps=int(7 * tau / DT) + 1)
+    one_tau = history[int(round(tau / DT)) - 1]
+    np.testing.assert_allclose(one_tau / bias, 1 - np.exp(-1), atol=0.01)
+    np.testing.assert_allclose(history[-1], bias, rtol=1e-3)
+
+
+def test_disturbance_observer_filters_velocity_noise_and_lags_a_slow_disturbance():
+    # noise: 1e-3 rad/s on dq is 1 N·m·s/rad·(1e-3/DT)·√2 ≈ 1.4 N·m raw on the 2 kg·m² joint;
+    # the 1 Hz observer leaves under 0.25 N·m; a 0.48 Hz (3 rad/s) disturbance comes through
+    # with the first-order filter's gain and lag
+    cutoff, omega = 1.0, 3.0
+    amplitude = np.array([2.0, 1.0])
+    steps = 5000
+    _, noisy = _observe(cutoff, lambda t: np.zeros(2), steps=steps, noise_std=1e-3)
+    assert np.std(noisy[1000:, 0]) < 0.25
+    _, history = _observe(cutoff, lambda t: amplitude * np.sin(omega * t), steps=steps)
+    t = np.arange(1, steps + 1) * DT
+    late = t > 2.0
+    # least-squares fit of a·sin + b·cos on joint 0
+    basis = np.stack([np.sin(omega * t[late]), np.cos(omega * t[late])], 1)
+    (a, b), *_ = np.linalg.lstsq(basis, history[late, 0] / amplitude[0], rcond=None)
+    ratio = omega / (2 * np.pi * cutoff)
+    assert np.hypot(a, b) == pytest.approx(1 / np.sqrt(1 + ratio**2), abs=0.02)
+    assert -np.arctan2(b, a) == pytest.approx(np.arctan(ratio), abs=0.03)
+
+
+def test_disturbance_observer_is_clipped_and_skips_other_intervals():
+    limits = (10.0, 1.0)
+    observer, history = _observe(5.0, lambda t: np.array([50.0, -50.0]), steps=500, limits=limits)
+    np.testing.assert_allclose(history[-1], DISTURBANCE_LIMIT_FRACTION * np.array([1, -1]) * limits)
+    d = np.array([0.3, -0.2])
+    same = observer.update(d, np.zeros(4), np.zeros(2), False, np.ones(2), 2 * DT)
+    np.testing.assert_array_equal(same, d)
+    assert same is not d
+    nan = observer.update(d, np.zeros(4), np.zeros(2), False, np.full(2, np.nan), DT)
+    np.testing.assert_array_equal(nan, d)
+    with pytest.raises(ValueError, match="disturbance_cutoff_hz"):
+        DisturbanceObserver(EstimatorConfig(), _double_integrator_residual, np.ones(2), DT)

@@ -1,5 +1,8 @@
 """The MPC agents' policy API: construction from an env, batching, warm starts, failures."""
 
+import dataclasses
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -122,6 +125,12 @@ def _expected_node_parameters(agent, t_k, k):
     expected[layout["p_ref"]] = task.position_reference(t_k)
     expected[layout["force_ref"]] = task.force_reference(t_k)
     expected[layout["contact_active"]] = float(task.in_contact_phase(t_k))
+    w = agent.weights
+    start, ramp = task.circle_start, w.translation_circle_ramp
+    if ramp > 0 and start <= t_k < start + ramp:
+        c = w.translation_contact + (w.translation_circle - w.translation_contact) * ((t_k - start) / ramp)
+        scale = 1.0 if k == agent.horizon else agent.node_dt
+        expected[layout["w_translation"]] = [math.sqrt(c * scale)] * 2 + [0.0]
     return expected
 
 def test_node_parameters_follow_the_task_node_by_node(force_agent):
@@ -157,6 +166,29 @@ def test_node_parameters_on_the_control_grid_equal_the_one_time_path(force_agent
     blocks = set(agent._parameter_blocks)
     agent.node_parameters(off_grid)
     assert set(agent._parameter_blocks) == blocks and off_grid in agent._parameter_cache
+
+
+@pytest.mark.parametrize("ramp", [0.0, 0.1])
+def test_the_circle_translation_weight_ramps_from_the_contact_value(ramp):
+    # c₄ rises linearly from translation_contact to translation_circle over the ramp, node by
+    # node; the control-grid blocks and the one-time path give the oracle's doubles
+    env = gym.make(ENV_ID, state_variant="force", tilt_deg=0.0)
+    weights = dataclasses.replace(ForceFeedbackWeights(), translation_circle_ramp=ramp)
+    agent = ForceFeedbackMPC(env, weights=weights)
+    task, layout, dt = agent.task, agent.stage_model.layout, agent.node_dt
+    w = agent.weights
+    start_step = round((task.circle_start - agent.delay_compensation) / agent.control_dt)
+    for t in [m * agent.control_dt + agent.delay_compensation for m in (start_step - 30, start_step + 10, start_step + 60)] + [task.circle_start + 0.0123]:
+        params = agent.node_parameters(t)
+        for k in range(agent.horizon + 1):
+            np.testing.assert_array_equal(params[k], _expected_node_parameters(agent, t + k * dt, k))
+    # a node half-way through the ramp carries half-way c₄ (a step without a ramp)
+    t = task.circle_start + 0.05
+    c = agent.node_parameters(t)[0, layout["w_translation"]][0] ** 2 / dt
+    expected = (w.translation_contact + w.translation_circle) / 2 if ramp else w.translation_circle
+    assert c == pytest.approx(expected, rel=1e-12)
+    with pytest.raises(ValueError, match="translation_circle_ramp"):
+        dataclasses.replace(ForceFeedbackWeights(), translation_circle_ramp=-0.1)
 
 
 def test_single_observation_fast_path_acts_like_a_batch_of_one():
@@ -202,3 +234,36 @@ def test_predict_runs_a_lean_number_of_python_calls(cls, variant):
         obs, *_ = env.step(action)
     env.close()
     assert pstats.Stats(profile).total_calls / steps <= 70
+
+
+@pytest.mark.parametrize("cls", [ClassicalMPC, TorqueFeedbackMPC, ForceFeedbackMPC],
+                         ids=["classical", "torque", "force"])
+def test_the_disturbance_observer_sees_the_actuation_bias_and_shifts_the_command(cls):
+    # without the PID the plant adds a bias b to every joint: in free space (the reach) the
+    # observer's d̂ moves with b one for one, except the torque-feedback MPC's, whose sensed τ̂
+    # already holds b; the plan is in torques that act (command + d̂), so
+    # the agent sends the plan's command − d̂, and the torque-feedback MPC plans from τ̂ + d̂
+    env = gym.make(ENV_ID, state_variant=cls.formulation, tilt_deg=0.0, torque_pid=False)
+    estimator = dataclasses.replace(cls.default_estimator, disturbance_cutoff_hz=2.0)
+    estimates = {}
+    for bias in (1.5, -1.5):
+        agent = cls(env, estimator=estimator)
+        obs, _ = env.reset(seed=3, options={"bias_a": 1.0, "bias_b": bias})
+        for _ in range(150):  # 0.3 s of the reach, 3.8 time constants
+            action, _ = agent.predict(obs)
+            obs, *_ = env.step(action)
+        estimates[bias] = agent._estimates[0].disturbance
+    difference = estimates[1.5] - estimates[-1.5]
+    expected = 0.0 if cls is TorqueFeedbackMPC else 3.0
+    assert np.all(np.abs(difference - expected) < 0.6), difference
+    d, n = estimates[-1.5], agent.nq
+    xs, us = agent.solver.xs, agent.solver.us
+    np.testing.assert_allclose(action, np.clip(agent._command(obs, xs, us) - d,
+                                               -agent.torque_limits, agent.torque_limits))
+    if cls is TorqueFeedbackMPC:
+        np.testing.assert_allclose(xs[0, 2 * n:], agent._estimates[0].estimate[2 * n:] + d)
+    plain = cls(env)
+    assert plain.disturbance_observer is None
+    plain.predict(obs)
+    assert plain._estimates[0].disturbance is None
+    env.close()
