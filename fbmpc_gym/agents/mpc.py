@@ -361,9 +361,9 @@ class MPCAgent(BatchedPolicy):
         self._last_time: dict[int, float] = {}
         self._solver_env: int | None = None
         """The env whose plan the solver's buffers hold (its warm start is the solver's own shift)."""
-        # The commands that can still act within the next delay window (and over the interval
-        # the disturbance observer looks back on), and no more.
-        self._sent_capacity = int(math.ceil(self.delay_compensation / self.control_dt - 1e-9)) + 3
+        # The commands that can still act within the next delay window, and no more (the
+        # disturbance observer looks back to t − period/2 − δ, also within them).
+        self._sent_capacity = int(math.ceil(self.delay_compensation / self.control_dt - 1e-9)) + 2
         self._sent: dict[int, collections.deque[tuple[float, np.ndarray]]] = {}
         self._init_args: dict[str, Any] = dict(
             robot=robot, task=task, control_dt=self.control_dt, torque_limits=limits.copy(),
@@ -958,7 +958,8 @@ class ForceFeedbackMPC(MPCAgent):
     formulation = "force"
     weights_class = ForceFeedbackWeights
     observation_keys = ("q", "dq", "force", "time")
-    default_estimator = EstimatorConfig(acceleration_std=54.6, position_noise_std=3.96e-4)
+    default_estimator = EstimatorConfig(acceleration_std=54.6, position_noise_std=3.96e-4,
+                                        disturbance_cutoff_hz=2.0)
 
     def __init__(self, env: Any = None, *, contact_stiffness: float = 1e3,
                  contact_damping: float = 1e2, **kwargs: Any) -> None:
