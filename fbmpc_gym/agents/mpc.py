@@ -894,7 +894,8 @@ class ClassicalMPC(MPCAgent):
 
     formulation = "classical"
     weights_class = ClassicalWeights
-    default_estimator = EstimatorConfig(acceleration_std=13.4, position_noise_std=2.14e-3)
+    default_estimator = EstimatorConfig(acceleration_std=13.4, position_noise_std=2.14e-3,
+                                        disturbance_cutoff_hz=0.5)
 
     def _make_dynamics(self, robot, dt):
         return DynamicsRigidContact(robot, dt)
@@ -913,7 +914,8 @@ class TorqueFeedbackMPC(MPCAgent):
     # command changed by 8 N·m per step even without sensor noise on τ̂. A low-pass on τ̂ damps
     # it (docs/tuning.md); the cutoff and noise levels are benchmarks/tune.py's.
     default_estimator = EstimatorConfig(
-        acceleration_std=122.0, position_noise_std=4.01e-4, extra_cutoff_hz=55.3
+        acceleration_std=122.0, position_noise_std=4.01e-4, extra_cutoff_hz=55.3,
+        disturbance_cutoff_hz=1.0,
     )
 
     def _make_dynamics(self, robot, dt):
