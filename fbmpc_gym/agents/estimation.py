@@ -271,7 +271,7 @@ class DisturbanceObserver:
 
     :param config: the estimator settings (``disturbance_cutoff_hz`` not None).
     :param residual: ``residual(x_previous, torque, contact, dq) -> r`` (nq,) N·m: the model's
-        velocity mismatch over one control period as a torque.
+        velocity mismatch over one control period as a torque (it may reuse its output array).
     :param torque_limits: τmax, N·m, shape (nq,).
     :param dt: the control period, s.
     """
@@ -285,6 +285,7 @@ class DisturbanceObserver:
         self.gain = _lowpass_gain(config.disturbance_cutoff_hz, self.dt)
         """β of the observer's low-pass."""
         self.limit = DISTURBANCE_LIMIT_FRACTION * np.asarray(torque_limits, dtype=float)
+        self._lower = -self.limit
         self._residual = residual
 
     def update(self, disturbance: np.ndarray, x_previous: np.ndarray, torque: np.ndarray,
@@ -299,10 +300,11 @@ class DisturbanceObserver:
         :param dt: the interval, s; an interval other than the control period (a policy queried
             at another rate) leaves d̂ unchanged, since the residual's model step is one period.
         """
-        if abs(dt - self.dt) > 1e-9:
+        if not -1e-9 <= dt - self.dt <= 1e-9:
             return disturbance.copy()
         r = self._residual(x_previous, torque, contact, dq)
-        if not np.all(np.isfinite(r)):
+        if not math.isfinite(r.dot(r)):  # also a residual too large to square: not a torque
             return disturbance.copy()
         out = disturbance + self.gain * (r - disturbance)
-        return np.clip(out, -self.limit, self.limit, out=out)
+        np.minimum(out, self.limit, out=out)
+        return np.maximum(out, self._lower, out=out)

@@ -265,6 +265,11 @@ class MPCAgent(BatchedPolicy):
     """The per-env dicts an episode start clears (and a pickle carries)."""
     default_estimator: ClassVar[EstimatorConfig] = EstimatorConfig()
     """The estimator an agent gets when built without ``estimator=``."""
+    torque_in_state: ClassVar[bool] = False
+    """Whether the state holds the sensed joint torque τ̂ (entries 2n..3n). The disturbance
+    observer then explains what τ̂ does not (the sensor already sees the actuation's gain and
+    bias), and the plan starts from τ̂ + d̂; otherwise it explains what the sent command does
+    not, and the plan's torques are command + d̂ by construction."""
 
     def __init__(
         self,
@@ -413,15 +418,6 @@ class MPCAgent(BatchedPolicy):
     def _command(self, row: Mapping[str, np.ndarray], xs, us) -> np.ndarray:
         return us[0]
 
-    def _model_torque(self, x_previous: np.ndarray, sent: np.ndarray) -> np.ndarray:
-        """The torque (N·m) the formulation's model takes as acting over a control period that
-        started at state ``x_previous`` while ``sent`` was the command acting: the command."""
-        return sent
-
-    def _with_disturbance(self, x0: np.ndarray, disturbance: np.ndarray) -> np.ndarray:
-        """The OCP's initial state once the disturbance d̂ (N·m) is known: unchanged for a
-        state without a torque (the plan's torques are then command + d̂ by construction)."""
-        return x0
 
     def _merge_prediction(self, predicted: np.ndarray, measured: np.ndarray) -> np.ndarray:
         """Initial OCP state (a new array): (q, dq) predicted over the delay, the sensed τ̂ or λ̂
@@ -688,13 +684,15 @@ class MPCAgent(BatchedPolicy):
         if self.disturbance_observer is not None:
             if memory is not None:
                 previous_disturbance = memory.previous_disturbance if repeated else memory.disturbance
-            disturbance = self._observe_disturbance(previous_disturbance, previous, x0, t, dt, i)
+            disturbance = self._observe_disturbance(previous_disturbance, previous, x0, t, dt,
+                                                    self._sent.get(i, ()))
         self._estimates[i] = _Estimate(t, x0, measured, previous, dt, disturbance,
                                        previous_disturbance)
         if previous is None:
             self._start_reach(i, x0[: self.nq], t)
-        if disturbance is not None:
-            x0 = self._with_disturbance(x0, disturbance)
+        if disturbance is not None and self.torque_in_state:
+            x0 = x0.copy()
+            x0[2 * self.nq : 3 * self.nq] += disturbance  # the torque that acts is τ̂ + d
         if self._predictor is not None:
             x0 = self._predictor.predict(x0, t, self._sent.get(i, ()), disturbance)
         params = self.solve_parameters(t + self.delay_compensation, i)
@@ -724,25 +722,26 @@ class MPCAgent(BatchedPolicy):
 
     def _observe_disturbance(self, disturbance: np.ndarray | None, previous: np.ndarray | None,
                              estimate: np.ndarray, t: float, dt: float | None,
-                             i: int) -> np.ndarray:
+                             sent) -> np.ndarray:
         """d̂ (N·m) at time ``t`` (s) from the previous d̂ and state estimate (None at an
-        episode start: d̂ = 0) and the new estimate; unchanged when the command that acted over
-        the interval is not known yet."""
+        episode start: d̂ = 0), the new estimate and the (time s, command N·m) pairs ``sent``;
+        unchanged when the command that acted over the interval is not known yet."""
         if disturbance is None or previous is None or dt is None:
             return np.zeros(self.nq)
         # the command acting at the middle of [t − dt, t) was sent δ earlier
         acting_time = t - 0.5 * dt - self.delay_compensation + 1e-9
         acting = None
-        for sent_time, command in self._sent.get(i, ()):
+        for sent_time, command in sent:
             if sent_time > acting_time:
                 break
             acting = command
         if acting is None:
             return disturbance
-        contact = self.task.in_contact_phase(t - dt)
+        n = self.nq
+        torque = previous[2 * n : 3 * n] if self.torque_in_state else acting
         return self.disturbance_observer.update(
-            disturbance, previous, self._model_torque(previous, acting), contact,
-            estimate[self.nq : 2 * self.nq], dt)
+            disturbance, previous, torque, self.task.in_contact_phase(t - dt),
+            estimate[n : 2 * n], dt)
 
     def _clip(self, torque: np.ndarray) -> np.ndarray:
         """``torque`` (N·m) clipped to the torque limits, a new array."""
@@ -886,7 +885,7 @@ class _ModelResidual:
         self._contact[0] = 1.0 if contact else 0.0
         self._dq[:] = dq
         self._trigger()
-        return self._out.copy()
+        return self._out  # overwritten by the next call
 
 
 class ClassicalMPC(MPCAgent):
@@ -909,6 +908,7 @@ class TorqueFeedbackMPC(MPCAgent):
 
     formulation = "torque"
     weights_class = TorqueFeedbackWeights
+    torque_in_state = True
     observation_keys = ("q", "dq", "tau", "time")
     # With the PID on, the loop τ̂ → command → PID → τ̂ (through the 5 ms OCP delay) rang: the
     # command changed by 8 N·m per step even without sensor noise on τ̂. A low-pass on τ̂ damps
@@ -932,15 +932,6 @@ class TorqueFeedbackMPC(MPCAgent):
     def _initial_control(self, row):
         return row["tau"]
 
-    def _model_torque(self, x_previous, sent):
-        # the model's joint torque is its state: the sensed τ̂ already holds the actuation's
-        # gain and bias, so the residual is what τ̂ does not explain
-        return x_previous[2 * self.nq : 3 * self.nq]
-
-    def _with_disturbance(self, x0, disturbance):
-        x0 = x0.copy()
-        x0[2 * self.nq : 3 * self.nq] += disturbance  # the torque that acts is τ̂ + d
-        return x0
 
     def _command(self, row, xs, us):
         # τ₀* is the plan's initial torque, the measured τ̂ (Eq. 15)

@@ -216,7 +216,9 @@ def test_single_observation_fast_path_acts_like_a_batch_of_one():
 def test_predict_runs_a_lean_number_of_python_calls(cls, variant):
     """The work around the solve is a fixed, small number of calls per step (after the reach
     phase): no per-step validation of the whole observation, no one-time-at-a-time references.
-    Counted with cProfile (deterministic, unlike a timing); 194-202 calls before this budget."""
+    Counted with cProfile (deterministic, unlike a timing); 194-202 calls before this budget,
+    67-69 without the disturbance observer, whose stage adds 7-8 (the residual's compiled call,
+    its finiteness check, the contact flag of the interval)."""
     import cProfile
     import pstats
 
@@ -233,7 +235,7 @@ def test_predict_runs_a_lean_number_of_python_calls(cls, variant):
         profile.disable()
         obs, *_ = env.step(action)
     env.close()
-    assert pstats.Stats(profile).total_calls / steps <= 70
+    assert pstats.Stats(profile).total_calls / steps <= 80
 
 
 @pytest.mark.parametrize("cls", [ClassicalMPC, TorqueFeedbackMPC, ForceFeedbackMPC],
