@@ -50,6 +50,9 @@ FT_SENSOR_SITE = "ft_sensor"
 TOOL_BODY = "tool"
 TIP_GEOM = "tool_tip"
 TIP_RADIUS_M = 0.015
+TABLE_POINT_M: tuple[float, float, float] = (0.65, 0.0, 0.01)
+"""The iiwa's table point, m (world): where the scene places the table surface, the tilt axis
+passes through and the reach ends (the paper's setup)."""
 
 
 def _asset_path(name: str) -> str:
@@ -73,6 +76,10 @@ class Robot:
     """Joints fixed at 0 rad in both models."""
     mjcf_path: str
     """Path of the robot-only MJCF file both models are built from."""
+    table_point: tuple[float, float, float] = TABLE_POINT_M
+    """Point of the table surface where the reach ends (world, m): the scene's table point."""
+    name: str = "iiwa14"
+    """Registry name (:data:`fbmpc_gym.robots.ROBOTS`)."""
 
     @property
     def nq(self) -> int:

@@ -35,8 +35,10 @@ from fbmpc_gym.validation import dataclass_from_fields
 
 __all__ = [
     "ERD_DISTRIBUTION",
+    "ERD_ARMATURE_KGM2",
     "ERD_VERSION",
     "IiwaArm",
+    "REFERENCE_ROBOT",
     "ROBOTS",
     "RobotDataError",
     "TOOL_DOWN_ROTATION",
@@ -47,9 +49,13 @@ __all__ = [
     "circle_loads",
     "load_robot",
     "model_agreement",
+    "per_joint",
     "prepare_urdf",
+    "reference_joints",
     "register_robot",
+    "robot_choices",
     "solve_ik",
+    "torque_scale",
 ]
 
 ERD_DISTRIBUTION = "example-robot-data"
@@ -66,7 +72,7 @@ tool x along world −x): the orientation reference the MPCs track."""
 CONTINUOUS_RANGE_RAD = 2.0 * math.pi
 """Continuous joints become revolute joints with this range (±, rad), so that nq = nv."""
 
-_JOINT_KEYS = ("effort", "velocity", "lower", "upper", "damping", "friction")
+_JOINT_KEYS = ("effort", "velocity", "lower", "upper", "damping", "friction", "armature")
 _INERTIA_KEYS = ("mass", "ixx", "iyy", "izz", "ixy", "ixz", "iyz")
 _TOOL_JOINT = "fbmpc_tool_mount"
 _CONTACT_JOINT = "fbmpc_contact_mount"
@@ -169,13 +175,20 @@ class UrdfArm:
     joint_overrides: Mapping[str, Mapping[str, float]] = dataclasses.field(default_factory=dict)
     """Joint name (or ``"*"`` for every joint) -> new values among ``effort`` (N·m),
     ``velocity`` (rad/s), ``lower``/``upper`` (rad), ``damping`` (N·m·s/rad), ``friction``
-    (N·m, MuJoCo's frictionloss). A named joint's values win over ``"*"``."""
+    (N·m, MuJoCo's frictionloss) and ``armature`` (kg·m², the motor's reflected rotor inertia,
+    which URDF cannot say: it becomes MuJoCo's joint ``armature`` and Pinocchio's
+    ``model.armature``). A named joint's values win over ``"*"``."""
     inertia_overrides: Mapping[str, Mapping[str, float]] = dataclasses.field(
         default_factory=dict)
     """Link name -> new values among ``mass`` (kg) and ``ixx``, ``iyy``, ``izz``, ``ixy``,
     ``ixz``, ``iyz`` (kg·m², about the link's centre of mass, in its inertial frame)."""
     start_height: float = 0.1
     """Height of the initial contact-frame position above the contact target, m."""
+    plant_defaults: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    """Plant parameters of this arm (names of ``fbmpc_gym.envs.PLANT_PARAMETERS``, e.g.
+    ``{"pid_kp": 0.5, "actuation_noise_std": 0.02}``): they replace the preset's values, and
+    the env's own arguments replace them. Checked when an env is built. Empty: the preset's
+    values, with the per-joint actuation noise scaled by :func:`torque_scale`."""
     notes: str = ""
     """Why the overrides: the data problems of the file."""
 
@@ -205,6 +218,11 @@ class UrdfArm:
                 or not 0.0 <= self.start_height <= 1.0):
             raise ValueError(
                 f"start_height must be a number in [0, 1] m, got {self.start_height!r}")
+        if not isinstance(self.plant_defaults, Mapping) or not all(
+                isinstance(k, str) for k in self.plant_defaults):
+            raise TypeError(f"plant_defaults must be a mapping of plant parameter names to "
+                            f"values, got {self.plant_defaults!r}")
+        object.__setattr__(self, "plant_defaults", dict(self.plant_defaults))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,11 +233,22 @@ class IiwaArm:
     """Inertial variant, a key of :data:`fbmpc_gym.robot.ROBOT_VARIANTS`."""
     locked_joints: tuple[str, ...] = ("A7",)
     """Joints locked at 0 rad (the paper's setup locks A7)."""
-    table_point: tuple[float, float, float] = (0.65, 0.0, 0.01)
+    table_point: tuple[float, float, float] = _iiwa.TABLE_POINT_M
     """Point of the table surface where the reach ends, m (the scene's table point)."""
+    plant_defaults: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    """Plant parameters of this arm (see :attr:`UrdfArm.plant_defaults`); the iiwa has the
+    presets' values, which are the paper's."""
 
 
 _UR5_WRIST = "a solid cylinder of radius 0.06 m and length 0.12 m"
+ERD_ARMATURE_KGM2 = 1.0
+"""Reflected rotor inertia given to every joint of the example-robot-data arms, kg·m². The
+URDFs carry none, but a geared joint has it (MuJoCo Menagerie's UR5e uses 0.1, untuned).
+Without it the force-feedback MPC tuned on the iiwa oscillates on these light arms under the
+plant's delays (UR3, PID on, tilt 0, seed 0: E_λ 63 N without, 16 N at 0.1, 9.7 N at 0.3,
+4.3 N at 1.0 kg·m²; at 1.0 the six arms give 4.0-6.6 N). It is one value for both models,
+so the MPC's model stays exact: a property of the simulated arms, not a controller tuning."""
+_ARMATURE = {"armature": ERD_ARMATURE_KGM2}
 ROBOTS: dict[str, UrdfArm | IiwaArm] = {
     "iiwa14": IiwaArm(),
     "panda": UrdfArm(
@@ -231,6 +260,7 @@ ROBOTS: dict[str, UrdfArm | IiwaArm] = {
         ik_seed=(0.0, 0.3, 0.0, -2.0, 0.0, 2.3, 0.0),
         # Tool x along −world x with joint 7 mid-range (±2.9 rad): yaw π on the flange.
         tool_yaw=math.pi,
+        joint_overrides={"*": _ARMATURE},
         notes="The hand (and its fingers) is removed; the tool sits on the flange link8.",
     ),
     "ur3": UrdfArm(
@@ -239,6 +269,7 @@ ROBOTS: dict[str, UrdfArm | IiwaArm] = {
         table_point=(0.33, 0.0, 0.01),
         ik_seed=(0.0, -1.2, 1.6, -1.97, -1.571, 0.0),
         joint_overrides={
+            "*": _ARMATURE,
             "shoulder_pan_joint": {"effort": 56.0}, "shoulder_lift_joint": {"effort": 56.0},
             "elbow_joint": {"effort": 28.0}, "wrist_1_joint": {"effort": 12.0},
             "wrist_2_joint": {"effort": 12.0}, "wrist_3_joint": {"effort": 12.0},
@@ -251,6 +282,7 @@ ROBOTS: dict[str, UrdfArm | IiwaArm] = {
         flange="tool0",
         table_point=(0.65, 0.0, 0.01),
         ik_seed=(0.0, -1.0, 1.6, -2.17, -1.571, 0.0),
+        joint_overrides={"*": _ARMATURE},
         inertia_overrides={
             "wrist_1_link": {"ixx": 0.0025599, "iyy": 0.0025599, "izz": 0.0021942},
             "wrist_2_link": {"ixx": 0.0025599, "iyy": 0.0025599, "izz": 0.0021942},
@@ -264,6 +296,7 @@ ROBOTS: dict[str, UrdfArm | IiwaArm] = {
         flange="tool0",
         table_point=(0.65, 0.0, 0.01),
         ik_seed=(0.0, -1.2, 2.0, -2.37, -1.571, 0.0),
+        joint_overrides={"*": _ARMATURE},
     ),
     "xarm7": UrdfArm(
         urdf="xarm_description/urdf/xarm7.urdf",
@@ -271,7 +304,7 @@ ROBOTS: dict[str, UrdfArm | IiwaArm] = {
         table_point=(0.53, 0.0, 0.01),
         ik_seed=(0.0, 0.2, 0.0, 1.2, 0.0, 1.0, 0.0),
         tool_yaw=math.pi,
-        joint_overrides={"*": {"friction": 0.0}},
+        joint_overrides={"*": {"friction": 0.0, **_ARMATURE}},
         notes="Joint damping (10/10/5/5/5/2/2 N·m·s/rad) is kept in both models; the dry "
               "friction (1 N·m per joint, MuJoCo frictionloss) is zeroed: it cannot enter the "
               "MPC's smooth dynamics, and the env's actuation model has its own friction.",
@@ -284,7 +317,7 @@ ROBOTS: dict[str, UrdfArm | IiwaArm] = {
         flange_offset=(0.051, 0.0, 0.0),
         table_point=(0.33, 0.0, 0.01),
         ik_seed=(0.0, 1.3, -1.2, -1.6, 0.0, 0.0),
-        joint_overrides={"*": {"friction": 0.0}},
+        joint_overrides={"*": {"friction": 0.0, **_ARMATURE}},
         notes="The gripper (stator and mover) is removed; the tool mounts where the stator was "
               "(0.051 m along link06's x, the tool axis). Joint damping (1-2 N·m·s/rad) is "
               "kept, the dry friction (1-2 N·m) zeroed as for the xarm7.",
@@ -402,6 +435,8 @@ def _apply_joint_overrides(joint: ET.Element, values: Mapping[str, float]) -> No
     limit = joint.find("limit")
     dynamics = joint.find("dynamics")
     for key, value in values.items():
+        if key == "armature":
+            continue  # not a URDF attribute: UrdfRobot applies it to both models
         if key in ("effort", "velocity", "lower", "upper"):
             if limit is None:
                 limit = ET.SubElement(joint, "limit")
@@ -546,6 +581,9 @@ class UrdfRobot:
     """Initial configuration, rad: the contact frame ``start_height`` above the contact target
     with the tool pointing down (:data:`TOOL_DOWN_ROTATION`), inside the joint limits."""
 
+    armature_kgm2: tuple[float, ...] = ()
+    """Per-joint reflected rotor inertia, kg·m² (the ``armature`` overrides; empty: none),
+    added to both models' joint-space inertia."""
     locked_joints: tuple[str, ...] = ()
     """No joint is locked on URDF arms (interface of :class:`fbmpc_gym.robot.Robot`)."""
 
@@ -576,8 +614,12 @@ class UrdfRobot:
 
     def pinocchio_model(self) -> pin.Model:
         """The Pinocchio model (fixed base). Joint damping (N·m·s/rad) is in ``model.damping``
-        and dry friction (N·m) in ``model.friction``; Pinocchio's RNEA/ABA ignore both."""
-        return pin.buildModelFromXML(self.urdf)
+        and dry friction (N·m) in ``model.friction``; Pinocchio's RNEA/ABA ignore both. The
+        armature (kg·m²) is in ``model.armature``, which CRBA, RNEA and ABA include."""
+        model = pin.buildModelFromXML(self.urdf)
+        if self.armature_kgm2:
+            model.armature[:] = self.armature_kgm2
+        return model
 
     def mujoco_spec(self) -> mujoco.MjSpec:
         """The arm as an editable ``mujoco.MjSpec``: the prepared URDF plus what URDF cannot
@@ -606,6 +648,8 @@ class UrdfRobot:
                 friction=geom.friction, solref=geom.solref, solimp=geom.solimp,
                 group=geom.group, mass=0.0,
             )
+        for joint_name, armature in zip(self.joint_names, self.armature_kgm2):
+            spec.joint(joint_name).armature = armature
         for joint_name, limit in zip(self.joint_names, self.torque_limits_nm):
             spec.add_actuator(name=joint_name, target=joint_name,
                               trntype=mujoco.mjtTrn.mjTRN_JOINT,
@@ -807,10 +851,14 @@ def _build_urdf_robot(name: str, entry: UrdfArm) -> UrdfRobot:
     if np.any(q0 <= lo) or np.any(q0 >= hi):
         raise ValueError(f"initial pose of {name!r} touches a joint limit: q0 {q0}, limits "
                          f"{lo} .. {hi}")
+    armature = tuple(
+        float({**entry.joint_overrides.get("*", {}), **entry.joint_overrides.get(j, {})}
+              .get("armature", 0.0)) for j in joint_names)
     return UrdfRobot(
         name=name,
         entry=entry,
         urdf=urdf,
+        armature_kgm2=armature if any(armature) else (),
         joint_names=joint_names,
         torque_limits_nm=tuple(float(v) for v in model.effortLimit),
         velocity_limits_rad_s=tuple(float(v) for v in model.velocityLimit),
@@ -829,13 +877,80 @@ def load_robot(name: str = "iiwa14", **iiwa_kwargs: Any) -> _iiwa.Robot | UrdfRo
     :raises ValueError: for an unknown name (the message lists the choices).
     :raises RobotDataError: when ``example-robot-data`` is missing (the message names the fix).
     """
-    if name not in ROBOTS:
-        raise ValueError(f"robot must be one of {sorted(ROBOTS)}, got {name!r}")
+    if not isinstance(name, str) or name not in ROBOTS:
+        raise ValueError(f"robot must be one of {robot_choices()}, got {name!r}")
     entry = ROBOTS[name]
     if isinstance(entry, IiwaArm):
         kwargs = {"variant": entry.variant, "locked_joints": entry.locked_joints, **iiwa_kwargs}
-        return _iiwa.load_robot(**kwargs)
+        robot = _iiwa.load_robot(**kwargs)
+        return dataclasses.replace(robot, name=name,
+                                   table_point=tuple(float(v) for v in entry.table_point))
     if iiwa_kwargs:
         raise TypeError(f"robot {name!r} takes no options, got {sorted(iiwa_kwargs)} "
                         f"(variant and locked_joints are for 'iiwa14')")
     return _build_urdf_robot(name, entry)
+
+
+# ---------------------------------------------------------------------------------------------
+# Scaling per joint: the one rule that carries the iiwa's per-joint numbers to any arm
+
+REFERENCE_ROBOT = "iiwa14"
+"""The arm whose per-joint numbers (the paper's noise, the controllers' tuned weights and
+gains) are the reference that :func:`torque_scale` carries to the other arms."""
+
+
+def robot_choices() -> list[str]:
+    """The registered robot names, sorted (for error messages and ``--robots``)."""
+    return sorted(ROBOTS)
+
+
+def reference_joints(robot: Any) -> tuple[int, ...]:
+    """For each joint of ``robot``, the index of its reference joint in the iiwa's A1..A7.
+
+    The iiwa's joints are their own reference (by name, so a locked joint changes nothing).
+    Joint i of any other arm has the iiwa's i-th joint as reference (the seventh for joints
+    past it): arms are serial chains shoulder first, so the same place in the chain carries
+    about the same share of the load.
+    """
+    names = tuple(robot.joint_names)
+    if getattr(robot, "name", None) == REFERENCE_ROBOT and set(names) <= set(_iiwa.ALL_JOINTS):
+        return tuple(_iiwa.ALL_JOINTS.index(j) for j in names)
+    last = len(_iiwa.ALL_JOINTS) - 1
+    return tuple(min(i, last) for i in range(len(names)))
+
+
+def torque_scale(robot: Any) -> np.ndarray:
+    """The rule that sizes every per-joint torque quantity of an arm: s_i = τmax_i / τmax_ref(i),
+    its joint's torque limit over its reference joint's (:func:`reference_joints`), shape (nq,).
+
+    Exactly 1 on the iiwa, so that its numbers are unchanged. Used by the env (the actuation
+    noise, N·m: σ_i = σ_ref(i)·s_i) and by every controller: the MPCs weigh their torque
+    residuals (N·m) by 1/s_i, so a torque costs the same as the same fraction of the limit on
+    the iiwa, and the impedance baseline multiplies its joint-space stiffness and damping
+    (N·m/rad, N·m·s/rad) by s_i. Dimensionless gains (the torque PID's) and task-space ones
+    (N/m, N, the Cartesian weights) are the same on every arm.
+    """
+    reference = np.asarray(_iiwa.TORQUE_LIMITS_NM)[list(reference_joints(robot))]
+    return np.asarray(robot.torque_limits, dtype=float) / reference
+
+
+def per_joint(robot: Any, name: str, value: Any) -> np.ndarray:
+    """A per-joint setting of ``robot`` as an array (nq,): ``value`` is one number (every
+    joint), one number per joint of the arm (``robot.nq``), or one per reference joint
+    (the iiwa's 7, A1..A7: joint i takes its reference joint's entry, :func:`reference_joints`).
+
+    :raises ValueError: naming ``name``, the sizes allowed and the arm's joints.
+    """
+    arr = np.asarray(value, dtype=float)
+    nq = len(robot.joint_names)
+    if arr.ndim == 0:
+        return np.full(nq, float(arr))
+    n_ref = len(_iiwa.ALL_JOINTS)
+    if arr.ndim == 1 and arr.size == n_ref:
+        return arr[list(reference_joints(robot))]
+    if arr.ndim == 1 and arr.size == nq:
+        return arr.copy()
+    raise ValueError(
+        f"{name} must be one number, {nq} numbers (the joints {list(robot.joint_names)} of "
+        f"robot {getattr(robot, 'name', '?')!r}) or {n_ref} numbers (the reference joints "
+        f"A1..A7), got {arr.size} numbers: {value!r}")

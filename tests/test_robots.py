@@ -19,6 +19,7 @@ from fbmpc_gym.envs.task import PolishingTask
 from fbmpc_gym.robot import CONTACT_FRAME, FT_SENSOR_SITE, TIP_GEOM, TIP_RADIUS_M, TOOL_BODY
 from fbmpc_gym.robot import Robot as IiwaRobot
 from fbmpc_gym.robots import (
+    ERD_ARMATURE_KGM2,
     ROBOTS,
     TOOL_DOWN_ROTATION,
     RobotDataError,
@@ -73,7 +74,9 @@ def test_mujoco_matches_pinocchio(name: str) -> None:
     np.testing.assert_array_equal(m.jnt_range[:, 1], pm.upperPositionLimit)
     np.testing.assert_array_equal(m.dof_damping, pm.damping)
     np.testing.assert_array_equal(m.dof_frictionloss, pm.friction)
-    np.testing.assert_array_equal(m.dof_armature, 0.0)
+    # the reflected rotor inertia the URDFs lack, the same in both models
+    np.testing.assert_array_equal(m.dof_armature, pm.armature)
+    np.testing.assert_array_equal(m.dof_armature, ERD_ARMATURE_KGM2)
     assert math.isclose(m.body_subtreemass[0], sum(i.mass for i in pm.inertias), rel_tol=1e-14)
     tool = m.body(TOOL_BODY).id
     assert m.body_mass[tool] == pytest.approx(0.3, abs=1e-15)

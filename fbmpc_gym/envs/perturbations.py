@@ -218,7 +218,9 @@ class ActuationConfig:
         f"range of the actuation offset b ~ U[low, high] per joint, N·m, within {list(OFFSET_LIMITS)}")
     actuation_noise_std: float | tuple[float, ...] = _parameter(
         DEFAULT_TORQUE_NOISE_STD, _per_joint_std,
-        "ντ std, N·m: one number, or 7 numbers for A1..A7")
+        "ντ std, N·m: one number (every joint), or 7 numbers for the iiwa's A1..A7 (on another "
+        "arm joint i takes its reference joint's value times the torque-limit ratio, "
+        "robots.torque_scale)")
     static_friction: float = _parameter(1.0, _nonneg, "μs in μs·tanh(10·dq̂), N·m")
     viscous_friction: float = _parameter(0.5, _nonneg, "μv in μv·dq̂, N·m·s/rad")
     actuation_delay: int = _parameter(
@@ -237,11 +239,16 @@ class ActuationConfig:
     def __post_init__(self) -> None:
         _validate(self)
 
-    def actuation_noise_for(self, joint_indices: Sequence[int]) -> np.ndarray:
-        """Actuation-noise std of the given joints (indices into A1..A7), N·m."""
+    def actuation_noise_for(self, joint_indices: Sequence[int],
+                            scale: Sequence[float] | None = None) -> np.ndarray:
+        """Actuation-noise std of the given joints, N·m: ``joint_indices`` index the 7
+        per-joint values (reference joints A1..A7, :func:`fbmpc_gym.robots.reference_joints`),
+        each multiplied by the joint's ``scale`` (:func:`fbmpc_gym.robots.torque_scale`; None:
+        1). One number is every joint's std, unscaled."""
         std = self.actuation_noise_std
         if isinstance(std, tuple):
-            return np.array([std[i] for i in joint_indices])
+            values = np.array([std[i] for i in joint_indices])
+            return values if scale is None else values * np.asarray(scale, dtype=float)
         return np.full(len(joint_indices), std)
 
 
@@ -526,7 +533,9 @@ class PerturbedPlant:
         motor each (``ctrl`` in N·m).
     :param data: its data.
     :param nq: number of robot joints.
-    :param joint_indices: indices of the active joints in A1..A7 (for per-joint noise).
+    :param joint_indices: each joint's reference joint in A1..A7 (for per-joint noise).
+    :param noise_scale: per-joint factor of the 7-value noise table (the arm's torque scale,
+        :func:`fbmpc_gym.robots.torque_scale`); None: 1.
     :param torque_limits: (nq,) N·m.
     :param ft_site: site id of the F/T sensor; ``ft_force_adr`` its force's ``sensordata``
         address; ``tool_mass`` the mass it carries (kg), removed from the reading.
@@ -555,6 +564,7 @@ class PerturbedPlant:
         measure_force: bool = True,
         kinematics: bool = False,
         stiffness_jump: StiffnessJump | None = None,
+        noise_scale: Sequence[float] | None = None,
     ) -> None:
         self.model = model
         self.data = data
@@ -563,7 +573,7 @@ class PerturbedPlant:
         self.actuation = actuation
         self.torque_control = torque_control
         self.cycles_per_period = cycles_per_period
-        self.act_noise_std = actuation.actuation_noise_for(joint_indices)
+        self.act_noise_std = actuation.actuation_noise_for(joint_indices, noise_scale)
         """ντ std of the active joints, N·m, shape (nq,)."""
         self.ft_site = ft_site
         self.ft_force_adr = ft_force_adr

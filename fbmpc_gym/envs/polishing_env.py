@@ -42,7 +42,16 @@ from fbmpc_gym.envs.scene import (
     tip_contact_force,
 )
 from fbmpc_gym.envs.task import Phase, PolishingTask, Reference
-from fbmpc_gym.robot import ALL_JOINTS, TIP_RADIUS_M, load_robot
+from fbmpc_gym.robot import ROBOT_VARIANTS, TIP_RADIUS_M
+from fbmpc_gym.robots import (
+    REFERENCE_ROBOT,
+    ROBOTS,
+    IiwaArm,
+    load_robot,
+    reference_joints,
+    robot_choices,
+    torque_scale,
+)
 from fbmpc_gym.validation import check_choice, check_int, check_pair, check_real, dataclass_from_fields
 
 __all__ = ["IiwaPolishingEnv", "STATE_VARIANTS"]
@@ -78,6 +87,10 @@ class GroundTruth(NamedTuple):
 class IiwaPolishingEnv(gym.Env):
     r"""
     ## Description
+    Registered as ``fbmpc_gym/Polishing-v0`` (any arm, ``robot=``) and ``fbmpc_gym/IiwaPolishing-v0``
+    (the same env; the iiwa by default). Below, the iiwa's numbers; another arm brings its own
+    joints, torque limits, start pose and table point (:mod:`fbmpc_gym.robots`).
+
     A KUKA LBR iiwa 14 R820 (MuJoCo, 6 torque-controlled joints by default, A7 locked at 0)
     carries a polishing tool with a 6-axis force/torque sensor at the flange and a 15 mm ball
     tip. The task (paper Section VI, :class:`~fbmpc_gym.envs.task.PolishingTask`, also
@@ -169,8 +182,9 @@ class IiwaPolishingEnv(gym.Env):
     | `contact_friction`       | float       | `0.5`            |       |           | sliding friction coefficient μ |
     | `contact_stiffness_jump_depth` | float, None | `None`     |       |           | foam compression past which the tip's stiffness jumps, m, in (0, 0.04); viscoelastic contact only (paper VII-A3: the foam bottoms out on the plastic mount); None: off |
     | `contact_stiffness_jump_factor` | float  | `10.0`           |       |           | factor of the foam stiffness past that depth, >= 1 |
-    | `robot_variant`          | str         | `"drake"`        |       |           | inertial variant of :func:`~fbmpc_gym.robot.load_robot` |
-    | `locked_joints`          | tuple       | `("A7",)`        |       |           | joints locked at 0; `()` gives 7 joints |
+    | `robot`                  | str         | `"iiwa14"`       |       |           | the arm, a key of :data:`fbmpc_gym.robots.ROBOTS` (`"iiwa14"`, `"panda"`, `"ur3"`, `"ur5"`, `"ur10"`, `"xarm7"`, `"z1"` or a user's): torque limits, q0, table point and per-joint noise (scaled by :func:`~fbmpc_gym.robots.torque_scale`) come from it |
+    | `robot_variant`          | str, None   | `None`           |       |           | iiwa only: inertial variant of :func:`~fbmpc_gym.robot.load_robot` (`"drake"` or `"reference"`); None: `"drake"` |
+    | `locked_joints`          | tuple, None | `None`           |       |           | iiwa only: joints locked at 0; None: `("A7",)`; `()` gives 7 joints |
     | `task`                   | PolishingTask, dict, None | `None` |    |           | the task (force profile, circle, hold-still, phase times); a dict holds fields of :class:`~fbmpc_gym.envs.task.PolishingTask`; None: the paper's. The env truncates at ``task.duration`` |
     | `disturbances`           | tuple, callable | `()`         |       |           | external pushes: :class:`~fbmpc_gym.envs.disturbances.Push` objects (body, start s, duration s, force N world, torque N·m world), or a callable ``rng -> pushes`` called at every reset with a generator spawned from ``self.np_random`` (e.g. ``functools.partial(random_pushes, n=3)``), which leaves the env's other draws unchanged |
     | `preset`                 | str         | `"paper"`        |       |           | `"paper"` or `"reference"`: defaults of the arguments below |
@@ -221,8 +235,9 @@ PLANT_PARAMETER_ROWS
         contact_friction: float = 0.5,
         contact_stiffness_jump_depth: float | None = None,
         contact_stiffness_jump_factor: float = 10.0,
-        robot_variant: str = "drake",
-        locked_joints: Sequence[str] = ("A7",),
+        robot: str = REFERENCE_ROBOT,
+        robot_variant: str | None = None,
+        locked_joints: Sequence[str] | None = None,
         task: PolishingTask | dict[str, Any] | None = None,
         disturbances: Sequence[Push] | Callable[[np.random.Generator], Sequence[Push]] = (),
         preset: str = "paper",
@@ -264,14 +279,13 @@ PLANT_PARAMETER_ROWS
         except (TypeError, ValueError) as err:
             # ContactParams messages start with the field name: prefix it as the argument name.
             raise type(err)(f"contact_{err}") from None
-        configs = plant_config(preset, sensing, actuation, torque_control, **plant_parameters)
-
-        try:
-            self.robot = load_robot(variant=robot_variant, locked_joints=locked_joints)
-        except (TypeError, ValueError) as err:
-            raise _renamed(err, "variant", "robot_variant") from None
-        """The :class:`~fbmpc_gym.robot.Robot` (joint order, limits, Pinocchio model)."""
-        self.task = _parse_task(task)
+        self.robot = _load_env_robot(robot, robot_variant, locked_joints)
+        """The robot (:func:`fbmpc_gym.robots.load_robot`: joint order, limits, q0, table
+        point, Pinocchio model)."""
+        configs = plant_config(preset, sensing, actuation, torque_control,
+                               **_robot_plant_parameters(robot, sensing, actuation,
+                                                         torque_control, plant_parameters))
+        self.task = _parse_task(task, self.robot)
         """The task schedule and references shared with the controllers."""
         self.dt = CONTROL_DT
         """Control period, s (one ``step``)."""
@@ -324,12 +338,11 @@ PLANT_PARAMETER_ROWS
         nq = self.robot.nq
         self._nq = nq
         self._plant = PerturbedPlant(
-            self.model, self.data, nq,
-            [ALL_JOINTS.index(j) for j in self.robot.joint_names],
-            self.torque_limits, self.sensing_config, self.actuation_config,
+            self.model, self.data, nq, reference_joints(self.robot), self.torque_limits, self.sensing_config, self.actuation_config,
             self.torque_control_config, self.scene.ft_site, self.scene.ft_force_adr,
             self.scene.tool_mass, CYCLES_PER_STEP, measure_force=state_variant == "force",
             kinematics=True, stiffness_jump=_stiffness_jump(self.scene),
+            noise_scale=torque_scale(self.robot),
         )
         self._set_pushes(self.disturbances)
         self._lim = self.torque_limits.tolist()
@@ -806,16 +819,66 @@ def _renamed(err: Exception, field: str, arg: str) -> Exception:
     return type(err)(message)
 
 
-def _parse_task(value: Any) -> PolishingTask:
-    """The env's task from ``task=``: a :class:`PolishingTask`, a dict of its fields or None.
+def _parse_task(value: Any, robot: Any) -> PolishingTask:
+    """The env's task from ``task=``: a :class:`PolishingTask`, a dict of its fields or None
+    (None, or a dict without ``table_point``, takes the robot's table point).
 
     :raises TypeError: for another type or an unknown field.
     :raises ValueError: for a field out of range, or a table point or tip radius other than
         the scene's (the scene's table and tool are fixed).
     """
+    table_point = tuple(float(v) for v in robot.table_point)
     if value is None:
-        return PolishingTask()
+        return PolishingTask(table_point=table_point)
+    if isinstance(value, dict) and "table_point" not in value:
+        value = {**value, "table_point": table_point}
     return dataclass_from_fields("task", value, PolishingTask)
+
+
+def _load_env_robot(robot: Any, variant: Any, locked_joints: Any) -> Any:
+    """The env's robot from ``robot=``, ``robot_variant=`` and ``locked_joints=`` (the last two
+    are the iiwa's options; None takes the registry entry's).
+
+    :raises ValueError: for an unknown robot (listing the robots, and pointing an inertial
+        variant name to ``robot_variant``), an unknown variant (listing the variants, and
+        pointing a robot name to ``robot``), or iiwa options given for another arm.
+    """
+    if not isinstance(robot, str) or robot not in ROBOTS:
+        hint = (f" ({robot!r} is an inertial variant of the iiwa: pass robot_variant={robot!r})"
+                if isinstance(robot, str) and robot in ROBOT_VARIANTS else "")
+        raise ValueError(f"robot must be one of {robot_choices()}, got {robot!r}{hint}")
+    options = {k: v for k, v in (("variant", variant), ("locked_joints", locked_joints))
+               if v is not None}
+    if not isinstance(ROBOTS[robot], IiwaArm):
+        if options:
+            given = ", ".join(("robot_variant" if k == "variant" else k) for k in options)
+            raise ValueError(f"{given} only apply to the hand-written iiwa (robot='iiwa14'); "
+                             f"robot={robot!r} takes none (leave them None)")
+        return load_robot(robot)
+    if variant is not None and variant not in ROBOT_VARIANTS:
+        hint = (f" ({variant!r} is a robot: pass robot={variant!r})"
+                if isinstance(variant, str) and variant in ROBOTS else "")
+        raise ValueError(
+            f"robot_variant must be one of {sorted(ROBOT_VARIANTS)}, got {variant!r}{hint}")
+    try:
+        return load_robot(robot, **options)
+    except (TypeError, ValueError) as err:
+        raise _renamed(err, "variant", "robot_variant") from None
+
+
+def _robot_plant_parameters(robot: str, sensing: Any, actuation: Any, torque_control: Any,
+                            parameters: dict[str, Any]) -> dict[str, Any]:
+    """The plant parameters for :func:`plant_config`: the robot entry's ``plant_defaults``
+    (except those of a config given whole), then the env's own arguments that are not None."""
+    given = {"sensing": sensing, "actuation": actuation, "torque_control": torque_control}
+    defaults = dict(getattr(ROBOTS[robot], "plant_defaults", {}))
+    unknown = sorted(set(defaults) - set(PLANT_PARAMETERS))
+    if unknown:
+        raise TypeError(f"plant_defaults of robot {robot!r} has unknown plant parameters "
+                        f"{unknown}; allowed: {list(PLANT_PARAMETERS)}")
+    merged = {k: v for k, v in defaults.items() if given[PLANT_PARAMETERS[k]] is None}
+    merged.update({k: v for k, v in parameters.items() if v is not None or k not in merged})
+    return merged
 
 
 def _stiffness_jump(scene: Any) -> StiffnessJump | None:

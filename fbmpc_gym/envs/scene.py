@@ -1,8 +1,9 @@
-"""The polishing scene: the robot of :mod:`fbmpc_gym.robot`, a tiltable table and the contact model.
+"""The polishing scene: a robot of :mod:`fbmpc_gym.robots`, a tiltable table and the contact model.
 
-The scene is assembled with ``mujoco.MjSpec`` around :meth:`Robot.mujoco_spec` (the robot file
-stays robot-only so that Pinocchio can parse it). It adds a floor, a table whose top surface
-passes through ``table_point`` = (0.65, 0, 0.01) m, lights, a camera and the contact model.
+The scene is assembled with ``mujoco.MjSpec`` around the robot's ``mujoco_spec()`` (the robot
+file stays robot-only so that Pinocchio can parse it). It adds a floor, a table whose top
+surface passes through the robot's ``table_point`` (the iiwa's: (0.65, 0, 0.01) m), lights, a
+camera and the contact model.
 The table tilt θ (a rotation about world x through ``table_point``, positive by the right-hand
 rule) is applied to the compiled model by :func:`set_table_tilt`, which edits
 ``model.body_quat`` of the static ``table`` body: no recompilation per reset.
@@ -50,7 +51,6 @@ from typing import Literal
 import mujoco
 import numpy as np
 
-from fbmpc_gym.envs.task import TABLE_POINT_M
 from fbmpc_gym.robot import CONTACT_FRAME, FT_SENSOR_SITE, TIP_GEOM, TIP_RADIUS_M, TOOL_BODY, Robot
 
 __all__ = [
@@ -232,7 +232,8 @@ def build_scene(
 ) -> Scene:
     """Assemble and compile the polishing scene.
 
-    :param robot: the robot (:func:`fbmpc_gym.robot.load_robot`).
+    :param robot: the robot (:func:`fbmpc_gym.robots.load_robot`); its ``table_point`` (m)
+        places the table.
     :param contact: ``"viscoelastic"`` (compliant tip, default) or ``"mujoco_soft"``.
     :param params: contact parameters (defaults: K = 1e4 N/m, B = 1e2 N·s/m, μ = 0.5).
     :return: a :class:`Scene` with the table untilted.
@@ -259,7 +260,7 @@ def build_scene(
         name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2.0, 2.0, 0.05],
         pos=[0.0, 0.0, -0.3], rgba=[0.85, 0.85, 0.85, 1.0], contype=0, conaffinity=2,
     )
-    table_point = np.array(TABLE_POINT_M)
+    table_point = np.array(robot.table_point, dtype=float)
     table = world.add_body(name=TABLE_BODY, pos=table_point.tolist(), quat=[1.0, 0.0, 0.0, 0.0])
     table.add_geom(
         name=TABLE_GEOM, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(TABLE_HALF_SIZE_M),

@@ -46,7 +46,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from fbmpc_gym.robot import TIP_RADIUS_M
+from fbmpc_gym.robot import TABLE_POINT_M, TIP_RADIUS_M
 from fbmpc_gym.validation import check_choice, check_real
 
 __all__ = ["FORCE_PROFILES", "Phase", "PolishingTask", "Reference", "References"]
@@ -59,11 +59,6 @@ REFERENCE_BLOCK = 250
 scalar evaluation costs several µs, a vectorised block about 0.5 µs per instant)."""
 REFERENCE_CACHE_SIZE = 100_000
 """Most cached entries per task (200 s of 2 ms control steps); a full cache starts over."""
-
-
-TABLE_POINT_M: tuple[float, float, float] = (0.65, 0.0, 0.01)
-"""The point of the table surface the scene places the table at and the tilt axis passes
-through, m (world)."""
 
 
 class Reference(NamedTuple):
@@ -122,7 +117,8 @@ class PolishingTask:
     """
 
     table_point: tuple[float, float, float] = TABLE_POINT_M
-    """A point of the table surface, m (world); the tilt axis passes through it."""
+    """A point of the table surface, m (world); the tilt axis passes through it. The default
+    is the iiwa's; the env's default task takes its robot's (``robot.table_point``)."""
     tip_radius: float = TIP_RADIUS_M
     """Radius of the tool's ball tip, m: the contact frame sits this far above the surface."""
     reach_end: float = 0.5
