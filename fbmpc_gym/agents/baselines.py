@@ -56,6 +56,7 @@ from fbmpc_gym.agents.costs import ROTATION_REFERENCE
 from fbmpc_gym.agents.policy import BatchedPolicy
 from fbmpc_gym.envs.task import PolishingTask
 from fbmpc_gym.robot import Robot
+from fbmpc_gym.robots import torque_scale
 
 __all__ = ["ImpedanceGains", "ImpedanceController"]
 
@@ -63,7 +64,10 @@ __all__ = ["ImpedanceGains", "ImpedanceController"]
 @dataclasses.dataclass(frozen=True)
 class ImpedanceGains:
     """Gains of the Cartesian impedance baseline (SI units); defaults tuned for the paper
-    preset (see the module docstring)."""
+    preset on the iiwa (see the module docstring). On another arm the joint-space gains
+    (``posture_stiffness``, ``joint_damping``) are multiplied per joint by the arm's torque
+    scale (:func:`fbmpc_gym.robots.torque_scale`, 1 on the iiwa); the Cartesian ones are the
+    task's and stay."""
 
     stiffness_xy: float = 6000.0
     """Translational stiffness along world x and y, N/m."""
@@ -125,6 +129,11 @@ class ImpedanceController(BatchedPolicy):
         self.frame_id = self.model.getFrameId("contact")
         self.nq = self.model.nq
         self.q_posture = np.asarray(robot.q0, dtype=float)[: self.nq]
+        scale = torque_scale(robot)
+        self.posture_gain = self.gains.posture_stiffness * scale
+        """Kq per joint, N·m/rad: ``gains.posture_stiffness`` times the torque scale."""
+        self.joint_damping = self.gains.joint_damping * scale
+        """D_joint per joint, N·m·s/rad: ``gains.joint_damping`` times the torque scale."""
         self.torque_limits = (
             robot.torque_limits if torque_limits is None else np.asarray(torque_limits, float)
         )
@@ -184,7 +193,7 @@ class ImpedanceController(BatchedPolicy):
         tau = (
             pin.computeGeneralizedGravity(model, data, q)
             + jacobian.T @ np.concatenate([force, moment])
-            + g.posture_stiffness * (self.q_posture - q)
-            - g.joint_damping * dq
+            + self.posture_gain * (self.q_posture - q)
+            - self.joint_damping * dq
         )
         return np.clip(tau, -self.torque_limits, self.torque_limits)

@@ -62,7 +62,8 @@ from fbmpc_gym.agents.reach import REACH_PROFILES, ReachProfile, ReachReference
 from fbmpc_gym.agents.solver import GaussNewtonSQP, SolverStats, SQPOptions, all_finite, shift_trajectory
 from fbmpc_gym.agents.symbolic import SymbolicRobot
 from fbmpc_gym.envs.task import Phase, PolishingTask
-from fbmpc_gym.robot import ALL_JOINTS, Robot
+from fbmpc_gym.robot import Robot
+from fbmpc_gym.robots import per_joint, torque_scale
 
 __all__ = [
     "MPCWeights",
@@ -83,15 +84,18 @@ class MPCWeights:
     The defaults here are the reference implementation's classical values; each
     controller's subclass holds its tuned values.
 
-    Crocoddyl's convention: a term costs c·½Σ(Qᵢrᵢ)², running terms times Δt. Per-joint
-    tuples have 7 entries (A1..A7); a robot with locked joints uses the active ones.
+    Crocoddyl's convention: a term costs c·½Σ(Qᵢrᵢ)², running terms times Δt. A per-joint
+    field is one number (every joint), one number per joint of the arm, or 7 numbers for the
+    reference joints (:func:`fbmpc_gym.robots.per_joint`). The torque terms (N·m) are weighed
+    by 1/sᵢ on every arm, sᵢ the arm's torque scale (:func:`fbmpc_gym.robots.torque_scale`,
+    1 on the iiwa), so that the weights tuned on the iiwa carry over.
     """
 
     posture: float = 0.02
     """c₁ of the joint-state regularisation (q − q̄ and dq)."""
-    posture_q: tuple[float, ...] = (20.0, 20.0, 20.0, 10.0, 10.0, 10.0, 10.0)
-    """Q₁ per joint on q − q̄."""
-    posture_dq: tuple[float, ...] = (2.0,) * 7
+    posture_q: float | tuple[float, ...] = (20.0, 20.0, 20.0, 10.0, 10.0, 10.0, 10.0)
+    """Q₁ per joint on q − q̄ (here per reference joint: the reference implementation's)."""
+    posture_dq: float | tuple[float, ...] = 2.0
     """Q₂ per joint on dq (same c₁, as in the reference's state regularisation)."""
     torque: float = 1e-4
     """c₃ of tau − τg(q, λ)."""
@@ -121,10 +125,12 @@ class MPCWeights:
     """c of the formulation's extra term: c_w (Eq. 28) or c_λ (Eq. 29)."""
 
     def __post_init__(self) -> None:
-        check_nonnegative_fields(self, skip=("track_z_in_contact",))
         for name in ("posture_q", "posture_dq"):
-            if len(getattr(self, name)) != len(ALL_JOINTS):
-                raise ValueError(f"{name} must have {len(ALL_JOINTS)} entries (A1..A7)")
+            value = getattr(self, name)
+            if not isinstance(value, (int, float, tuple)) or value == ():
+                raise TypeError(f"{name} must be a number or a non-empty tuple of numbers (one "
+                                f"per joint), got {value!r}")
+        check_nonnegative_fields(self, skip=("track_z_in_contact",))
 
 
 # The shipped values are the best trials of benchmarks/tune.py (Optuna, the same budget for
@@ -137,7 +143,7 @@ class MPCWeights:
 class ClassicalWeights(MPCWeights):
     """Classical MPC weights (docs/tuning.md): tuned, and x, y only in contact like the others."""
 
-    posture_q: tuple[float, ...] = (1.0,) * 7
+    posture_q: float | tuple[float, ...] = 1.0
     torque: float = 1.28e-5
     rotation: float = 2870.0
     translation_contact: float = 200.0
@@ -152,7 +158,7 @@ class ClassicalWeights(MPCWeights):
 class TorqueFeedbackWeights(MPCWeights):
     """Torque-feedback MPC weights (docs/tuning.md)."""
 
-    posture_q: tuple[float, ...] = (1.0,) * 7
+    posture_q: float | tuple[float, ...] = 1.0
     torque: float = 1.05e-5
     rotation: float = 2260.0
     translation_contact: float = 200.0
@@ -168,7 +174,7 @@ class TorqueFeedbackWeights(MPCWeights):
 class ForceFeedbackWeights(MPCWeights):
     """Force-feedback MPC weights (docs/tuning.md): force terminal 0.05, translation contact 50."""
 
-    posture_q: tuple[float, ...] = (1.0,) * 7
+    posture_q: float | tuple[float, ...] = 1.0
     torque: float = 1.43e-5
     rotation: float = 309.0
     force: float = 0.16
@@ -328,7 +334,10 @@ class MPCAgent(BatchedPolicy):
         self.stage_model = PolishingStageModel(self.dynamics)
         self.problem = OptimalControlProblem(self.stage_model, horizon)
         self.solver = GaussNewtonSQP(self.problem, solver_options or SQPOptions())
-        self._joint_index = [ALL_JOINTS.index(j) for j in robot.joint_names]
+        # The per-joint weights on this arm; torque residuals in units of its torque scale.
+        self._posture_q = per_joint(robot, "weights.posture_q", self.weights.posture_q)
+        self._posture_dq = per_joint(robot, "weights.posture_dq", self.weights.posture_dq)
+        self._torque_weight_scale = 1.0 / torque_scale(robot)
         self._templates = self._weight_templates()
         # indexed by (phase, node): the templates of every phase in one array
         self._template_table = np.stack([self._templates[phase] for phase in sorted(Phase)])
@@ -413,7 +422,7 @@ class MPCAgent(BatchedPolicy):
         w = self.weights
         layout = self.stage_model.layout
         q_ref = self.robot.q0
-        sel = self._joint_index
+        torque_scale = self._torque_weight_scale
         templates = {}
         for phase in Phase:
             rows = np.zeros((self.horizon + 1, layout.size))
@@ -428,9 +437,9 @@ class MPCAgent(BatchedPolicy):
                 row = rows[k]
                 row[layout["q_ref"]] = q_ref
                 row[layout["R_ref"]] = _ROTATION_REFERENCE_PARAMETER
-                row[layout["w_posture"]] = root(w.posture) * np.array(w.posture_q)[sel]
-                row[layout["w_velocity_q"]] = root(w.posture) * np.array(w.posture_dq)[sel]
-                row[layout["w_torque"]] = 0.0 if terminal else root(w.torque)
+                row[layout["w_posture"]] = root(w.posture) * self._posture_q
+                row[layout["w_velocity_q"]] = root(w.posture) * self._posture_dq
+                row[layout["w_torque"]] = 0.0 if terminal else root(w.torque) * torque_scale
                 if phase == Phase.REACH:
                     c_translation = w.translation_terminal if terminal else w.translation_reach
                 elif phase == Phase.APPROACH:
@@ -446,8 +455,11 @@ class MPCAgent(BatchedPolicy):
                 row[layout["w_rotation"]] = root(w.rotation)
                 c_force = w.force_terminal if terminal else w.force
                 row[layout["w_force"]] = root(c_force) if contact else 0.0
-                if layout["w_extra"].stop > layout["w_extra"].start:
-                    row[layout["w_extra"]] = 0.0 if terminal else root(w.extra)
+                extra = layout["w_extra"]
+                if isinstance(self.dynamics, DynamicsLowPassActuation):  # w − τg, N·m
+                    row[extra] = 0.0 if terminal else root(w.extra) * torque_scale
+                elif extra.stop > extra.start:
+                    row[extra] = 0.0 if terminal else root(w.extra)
             templates[phase] = rows
         return templates
 

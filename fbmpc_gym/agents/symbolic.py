@@ -25,7 +25,8 @@ f          (3,)         N         force applied to the robot at the frame origin
 =========  ===========  ========  ============================================================
 
 Spatial vectors are (linear; angular), as in Pinocchio. Joint damping is part of the model
-here (h includes ``damping * dq``), unlike in Pinocchio's ABA/RNEA.
+here (h includes ``damping * dq``), unlike in Pinocchio's ABA/RNEA; the armature (reflected
+rotor inertia, ``model.armature``, kg·m²) is, as in Pinocchio's: M includes diag(armature).
 """
 
 from __future__ import annotations
@@ -163,6 +164,9 @@ class SymbolicRobot:
         """Gravity acceleration (m/s², world), shape (3,)."""
         self.damping = np.asarray(model.damping, dtype=float).copy()
         """Joint viscous damping (N·m·s/rad), shape (n,)."""
+        self.armature = np.asarray(model.armature, dtype=float).copy()
+        """Joint armature (reflected rotor inertia, kg·m²), shape (n,); a zero entry adds no
+        term to the expressions."""
         self.motion_subspace = [np.concatenate([np.zeros(3), axis]) for axis in self._axes]
         self._drift_function: ca.Function | None = None
 
@@ -272,6 +276,8 @@ class SymbolicRobot:
         tau = [None] * self.nq
         for i in reversed(range(self.nq)):
             tau[i] = ca.dot(ca.DM(self.motion_subspace[i]), forces[i])
+            if self.armature[i] != 0.0:
+                tau[i] = tau[i] + float(self.armature[i]) * ddq[i]
             parent = self._parents[i] - 1
             if parent >= 0:
                 forces[parent] = forces[parent] + transforms[i].T @ forces[i]
@@ -325,6 +331,8 @@ class SymbolicRobot:
             inertia = articulated_inertias[i]
             u_vectors[i] = inertia @ s
             d_scalars[i] = ca.dot(s, u_vectors[i])
+            if self.armature[i] != 0.0:
+                d_scalars[i] = d_scalars[i] + float(self.armature[i])
             u_scalars[i] = tau[i] - ca.dot(s, bias_forces[i])
             parent = self._parents[i] - 1
             if parent >= 0:
