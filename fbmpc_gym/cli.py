@@ -11,6 +11,8 @@ Usage::
     fbmpc experiment horizon --quick --out results/horizon
     fbmpc train --algo sac --state-variant force --timesteps 60000 --seed 0 --out runs/sac
     fbmpc study --controllers force,impedance,sac:runs/sac --pid on --tilts 0 --seeds 1 --out results/rl
+    fbmpc study --robots panda,ur5 --controllers force --pid on --tilts 0 --seeds 1 --out results/arms
+    fbmpc episode --robot ur5 --controller force --tilt 0 --out results/ur5
 
 ``study`` is resumable: runs saved in ``--out`` are skipped. It prints the tables (paper
 layout, ours beside the paper's values) and writes them as markdown, CSV and JSON, plus the
@@ -140,6 +142,10 @@ def build_parser() -> argparse.ArgumentParser:
     study = sub.add_parser("study", help="run (or resume) a batch study and print Tables II-IV")
     study.add_argument("--controllers", default=",".join(MPC_CONTROLLERS),
                        help="comma-separated controllers: " + forms + "; default %(default)s")
+    study.add_argument("--robots", default="iiwa14",
+                       help="comma-separated robots, a grid dimension (fbmpc_gym.robots.ROBOTS: "
+                            "iiwa14, panda, ur3, ur5, ur10, xarm7, z1 or a registered one); "
+                            "default %(default)s")
     study.add_argument("--pid", default="both", help="low-level torque PID: on, off or both (default)")
     study.add_argument("--tilts", default="6,4,2,0,-2,-4,-6",
                        help=f"comma-separated table tilts in deg, each in [-{MAX_TILT_DEG:g}, "
@@ -168,6 +174,8 @@ def build_parser() -> argparse.ArgumentParser:
     episode = sub.add_parser("episode", help="run one episode: figures, or a video with --video")
     episode.add_argument("--controller", default="force",
                          help="the controller (default %(default)s): " + forms)
+    episode.add_argument("--robot", default="iiwa14",
+                         help="the robot (a key of fbmpc_gym.robots.ROBOTS; default %(default)s)")
     episode.add_argument("--tilt", type=float, default=4.0, help="table tilt, deg (default 4)")
     episode.add_argument("--seed", type=int, default=0, help="env.reset seed (default 0)")
     episode.add_argument("--pid", default="on", help="low-level torque PID: on (default) or off")
@@ -224,6 +232,7 @@ def _study(args: argparse.Namespace) -> int:
     config = StudyConfig(
         out_dir=args.out,
         controllers=_csv(args.controllers),
+        robots=StudyConfig.parse_robots(args.robots),
         pid=StudyConfig.parse_pid(args.pid),
         tilts=StudyConfig.parse_tilts(args.tilts),
         seeds=StudyConfig.parse_seeds(args.seeds),
@@ -242,7 +251,8 @@ def _study(args: argparse.Namespace) -> int:
         resolve_controller(name)
     _output_dir(args.out, "--out")
     command = "fbmpc study " + " ".join(
-        f"--{k} {v}" for k, v in (("controllers", args.controllers), ("pid", args.pid),
+        f"--{k} {v}" for k, v in (("robots", None if args.robots == "iiwa14" else args.robots),
+                                  ("controllers", args.controllers), ("pid", args.pid),
                                   ("tilts", args.tilts), ("seeds", args.seeds), ("preset", args.preset),
                                   ("contact", args.contact)) if v is not None
     )
@@ -277,12 +287,19 @@ def _episode(args: argparse.Namespace) -> int:
     pid = args.pid == "on"
     _allow_pickle(args)
     spec = resolve_controller(args.controller)
+    from fbmpc_gym.robots import robot_choices  # noqa: PLC0415
+
+    check_choice("--robot", args.robot, robot_choices())
+    if args.robot != "iiwa14":
+        import dataclasses  # noqa: PLC0415
+
+        spec = dataclasses.replace(spec, env_kwargs=(*spec.env_kwargs, ("robot", args.robot)))
     if args.video:
         _output_file(args.video, "--video")
     else:
         _output_dir(args.out, "--out")
     metrics_config = MetricsConfig(smoothing_window=args.smoothing)
-    key = RunKey(args.controller, pid, float(args.tilt), args.seed)
+    key = RunKey(args.controller, pid, float(args.tilt), args.seed, args.robot)
     options = {"tilt_deg": float(args.tilt)}
     if args.video:
         from fbmpc_gym.evaluation.video import record_video, split_video_height  # noqa: PLC0415

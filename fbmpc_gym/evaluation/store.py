@@ -18,10 +18,13 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping
 
 from fbmpc_gym.evaluation.episodes import EpisodeResult, json_safe
+from fbmpc_gym.robots import REFERENCE_ROBOT
 
 __all__ = [
     "RUNS_DIR",
     "RECORD_KEYS",
+    "DEFAULT_ROBOT",
+    "record_robot",
     "RunKey",
     "write_json",
     "read_records",
@@ -31,6 +34,14 @@ __all__ = [
 
 RUNS_DIR = "runs"
 """Subdirectory of a study directory that holds one ``.json`` (and ``.npz``) per run."""
+DEFAULT_ROBOT = REFERENCE_ROBOT
+"""The robot of a run record without a ``robot`` entry (saved before robots were a grid
+dimension: those studies ran the iiwa)."""
+
+
+def record_robot(record: Mapping[str, Any]) -> str:
+    """The robot of a run record: its ``robot`` entry, :data:`DEFAULT_ROBOT` without one."""
+    return str(record.get("robot") or DEFAULT_ROBOT)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,32 +56,43 @@ class RunKey:
     """Table tilt, deg."""
     seed: int
     """Seed of ``env.reset``."""
+    robot: str = DEFAULT_ROBOT
+    """Robot name (a key of :data:`fbmpc_gym.robots.ROBOTS`)."""
 
     @classmethod
     def from_record(cls, record: Mapping[str, Any]) -> "RunKey":
-        """The key of a saved run record (JSON gives the fields as plain numbers).
+        """The key of a saved run record (JSON gives the fields as plain numbers); a record
+        without ``robot`` ran the iiwa (:data:`DEFAULT_ROBOT`).
 
-        :raises KeyError: if the record lacks one of :data:`RECORD_KEYS`.
+        :raises KeyError: if the record lacks one of :data:`RECORD_KEYS` (``robot`` aside).
         """
         return cls(str(record["controller"]), bool(record["pid"]), float(record["tilt_deg"]),
-                   int(record["seed"]))
+                   int(record["seed"]), record_robot(record))
 
     @property
     def stem(self) -> str:
-        """File name of the run without extension, e.g. ``force_pid-on_tilt+4.0_seed003``."""
-        safe = re.sub(r"[^A-Za-z0-9.-]+", "-", self.controller).strip("-")
-        if safe != self.controller:
-            # names that differ only in their unsafe characters must not share a file
-            safe += "-" + hashlib.sha1(self.controller.encode()).hexdigest()[:6]
-        return f"{safe}_pid-{'on' if self.pid else 'off'}_tilt{self.tilt_deg:+.1f}_seed{self.seed:03d}"
+        """File name of the run without extension, e.g. ``force_pid-on_tilt+4.0_seed003``
+        (the iiwa's, as before robots were a grid dimension) or
+        ``panda_force_pid-on_tilt+4.0_seed003``."""
+        stem = ""
+        for name in ((self.robot,) if self.robot != DEFAULT_ROBOT else ()) + (self.controller,):
+            safe = re.sub(r"[^A-Za-z0-9.-]+", "-", name).strip("-")
+            if safe != name:
+                # names that differ only in their unsafe characters must not share a file
+                safe += "-" + hashlib.sha1(name.encode()).hexdigest()[:6]
+            stem += safe + "_"
+        return f"{stem}pid-{'on' if self.pid else 'off'}_tilt{self.tilt_deg:+.1f}_seed{self.seed:03d}"
 
     def as_dict(self) -> dict[str, Any]:
         """The key as a JSON-ready dict."""
         return dataclasses.asdict(self)
 
     def label(self) -> str:
-        """Short human label, e.g. ``force pid-on +4° s3``."""
-        return f"{self.controller} pid-{'on' if self.pid else 'off'} {self.tilt_deg:+g}° s{self.seed}"
+        """Short human label, e.g. ``force pid-on +4° s3`` (``panda force pid-on +4° s3`` on
+        another robot than the iiwa)."""
+        robot = "" if self.robot == DEFAULT_ROBOT else f"{self.robot} "
+        return (f"{robot}{self.controller} pid-{'on' if self.pid else 'off'} "
+                f"{self.tilt_deg:+g}° s{self.seed}")
 
     def record_path(self, out_dir: str | os.PathLike) -> Path:
         """The run's record file in the study directory ``out_dir``."""
@@ -78,7 +100,9 @@ class RunKey:
 
 
 RECORD_KEYS: tuple[str, ...] = tuple(field.name for field in dataclasses.fields(RunKey))
-"""The entries every run record has: the fields of :class:`RunKey`."""
+"""The fields of :class:`RunKey`: the entries of a run record (``robot`` may be missing from
+records saved before it existed)."""
+_REQUIRED_KEYS = tuple(k for k in RECORD_KEYS if k != "robot")
 
 
 def write_json(path: str | os.PathLike, data: Any) -> None:
@@ -107,7 +131,8 @@ def read_records(out_dir: str | os.PathLike) -> tuple[list[dict[str, Any]], list
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             skipped.append((path, f"not valid JSON ({exc})"))
             continue
-        missing = [k for k in RECORD_KEYS if k not in record] if isinstance(record, dict) else list(RECORD_KEYS)
+        missing = ([k for k in _REQUIRED_KEYS if k not in record] if isinstance(record, dict)
+                   else list(_REQUIRED_KEYS))
         if missing:
             skipped.append((path, f"not a run record (no {', '.join(missing)})"))
             continue
@@ -126,8 +151,10 @@ def load_records(out_dir: str | os.PathLike) -> list[dict[str, Any]]:
 
 def iter_run_results(out_dir: str | os.PathLike, records: Iterable[Mapping[str, Any]]
                      ) -> Iterator[tuple[Mapping[str, Any], EpisodeResult]]:
-    """Load the saved series of ``records`` (skipping runs without an npz file)."""
+    """Load the saved series of ``records`` (skipping runs without an npz file); a record's
+    ``"stem"`` entry, if any, names its files (a record relabelled for a figure)."""
     for r in records:
-        path = RunKey.from_record(r).record_path(out_dir)
+        stem = r.get("stem") or RunKey.from_record(r).stem
+        path = Path(out_dir) / RUNS_DIR / f"{stem}.json"
         if path.with_suffix(".npz").exists():
             yield r, EpisodeResult.load(path)

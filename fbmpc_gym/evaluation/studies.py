@@ -1,8 +1,9 @@
 """The study runner: the paper's simulation study (Section VI-C) as one call.
 
-A study is the grid controllers × PID settings × tilts × seeds. Run (controller, pid, tilt,
-seed) resets its env with ``reset(seed=seed, options={"tilt_deg": tilt})``, so every
-controller sees the same actuation-bias draw for a given seed. Each run is saved as it
+A study is the grid robots × controllers × PID settings × tilts × seeds (one robot, the iiwa,
+by default). Run (robot, controller, pid, tilt, seed) resets its env with ``reset(seed=seed,
+options={"tilt_deg": tilt})``, so every controller sees the same actuation-bias draw for a
+given seed. A robot other than the iiwa reaches the env as its ``robot=`` argument. Each run is saved as it
 finishes (the run store, :mod:`fbmpc_gym.evaluation.store`); a study started again on the same
 directory skips the saved runs. A failed run is saved with its reason and left out of the
 aggregate; nothing a run does can abort the study.
@@ -53,15 +54,18 @@ from fbmpc_gym.evaluation.registry import (
     resolve_controller,
 )
 from fbmpc_gym.evaluation.store import (
+    DEFAULT_ROBOT,
     RECORD_KEYS,
     RUNS_DIR,
     RunKey,
     iter_run_results,
+    record_robot,
     load_records,
     read_records,
     write_json,
 )
 from fbmpc_gym.evaluation.tables import StudyTable, aggregate, sort_records, write_table_files
+from fbmpc_gym.robots import robot_choices
 from fbmpc_gym.validation import check_choice, check_int, check_tilt
 
 # The names of the split-off registry and store stay importable from here.
@@ -83,6 +87,8 @@ class StudyConfig:
     controllers: tuple[str, ...] = MPC_CONTROLLERS
     """Controller names (registry keys, or keys of the ``specs`` passed to :func:`run_study`);
     default the MPC formulations."""
+    robots: tuple[str, ...] = (DEFAULT_ROBOT,)
+    """Robots (keys of :data:`fbmpc_gym.robots.ROBOTS`); default the iiwa alone."""
     pid: tuple[bool, ...] = (False, True)
     """Low-level torque PID settings to run: (False,), (True,) or (False, True)."""
     tilts: tuple[float, ...] = (6.0, 4.0, 2.0, 0.0, -2.0, -4.0, -6.0)
@@ -124,6 +130,12 @@ class StudyConfig:
             raise ValueError(f"controllers must be a non-empty tuple of names, got {self.controllers!r}")
         if len(set(self.controllers)) != len(self.controllers):
             raise ValueError(f"controllers must not repeat, got {self.controllers!r}")
+        if isinstance(self.robots, str) or not self.robots:
+            raise ValueError(f"robots must be a non-empty tuple of robot names, got {self.robots!r}")
+        for robot in self.robots:
+            check_choice("robots", robot, robot_choices())
+        if len(set(self.robots)) != len(self.robots):
+            raise ValueError(f"robots must not repeat, got {self.robots!r}")
         if not self.pid or not set(self.pid) <= {True, False} or len(set(self.pid)) != len(self.pid):
             raise ValueError(
                 f"pid must be (False,), (True,) or (False, True) (--pid off|on|both), got {self.pid!r}"
@@ -155,7 +167,8 @@ class StudyConfig:
     @property
     def n_runs(self) -> int:
         """Number of runs of the grid."""
-        return len(self.controllers) * len(self.pid) * len(self.tilts) * len(self.seeds)
+        return (len(self.robots) * len(self.controllers) * len(self.pid) * len(self.tilts)
+                * len(self.seeds))
 
     def fingerprint(self) -> dict[str, Any]:
         """What a saved run must share with this study to be reused on resume (``contact``
@@ -171,11 +184,25 @@ class StudyConfig:
         return fingerprint
 
     def keys(self) -> list["RunKey"]:
-        """The runs of the grid, ordered by controller, PID setting, tilt and seed."""
+        """The runs of the grid, ordered by robot, controller, PID setting, tilt and seed."""
         return [
-            RunKey(c, p, float(t), s)
+            RunKey(c, p, float(t), s, r) for r in self.robots
             for c in self.controllers for p in self.pid for t in self.tilts for s in self.seeds
         ]
+
+    @staticmethod
+    def parse_robots(text: str) -> tuple[str, ...]:
+        """``"panda,ur5"`` -> ("panda", "ur5"), each a registered robot.
+
+        :raises ValueError: for an empty list or an unknown name (listing the robots).
+        """
+        robots = tuple(r.strip() for r in text.split(",") if r.strip())
+        if not robots:
+            raise ValueError(f"--robots must be comma-separated robot names like panda,ur5 "
+                             f"(robots: {robot_choices()}), got {text!r}")
+        for robot in robots:
+            check_choice("--robots", robot, robot_choices())
+        return robots
 
     @staticmethod
     def parse_pid(text: str) -> tuple[bool, ...]:
@@ -228,6 +255,15 @@ EnvFactory = Callable[[ControllerSpec, bool, StudyConfig], Any]
 
 def _default_env_factory(spec: ControllerSpec, pid: bool, config: StudyConfig) -> Any:
     return make_study_env(spec, pid, config.preset, config.env_id, contact=config.contact)
+
+
+def _spec_for(resolved: Mapping[str, ControllerSpec], key: RunKey) -> ControllerSpec:
+    """The controller of run ``key``, with the env argument ``robot=`` unless it is the iiwa
+    (so that the iiwa's studies build the same env as before)."""
+    spec = resolved[key.controller]
+    if key.robot == DEFAULT_ROBOT:
+        return spec
+    return dataclasses.replace(spec, env_kwargs=(*spec.env_kwargs, ("robot", key.robot)))
 
 
 # Per process: (spec, pid, preset, env_id, env_factory) -> (env, policy) or the exception.
@@ -407,7 +443,7 @@ def run_study(
         elif pending and config.workers == 1:
             try:
                 for key in pending:
-                    finished(_execute(key, resolved[key.controller], config, env_factory))
+                    finished(_execute(key, _spec_for(resolved, key), config, env_factory))
             finally:
                 _clear_cache()
         elif pending:
@@ -417,10 +453,10 @@ def run_study(
             bar.close()
 
     records = tuple(done[k.stem] for k in keys if k.stem in done)
-    table = aggregate(sort_records(records, config.controllers), title=title)
+    table = aggregate(sort_records(records, config.controllers, config.robots), title=title)
     wall = _time.perf_counter() - start
     n_failed = sum(1 for r in records if r.get("status") != "ok")
-    files = write_study_outputs(out, table, records, config.controllers)
+    files = write_study_outputs(out, table, records, config.controllers, config.robots)
     write_json(out / "last_invocation.json", {
         "new_runs": len(pending), "skipped_runs": n_skipped, "failed_runs": n_failed,
         "wall_time_s": wall, "workers": config.workers, **backend_info,
@@ -440,9 +476,9 @@ def _run_pool(pending: list[RunKey], resolved: Mapping[str, ControllerSpec], con
               env_factory: EnvFactory, finished: Callable[[dict[str, Any]], None]) -> None:
     # Build each controller once here first, so that workers find its compiled code in the
     # disk cache instead of compiling it concurrently. Failures are left to the workers.
-    for name in dict.fromkeys(k.controller for k in pending):
+    for key in {(k.robot, k.controller): k for k in pending}.values():
         try:
-            _env_and_policy(resolved[name], pending[0].pid, config, env_factory)
+            _env_and_policy(_spec_for(resolved, key), key.pid, config, env_factory)
         except Exception:  # noqa: BLE001
             pass
     _clear_cache()
@@ -455,7 +491,7 @@ def _run_pool(pending: list[RunKey], resolved: Mapping[str, ControllerSpec], con
             max_workers=min(config.workers, len(batch)), mp_context=context, initializer=_worker_init
         ) as pool:
             submitted = {
-                pool.submit(_execute, key, resolved[key.controller], config, env_factory): key
+                pool.submit(_execute, key, _spec_for(resolved, key), config, env_factory): key
                 for key in batch
             }
             for future in futures.as_completed(submitted):
@@ -516,7 +552,7 @@ def _run_ray(pending: list[RunKey], resolved: Mapping[str, ControllerSpec], conf
     then one task per run; a run whose worker died ``max_retries + 1`` times is saved failed."""
     # Workers may start in another directory: they get the absolute path.
     config = dataclasses.replace(config, out_dir=str(Path(config.out_dir).resolve()))
-    builds = list(dict.fromkeys((resolved[k.controller], k.pid) for k in pending))
+    builds = list(dict.fromkeys((_spec_for(resolved, k), k.pid) for k in pending))
 
     def lost(key: RunKey, reason: str) -> None:
         record = _saved_ok(key, config)
@@ -529,14 +565,15 @@ def _run_ray(pending: list[RunKey], resolved: Mapping[str, ControllerSpec], conf
         session.check_store(Path(config.out_dir) / RUNS_DIR)
         nodes = session.on_each_node(_warm_up, builds, config, env_factory)
         tasks = session.map_unordered(
-            _execute, pending, lambda key: (key, resolved[key.controller], config, env_factory),
+            _execute, pending, lambda key: (key, _spec_for(resolved, key), config, env_factory),
             lambda key, record: finished(record), lost, max_retries=config.max_retries,
         )
         return {"cpus": session.cpus(), "nodes": backends.summarise_nodes(nodes), "tasks": tasks}
 
 
 def write_study_outputs(out_dir: str | os.PathLike, table: StudyTable,
-                        records: Sequence[Mapping[str, Any]], controllers: Sequence[str]) -> list[str]:
+                        records: Sequence[Mapping[str, Any]], controllers: Sequence[str],
+                        robots: Sequence[str] = (DEFAULT_ROBOT,)) -> list[str]:
     """Write ``table.md|csv|json``, ``runs.csv`` and the study figures; return their paths."""
     out = Path(out_dir)
     files = write_table_files(out, "table", table)
@@ -547,11 +584,20 @@ def write_study_outputs(out_dir: str | os.PathLike, table: StudyTable,
                   "n_steps", "wall_time_s", "policy_failure_count"]
         writer = csv.DictWriter(handle, fieldnames=fields)
         writer.writeheader()
-        for r in sort_records(records, controllers):
+        for r in sort_records(records, controllers, robots):
             row = {k: r.get(k) for k in fields}
+            row["robot"] = record_robot(r)
             row.update({k: (r.get("metrics") or {}).get(k) for k in metric_names})
             writer.writerow({k: ("" if v is None else v) for k, v in row.items()})
     files.append(str(runs_csv))
+    robots_seen = list(dict.fromkeys(record_robot(r) for r in records))
+    if robots_seen and robots_seen != [DEFAULT_ROBOT]:
+        # the figures group by controller: one "robot/controller" each across robots
+        ordered = [r for r in robots if r in robots_seen] + [
+            r for r in robots_seen if r not in robots]
+        records = [{**r, "controller": f"{record_robot(r)}/{r['controller']}",
+                    "stem": RunKey.from_record(r).stem} for r in records]
+        controllers = [f"{robot}/{c}" for robot in ordered for c in controllers]
     files += [str(p) for p in plots.save_study_figures(out, records, controllers)]
     return files
 

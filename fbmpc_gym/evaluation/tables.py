@@ -1,6 +1,8 @@
 """Aggregate a study's runs into the paper's Tables II, III and IV (markdown, CSV, JSON).
 
-Per (controller, PID setting), over the runs that finished with status ok and have metrics:
+Per (robot, controller, PID setting), over the runs that finished with status ok and have
+metrics (a record without ``robot`` ran the iiwa; a study of the iiwa alone gives the tables
+it always gave, a study across arms one table by robot, controller and PID):
 
 * E_P, E_λ and E_τ: mean ± std over runs (population std, ``ddof=0``, so one run gives 0);
 * λ_max and t_break: maximum over runs (the paper's Eq. 34-35);
@@ -36,6 +38,7 @@ from fbmpc_gym.evaluation.metrics import (
     METRIC_UNITS,
 )
 from fbmpc_gym.evaluation.paper_values import PAPER_DELTAS, paper_value
+from fbmpc_gym.evaluation.store import DEFAULT_ROBOT, record_robot
 
 __all__ = [
     "MAX_METRICS",
@@ -83,6 +86,8 @@ class GroupSummary:
     """Metric name -> summary (empty if no run was ok)."""
     failures: tuple[str, ...] = ()
     """One line per failed run: its key and reason."""
+    robot: str = DEFAULT_ROBOT
+    """Robot name."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,6 +104,8 @@ class DeltaSummary:
     """Std of the paired differences over common (tilt, seed), None without pairs."""
     n_pairs: int
     """Number of (tilt, seed) pairs ok in both settings."""
+    robot: str = DEFAULT_ROBOT
+    """Robot name."""
 
 
 def _pid_label(pid: bool) -> str:
@@ -129,9 +136,15 @@ class StudyTable:
         """Controllers in order of appearance."""
         return list(dict.fromkeys(g.controller for g in self.groups))
 
-    def group(self, controller: str, pid: bool) -> GroupSummary | None:
-        """The group of ``controller`` with/without PID, or None."""
-        return next((g for g in self.groups if g.controller == controller and g.pid == pid), None)
+    @property
+    def robots(self) -> list[str]:
+        """Robots in order of appearance."""
+        return list(dict.fromkeys(g.robot for g in self.groups))
+
+    def group(self, controller: str, pid: bool, robot: str = DEFAULT_ROBOT) -> GroupSummary | None:
+        """The group of ``controller`` on ``robot`` with/without PID, or None."""
+        return next((g for g in self.groups if g.controller == controller and g.pid == pid
+                     and g.robot == robot), None)
 
     def _cell(self, group: GroupSummary | None, metric: str) -> str:
         if group is None or metric not in group.metrics:
@@ -156,11 +169,28 @@ class StudyTable:
             if any(m in g.metrics for g in self.groups if g.pid == pid)
         )
 
+    def _robots_markdown(self) -> list[str]:
+        """One table of every (robot, controller, PID) group: the paper's metrics (mean ± std,
+        λ_max and t_break by their max) and the runs ok / failed."""
+        header = ["robot", "controller", "PID"] + [
+            f"{METRIC_LABELS[m]} ({METRIC_UNITS[m]})" for m in METRIC_NAMES] + ["runs ok / failed"]
+        lines = ["### Across robots (E: mean ± std over runs; λ_max, t_break: max)", "",
+                 "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        for g in self.groups:
+            row = [g.robot, g.controller, "on" if g.pid else "off"]
+            row += [self._cell(g, m) for m in METRIC_NAMES]
+            row.append(f"{g.n_ok} / {g.n_failed}")
+            lines.append("| " + " | ".join(row) + " |")
+        return lines + [""]
+
     def to_markdown(self) -> str:
-        """Tables II/III (one per PID setting that ran) and IV, ours beside the paper's."""
+        """Tables II/III (one per PID setting that ran) and IV, ours beside the paper's; for
+        runs on other robots than the iiwa alone, one table across robots instead."""
         lines: list[str] = []
         if self.title:
             lines += [f"## {self.title}", ""]
+        if self.robots and self.robots != [DEFAULT_ROBOT]:
+            return self._summary_markdown(lines + self._robots_markdown())
         controllers = self.controllers
         names = {False: "Table II — without low-level torque PID",
                  True: "Table III — with low-level torque PID"}
@@ -202,6 +232,10 @@ class StudyTable:
                     row.append("—" if p is None else f"{_fmt(p[0])} ± {_fmt(p[1])}")
                 lines.append("| " + " | ".join(row) + " |")
             lines.append("")
+        return self._summary_markdown(lines)
+
+    def _summary_markdown(self, lines: list[str]) -> str:
+        """``lines`` and the closing summary: runs aggregated, failed and skipped runs."""
         n_failed = sum(g.n_failed for g in self.groups)
         unreadable = f"; unreadable run files skipped: {len(self.skipped_files)}" if self.skipped_files else ""
         lines.append(
@@ -216,7 +250,9 @@ class StudyTable:
         return "\n".join(lines) + "\n"
 
     def rows(self) -> list[dict[str, Any]]:
-        """Long-format rows (one per table, controller, metric): what :meth:`to_csv` writes."""
+        """Long-format rows (one per table, controller, metric): what :meth:`to_csv` writes;
+        with a ``robot`` entry when the runs are not the iiwa's alone (the iiwa's tables keep
+        their columns)."""
         out: list[dict[str, Any]] = []
         for g in self.groups:
             for metric in METRIC_NAMES + BEHAVIOUR_METRIC_NAMES:
@@ -226,6 +262,7 @@ class StudyTable:
                 paper = paper_value(g.controller, g.pid, metric)
                 out.append({
                     "table": "III" if g.pid else "II",
+                    "robot": g.robot,
                     "controller": g.controller,
                     "pid": "on" if g.pid else "off",
                     "metric": metric,
@@ -242,13 +279,17 @@ class StudyTable:
         for d in self.deltas:
             paper = PAPER_DELTAS.get(d.controller, {}).get(d.metric)
             out.append({
-                "table": "IV", "controller": d.controller, "pid": "off-on", "metric": d.metric,
+                "table": "IV", "robot": d.robot, "controller": d.controller, "pid": "off-on",
+                "metric": d.metric,
                 "symbol": "Δ" + METRIC_LABELS[d.metric], "unit": METRIC_UNITS[d.metric],
                 "aggregate": "mean difference", "value": d.mean, "std": d.std,
                 "paper_value": None if paper is None else paper[0],
                 "paper_std": None if paper is None else paper[1],
                 "n_ok": d.n_pairs, "n_failed": None,
             })
+        if self.robots == [DEFAULT_ROBOT]:
+            for row in out:
+                del row["robot"]
         return json_safe(out)
 
     def to_csv(self) -> str:
@@ -271,7 +312,9 @@ class StudyTable:
 
 
 def _run_label(record: Mapping[str, Any]) -> str:
+    robot = record_robot(record)
     return (
+        f"{'' if robot == DEFAULT_ROBOT else robot + ' '}"
         f"{record.get('controller')} pid-{'on' if record.get('pid') else 'off'} "
         f"tilt {record.get('tilt_deg')}° seed {record.get('seed')}"
     )
@@ -289,20 +332,22 @@ def aggregate(records: Iterable[Mapping[str, Any]], title: str = "",
     :return: the aggregate; groups in order of first appearance, PID off before on.
     """
     records = list(records)
-    order: list[tuple[str, bool]] = []
+    order: list[tuple[str, str, bool]] = []
     for r in records:
-        key = (str(r["controller"]), bool(r["pid"]))
+        key = (record_robot(r), str(r["controller"]), bool(r["pid"]))
         if key not in order:
             order.append(key)
-    controllers = list(dict.fromkeys(c for c, _ in order))
-    order = [(c, p) for c in controllers for p in (False, True) if (c, p) in order]
+    pairs_seen = list(dict.fromkeys((robot, c) for robot, c, _ in order))
+    order = [(robot, c, p) for robot, c in pairs_seen for p in (False, True)
+             if (robot, c, p) in order]
 
     def valid(r: Mapping[str, Any]) -> bool:
         return r.get("status") == "ok" and bool(r.get("metrics"))
 
     groups: list[GroupSummary] = []
-    for controller, pid in order:
-        members = [r for r in records if r["controller"] == controller and bool(r["pid"]) == pid]
+    for robot, controller, pid in order:
+        members = [r for r in records if r["controller"] == controller
+                   and bool(r["pid"]) == pid and record_robot(r) == robot]
         ok = [r for r in members if valid(r)]
         metrics: dict[str, MetricSummary] = {}
         for name in METRIC_NAMES + BEHAVIOUR_METRIC_NAMES:
@@ -319,14 +364,15 @@ def aggregate(records: Iterable[Mapping[str, Any]], title: str = "",
             f"{_run_label(r)}: {r.get('reason') or 'no metrics (episode ended before the circle phase)'}"
             for r in members if not valid(r)
         )
-        groups.append(GroupSummary(controller, pid, len(ok), len(members) - len(ok), metrics, failures))
+        groups.append(GroupSummary(controller, pid, len(ok), len(members) - len(ok), metrics,
+                                   failures, robot))
 
     deltas: list[DeltaSummary] = []
-    for controller in controllers:
-        off = {(r["tilt_deg"], r["seed"]): r for r in records
-               if r["controller"] == controller and not r["pid"] and valid(r)}
-        on = {(r["tilt_deg"], r["seed"]): r for r in records
-              if r["controller"] == controller and r["pid"] and valid(r)}
+    for robot, controller in pairs_seen:
+        runs = [r for r in records
+                if r["controller"] == controller and record_robot(r) == robot and valid(r)]
+        off = {(r["tilt_deg"], r["seed"]): r for r in runs if not r["pid"]}
+        on = {(r["tilt_deg"], r["seed"]): r for r in runs if r["pid"]}
         if not off or not on:
             continue
         pairs = sorted(set(off) & set(on), key=str)
@@ -335,17 +381,22 @@ def aggregate(records: Iterable[Mapping[str, Any]], title: str = "",
                          - np.mean([on[k]["metrics"][name] for k in on]))
             diffs = np.array([off[k]["metrics"][name] - on[k]["metrics"][name] for k in pairs])
             deltas.append(DeltaSummary(
-                controller, name, mean, float(diffs.std()) if diffs.size else None, len(pairs)
+                controller, name, mean, float(diffs.std()) if diffs.size else None, len(pairs),
+                robot,
             ))
     return StudyTable(tuple(groups), tuple(deltas), title, tuple(str(f) for f in skipped_files))
 
 
-def sort_records(records: Sequence[Mapping[str, Any]], controllers: Sequence[str]) -> list[Mapping[str, Any]]:
-    """Records sorted by controller (in ``controllers`` order), PID, tilt and seed."""
+def sort_records(records: Sequence[Mapping[str, Any]], controllers: Sequence[str],
+                 robots: Sequence[str] = ()) -> list[Mapping[str, Any]]:
+    """Records sorted by robot (in ``robots`` order, then the others by name), controller (in
+    ``controllers`` order), PID, tilt and seed."""
     rank = {c: i for i, c in enumerate(controllers)}
+    robot_rank = {r: i for i, r in enumerate(robots)}
     return sorted(
         records,
-        key=lambda r: (rank.get(r["controller"], len(rank)), bool(r["pid"]),
+        key=lambda r: (robot_rank.get(record_robot(r), len(robot_rank)), record_robot(r),
+                       rank.get(r["controller"], len(rank)), bool(r["pid"]),
                        -float(r["tilt_deg"]), int(r["seed"])),
     )
 
