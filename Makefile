@@ -62,9 +62,17 @@ $(BENCH_VENV)/.installed: Makefile benchmarks/oracle_models.cpp
 	$(BENCH_PY) benchmarks/crocoddyl_reference.py --self-check
 	touch $@
 
+# `make bench ROBOT=ur5`: the solve times on another registered arm (no oracle: it models the
+# iiwa only, so the oracle venv is not built).
+ROBOT ?= iiwa14
+ifeq ($(ROBOT),iiwa14)
 bench: $(VENV)/.installed $(BENCH_VENV)/.installed
 	$(PY) benchmarks/env_speed.py
 	$(PY) benchmarks/mpc_solve.py
+else
+bench: $(VENV)/.installed
+	$(PY) benchmarks/mpc_solve.py --robot $(ROBOT) --no-crocoddyl
+endif
 
 clean:
 	rm -rf $(VENV) build *.egg-info fbmpc_gym/envs/_step*.so

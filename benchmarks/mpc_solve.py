@@ -4,7 +4,9 @@ For each formulation (classical, torque, force) this runs one closed-loop episod
 polishing env (untilted table unless ``--tilt``, torque PID on, default noise) with the
 formulation's agent, and reports per solve: median, p95 and max wall time
 (``SolverStats.solve_time_s``) and mean SQP iterations. Goal on the project's 2-core machine:
-median <= 0.5 ms per solve.
+median <= 0.5 ms per solve on an arm of 7 controlled joints or more, <= 0.4 ms on one of 6 or
+fewer (the iiwa's 6 with A7 locked included). ``--robot NAME`` runs another registered arm
+(``fbmpc_gym.robots.ROBOTS``; ``make bench ROBOT=NAME``); the Crocoddyl oracle is the iiwa's only.
 
 For the classical formulation every solve is recorded as the solver got it (``recording.py``:
 the delay-predicted x0, the node parameters of t + delay, the agent's warm start) and, when the
@@ -30,6 +32,7 @@ Usage::
 
     .venv/bin/python benchmarks/mpc_solve.py                       # all three, 10 s episodes
     .venv/bin/python benchmarks/mpc_solve.py --duration 3 --formulations classical
+    .venv/bin/python benchmarks/mpc_solve.py --robot ur5 --formulations force
 
 Outputs go to ``--out-dir`` (default ``results/bench``): ``mpc_solve.json`` (the summary),
 ``classical_sequence.npz`` + ``classical_sequence.json`` (the oracle's input) and
@@ -55,6 +58,14 @@ BENCH_PYTHON = REPO / ".venv-bench" / "bin" / "python"
 ORACLE = REPO / "benchmarks" / "crocoddyl_reference.py"
 FORMULATIONS = ("classical", "torque", "force")
 MEDIAN_GOAL_S = 0.5e-3
+"""Median solve goal for 7 or more controlled joints, s."""
+MEDIAN_GOAL_6DOF_S = 0.4e-3
+"""Median solve goal for 6 or fewer controlled joints, s."""
+
+
+def median_goal(nq: int) -> float:
+    """The median solve-time goal (s) of an arm with ``nq`` controlled joints."""
+    return MEDIAN_GOAL_S if nq >= 7 else MEDIAN_GOAL_6DOF_S
 RATIO_GOAL = 1.0
 REPLAY_TOLERANCE = 1e-4
 """KKT tolerance of the timed equal-problem replay (both solvers, each its own KKT measure)."""
@@ -74,15 +85,17 @@ def _agent_class(formulation: str):
     ]
 
 
-def run_episode(formulation: str, duration: float, seed: int, tilt_deg: float = 0.0) -> dict:
-    """One closed-loop episode; per-solve statistics and the recorded solves."""
+def run_episode(formulation: str, duration: float, seed: int, tilt_deg: float = 0.0,
+                robot: str = "iiwa14") -> dict:
+    """One closed-loop episode on ``robot``; per-solve statistics and the recorded solves."""
     import gymnasium as gym
 
     import fbmpc_gym  # noqa: F401  (registers the env ids)
     from recording import run_recorded_episode
 
     env = gym.make(
-        "fbmpc_gym/IiwaPolishing-v0", state_variant=formulation, torque_pid=True, tilt_deg=tilt_deg
+        fbmpc_gym.GENERIC_ENV_ID, robot=robot, state_variant=formulation, torque_pid=True,
+        tilt_deg=tilt_deg,
     )
     t_build = time.perf_counter()
     agent = _agent_class(formulation)(env)
@@ -96,6 +109,9 @@ def run_episode(formulation: str, duration: float, seed: int, tilt_deg: float = 
     max_abs_dq = episode["max_abs_dq"]
     result = {
         "formulation": formulation,
+        "robot": robot,
+        "nq": int(agent.nq),
+        "goal_median_s": median_goal(agent.nq),
         "n_solves": int(len(times)),
         "median_s": float(np.median(times)),
         "p95_s": float(np.percentile(times, 95)),
@@ -365,13 +381,15 @@ def _ms(seconds: float) -> str:
 
 def print_table(results: list[dict]) -> None:
     print("\nsolve time per formulation (one closed-loop episode each)")
-    print(f"{'formulation':<12} {'solves':>6} {'median ms':>9} {'p95 ms':>7} {'max ms':>7} "
-          f"{'mean it':>7} {'>8 it':>5} {'fail':>4}  goal median <= 0.5 ms")
+    print(f"{'robot':<8} {'nq':>2} {'formulation':<12} {'solves':>6} {'median ms':>9} {'p95 ms':>7} "
+          f"{'max ms':>7} {'mean it':>7} {'>8 it':>5} {'fail':>4}  goal median")
     for r in results:
-        verdict = "met" if r["median_s"] <= MEDIAN_GOAL_S else "NOT met"
-        print(f"{r['formulation']:<12} {r['n_solves']:>6} {_ms(r['median_s']):>9} "
+        goal = r.get("goal_median_s", MEDIAN_GOAL_S)
+        verdict = "met" if r["median_s"] <= goal else "NOT met"
+        print(f"{r.get('robot', 'iiwa14'):<8} {r.get('nq', 6):>2} {r['formulation']:<12} "
+              f"{r['n_solves']:>6} {_ms(r['median_s']):>9} "
               f"{_ms(r['p95_s'])} {_ms(r['max_s'])} {r['mean_iterations']:>7.2f} "
-              f"{r['max_iterations_hit']:>5} {r['failures']:>4}  {verdict}")
+              f"{r['max_iterations_hit']:>5} {r['failures']:>4}  <= {goal * 1e3:.1f} ms: {verdict}")
     for r in results:
         if r["over_velocity_limit"]:
             print(f"  WARNING: the {r['formulation']} closed loop exceeded the joint velocity limits "
@@ -411,6 +429,9 @@ def main(argv=None) -> int:
                         choices=FORMULATIONS, help="which MPCs to run")
     parser.add_argument("--seed", type=int, default=0, help="env reset seed")
     parser.add_argument("--tilt", type=float, default=0.0, help="table tilt, deg")
+    parser.add_argument("--robot", default="iiwa14",
+                        help="the arm, a key of fbmpc_gym.robots.ROBOTS (default iiwa14); the "
+                             "Crocoddyl oracle runs for the iiwa only")
     parser.add_argument("--out-dir", type=pathlib.Path, default=REPO / "results" / "bench")
     parser.add_argument("--no-crocoddyl", action="store_true", help="skip the Crocoddyl reference")
     parser.add_argument("--native", action="store_true",
@@ -418,6 +439,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if not args.duration > 0:
         parser.error(f"--duration must be > 0 s, got {args.duration}")
+    from fbmpc_gym.robots import robot_choices
+
+    if args.robot not in robot_choices():
+        parser.error(f"--robot must be one of {robot_choices()}, got {args.robot!r}")
     args.out_dir.mkdir(parents=True, exist_ok=True)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"load average {os.getloadavg()[0]:.2f} (shared machine: timings vary with load)")
@@ -426,7 +451,7 @@ def main(argv=None) -> int:
     classical = None
     for formulation in args.formulations:
         print(f"running {formulation} ({args.duration:g} s episode) ...", flush=True)
-        run = run_episode(formulation, args.duration, args.seed, args.tilt)
+        run = run_episode(formulation, args.duration, args.seed, args.tilt, args.robot)
         results.append(run["result"])
         r = run["result"]
         print(f"  {r['n_solves']} solves, median {_ms(r['median_s']).strip()} ms, agent built in "
@@ -446,10 +471,14 @@ def main(argv=None) -> int:
         "seed": args.seed,
         "tilt_deg": args.tilt,
         "load_average": os.getloadavg()[0],
-        "goal_median_s": MEDIAN_GOAL_S,
+        "robot": args.robot,
+        "goal_median_s": results[0]["goal_median_s"] if results else MEDIAN_GOAL_S,
         "formulations": {r["formulation"]: {k: v for k, v in r.items()} for r in results},
     }
-    if classical is not None and not args.no_crocoddyl:
+    if classical is not None and not args.no_crocoddyl and args.robot != "iiwa14":
+        print("\nthe Crocoddyl oracle models the iiwa only: skipped for --robot "
+              f"{args.robot}")
+    elif classical is not None and not args.no_crocoddyl:
         agent, solves = classical["agent"], classical["solves"]
         comparable = oracle_comparable(agent, solves)
         if len(comparable) < len(solves):

@@ -112,6 +112,21 @@ def test_mpc_solve_rejects_a_non_positive_duration(capsys):
     assert "--duration must be > 0 s" in capsys.readouterr().err
 
 
+def test_mpc_solve_on_another_robot(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        mpc_solve.main(["--robot", "ur4"])
+    assert "--robot must be one of ['iiwa14', 'panda'" in capsys.readouterr().err
+    assert mpc_solve.median_goal(7) == 0.5e-3 and mpc_solve.median_goal(6) == 0.4e-3
+    assert mpc_solve.main(["--robot", "ur5", "--formulations", "force", "--duration", "0.2",
+                           "--out-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "ur5       6 force           100" in out and "<= 0.4 ms" in out
+    report = json.loads((tmp_path / "mpc_solve.json").read_text())
+    result = report["formulations"]["force"]
+    assert (report["robot"], result["robot"], result["nq"]) == ("ur5", "ur5", 6)
+    assert result["goal_median_s"] == 0.4e-3 and result["failures"] == 0
+
+
 @needs_oracle
 def test_oracle_self_check_builds_exact_models():
     done = subprocess.run([str(BENCH_PYTHON), str(BENCH / "crocoddyl_reference.py"), "--self-check"],
