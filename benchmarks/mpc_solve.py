@@ -222,9 +222,8 @@ def oracle_inputs(agent, solves, ours_agreement: dict | None = None) -> tuple[di
     N, dt = agent.horizon, agent.node_dt
     w = agent.weights
     from fbmpc_gym.agents.costs import ROTATION_REFERENCE, rotation_parameter
-    from fbmpc_gym.robot import ALL_JOINTS
+    from fbmpc_gym.robots import per_joint
 
-    sel = [ALL_JOINTS.index(j) for j in agent.robot.joint_names]  # active among A1..A7
     params = np.array([r.params for r in solves])  # (T, N+1, n_params)
     scale = np.array([dt] * N + [1.0])[None, :, None]
     translation = params[:, :, layout["w_translation"]] ** 2 / scale
@@ -236,8 +235,8 @@ def oracle_inputs(agent, solves, ours_agreement: dict | None = None) -> tuple[di
         "horizon": N,
         "q_ref": np.asarray(agent.robot.q0, float).tolist(),
         "posture": w.posture,
-        "posture_q": np.array(w.posture_q)[sel].tolist(),
-        "posture_dq": np.array(w.posture_dq)[sel].tolist(),
+        "posture_q": per_joint(agent.robot, "posture_q", w.posture_q).tolist(),
+        "posture_dq": per_joint(agent.robot, "posture_dq", w.posture_dq).tolist(),
         "torque": w.torque,
         "translation": "npz",
         "velocity": w.velocity,
