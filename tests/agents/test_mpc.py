@@ -264,7 +264,8 @@ def test_the_disturbance_observer_sees_the_actuation_bias_and_shifts_the_command
                                                -agent.torque_limits, agent.torque_limits))
     if cls is TorqueFeedbackMPC:
         np.testing.assert_allclose(xs[0, 2 * n:], agent._estimates[0].estimate[2 * n:] + d)
-    plain = cls(env)
+    assert cls(env).disturbance_observer is not None  # shipped on (docs/tuning.md §8)
+    plain = cls(env, estimator=dataclasses.replace(estimator, disturbance_cutoff_hz=None))
     assert plain.disturbance_observer is None
     plain.predict(obs)
     assert plain._estimates[0].disturbance is None
