@@ -392,10 +392,18 @@ def _add_train_parser(sub: Any) -> None:
                        help=f"one of {', '.join(STATE_VARIANTS)} (default %(default)s)")
     train.add_argument("--timesteps", type=int, default=None,
                        help="policy steps (50 Hz by default); default the yaml's n_timesteps")
-    train.add_argument("--seed", type=int, default=0, help="model and env seed (default 0)")
+    train.add_argument("--seed", type=int, default=None, help="model and env seed (default 0)")
+    train.add_argument("--seeds", default=None,
+                       help="train one run per seed in parallel, into OUT/seed_<s>/: a range 0-4, "
+                            "a list 0,2,5 or both (0-2,7); a re-run skips the seeds already trained")
+    train.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                       help="with --seeds: runs at a time (processes, or the CPUs of a local Ray "
+                            "runtime; default the number of cores, here %(default)s)")
+    _add_backend_arguments(train)
     train.add_argument("--n-envs", type=int, default=1, help="parallel envs; > 1 uses SubprocVecEnv")
     train.add_argument("--out", required=True,
-                       help="run directory (model.zip, vecnormalize.json, config.yaml, logs)")
+                       help="run directory (model.zip, vecnormalize.json, config.yaml, logs); with "
+                            "--seeds the directory of the seed_<s>/ runs")
     train.add_argument("--pid", default="on", help="low-level torque PID: on (default) or off")
     train.add_argument("--preset", default="paper", help=_PRESET_HELP)
     train.add_argument("--hyperparams", default=None, help="yaml of hyperparameters (default: the package's)")
@@ -414,44 +422,72 @@ def _add_train_parser(sub: Any) -> None:
 def _train(args: argparse.Namespace) -> int:
     import dataclasses  # noqa: PLC0415
 
-    from fbmpc_gym.agents.rl import (  # noqa: PLC0415
-        TrainConfig, check_training_requirements, resolve_settings, train,
-    )
+    from fbmpc_gym.agents.rl import TrainConfig, check_training_requirements, resolve_settings  # noqa: PLC0415
     from fbmpc_gym.evaluation.studies import StudyConfig  # noqa: PLC0415
+    from fbmpc_gym.evaluation.training import EvalSettings, parse_seed_range  # noqa: PLC0415
+    from fbmpc_gym.validation import check_int  # noqa: PLC0415
 
     check_training_requirements(tensorboard=args.tensorboard)  # before anything is written
-    from fbmpc_gym.evaluation.rl_callbacks import StudyEvalCallback, plot_learning_curve  # noqa: PLC0415
-
     if args.pid not in ("on", "off"):
         raise ValueError(f"--pid must be on or off, got {args.pid!r}")
+    seeds = None
+    if args.seeds is not None:
+        if args.seed is not None:
+            raise ValueError("--seed and --seeds exclude each other: give one seed or a range")
+        seeds = parse_seed_range(args.seeds)
+        check_int("--workers", args.workers, 1)
+    elif args.backend != "pool" or args.address is not None:
+        raise ValueError("--backend ray and --address train seeds in parallel: give --seeds (e.g. 0-4)")
     config = TrainConfig(
-        algo=args.algo, state_variant=args.state_variant, timesteps=args.timesteps, seed=args.seed,
-        n_envs=args.n_envs, out_dir=args.out, torque_pid=args.pid == "on", preset=args.preset,
-        hyperparams_file=args.hyperparams, tensorboard=args.tensorboard,
+        algo=args.algo, state_variant=args.state_variant, timesteps=args.timesteps,
+        seed=args.seed or 0, n_envs=args.n_envs, out_dir=args.out, torque_pid=args.pid == "on",
+        preset=args.preset, hyperparams_file=args.hyperparams, tensorboard=args.tensorboard,
         progress_bar=not args.no_progress, n_threads=args.threads,
     )
     _, wrapper, _ = resolve_settings(config)
     changes = {k: v for k, v in (("action", args.action), ("decimation", args.decimation)) if v is not None}
     if changes:
         config = dataclasses.replace(config, wrapper=dataclasses.replace(wrapper, **changes))
-    callback = StudyEvalCallback(eval_freq=args.eval_freq, tilts=StudyConfig.parse_tilts(args.eval_tilts),
-                                 seed=args.eval_seed, verbose=1)
+    evaluation = EvalSettings(args.eval_freq, StudyConfig.parse_tilts(args.eval_tilts), args.eval_seed)
     _output_dir(args.out, "--out")
-    result = train(config, callbacks=[callback])
-    out = Path(result.out_dir)
-    if (out / "best").is_dir():  # the best checkpoint gets the final config (budget, wall time)
-        import shutil  # noqa: PLC0415
+    if seeds is not None:
+        return _train_seeds(args, config, seeds, evaluation)
+    from fbmpc_gym.evaluation.training import run_training  # noqa: PLC0415
 
-        shutil.copyfile(out / "config.yaml", out / "best" / "config.yaml")
-    png = plot_learning_curve(out / "evaluations.csv", out / "learning_curve.png", out / "baseline.json",
-                              title=f"{args.algo.upper()} {args.state_variant}, seed {args.seed}")
-    last, base = callback.rows[-1], callback.baseline or {}
-    print(f"trained {result.timesteps} policy steps ({result.env_steps} env steps) in "
-          f"{result.wall_time_s:.0f} s; last eval: return {last['return_mean']:.1f} "
+    run = run_training(config, evaluation)
+    last, base = run["last_eval"], run["baseline"] or {}
+    out = Path(run["out_dir"])
+    print(f"trained {run['timesteps']} policy steps ({run['env_steps']} env steps) in "
+          f"{run['wall_time_s']:.0f} s; last eval: return {last['return_mean']:.1f} "
           f"(zero residual {base.get('return_mean', float('nan')):.1f}), E_P {last['position_mae_mm']:.2f} mm, "
-          f"E_λ {last['force_mae_n']:.2f} N; best mean return {callback.best_return:.1f} in {out / 'best'}")
-    print(f"wrote {result.model_path}, {result.stats_path}, {out / 'config.yaml'}, {png}")
+          f"E_λ {last['force_mae_n']:.2f} N; best mean return {run['best_return']:.1f} in {out / 'best'}")
+    print(f"wrote {out / 'model.zip'}, {out / 'vecnormalize.json'}, {out / 'config.yaml'}, "
+          f"{run['learning_curve']}")
     return 0
+
+
+def _train_seeds(args: argparse.Namespace, config: Any, seeds: tuple[int, ...], evaluation: Any) -> int:
+    """``fbmpc train --seeds``: one run per seed in OUT/seed_<s>/, on the pool or on Ray."""
+    from fbmpc_gym.evaluation.training import SEEDS_FILE, train_seeds  # noqa: PLC0415
+
+    outcome = train_seeds(config, seeds, args.out, evaluation=evaluation, backend=args.backend,
+                          workers=args.workers, address=args.address, max_retries=args.max_retries,
+                          progress=not args.no_progress)
+    for run in outcome.runs:
+        last = run.get("last_eval") or {}
+        if run["status"] == "done":
+            print(f"seed {run['seed']}: {run['timesteps']} policy steps in {run['wall_time_s']} s; "
+                  f"last eval return {last.get('return_mean', float('nan')):.1f}, E_P "
+                  f"{last.get('position_mae_mm', float('nan')):.2f} mm, E_λ "
+                  f"{last.get('force_mae_n', float('nan')):.2f} N; {run['out_dir']}")
+        else:
+            print(f"seed {run['seed']}: FAILED: {run.get('reason')}")
+    where = (f"Ray, {outcome.backend_info['cpus']} CPU(s)" if "cpus" in outcome.backend_info
+             else f"{args.workers} worker(s)")
+    print(f"new seeds: {outcome.n_new}, skipped (already trained): {outcome.n_skipped}, failed: "
+          f"{outcome.n_failed}, wall time {outcome.wall_time_s:.1f} s with {where}; "
+          f"summary in {Path(args.out) / SEEDS_FILE}")
+    return 1 if outcome.n_failed else 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
