@@ -19,7 +19,7 @@ than what ships. The objective, from the study's per-run metrics (lower is bette
         + 50 · (failed runs / runs)
 
 A failed run (terminated, solver fallback, non-finite) counts as the failure penalty plus 20 in
-place of its metrics. Unpromising trials are pruned after their first runs (median rule).
+place of its metrics (``fbmpc_gym.evaluation.objective``, ``MPC_WEIGHTS``). Unpromising trials are pruned after their first runs (median rule).
 
 Usage::
 
@@ -61,6 +61,7 @@ import fbmpc_gym  # noqa: F401  (registers the env)
 from fbmpc_gym.agents.estimation import EstimatorConfig
 from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, MPCAgent, TorqueFeedbackMPC
 from fbmpc_gym.evaluation.episodes import run_episode
+from fbmpc_gym.evaluation.objective import objective_value, score_run
 
 AGENTS: dict[str, type[MPCAgent]] = {
     "classical": ClassicalMPC,
@@ -90,8 +91,6 @@ VALIDATION_RUNS: tuple[tuple[float, int, bool, float | tuple[float, ...] | None]
 """Runs that choose between the default and the best trials (``--validate``): more bias draws
 and the strong-joint cases at other tilts, still disjoint from the study's tilts and seeds;
 full 10 s episodes."""
-FAILED_RUN_COST = 20.0
-FAILURE_PENALTY = 50.0
 
 
 def search_space(trial: Any, formulation: str) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -140,19 +139,6 @@ def default_parameters(formulation: str) -> dict[str, Any]:
     return params
 
 
-def score_run(result: Any) -> tuple[float, dict[str, Any]]:
-    """One run's share of the objective and its metrics (or the failure)."""
-    if not result.ok or result.metrics is None:
-        return FAILED_RUN_COST, {"status": "failed", "reason": result.reason}
-    m = result.metrics
-    chatter = m.chatter_nm if m.chatter_nm is not None else 0.0
-    over = max(0.0, (m.velocity_ratio_max or 0.0) - 1.0)
-    unconverged = max(0.0, 95.0 - (m.converged_pct if m.converged_pct is not None else 100.0))
-    value = (m.force_mae_n + m.position_mae_mm + chatter + 0.5 * m.torque_mae_nm + 10.0 * over
-             + 0.1 * unconverged)
-    return value, {"status": "ok", **m.as_dict()}
-
-
 def make_objective(formulation: str, envs: dict[bool, Any], history: list[dict[str, Any]],
                    max_steps: int):
     """The Optuna objective of one controller; appends each trial's row to ``history``."""
@@ -165,7 +151,7 @@ def make_objective(formulation: str, envs: dict[bool, Any], history: list[dict[s
         weights = dataclasses.replace(cls.weights_class(), **weight_values)
         estimator = EstimatorConfig(**estimator_values)
         agents = {pid: cls(envs[pid], weights=weights, estimator=estimator) for pid in envs}
-        total, failures, runs = 0.0, 0, []
+        shares, failures, runs = [], 0, []
         start = time.perf_counter()
         for k, (tilt, seed, pid, gain) in enumerate(TUNING_RUNS):
             options = {"tilt_deg": tilt} if gain is None else {"tilt_deg": tilt, "bias_a": gain}
@@ -173,14 +159,14 @@ def make_objective(formulation: str, envs: dict[bool, Any], history: list[dict[s
                                  max_steps=max_steps)
             value, row = score_run(result)
             failures += row["status"] != "ok"
-            total += value
             runs.append({"tilt_deg": tilt, "seed": seed, "pid": pid, **row})
-            partial = total / (k + 1) + FAILURE_PENALTY * failures / (k + 1)
+            shares.append(value)
+            partial = objective_value(shares, failures)
             trial.report(partial, k)
             if trial.should_prune():
                 history.append(_history_row(trial, runs, partial, "pruned", start))
                 raise optuna.TrialPruned()
-        value = total / len(TUNING_RUNS) + FAILURE_PENALTY * failures / len(TUNING_RUNS)
+        value = objective_value(shares, failures)
         history.append(_history_row(trial, runs, value, "complete", start))
         return value
 
@@ -292,7 +278,7 @@ def validate(out: Path, controllers: list[str], candidates: int = 3) -> None:
                 value, scored = score_run(result)
                 failures += scored["status"] != "ok"
                 values.append(value)
-            objective = float(np.mean(values)) + FAILURE_PENALTY * failures / len(values)
+            objective = objective_value(values, failures)
             results.append((objective, row["trial"], float(row["objective"]), max(values)))
             print(f"{formulation}: trial {row['trial']}: tuning J {float(row['objective']):.3f}, "
                   f"validation J {objective:.3f} (worst run {max(values):.2f}, failed {failures})",

@@ -10,6 +10,8 @@ Usage::
     fbmpc experiment --list            # the paper's hardware experiments in simulation
     fbmpc experiment horizon --quick --out results/horizon
     fbmpc train --algo sac --state-variant force --timesteps 60000 --seed 0 --out runs/sac
+    fbmpc train --algo ppo --seeds 0-4 --backend ray --out runs/ppo   # runs/ppo/seed_<s>/
+    fbmpc sweep --algo ppo --trials 20 --timesteps 60000 --out runs/sweep
     fbmpc study --controllers force,impedance,sac:runs/sac --pid on --tilts 0 --seeds 1 --out results/rl
 
 ``study`` is resumable: runs saved in ``--out`` are skipped. It prints the tables (paper
@@ -204,6 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
     table = sub.add_parser("table", help="aggregate the runs saved in a study directory")
     table.add_argument("out", help="study directory")
     _add_train_parser(sub)
+    _add_sweep_parser(sub)
     return parser
 
 
@@ -490,6 +493,63 @@ def _train_seeds(args: argparse.Namespace, config: Any, seeds: tuple[int, ...], 
     return 1 if outcome.n_failed else 0
 
 
+# --------------------------------------------------------------------------- fbmpc sweep
+def _add_sweep_parser(sub: Any) -> None:
+    """The ``sweep`` subcommand: Optuna over the yaml's search space, the study metrics as
+    objective."""
+    sweep = sub.add_parser("sweep", help="tune an SB3 agent's hyperparameters (Optuna; the yaml's "
+                                         "search_space; objective E_λ + E_P + failure penalty)")
+    sweep.add_argument("--algo", default="ppo", help="sac, td3 or ppo (default %(default)s)")
+    sweep.add_argument("--state-variant", default="force",
+                       help=f"one of {', '.join(STATE_VARIANTS)} (default %(default)s)")
+    sweep.add_argument("--trials", type=int, default=20, help="trials to end (default %(default)s)")
+    sweep.add_argument("--timesteps", type=int, default=None,
+                       help="policy steps per trial (default: the yaml's n_timesteps)")
+    sweep.add_argument("--hyperparams", default=None,
+                       help="yaml with the search_space (default: the package's ALGO.yaml)")
+    sweep.add_argument("--pid", default="on", help="low-level torque PID: on (default) or off")
+    sweep.add_argument("--preset", default="paper", help=_PRESET_HELP)
+    sweep.add_argument("--sampler-seed", type=int, default=0, help="TPE sampler seed (default 0)")
+    sweep.add_argument("--score-steps", type=int, default=None,
+                       help="steps of each scoring episode (2 ms each, >= 1500; default the full 10 s)")
+    sweep.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                       help="trials at a time (processes, or CPUs of a local Ray runtime; default "
+                            "the number of cores, here %(default)s)")
+    _add_backend_arguments(sweep)
+    sweep.add_argument("--out", required=True,
+                       help="directory of the journal, trials and results (resumable)")
+    sweep.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from fbmpc_gym.agents.rl import check_training_requirements  # noqa: PLC0415
+    from fbmpc_gym.evaluation.sweeps import SweepConfig, run_sweep  # noqa: PLC0415
+
+    check_training_requirements()
+    if args.pid not in ("on", "off"):
+        raise ValueError(f"--pid must be on or off, got {args.pid!r}")
+    config = SweepConfig(
+        out_dir=args.out, algo=args.algo, state_variant=args.state_variant, trials=args.trials,
+        timesteps=args.timesteps, hyperparams_file=args.hyperparams, torque_pid=args.pid == "on",
+        preset=args.preset, sampler_seed=args.sampler_seed, score_max_steps=args.score_steps,
+        backend=args.backend, workers=args.workers, address=args.address,
+        max_retries=args.max_retries,
+    )
+    config.space()  # a missing or malformed search space: before --out is made
+    _output_dir(args.out, "--out")
+    title = (f"fbmpc sweep --algo {args.algo} --state-variant {args.state_variant} --trials "
+             f"{args.trials} --timesteps {args.timesteps} --pid {args.pid}")
+    outcome = run_sweep(config, progress=not args.no_progress, title=title)
+    print(outcome.table.to_markdown())
+    best = outcome.table.best()
+    if best is not None:
+        print(f"best: trial {best['trial']}, J {best['objective']:.3f}; score it with `fbmpc study "
+              f"--controllers {args.algo}:{best['out_dir']}`")
+    print(f"new trials: {outcome.n_new}, wall time {outcome.wall_time_s:.1f} s; wrote "
+          f"{', '.join(outcome.files)}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``fbmpc``; returns the exit code (module docstring: 2 on invalid
     arguments, 1 on a failed write, a missing package or a failed episode).
@@ -499,7 +559,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     handlers = {"study": _study, "episode": _episode, "experiment": _experiment, "table": _table,
-                "train": _train}
+                "train": _train, "sweep": _sweep}
     try:
         return handlers[args.command](args)
     except ValueError as exc:

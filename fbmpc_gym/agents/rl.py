@@ -109,7 +109,8 @@ ALLOW_PICKLE_ENV = "FBMPC_ALLOW_PICKLE"
 CONFIG_FILE = "config.yaml"
 """Name of the training-configuration file, next to the model."""
 
-_HYPERPARAM_KEYS = {"n_timesteps", "policy", "normalize", "wrapper", "model"}
+_HYPERPARAM_KEYS = {"n_timesteps", "policy", "normalize", "wrapper", "model", "search_space"}
+# search_space: read by `fbmpc sweep` (fbmpc_gym.evaluation.sweeps), not by training
 
 
 class MissingExtraError(ImportError):
@@ -157,7 +158,8 @@ def load_hyperparams(algo: str, path: str | os.PathLike | None = None,
     ``n_timesteps`` (default budget), ``policy`` ("MlpPolicy" / "MultiInputPolicy"),
     ``normalize`` (VecNormalize arguments), ``wrapper`` (:class:`WrapperConfig` fields) and
     ``model`` (keyword arguments of the SB3 algorithm; ``policy_kwargs.activation_fn`` is a
-    name: "relu" or "tanh"; TD3's ``action_noise`` is ``{type: normal, sigma: s}``).
+    name: "relu" or "tanh"; TD3's ``action_noise`` is ``{type: normal, sigma: s}``), and
+    optionally ``search_space`` (what ``fbmpc sweep`` varies; training ignores it).
 
     :param algo: "sac", "td3" or "ppo".
     :param path: a yaml file; default the package's ``agents/hyperparams/<algo>.yaml``.

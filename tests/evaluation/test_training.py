@@ -1,0 +1,125 @@
+"""``fbmpc train --seeds``: seed ranges (bad ones named), two seeds in parallel on the pool
+(a failed seed recorded with its reason, a re-run that trains only it) and on a local Ray
+runtime (loopback, shut down), one torch thread per task."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from fbmpc_gym.agents.rl import TrainConfig  # noqa: E402
+from fbmpc_gym.cli import main  # noqa: E402
+from fbmpc_gym.evaluation.training import (  # noqa: E402
+    RUN_FILE, SEEDS_FILE, parse_seed_range, seed_dir, train_seeds,
+)
+
+TINY = """\
+fbmpc_gym/IiwaPolishing-v0:
+  n_timesteps: 64
+  policy: MlpPolicy
+  normalize: {norm_obs: true, norm_reward: true, gamma: 0.98}
+  wrapper: {action: impedance_residual, decimation: 10, observation: flat}
+  model: {learning_rate: 0.0003, n_steps: 32, batch_size: 16, n_epochs: 1,
+          policy_kwargs: {net_arch: [16, 16], activation_fn: tanh}}
+"""
+
+
+@pytest.fixture()
+def tiny_yaml(tmp_path):
+    path = tmp_path / "tiny.yaml"
+    path.write_text(TINY)
+    return path
+
+
+@pytest.mark.parametrize("text, seeds", [
+    ("0-4", (0, 1, 2, 3, 4)), ("3", (3,)), ("0,2,5", (0, 2, 5)), ("0-2,7", (0, 1, 2, 7)),
+    (" 1 - 2 ", (1, 2)),
+])
+def test_seed_ranges(text, seeds):
+    assert parse_seed_range(text) == seeds
+
+
+@pytest.mark.parametrize("text, message", [
+    ("4-0", r"^--seeds: the range '4-0' is empty: its end must be >= its start, got '4-0'$"),
+    ("-1", r"^--seeds must be seeds like 0-4, 3 or 0,2,5 \(ints >= 0\), got '-1'$"),
+    ("a-b", r"^--seeds must be seeds like 0-4, 3 or 0,2,5 \(ints >= 0\), got 'a-b'$"),
+    ("0-", r"got '0-'$"),
+    ("", r"got ''$"),
+    ("0-2,1", r"^--seeds must not repeat a seed, got '0-2,1'$"),
+])
+def test_bad_seed_ranges_are_named(text, message):
+    with pytest.raises(ValueError, match=message):
+        parse_seed_range(text)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--seeds", "4-0"], "fbmpc train: error: --seeds: the range '4-0' is empty"),
+    (["--seeds", "0-1", "--seed", "3"], "--seed and --seeds exclude each other"),
+    (["--backend", "ray"], "--backend ray and --address train seeds in parallel: give --seeds"),
+    (["--seeds", "0-1", "--workers", "0"], "--workers must be an int >= 1, got 0"),
+    (["--seeds", "0-1", "--address", "auto"], "address (--address) needs backend 'ray'"),
+])
+def test_cli_train_seeds_errors_name_the_option_before_writing(tmp_path, capsys, argv, message):
+    out = tmp_path / "out"
+    assert main(["train", "--algo", "ppo", "--out", str(out), *argv]) == 2
+    assert message in capsys.readouterr().err
+    if "--address" not in argv:  # checked by train_seeds, after --out is made
+        assert not out.exists()
+
+
+def _policy_weights(run: Path) -> bytes:
+    with zipfile.ZipFile(run / "model.zip") as archive:
+        return archive.read("policy.pth")
+
+
+def test_two_seeds_on_the_pool_record_a_failure_and_a_rerun_trains_only_it(tmp_path, tiny_yaml, capsys):
+    out = tmp_path / "seeds"
+    blocker = seed_dir(out, 1) / "vecnormalize.json"
+    blocker.mkdir(parents=True)  # seed 1 cannot save its statistics: it fails after training
+    argv = ["train", "--algo", "ppo", "--hyperparams", str(tiny_yaml), "--seeds", "0-1",
+            "--workers", "2", "--eval-freq", "100000", "--eval-tilts", "0", "--no-progress",
+            "--out", str(out)]
+    assert main(argv) == 1
+    printed = capsys.readouterr().out
+    assert "new seeds: 2, skipped (already trained): 0, failed: 1" in printed
+    first = json.loads((seed_dir(out, 0) / RUN_FILE).read_text())
+    failed = json.loads((seed_dir(out, 1) / RUN_FILE).read_text())
+    assert first["status"] == "done" and first["timesteps"] == 64 and first["torch_threads"] == 1
+    assert first["last_eval"]["timesteps"] == 64 and first["last_eval"]["n_failed"] == 0
+    assert failed["status"] == "failed" and "vecnormalize.json" in failed["reason"]
+    assert failed["reason"].startswith(("IsADirectoryError", "OSError"))
+    summary = json.loads((out / SEEDS_FILE).read_text())
+    assert [r["status"] for r in summary["runs"]] == ["done", "failed"]
+
+    blocker.rmdir()
+    saved = (seed_dir(out, 0) / "model.zip").stat().st_mtime_ns
+    assert main(argv) == 0
+    assert "new seeds: 1, skipped (already trained): 1, failed: 0" in capsys.readouterr().out
+    assert (seed_dir(out, 0) / "model.zip").stat().st_mtime_ns == saved  # not trained again
+    second = json.loads((seed_dir(out, 1) / RUN_FILE).read_text())
+    assert second["status"] == "done" and second["seed"] == 1
+    assert _policy_weights(seed_dir(out, 0)) != _policy_weights(seed_dir(out, 1))
+
+
+def test_two_seeds_on_a_local_ray_runtime(tmp_path, tiny_yaml, monkeypatch):
+    ray = pytest.importorskip("ray")
+    # a cluster named by RAY_ADDRESS must not be joined: the runtime is a new, local one
+    monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:9")
+    config = TrainConfig(algo="ppo", hyperparams_file=str(tiny_yaml), progress_bar=False)
+    outcome = train_seeds(config, (0, 1), tmp_path / "ray", evaluation=None, backend="ray",
+                          workers=2)
+    assert not ray.is_initialized()  # the runtime it started is shut down
+    assert outcome.n_new == 2 and outcome.n_failed == 0
+    assert outcome.backend_info["cpus"] == 2
+    assert outcome.backend_info["tasks"]["lost"] == 0
+    assert outcome.backend_info["tasks"]["per_node"] == {"127.0.0.1": 2}
+    for run, seed in zip(outcome.runs, (0, 1)):
+        assert run["status"] == "done" and run["seed"] == seed and run["torch_threads"] == 1
+        assert (seed_dir(tmp_path / "ray", seed) / "model.zip").is_file()
+    again = train_seeds(config, (0, 1), tmp_path / "ray", evaluation=None, backend="ray", workers=2)
+    assert (again.n_new, again.n_skipped) == (0, 2) and "cpus" not in again.backend_info
