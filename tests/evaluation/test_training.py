@@ -18,24 +18,6 @@ from fbmpc_gym.evaluation.training import (  # noqa: E402
     RUN_FILE, SEEDS_FILE, parse_seed_range, seed_dir, train_seeds,
 )
 
-TINY = """\
-fbmpc_gym/IiwaPolishing-v0:
-  n_timesteps: 64
-  policy: MlpPolicy
-  normalize: {norm_obs: true, norm_reward: true, gamma: 0.98}
-  wrapper: {action: impedance_residual, decimation: 10, observation: flat}
-  model: {learning_rate: 0.0003, n_steps: 32, batch_size: 16, n_epochs: 1,
-          policy_kwargs: {net_arch: [16, 16], activation_fn: tanh}}
-"""
-
-
-@pytest.fixture()
-def tiny_yaml(tmp_path):
-    path = tmp_path / "tiny.yaml"
-    path.write_text(TINY)
-    return path
-
-
 @pytest.mark.parametrize("text, seeds", [
     ("0-4", (0, 1, 2, 3, 4)), ("3", (3,)), ("0,2,5", (0, 2, 5)), ("0-2,7", (0, 1, 2, 7)),
     (" 1 - 2 ", (1, 2)),

@@ -1,0 +1,138 @@
+"""``fbmpc sweep``: the search space (bad entries named), the objective's terms, a 2-trial
+sweep on the pool (trial 0 = the yaml's values, the journal, the table and the plot), its
+resume, and a trial cut off by a stopped driver."""
+
+from __future__ import annotations
+
+import json
+import types
+
+import pytest
+
+pytest.importorskip("stable_baselines3")
+optuna = pytest.importorskip("optuna")
+yaml = pytest.importorskip("yaml")
+
+from fbmpc_gym import ENV_ID  # noqa: E402
+from fbmpc_gym.cli import main  # noqa: E402
+from fbmpc_gym.evaluation.metrics import EpisodeMetrics  # noqa: E402
+from fbmpc_gym.evaluation.objective import (  # noqa: E402
+    FAILED_RUN_COST, MPC_WEIGHTS, RL_WEIGHTS, objective_value, score_run,
+)
+from fbmpc_gym.evaluation.studies import StudyConfig  # noqa: E402
+from fbmpc_gym.evaluation.sweeps import (  # noqa: E402
+    JOURNAL_FILE, SWEEP_RUNS, SweepConfig, hyperparams_with, parse_search_space, run_sweep,
+)
+
+SPACE = """\
+  search_space:
+    model.learning_rate: {log_uniform: [1.0e-4, 1.0e-3]}
+    model.n_epochs: {int: [1, 2]}
+"""
+
+
+@pytest.fixture()
+def tiny_space(tmp_path, tiny_ppo_text):
+    path = tmp_path / "tiny_space.yaml"
+    path.write_text(tiny_ppo_text + SPACE)
+    return path
+
+
+@pytest.mark.parametrize("entry, message", [
+    ({"learning_rate": {"uniform": [0, 1]}}, r"search_space\['learning_rate'\]: the path must be SECTION.KEY"),
+    ({"policy.x": {"uniform": [0, 1]}}, r"with SECTION one of \('model', 'normalize', 'wrapper'\)"),
+    ({"model.lr": {"normal": [0, 1]}}, r"must be one distribution \{KIND: ...\} with KIND one of \('log_uniform'"),
+    ({"model.lr": {"uniform": [1, 0]}}, r"search_space\['model.lr'\]: uniform needs \[low, high\] with low < high"),
+    ({"model.lr": {"log_uniform": [0, 1]}}, r"log_uniform needs low > 0, got \[0, 1\]"),
+    ({"model.n": {"int": [1.5, 3]}}, r"int needs integer bounds"),
+    ({"model.n": {"choice": []}}, r"choice needs a non-empty list of values"),
+    ({}, r"search_space must map hyperparameter paths"),
+])
+def test_bad_search_space_entries_are_named(entry, message):
+    with pytest.raises(ValueError, match=message):
+        parse_search_space(entry, "my.yaml")
+
+
+def test_hyperparams_with_sets_dotted_paths_and_drops_the_space():
+    section = {"model": {"learning_rate": 3e-4, "policy_kwargs": {"net_arch": [8]}},
+               "search_space": {"model.learning_rate": {"uniform": [0, 1]}}}
+    out = hyperparams_with(section, {"model.learning_rate": 1e-3,
+                                     "model.policy_kwargs.log_std_init": -2.0, "wrapper.decimation": 5})
+    assert out == {"model": {"learning_rate": 1e-3, "policy_kwargs": {"net_arch": [8], "log_std_init": -2.0}},
+                   "wrapper": {"decimation": 5}}
+    assert section["model"]["learning_rate"] == 3e-4  # a copy
+
+
+def test_sweep_runs_share_no_tilt_or_seed_with_the_study():
+    study = StudyConfig(out_dir="unused")
+    assert not {t for t, _ in SWEEP_RUNS} & set(study.tilts)
+    assert not {s for _, s in SWEEP_RUNS} & set(study.seeds)
+
+
+def _result(ok=True, **metrics):
+    values = dict(position_mae_mm=2.0, force_mae_n=3.0, force_max_n=60.0, break_pct=0.0,
+                  torque_mae_nm=1.0, n_samples=10, chatter_nm=2.0, velocity_ratio_max=10.0)
+    values.update(metrics)
+    m = EpisodeMetrics(**values) if ok else None
+    return types.SimpleNamespace(ok=ok, metrics=m, reason=None if ok else "terminated")
+
+
+def test_objective_terms_and_failure_penalty():
+    # RL: E_λ + E_P only; MPC (benchmarks/tune.py): + chatter + E_τ/2 + 10 (dq ratio - 1)
+    assert score_run(_result(), RL_WEIGHTS)[0] == pytest.approx(5.0)
+    assert score_run(_result(), MPC_WEIGHTS)[0] == pytest.approx(5.0 + 2.0 + 0.5 + 90.0)
+    value, row = score_run(_result(ok=False), RL_WEIGHTS)
+    assert value == FAILED_RUN_COST and row == {"status": "failed", "reason": "terminated"}
+    assert objective_value([5.0, FAILED_RUN_COST], 1) == pytest.approx(12.5 + 25.0)
+    with pytest.raises(ValueError, match=r"failures must lie in \[0, 1\]"):
+        objective_value([5.0], 2)
+
+
+def test_two_trial_sweep_on_the_pool_resumes_and_marks_a_cut_off_trial(tmp_path, tiny_space):
+    out = tmp_path / "sweep"
+    config = SweepConfig(out_dir=str(out), hyperparams_file=str(tiny_space), trials=2, timesteps=64,
+                         score_max_steps=1600, workers=2)
+    outcome = run_sweep(config, progress=False, title="tiny")
+    rows = outcome.table.rows
+    assert outcome.n_new == 2 and [r["state"] for r in rows] == ["COMPLETE", "COMPLETE"]
+    # trial 0 is the yaml's own values; trial 1 the sampler's, written to its hyperparams.yaml
+    assert (rows[0]["model.learning_rate"], rows[0]["model.n_epochs"]) == (0.0003, 1)
+    trial1 = yaml.safe_load((out / "trials" / "trial_1" / "hyperparams.yaml").read_text())[ENV_ID]
+    assert trial1["model"]["learning_rate"] == rows[1]["model.learning_rate"]
+    assert "search_space" not in trial1 and 1e-4 <= trial1["model"]["learning_rate"] <= 1e-3
+    for r in rows:  # no failed run: J = mean(E_λ + E_P) over the runs
+        assert r["failed_runs"] == 0
+        assert r["objective"] == pytest.approx(r["force_mae_n"] + r["position_mae_mm"])
+        saved = json.loads((out / "trials" / f"trial_{r['trial']}" / "trial.json").read_text())
+        assert len(saved["runs"]) == len(SWEEP_RUNS) and saved["objective"] == r["objective"]
+        assert (out / "trials" / f"trial_{r['trial']}" / "model.zip").is_file()
+    best = min(rows, key=lambda r: r["objective"])
+    assert outcome.best_dir == best["out_dir"]
+    for name in ("sweep.md", "sweep.csv", "sweep.json", "sweep.png"):
+        assert (out / name).stat().st_size > 0, name
+    assert (out / "sweep.md").read_text().count("(best)") == 1
+    assert len((out / "sweep.csv").read_text().splitlines()) == 3
+
+    # a driver that stopped mid-trial leaves it RUNNING in the journal
+    from optuna.storages.journal import JournalFileBackend, JournalStorage  # noqa: PLC0415
+
+    study = optuna.load_study(study_name="fbmpc-sweep",
+                              storage=JournalStorage(JournalFileBackend(str(out / JOURNAL_FILE))))
+    study.ask()
+    again = run_sweep(config, progress=False)
+    assert again.n_new == 0  # two trials had ended: nothing to run
+    states = [(r["state"], r["reason"]) for r in again.table.rows]
+    assert states[:2] == [("COMPLETE", None), ("COMPLETE", None)]
+    assert states[2] == ("FAIL", "interrupted: the sweep stopped before the trial ended")
+
+
+def test_cli_sweep_errors_are_named_before_writing(tmp_path, capsys, tiny_yaml):
+    out = tmp_path / "out"
+    no_space = tiny_yaml
+    assert main(["sweep", "--hyperparams", str(no_space), "--out", str(out)]) == 2
+    assert f"hyperparams: {no_space} has no search_space in its '{ENV_ID}' section" in capsys.readouterr().err
+    assert main(["sweep", "--score-steps", "100", "--out", str(out)]) == 2
+    assert "score_max_steps must be an int >= 1500, got 100" in capsys.readouterr().err
+    assert main(["sweep", "--trials", "0", "--out", str(out)]) == 2
+    assert "trials must be an int >= 1, got 0" in capsys.readouterr().err
+    assert not out.exists()
