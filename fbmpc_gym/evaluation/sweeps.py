@@ -73,6 +73,7 @@ __all__ = [
     "SweepOutcome",
     "run_sweep",
     "plot_sweep",
+    "score_run_dir",
 ]
 
 SEARCH_KINDS: tuple[str, ...] = ("log_uniform", "uniform", "int", "choice")
@@ -274,21 +275,39 @@ def _trial_task(train_config: TrainConfig, score_max_steps: int | None) -> dict[
 
 
 def _train_and_score(train_config: TrainConfig, score_max_steps: int | None) -> dict[str, Any]:
-    import gymnasium as gym  # noqa: PLC0415
-
-    from fbmpc_gym.agents.rl import load_policy, train  # noqa: PLC0415
-    from fbmpc_gym.evaluation.episodes import run_episode  # noqa: PLC0415
+    from fbmpc_gym.agents.rl import train  # noqa: PLC0415
 
     trained = train(train_config)
     kwargs = dict(train_config.env_kwargs())
     kwargs.pop("tilt_deg", None)
-    env = gym.make(ENV_ID, **kwargs)
+    return {**score_run_dir(trained.out_dir, kwargs, score_max_steps),
+            "train_wall_time_s": round(trained.wall_time_s, 1)}
+
+
+def score_run_dir(run_dir: str | os.PathLike, env_kwargs: Mapping[str, Any] | None = None,
+                  max_steps: int | None = None) -> dict[str, Any]:
+    """Score a training run directory on :data:`SWEEP_RUNS` with the sweep's objective.
+
+    :param env_kwargs: arguments of ``gym.make`` (state variant, PID, preset); None = the
+        run's own (its ``config.yaml``), without its training tilt.
+    :param max_steps: steps per episode (None = the full 10 s).
+    :return: ``status`` "done", ``objective``, ``force_mae_n`` (N) and ``position_mae_mm``
+        (mm) averaged over the ok runs, ``failed_runs``, ``runs`` (one row per run).
+    """
+    import gymnasium as gym  # noqa: PLC0415
+
+    from fbmpc_gym.agents.rl import load_policy, read_run_config  # noqa: PLC0415
+    from fbmpc_gym.evaluation.episodes import run_episode  # noqa: PLC0415
+
+    if env_kwargs is None:
+        env_kwargs = {k: v for k, v in read_run_config(run_dir)["env_kwargs"].items() if k != "tilt_deg"}
+    env = gym.make(ENV_ID, **dict(env_kwargs))
     try:
-        policy = load_policy(trained.out_dir, env)
+        policy = load_policy(run_dir, env)
         shares, rows, failures = [], [], 0
         for tilt, seed in SWEEP_RUNS:
             result = run_episode(env, policy, seed=seed, options={"tilt_deg": tilt},
-                                 max_steps=score_max_steps)
+                                 max_steps=max_steps)
             value, row = score_run(result, RL_WEIGHTS)
             shares.append(value)
             failures += row["status"] != "ok"
@@ -302,8 +321,7 @@ def _train_and_score(train_config: TrainConfig, score_max_steps: int | None) -> 
 
     return {"status": "done", "objective": objective_value(shares, failures),
             "force_mae_n": mean("force_mae_n"), "position_mae_mm": mean("position_mae_mm"),
-            "failed_runs": failures, "train_wall_time_s": round(trained.wall_time_s, 1),
-            "runs": rows}
+            "failed_runs": failures, "runs": rows}
 
 
 # --------------------------------------------------------------------------- the table
