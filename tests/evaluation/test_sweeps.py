@@ -136,3 +136,13 @@ def test_cli_sweep_errors_are_named_before_writing(tmp_path, capsys, tiny_yaml):
     assert main(["sweep", "--trials", "0", "--out", str(out)]) == 2
     assert "trials must be an int >= 1, got 0" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_the_package_ppo_space_holds_the_shipped_values():
+    from fbmpc_gym.evaluation.sweeps import _get  # noqa: PLC0415
+
+    config = SweepConfig(out_dir="unused")
+    section, space = config.section(), config.space()
+    assert {d.path for d in space} >= {"model.learning_rate", "model.n_steps"}
+    for d in space:  # trial 0 of a sweep is what ships
+        assert d.contains(_get(section, d.path)), d.path

@@ -25,3 +25,10 @@ fbmpc_gym/IiwaPolishing-v0:
       log_std_init: -1.0
       net_arch: [64, 64]
       activation_fn: tanh
+  search_space:         # what `fbmpc sweep` varies (fbmpc_gym/evaluation/sweeps.py)
+    model.learning_rate: {log_uniform: [1.0e-4, 1.0e-3]}
+    model.n_steps: {choice: [500, 1000, 2000]}
+    model.n_epochs: {int: [5, 20]}
+    model.gae_lambda: {uniform: [0.9, 0.99]}
+    model.clip_range: {choice: [0.1, 0.2, 0.3]}
+    model.policy_kwargs.log_std_init: {uniform: [-2.0, -0.5]}
