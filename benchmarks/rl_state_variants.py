@@ -18,8 +18,10 @@ Step 2 is ``fbmpc study --controllers ppo:OUT/<variant>/seed_<s> (×9) --pid bot
 6,4,2,0,-2,-4,-6 --seeds 10 --preset paper`` into ``OUT/study``. Step 3 picks each variant's
 best seed by the sweep's objective on the sweep's runs (``fbmpc_gym.evaluation.sweeps.
 SWEEP_RUNS``: tilts and seeds the study never uses), not by the study's own numbers, and
-scores the shipped ``ppo_force`` on the same runs, so a new force agent replaces it only if
-its objective there is lower.
+scores the shipped ``ppo_force`` on the same runs. ``--ship`` writes ``ppo_classical`` and
+``ppo_torque``; ``ppo_force`` is replaced only with ``--replace-force`` and only by a force
+seed with a lower objective there (the shipped agent's numbers are quoted in the README's
+study and experiment tables, which would have to be run again).
 """
 
 from __future__ import annotations
@@ -130,9 +132,9 @@ def report(args: argparse.Namespace) -> None:
     if not args.ship:
         return
     for v in STATE_VARIANTS:
-        if v == "force" and selection[v]["objective"] >= shipped["objective"]:
-            print(f"  ppo_force kept: the best new force seed (J {selection[v]['objective']:.3f}) is "
-                  f"not better than it (J {shipped['objective']:.3f})")
+        if v == "force" and (not args.replace_force or selection[v]["objective"] >= shipped["objective"]):
+            print(f"  ppo_force kept (J {shipped['objective']:.3f}); the best new force seed: seed "
+                  f"{selection[v]['seed']}, J {selection[v]['objective']:.3f}")
             continue
         source = seed_dir(out / v, selection[v]["seed"])
         target = Path(__file__).resolve().parents[1] / "fbmpc_gym" / "pretrained" / f"ppo_{v}"
@@ -155,6 +157,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="a study directory with the classical, torque and force MPC rows")
     r.add_argument("--ship", action="store_true",
                    help="copy the best seed per variant into fbmpc_gym/pretrained/ppo_<variant>/")
+    r.add_argument("--replace-force", action="store_true",
+                   help="with --ship: replace ppo_force by the best force seed if its J is lower")
     args = parser.parse_args(argv)
     if args.step == "score":
         score(args)

@@ -13,9 +13,9 @@ key and one distribution as value::
 
 (:data:`SEARCH_KINDS`; paths under ``model``, ``normalize`` or ``wrapper``). Trial 0 is the
 yaml's own values (when they lie in the space), so the best trial is never worse than what
-ships. Every trial trains into ``OUT/trials/trial_<n>/`` (a training run directory: score it
-with ``fbmpc study --controllers ppo:OUT/trials/trial_<n>``) with its own
-``hyperparams.yaml``, then is scored on :data:`SWEEP_RUNS`, tilts and seeds that the study
+ships. Trial n trains with seed ``sampler_seed + n`` into ``OUT/trials/trial_<n>/`` (a
+training run directory: score it with ``fbmpc study --controllers ppo:OUT/trials/trial_<n>``)
+with its own ``hyperparams.yaml``, then is scored on :data:`SWEEP_RUNS`, tilts and seeds that the study
 (tilts 0, ±2, ±4, ±6°, seeds 0-9) never uses, with the PID setting it was trained with.
 Objective (lower is better): :func:`~fbmpc_gym.evaluation.objective.objective_value` of the
 runs' :func:`~fbmpc_gym.evaluation.objective.score_run` with
@@ -537,10 +537,13 @@ def run_sweep(config: SweepConfig, *, progress: bool = True, title: str = "") ->
             n_new += len(batch)
 
     def tell(trial: Any, summary: Mapping[str, Any]) -> None:
+        value = summary.get("objective")
+        if summary.get("status") == "done" and not (value is not None and math.isfinite(value)):
+            summary = {**summary, "status": "failed", "reason": f"the objective is not finite: {value}"}
         for key in ("force_mae_n", "position_mae_mm", "failed_runs", "wall_time_s", "reason"):
             if summary.get(key) is not None:
                 trial.set_user_attr(key, summary[key])
-        if summary.get("status") == "done" and summary.get("objective") is not None:
+        if summary.get("status") == "done":
             study.tell(trial, float(summary["objective"]))
         else:
             study.tell(trial, state=optuna.trial.TrialState.FAIL)

@@ -201,6 +201,24 @@ def test_pretrained_agent_ships_and_loads():
         pretrained_dir("nope")
 
 
+@pytest.mark.parametrize("variant", ["classical", "torque", "force"])
+def test_a_pretrained_agent_ships_per_state_variant(variant):
+    path = pretrained_dir(f"ppo_{variant}")
+    for name in ("model.zip", "vecnormalize.json", "config.yaml", "evaluations.csv",
+                 "learning_curve.png", "README.md"):
+        assert (path / name).is_file(), name
+    config = read_run_config(path)
+    assert config["state_variant"] == variant and config["trained_timesteps"] == 60_000
+    loader = SB3PolicyLoader.from_argument("ppo", f"pretrained/ppo_{variant}")
+    assert loader.state_variant == variant
+    env = make(state_variant=variant)
+    obs, _ = env.reset(seed=0)
+    action, _ = loader(env).predict(obs)
+    assert action.shape == (6,) and np.all(np.isfinite(action))
+    with pytest.raises(ValueError, match=f"trained on state_variant={variant!r}"):
+        loader(make(state_variant="force" if variant != "force" else "classical"))
+
+
 def test_train_cli_rejects_bad_arguments(tmp_path, capsys):
     assert main(["train", "--algo", "dqn", "--out", str(tmp_path)]) == 2
     assert "algo must be one of" in capsys.readouterr().err
