@@ -10,6 +10,8 @@ Usage::
     fbmpc experiment --list            # the paper's hardware experiments in simulation
     fbmpc experiment horizon --quick --out results/horizon
     fbmpc train --algo sac --state-variant force --timesteps 60000 --seed 0 --out runs/sac
+    fbmpc train --algo ppo --seeds 0-4 --backend ray --out runs/ppo   # runs/ppo/seed_<s>/
+    fbmpc sweep --algo ppo --trials 20 --timesteps 60000 --out runs/sweep
     fbmpc study --controllers force,impedance,sac:runs/sac --pid on --tilts 0 --seeds 1 --out results/rl
     fbmpc study --robots panda,ur5 --controllers force --pid on --tilts 0 --seeds 1 --out results/arms
     fbmpc episode --robot ur5 --controller force --tilt 0 --out results/ur5
@@ -212,6 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
     table = sub.add_parser("table", help="aggregate the runs saved in a study directory")
     table.add_argument("out", help="study directory")
     _add_train_parser(sub)
+    _add_sweep_parser(sub)
     return parser
 
 
@@ -409,10 +412,18 @@ def _add_train_parser(sub: Any) -> None:
                        help=f"one of {', '.join(STATE_VARIANTS)} (default %(default)s)")
     train.add_argument("--timesteps", type=int, default=None,
                        help="policy steps (50 Hz by default); default the yaml's n_timesteps")
-    train.add_argument("--seed", type=int, default=0, help="model and env seed (default 0)")
+    train.add_argument("--seed", type=int, default=None, help="model and env seed (default 0)")
+    train.add_argument("--seeds", default=None,
+                       help="train one run per seed in parallel, into OUT/seed_<s>/: a range 0-4, "
+                            "a list 0,2,5 or both (0-2,7); a re-run skips the seeds already trained")
+    train.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                       help="with --seeds: runs at a time (processes, or the CPUs of a local Ray "
+                            "runtime; default the number of cores, here %(default)s)")
+    _add_backend_arguments(train)
     train.add_argument("--n-envs", type=int, default=1, help="parallel envs; > 1 uses SubprocVecEnv")
     train.add_argument("--out", required=True,
-                       help="run directory (model.zip, vecnormalize.json, config.yaml, logs)")
+                       help="run directory (model.zip, vecnormalize.json, config.yaml, logs); with "
+                            "--seeds the directory of the seed_<s>/ runs")
     train.add_argument("--pid", default="on", help="low-level torque PID: on (default) or off")
     train.add_argument("--preset", default="paper", help=_PRESET_HELP)
     train.add_argument("--hyperparams", default=None, help="yaml of hyperparameters (default: the package's)")
@@ -431,43 +442,128 @@ def _add_train_parser(sub: Any) -> None:
 def _train(args: argparse.Namespace) -> int:
     import dataclasses  # noqa: PLC0415
 
-    from fbmpc_gym.agents.rl import (  # noqa: PLC0415
-        TrainConfig, check_training_requirements, resolve_settings, train,
-    )
+    from fbmpc_gym.agents.rl import TrainConfig, check_training_requirements, resolve_settings  # noqa: PLC0415
     from fbmpc_gym.evaluation.studies import StudyConfig  # noqa: PLC0415
+    from fbmpc_gym.evaluation.training import EvalSettings, parse_seed_range  # noqa: PLC0415
+    from fbmpc_gym.validation import check_int  # noqa: PLC0415
 
     check_training_requirements(tensorboard=args.tensorboard)  # before anything is written
-    from fbmpc_gym.evaluation.rl_callbacks import StudyEvalCallback, plot_learning_curve  # noqa: PLC0415
-
     if args.pid not in ("on", "off"):
         raise ValueError(f"--pid must be on or off, got {args.pid!r}")
+    seeds = None
+    if args.seeds is not None:
+        if args.seed is not None:
+            raise ValueError("--seed and --seeds exclude each other: give one seed or a range")
+        seeds = parse_seed_range(args.seeds)
+        check_int("--workers", args.workers, 1)
+    elif args.backend != "pool" or args.address is not None:
+        raise ValueError("--backend ray and --address train seeds in parallel: give --seeds (e.g. 0-4)")
     config = TrainConfig(
-        algo=args.algo, state_variant=args.state_variant, timesteps=args.timesteps, seed=args.seed,
-        n_envs=args.n_envs, out_dir=args.out, torque_pid=args.pid == "on", preset=args.preset,
-        hyperparams_file=args.hyperparams, tensorboard=args.tensorboard,
+        algo=args.algo, state_variant=args.state_variant, timesteps=args.timesteps,
+        seed=args.seed or 0, n_envs=args.n_envs, out_dir=args.out, torque_pid=args.pid == "on",
+        preset=args.preset, hyperparams_file=args.hyperparams, tensorboard=args.tensorboard,
         progress_bar=not args.no_progress, n_threads=args.threads,
     )
     _, wrapper, _ = resolve_settings(config)
     changes = {k: v for k, v in (("action", args.action), ("decimation", args.decimation)) if v is not None}
     if changes:
         config = dataclasses.replace(config, wrapper=dataclasses.replace(wrapper, **changes))
-    callback = StudyEvalCallback(eval_freq=args.eval_freq, tilts=StudyConfig.parse_tilts(args.eval_tilts),
-                                 seed=args.eval_seed, verbose=1)
+    evaluation = EvalSettings(args.eval_freq, StudyConfig.parse_tilts(args.eval_tilts), args.eval_seed)
     _output_dir(args.out, "--out")
-    result = train(config, callbacks=[callback])
-    out = Path(result.out_dir)
-    if (out / "best").is_dir():  # the best checkpoint gets the final config (budget, wall time)
-        import shutil  # noqa: PLC0415
+    if seeds is not None:
+        return _train_seeds(args, config, seeds, evaluation)
+    from fbmpc_gym.evaluation.training import run_training  # noqa: PLC0415
 
-        shutil.copyfile(out / "config.yaml", out / "best" / "config.yaml")
-    png = plot_learning_curve(out / "evaluations.csv", out / "learning_curve.png", out / "baseline.json",
-                              title=f"{args.algo.upper()} {args.state_variant}, seed {args.seed}")
-    last, base = callback.rows[-1], callback.baseline or {}
-    print(f"trained {result.timesteps} policy steps ({result.env_steps} env steps) in "
-          f"{result.wall_time_s:.0f} s; last eval: return {last['return_mean']:.1f} "
+    run = run_training(config, evaluation)
+    last, base = run["last_eval"], run["baseline"] or {}
+    out = Path(run["out_dir"])
+    print(f"trained {run['timesteps']} policy steps ({run['env_steps']} env steps) in "
+          f"{run['wall_time_s']:.0f} s; last eval: return {last['return_mean']:.1f} "
           f"(zero residual {base.get('return_mean', float('nan')):.1f}), E_P {last['position_mae_mm']:.2f} mm, "
-          f"E_λ {last['force_mae_n']:.2f} N; best mean return {callback.best_return:.1f} in {out / 'best'}")
-    print(f"wrote {result.model_path}, {result.stats_path}, {out / 'config.yaml'}, {png}")
+          f"E_λ {last['force_mae_n']:.2f} N; best mean return {run['best_return']:.1f} in {out / 'best'}")
+    print(f"wrote {out / 'model.zip'}, {out / 'vecnormalize.json'}, {out / 'config.yaml'}, "
+          f"{run['learning_curve']}")
+    return 0
+
+
+def _train_seeds(args: argparse.Namespace, config: Any, seeds: tuple[int, ...], evaluation: Any) -> int:
+    """``fbmpc train --seeds``: one run per seed in OUT/seed_<s>/, on the pool or on Ray."""
+    from fbmpc_gym.evaluation.training import SEEDS_FILE, train_seeds  # noqa: PLC0415
+
+    outcome = train_seeds(config, seeds, args.out, evaluation=evaluation, backend=args.backend,
+                          workers=args.workers, address=args.address, max_retries=args.max_retries,
+                          progress=not args.no_progress)
+    for run in outcome.runs:
+        last = run.get("last_eval") or {}
+        if run["status"] == "done":
+            print(f"seed {run['seed']}: {run['timesteps']} policy steps in {run['wall_time_s']} s; "
+                  f"last eval return {last.get('return_mean', float('nan')):.1f}, E_P "
+                  f"{last.get('position_mae_mm', float('nan')):.2f} mm, E_λ "
+                  f"{last.get('force_mae_n', float('nan')):.2f} N; {run['out_dir']}")
+        else:
+            print(f"seed {run['seed']}: FAILED: {run.get('reason')}")
+    where = (f"Ray, {outcome.backend_info['cpus']} CPU(s)" if "cpus" in outcome.backend_info
+             else f"{args.workers} worker(s)")
+    print(f"new seeds: {outcome.n_new}, skipped (already trained): {outcome.n_skipped}, failed: "
+          f"{outcome.n_failed}, wall time {outcome.wall_time_s:.1f} s with {where}; "
+          f"summary in {Path(args.out) / SEEDS_FILE}")
+    return 1 if outcome.n_failed else 0
+
+
+# --------------------------------------------------------------------------- fbmpc sweep
+def _add_sweep_parser(sub: Any) -> None:
+    """The ``sweep`` subcommand: Optuna over the yaml's search space, the study metrics as
+    objective."""
+    sweep = sub.add_parser("sweep", help="tune an SB3 agent's hyperparameters (Optuna; the yaml's "
+                                         "search_space; objective E_λ + E_P + failure penalty)")
+    sweep.add_argument("--algo", default="ppo", help="sac, td3 or ppo (default %(default)s)")
+    sweep.add_argument("--state-variant", default="force",
+                       help=f"one of {', '.join(STATE_VARIANTS)} (default %(default)s)")
+    sweep.add_argument("--trials", type=int, default=20, help="trials to end (default %(default)s)")
+    sweep.add_argument("--timesteps", type=int, default=None,
+                       help="policy steps per trial (default: the yaml's n_timesteps)")
+    sweep.add_argument("--hyperparams", default=None,
+                       help="yaml with the search_space (default: the package's ALGO.yaml)")
+    sweep.add_argument("--pid", default="on", help="low-level torque PID: on (default) or off")
+    sweep.add_argument("--preset", default="paper", help=_PRESET_HELP)
+    sweep.add_argument("--sampler-seed", type=int, default=0, help="TPE sampler seed (default 0)")
+    sweep.add_argument("--score-steps", type=int, default=None,
+                       help="steps of each scoring episode (2 ms each, >= 1500; default the full 10 s)")
+    sweep.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                       help="trials at a time (processes, or CPUs of a local Ray runtime; default "
+                            "the number of cores, here %(default)s)")
+    _add_backend_arguments(sweep)
+    sweep.add_argument("--out", required=True,
+                       help="directory of the journal, trials and results (resumable)")
+    sweep.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from fbmpc_gym.agents.rl import check_training_requirements  # noqa: PLC0415
+    from fbmpc_gym.evaluation.sweeps import SweepConfig, run_sweep  # noqa: PLC0415
+
+    check_training_requirements()
+    if args.pid not in ("on", "off"):
+        raise ValueError(f"--pid must be on or off, got {args.pid!r}")
+    config = SweepConfig(
+        out_dir=args.out, algo=args.algo, state_variant=args.state_variant, trials=args.trials,
+        timesteps=args.timesteps, hyperparams_file=args.hyperparams, torque_pid=args.pid == "on",
+        preset=args.preset, sampler_seed=args.sampler_seed, score_max_steps=args.score_steps,
+        backend=args.backend, workers=args.workers, address=args.address,
+        max_retries=args.max_retries,
+    )
+    config.space()  # a missing or malformed search space: before --out is made
+    _output_dir(args.out, "--out")
+    title = (f"fbmpc sweep --algo {args.algo} --state-variant {args.state_variant} --trials "
+             f"{args.trials} --timesteps {args.timesteps} --pid {args.pid}")
+    outcome = run_sweep(config, progress=not args.no_progress, title=title)
+    print(outcome.table.to_markdown())
+    best = outcome.table.best()
+    if best is not None:
+        print(f"best: trial {best['trial']}, J {best['objective']:.3f}; score it with `fbmpc study "
+              f"--controllers {args.algo}:{best['out_dir']}`")
+    print(f"new trials: {outcome.n_new}, wall time {outcome.wall_time_s:.1f} s; wrote "
+          f"{', '.join(outcome.files)}")
     return 0
 
 
@@ -480,7 +576,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     handlers = {"study": _study, "episode": _episode, "experiment": _experiment, "table": _table,
-                "train": _train}
+                "train": _train, "sweep": _sweep}
     try:
         return handlers[args.command](args)
     except ValueError as exc:
