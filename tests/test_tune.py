@@ -53,3 +53,37 @@ def test_duration_out_of_range_is_named(capsys):
     with pytest.raises(SystemExit):
         tune.main(["--duration", "2"])
     assert "--duration must lie in [3.5, 10] s, got 2.0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("scan, word", [
+    ("translation_circle_rampp=0,0.1", "unknown field 'translation_circle_rampp'"),
+    ("disturbance_cutoff_hz=one,2", "values must be numbers or none"),
+    ("disturbance_cutoff_hz=", "needs FIELD=V1,V2"),
+])
+def test_scan_arguments_are_named(capsys, scan, word):
+    with pytest.raises(SystemExit):
+        tune.main(["--scan", scan, "--controllers", "force"])
+    assert word in capsys.readouterr().err
+
+
+def test_scan_sets_a_weight_or_an_estimator_field(monkeypatch, tmp_path):
+    # the scan scores each value on the validation runs: here a stand-in scorer records what
+    # it was given, so the test checks the plumbing, not 10 full episodes
+    seen = []
+
+    def fake_score(cls, envs, weights, estimator):
+        seen.append((weights.translation_circle_ramp, estimator.disturbance_cutoff_hz))
+        row = {"status": "ok", "pid": True, "force_mae_n": 1.0, "position_mae_mm": 2.0,
+               "chatter_nm": 0.5, "velocity_ratio_max": 0.9}
+        return 3.5, [3.5], 0, [row, {**row, "pid": False}]
+
+    monkeypatch.setattr(tune, "score_validation", fake_score)
+    tune.main(["--scan", "disturbance_cutoff_hz=none,2", "--controllers", "force",
+               "--out", str(tmp_path)])
+    tune.main(["--scan", "translation_circle_ramp=0.25", "--controllers", "force",
+               "--out", str(tmp_path)])
+    shipped_ramp = tune.AGENTS["force"].weights_class().translation_circle_ramp
+    shipped_cutoff = tune.AGENTS["force"].default_estimator.disturbance_cutoff_hz
+    assert seen == [(shipped_ramp, None), (shipped_ramp, 2.0), (0.25, shipped_cutoff)]
+    rows = (tmp_path / "scan_disturbance_cutoff_hz.csv").read_text().splitlines()
+    assert rows[0].startswith("controller,disturbance_cutoff_hz,objective") and len(rows) == 3
