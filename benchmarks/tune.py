@@ -19,7 +19,8 @@ than what ships. The objective, from the study's per-run metrics (lower is bette
         + 50 · (failed runs / runs)
 
 A failed run (terminated, solver fallback, non-finite) counts as the failure penalty plus 20 in
-place of its metrics (``fbmpc_gym.evaluation.objective``, ``MPC_WEIGHTS``). Unpromising trials are pruned after their first runs (median rule).
+place of its metrics (``fbmpc_gym.evaluation.objective``, ``MPC_WEIGHTS``). Unpromising trials
+are pruned after their first runs (median rule).
 
 Usage::
 
