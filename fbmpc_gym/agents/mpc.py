@@ -777,6 +777,25 @@ class MPCAgent(BatchedPolicy):
         return self._clip(self.gravity_compensation(q))
 
 
+def _compiled_call(function: Any, name: str, options: SQPOptions, inputs: tuple[np.ndarray, ...],
+                   output: np.ndarray) -> tuple[Any, Any]:
+    """Compile ``function`` like the solver (which has already checked the compiler) and bind
+    it to the float64 arrays ``inputs`` and ``output``: the returned trigger evaluates it in
+    place, with no argument conversion. Returns (buffer, trigger); keep the buffer alive."""
+    from fbmpc_gym.agents import codegen
+
+    function, _ = codegen.compile_function(
+        function, name=name, cache_dir=options.cache_dir,
+        optimization_flag=options.optimization_flag, compiler=options.compiler,
+        native_cpu=options.native_cpu,
+    )
+    buffer, trigger = function.buffer()
+    for k, array in enumerate(inputs):
+        buffer.set_arg(k, memoryview(array))
+    buffer.set_res(0, memoryview(output))
+    return buffer, trigger
+
+
 class _DelayPredictor:
     """Predicts the measured state over the command delay with the agent's own model.
 
@@ -789,8 +808,6 @@ class _DelayPredictor:
 
     def __init__(self, agent: "MPCAgent", robot: SymbolicRobot, options: SQPOptions) -> None:
         import casadi as ca
-
-        from fbmpc_gym.agents import codegen
 
         self.agent = agent
         self.delay = agent.delay_compensation
@@ -807,20 +824,12 @@ class _DelayPredictor:
             state = dynamics.with_plant_torque(state, torques[:, j])
             state = dynamics.step(state, torques[:, j], contact).x_next
         function = ca.Function("delay_predictor", [x, torques, contact], [state], {"cse": True})
-        # compiled like the solver (which has already checked the compiler)
-        function, _ = codegen.compile_function(
-            function, name="fbmpc_delay", cache_dir=options.cache_dir,
-            optimization_flag=options.optimization_flag, compiler=options.compiler,
-            native_cpu=options.native_cpu,
-        )
         self._x = np.zeros(nx)
         self._torques = np.zeros((self.substeps, n))  # (n, substeps) column-major
         self._contact = np.zeros(1)
         self._out = np.zeros(nx)
-        self._buffer, self._trigger = function.buffer()
-        for k, array in enumerate((self._x, self._torques, self._contact)):
-            self._buffer.set_arg(k, memoryview(array))
-        self._buffer.set_res(0, memoryview(self._out))
+        self._buffer, self._trigger = _compiled_call(
+            function, "fbmpc_delay", options, (self._x, self._torques, self._contact), self._out)
         # t_j + 1e-9 - t of each sub-step's middle t_j (the tolerance absorbs the rounding of
         # sent times)
         self._offsets = tuple((j + 0.5) * self.substep_dt - self.delay + 1e-9 for j in range(self.substeps))
@@ -862,8 +871,6 @@ class _ModelResidual:
     def __init__(self, agent: "MPCAgent", robot: SymbolicRobot, options: SQPOptions) -> None:
         import casadi as ca
 
-        from fbmpc_gym.agents import codegen
-
         dt = agent.control_dt
         dynamics = agent._make_dynamics(robot, dt)
         n, nx = agent.nq, dynamics.nx
@@ -875,20 +882,14 @@ class _ModelResidual:
         predicted = dynamics.step(state, torque, contact).x_next[n : 2 * n]
         residual = ca.mtimes(robot.mass_matrix(x[:n]), dq - predicted) / dt
         function = ca.Function("model_residual", [x, torque, contact, dq], [residual], {"cse": True})
-        function, _ = codegen.compile_function(
-            function, name="fbmpc_residual", cache_dir=options.cache_dir,
-            optimization_flag=options.optimization_flag, compiler=options.compiler,
-            native_cpu=options.native_cpu,
-        )
         self._x = np.zeros(nx)
         self._torque = np.zeros(n)
         self._contact = np.zeros(1)
         self._dq = np.zeros(n)
         self._out = np.zeros(n)
-        self._buffer, self._trigger = function.buffer()
-        for k, array in enumerate((self._x, self._torque, self._contact, self._dq)):
-            self._buffer.set_arg(k, memoryview(array))
-        self._buffer.set_res(0, memoryview(self._out))
+        self._buffer, self._trigger = _compiled_call(
+            function, "fbmpc_residual", options, (self._x, self._torque, self._contact, self._dq),
+            self._out)
 
     def __call__(self, x_previous: np.ndarray, torque: np.ndarray, contact: bool,
                  dq: np.ndarray) -> np.ndarray:
