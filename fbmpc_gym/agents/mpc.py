@@ -692,12 +692,12 @@ class MPCAgent(BatchedPolicy):
         else:
             previous, dt = None, None
         x0 = self.estimator.update(previous, measured, dt)
+        sent = self._sent.get(i, ())  # the commands in flight: the observer's and the predictor's
         disturbance = previous_disturbance = None
         if self.disturbance_observer is not None:
             if memory is not None:
                 previous_disturbance = memory.previous_disturbance if repeated else memory.disturbance
-            disturbance = self._observe_disturbance(previous_disturbance, previous, x0, t, dt,
-                                                    self._sent.get(i, ()))
+            disturbance = self._observe_disturbance(previous_disturbance, previous, x0, t, dt, sent)
         self._estimates[i] = _Estimate(t, x0, measured, previous, dt, disturbance,
                                        previous_disturbance)
         if previous is None:
@@ -706,7 +706,7 @@ class MPCAgent(BatchedPolicy):
             x0 = x0.copy()
             x0[2 * self.nq : 3 * self.nq] += disturbance  # the torque that acts is τ̂ + d
         if self._predictor is not None:
-            x0 = self._predictor.predict(x0, t, self._sent.get(i, ()), disturbance)
+            x0 = self._predictor.predict(x0, t, sent, disturbance)
         params = self.solve_parameters(t + self.delay_compensation, i)
         solver = self.solver
         if warm is None:
