@@ -84,6 +84,28 @@ def exclusive_lock(path: str | os.PathLike) -> Iterator[None]:
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
+WORKER_NICENESS_ENV = "RAY_worker_niceness"
+"""Ray's setting (read by the raylet when it starts) of its worker processes' nice value.
+Ray's default is 15, which makes a study's workers yield to every other job on a shared
+machine while the process pool runs at the user's priority. A local runtime that
+:class:`RaySession` starts uses 0, the pool's priority, unless the user set it; on a cluster,
+``ray start`` decides (``RAY_worker_niceness=0 ray start ...``)."""
+
+
+@contextlib.contextmanager
+def _environment_default(name: str, value: str) -> Iterator[None]:
+    """Set the environment variable ``name`` to ``value`` for the ``with`` block, unless the
+    user set it (then it is left alone)."""
+    user_value = os.environ.get(name)
+    if user_value is None:
+        os.environ[name] = value
+    try:
+        yield
+    finally:
+        if user_value is None:
+            os.environ.pop(name, None)
+
+
 @contextlib.contextmanager
 def _loopback_only() -> Iterator[None]:
     """Start a local runtime on 127.0.0.1: :data:`LOOPBACK_ENV` for the processes Ray starts
@@ -91,17 +113,14 @@ def _loopback_only() -> Iterator[None]:
     evaluated in this process."""
     from ray._private import ray_constants  # noqa: PLC0415 - no public switch exists
 
-    user_value = os.environ.get(LOOPBACK_ENV)
     flag = ray_constants.ENABLE_RAY_CLUSTER
-    if user_value is None:
-        os.environ[LOOPBACK_ENV] = "0"
+    if os.environ.get(LOOPBACK_ENV) is None:
         ray_constants.ENABLE_RAY_CLUSTER = False
     try:
-        yield
+        with _environment_default(LOOPBACK_ENV, "0"):
+            yield
     finally:
         ray_constants.ENABLE_RAY_CLUSTER = flag
-        if user_value is None:
-            os.environ.pop(LOOPBACK_ENV, None)
 
 
 def _write_probe(directory: str, name: str, token: str) -> dict[str, Any]:
@@ -180,7 +199,7 @@ class RaySession:
             if self.address is None:
                 # "local": a new runtime, even if the machine runs a cluster that
                 # RAY_ADDRESS or Ray's last-cluster file would point ray.init at
-                with _loopback_only():
+                with _loopback_only(), _environment_default(WORKER_NICENESS_ENV, "0"):
                     ray.init(address="local", num_cpus=self.num_cpus, include_dashboard=False,
                              _node_ip_address="127.0.0.1", log_to_driver=True,
                              configure_logging=False)

@@ -92,6 +92,16 @@ def test_local_ray_listens_on_loopback_only(ray_session):
     assert ray_session.cpus() == 2
 
 
+def _niceness():
+    return os.nice(0)
+
+
+def test_local_ray_workers_run_at_the_pools_priority_and_the_variable_is_restored(ray_session):
+    # Ray's default nice 15 would let any other job on the machine slow a Ray study
+    assert ray.get(ray.remote(_niceness).remote()) == os.nice(0)
+    assert backends.WORKER_NICENESS_ENV not in os.environ
+
+
 def test_ray_study_is_bit_identical_to_the_pool_and_resumes(tmp_path, ray_session, capsys):
     grid = dict(controllers=("hold", "force"), pid=(True,), tilts=(4.0, -4.0), seeds=(0,),
                 max_steps=SHORT)
