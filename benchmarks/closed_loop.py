@@ -5,8 +5,9 @@ tilt ``--tilt``, default 2 deg; ``--steps`` steps of 2 ms, default 5000 = 10 s) 
 formulation's agent through ``gym.make``, and every step is split into
 
 * **solve**: the wall time of ``GaussNewtonSQP.solve`` (``SolverStats.solve_time_s``);
-* **agent overhead**: the rest of ``agent.predict`` (observation handling, estimator, delay
-  predictor, node parameters and reference, command rule, clipping);
+* **agent overhead**: the rest of ``agent.predict`` (observation handling, estimator,
+  disturbance observer, delay predictor, node parameters and reference, command rule,
+  clipping);
 * **env.step**: the wall time of ``env.step`` (through the ``gym.make`` wrappers).
 
 All figures are medians and means over the episode in microseconds, printed with their ratio
@@ -101,6 +102,7 @@ _ENV_C = "env.step: C call"
 _STAGES = (
     ("agent", "_state_from_observation", "measured state"),
     ("estimator", "update", "estimator"),
+    ("agent", "_observe_disturbance", "disturbance observer"),
     ("predictor", "predict", "delay predictor"),
     ("agent", "solve_parameters", "node parameters + reference"),
     ("agent", "_command", "command rule"),

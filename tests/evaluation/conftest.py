@@ -13,7 +13,7 @@ fbmpc_gym/IiwaPolishing-v0:
 """
 
 
-@pytest.fixture()
+@pytest.fixture(scope="session")
 def tiny_ppo_text():
     """A PPO hyperparameter section that trains in seconds: 32-step rollouts, a 16x16 net."""
     return TINY_PPO

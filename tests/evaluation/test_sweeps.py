@@ -4,8 +4,10 @@ resume, and a trial cut off by a stopped driver."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import types
+from pathlib import Path
 
 import pytest
 
@@ -29,13 +31,6 @@ SPACE = """\
     model.learning_rate: {log_uniform: [1.0e-4, 1.0e-3]}
     model.n_epochs: {int: [1, 2]}
 """
-
-
-@pytest.fixture()
-def tiny_space(tmp_path, tiny_ppo_text):
-    path = tmp_path / "tiny_space.yaml"
-    path.write_text(tiny_ppo_text + SPACE)
-    return path
 
 
 @pytest.mark.parametrize("entry, message", [
@@ -88,11 +83,20 @@ def test_objective_terms_and_failure_penalty():
         objective_value([5.0], 2)
 
 
-def test_two_trial_sweep_on_the_pool_resumes_and_marks_a_cut_off_trial(tmp_path, tiny_space):
-    out = tmp_path / "sweep"
-    config = SweepConfig(out_dir=str(out), hyperparams_file=str(tiny_space), trials=2, timesteps=64,
-                         score_max_steps=1600, workers=2)
-    outcome = run_sweep(config, progress=False, title="tiny")
+@pytest.fixture(scope="module")
+def pool_sweep(tmp_path_factory, tiny_ppo_text):
+    """A 2-trial sweep on a 2-process pool: (its config, its outcome)."""
+    root = tmp_path_factory.mktemp("pool_sweep")
+    space = root / "tiny_space.yaml"
+    space.write_text(tiny_ppo_text + SPACE)
+    config = SweepConfig(out_dir=str(root / "sweep"), hyperparams_file=str(space), trials=2,
+                         timesteps=64, score_max_steps=1600, workers=2)
+    return config, run_sweep(config, progress=False, title="tiny")
+
+
+def test_two_trial_sweep_on_the_pool_resumes_and_marks_a_cut_off_trial(pool_sweep):
+    config, outcome = pool_sweep
+    out = Path(config.out_dir)
     rows = outcome.table.rows
     assert outcome.n_new == 2 and [r["state"] for r in rows] == ["COMPLETE", "COMPLETE"]
     # trial 0 is the yaml's own values; trial 1 the sampler's, written to its hyperparams.yaml
@@ -124,6 +128,27 @@ def test_two_trial_sweep_on_the_pool_resumes_and_marks_a_cut_off_trial(tmp_path,
     states = [(r["state"], r["reason"]) for r in again.table.rows]
     assert states[:2] == [("COMPLETE", None), ("COMPLETE", None)]
     assert states[2] == ("FAIL", "interrupted: the sweep stopped before the trial ended")
+
+
+def test_a_sweep_on_a_local_ray_runtime_equals_it_on_the_pool(tmp_path, pool_sweep, monkeypatch):
+    pytest.importorskip("ray")
+    import ray  # noqa: PLC0415
+
+    config, on_pool = pool_sweep
+    # a new local runtime even where RAY_ADDRESS names a cluster
+    monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:9")
+    # one trial (the yaml's values, trial 0) keeps the test short; it goes the whole Ray path
+    on_ray = run_sweep(dataclasses.replace(config, out_dir=str(tmp_path / "ray"), backend="ray",
+                                           trials=1), progress=False)
+    assert not ray.is_initialized()  # the runtime it started is shut down
+    assert on_ray.backend_info == {"backend": "ray", "cpus": 2}
+    compared = ("trial", "state", "model.learning_rate", "model.n_epochs", "objective",
+                "force_mae_n", "position_mae_mm", "failed_runs")
+    # seeded single-thread training and scoring: the pool's numbers, bit for bit
+    assert [[r[k] for k in compared] for r in on_ray.table.rows] == \
+        [[r[k] for k in compared] for r in on_pool.table.rows[:1]]
+    assert on_ray.table.rows[0]["state"] == "COMPLETE"
+    assert (tmp_path / "ray" / "trials" / "trial_0" / "model.zip").is_file()
 
 
 def test_cli_sweep_errors_are_named_before_writing(tmp_path, capsys, tiny_yaml):
