@@ -218,14 +218,8 @@ def test_force_feedback_mpc_short_episode_on_ur5() -> None:
     assert np.linalg.norm(s.tangential_error[late], axis=1).max() < 3e-3
 
 
-# The cross-arm study (README) measured E_λ 6.6-6.8 N on the Z1 with PID (a bounce at the circle
-# start) and 5.0-6.6 N on the xarm7: above the 5 N target, not hidden by a looser bound.
-_ABOVE_TARGET = pytest.mark.xfail(reason="E_λ above 5 N in the cross-arm study", strict=False)
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("name", [n if n not in ("xarm7", "z1") else
-                                  pytest.param(n, marks=_ABOVE_TARGET) for n in URDF_ARMS])
+@pytest.mark.parametrize("name", URDF_ARMS)
 def test_force_feedback_mpc_full_episode(name: str) -> None:
     result, agent = _episode(name, None)
     assert result.status == "ok", result.reason
