@@ -10,7 +10,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from fbmpc_gym.envs.scene import Scene, build_scene, set_table_tilt, table_normal
+from fbmpc_gym.envs.scene import ContactParams, Scene, build_scene, set_table_tilt, table_normal
 from fbmpc_gym.robot import load_robot
 
 R_DOWN = np.diag([-1.0, 1.0, -1.0])  # tool z down, rpy (π, 0, π)
@@ -46,9 +46,10 @@ def inverse_kinematics(scene: Scene, target: np.ndarray, q_init: np.ndarray) -> 
 class Probe:
     """A scene with the tool touching the table, driven through ``qfrc_applied``."""
 
-    def __init__(self, contact: str = "viscoelastic", tilt_deg: float = 0.0) -> None:
+    def __init__(self, contact: str = "viscoelastic", tilt_deg: float = 0.0,
+                 params: ContactParams | None = None) -> None:
         self.robot = load_robot()
-        self.scene = build_scene(self.robot, contact)
+        self.scene = build_scene(self.robot, contact, params)
         self.model = self.scene.model
         self.data = mujoco.MjData(self.model)
         theta = np.deg2rad(tilt_deg)
@@ -85,6 +86,11 @@ class Probe:
             self.control()
             mujoco.mj_step(self.model, self.data)
             self.time += self.model.opt.timestep
+
+    def native_penetration(self) -> float:
+        """Depth of the deepest MuJoCo contact (for the compliant tip: the ball into the
+        table, without the foam's compression), m; 0 without contact."""
+        return max([-float(self.data.contact[i].dist) for i in range(self.data.ncon)] or [0.0])
 
     def penetration(self) -> float:
         """Depth of the nominal ball below the table surface along n, m."""

@@ -57,9 +57,9 @@ def test_sliding_friction(contact: str) -> None:
     assert np.median(np.array(tangential) / np.maximum(normal, 1e-9)) == pytest.approx(0.5, abs=0.05)
 
 
-def _torque_step_response(contact: str) -> tuple[float, float, float]:
+def _torque_step_response(contact: str, params: ContactParams | None = None) -> tuple[float, float, float]:
     """Contact-force change after 1, 2 and 40 sim steps (20 ms) of a 20 N joint-torque step."""
-    probe = Probe(contact, 0.0)
+    probe = Probe(contact, 0.0, params)
     probe.push = 30.0
     probe.step(3000)
     m, d = probe.model, probe.data
@@ -81,6 +81,85 @@ def test_default_contact_has_force_dynamics() -> None:
     assert after_20ms > 3.0
     assert abs(first) < 0.2 * after_20ms  # force of the first step (torque already applied)
     assert abs(second) < 0.2 * after_20ms  # force at the end of the first step
+
+
+LOW_LIFT = ContactParams(native_impedance=0.5)
+"""The compliant tip with the native contact that lifts less while sliding."""
+
+
+def _slide(params: ContactParams | None, speed: float) -> tuple[np.ndarray, np.ndarray]:
+    """Normal forces (N) and native penetrations (m) over 0.2 s of sliding along +x at
+    ``speed`` (m/s) with a 50 N push, after 0.1 s to pick up the speed."""
+    probe = Probe("viscoelastic", 0.0, params)
+    probe.push = 50.0
+    probe.step(1000)
+    probe.target = probe.data.site_xpos[probe.scene.contact_site].copy()
+    probe.velocity = np.array([speed, 0.0, 0.0])
+    probe.time = 0.0
+    probe.step(200)
+    forces, depths = [], []
+    for _ in range(400):
+        probe.step()
+        forces.append(probe.normal @ tip_contact_force(probe.scene, probe.data))
+        depths.append(probe.native_penetration())
+    return np.array(forces), np.array(depths)
+
+
+@pytest.mark.parametrize("params", [None, LOW_LIFT], ids=["default", "native_impedance=0.5"])
+def test_sliding_lifts_the_native_contact_by_twice_its_timeconst_times_mu_v(params) -> None:
+    """MuJoCo's convex contact settles a sliding ball higher by about 2·timeconst·μ·v (a
+    Coulomb contact would not move): at 0.1 m/s 0.79 mm of the default's 2.79 mm static
+    native penetration (8 ms), 0.30 mm with native_impedance 0.5 (2.53 ms), within ±25 %."""
+    params = params or ContactParams()
+    timeconst, _ = params.native_solref()
+    _, resting = _slide(params, 0.0)
+    _, sliding = _slide(params, 0.1)
+    assert np.mean(resting) == pytest.approx(2.79e-3, rel=0.03)  # the same static stiffness
+    lift = np.mean(resting) - np.mean(sliding)
+    assert lift == pytest.approx(2.0 * timeconst * params.friction * 0.1, rel=0.25)
+
+
+def test_the_default_tip_hops_at_the_fast_circles_speed_and_the_low_lift_one_does_not() -> None:
+    """At 0.42 m/s (the 6 rad/s circle) the default's lift exceeds its static native
+    penetration and the ball leaves the table (1.2 % zero-force samples, measured); with
+    native_impedance 0.5 it stays on (lowest force 17.9 N)."""
+    default, _ = _slide(None, 0.42)
+    low_lift, _ = _slide(LOW_LIFT, 0.42)
+    assert np.mean(default <= 1e-3) > 0.0
+    assert np.min(low_lift) > 5.0
+
+
+def test_the_low_lift_tip_keeps_friction_and_force_dynamics() -> None:
+    """native_impedance 0.5: the same sliding friction (0.5 ± 0.05 at 5 cm/s, 30 N) and
+    still < 20 % of a torque step's 20 ms force change in the first step."""
+    probe = Probe("viscoelastic", 0.0, LOW_LIFT)
+    probe.push = 30.0
+    probe.step(600)
+    probe.velocity = 0.05 * np.array([0.6, 0.8, 0.0])
+    probe.time = 0.0
+    probe.step(600)
+    tangential, normal = [], []
+    for _ in range(1500):
+        probe.step()
+        f = tip_contact_force(probe.scene, probe.data)
+        normal.append(probe.normal @ f)
+        tangential.append(np.linalg.norm(f - normal[-1] * probe.normal))
+    assert np.sum(tangential) / np.sum(normal) == pytest.approx(0.5, abs=0.05)
+    first, second, after_20ms = _torque_step_response("viscoelastic", LOW_LIFT)
+    assert after_20ms > 3.0
+    assert abs(first) < 0.2 * after_20ms and abs(second) < 0.2 * after_20ms
+
+
+def test_low_lift_native_contact_values() -> None:
+    """native_impedance d: solimp d, time constant 8 ms·sqrt(0.05/(1 − d)), the same foam
+    spring as the default; None leaves the default's (0.95, 8 ms)."""
+    robot = load_robot()
+    default, low = build_scene(robot), build_scene(robot, params=LOW_LIFT)
+    assert tuple(default.model.geom_solimp[default.tip_geom, :2]) == (0.95, 0.95)
+    assert tuple(default.model.geom_solref[default.tip_geom]) == (0.008, 1.0)
+    np.testing.assert_allclose(low.model.geom_solimp[low.tip_geom, :2], [0.5, 0.5])
+    np.testing.assert_allclose(low.model.geom_solref[low.tip_geom], [0.008 * np.sqrt(0.1), 1.0])
+    assert low.slide_stiffness == default.slide_stiffness
 
 
 def test_native_soft_contact_is_feedthrough() -> None:
@@ -120,11 +199,25 @@ def test_compliant_tip_keeps_tool_inertia() -> None:
 @pytest.mark.parametrize(
     "kwargs, word",
     [({"stiffness": -1.0}, "stiffness"), ({"friction": 3.0}, "friction"),
-     ({"native_timeconst": 0.001}, "native_timeconst"), ({"soft_impedance": 1.0}, "soft_impedance")],
+     ({"native_timeconst": 0.001}, "native_timeconst"), ({"soft_impedance": 1.0}, "soft_impedance"),
+     ({"native_impedance": 0.95}, r"native_impedance must be None or a number in \[0\.2, 0\.95\)"),
+     ({"native_impedance": 0.1}, "native_impedance"),
+     ({"native_impedance": 0.5, "native_timeconst": 0.004}, r"native time constant of 0\.001265 s")],
 )
 def test_contact_params_errors(kwargs, word) -> None:
     with pytest.raises(ValueError, match=word):
         ContactParams(**kwargs)
+
+
+def test_native_impedance_needs_the_compliant_tip_and_is_named_as_the_env_argument() -> None:
+    import gymnasium as gym
+
+    with pytest.raises(ValueError, match="native_impedance needs the 'viscoelastic' contact"):
+        build_scene(load_robot(), "mujoco_soft", LOW_LIFT)
+    with pytest.raises(ValueError, match=r"^contact_native_impedance must be None or a number"):
+        gym.make("fbmpc_gym/IiwaPolishing-v0", contact_native_impedance=1.0)
+    with pytest.raises(ValueError, match=r"^contact_native_impedance needs the 'viscoelastic'"):
+        gym.make("fbmpc_gym/IiwaPolishing-v0", contact="mujoco_soft", contact_native_impedance=0.5)
 
 
 def test_unknown_contact_model() -> None:

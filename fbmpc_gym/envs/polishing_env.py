@@ -181,6 +181,7 @@ class IiwaPolishingEnv(gym.Env):
     | `contact_friction`       | float       | `0.5`            |       |           | sliding friction coefficient μ |
     | `contact_stiffness_jump_depth` | float, None | `None`     |       |           | foam compression past which the tip's stiffness jumps, m, in (0, 0.04); viscoelastic contact only (paper VII-A3: the foam bottoms out on the plastic mount); None: off |
     | `contact_stiffness_jump_factor` | float  | `10.0`           |       |           | factor of the foam stiffness past that depth, >= 1 |
+    | `contact_native_impedance` | float, None | `None`         |       |           | impedance d of the compliant tip's native ball-table contact, in [0.2, 0.95), its time constant scaled to keep the static stiffness; viscoelastic contact only. 0.5 stops the tip hopping on the 6 rad/s circle (a sliding MuJoCo contact lifts by about 2·timeconst·μ·v); None: d = 0.95, time constant 8 ms |
     | `robot`                  | str         | `"iiwa14"`       |       |           | the arm, a key of :data:`fbmpc_gym.robots.ROBOTS` (`"iiwa14"`, `"panda"`, `"ur3"`, `"ur5"`, `"ur10"`, `"xarm7"`, `"z1"` or a user's): torque limits, q0, table point and per-joint noise (scaled by :func:`~fbmpc_gym.robots.torque_scale`) come from it |
     | `robot_variant`          | str, None   | `None`           |       |           | iiwa only: inertial variant of :func:`~fbmpc_gym.robot.load_robot` (`"drake"` or `"reference"`); None: `"drake"` |
     | `locked_joints`          | tuple, None | `None`           |       |           | iiwa only: joints locked at 0; None: `("A7",)`; `()` gives 7 joints |
@@ -234,6 +235,7 @@ PLANT_PARAMETER_ROWS
         contact_friction: float = 0.5,
         contact_stiffness_jump_depth: float | None = None,
         contact_stiffness_jump_factor: float = 10.0,
+        contact_native_impedance: float | None = None,
         robot: str = REFERENCE_ROBOT,
         robot_variant: str | None = None,
         locked_joints: Sequence[str] | None = None,
@@ -274,6 +276,7 @@ PLANT_PARAMETER_ROWS
                 stiffness=contact_stiffness, damping=contact_damping, friction=contact_friction,
                 stiffness_jump_depth=contact_stiffness_jump_depth,
                 stiffness_jump_factor=contact_stiffness_jump_factor,
+                native_impedance=contact_native_impedance,
             )
         except (TypeError, ValueError) as err:
             # ContactParams messages start with the field name: prefix it as the argument name.
@@ -316,7 +319,8 @@ PLANT_PARAMETER_ROWS
         try:
             self.scene = build_scene(self.robot, contact, params)
         except ValueError as err:
-            raise _renamed(err, "stiffness_jump", "contact_stiffness_jump") from None
+            raise _renamed(_renamed(err, "stiffness_jump", "contact_stiffness_jump"),
+                           "native_impedance", "contact_native_impedance") from None
         _check_task_geometry(self.task, self.scene)
         self._pushable = {name: int(mujoco.mj_name2id(self.scene.model, mujoco.mjtObj.mjOBJ_BODY, name))
                           for name in ARM_BODIES + TOOL_BODIES}

@@ -66,6 +66,8 @@ TABLE_BODY = "table"
 TABLE_GEOM = "table_top"
 TIP_BODY = "tip_ball"
 TIP_SLIDE_JOINT = "tip_slide"
+_NATIVE_IMPEDANCE = 0.95
+"""Default constant impedance d of the native ball-table contact (viscoelastic model)."""
 TABLE_HALF_SIZE_M = (0.35, 0.35, 0.02)
 """Half sizes of the table box (m); its top face is the tilted table plane."""
 
@@ -87,6 +89,17 @@ class ContactParams:
     Stiffer native contacts make the light ball chatter while sliding with μ = 0.5: with an
     impedance controller dragging the tool at 50 N, 2 ms and 4 ms gave 137 and 38 zero-force
     samples in 4.8 s of circle (normal-force std 16 and 13 N), 8 ms none (std 3.3 N)."""
+    native_impedance: float | None = None
+    """Constant impedance d of the native ball-table contact (viscoelastic model), in
+    [0.2, 0.95); None: 0.95 with the time constant ``native_timeconst`` (the default plant).
+    A number d sets ``solimp`` = (d, d, 0.001) and the time constant
+    ``native_timeconst·sqrt(0.05 / (1 − d))``, which keeps the native contact's static
+    stiffness (about 1/(timeconst²·(1 − d)·invweight)) and so the foam spring and K as they
+    are. MuJoCo's convex contact settles a ball sliding at v (m/s) higher by about
+    2·timeconst·μ·v (m; a Coulomb contact does not move), and the ball leaves the table once
+    that reaches its static native penetration (2.8 mm at 50 N): from about 0.35 m/s with the
+    default (μ = 0.5), below the 0.42 m/s of the 6 rad/s circle, so the tip hops there.
+    d = 0.5 (2.53 ms) lifts 3.2× less per speed: it stays on up to about 1.1 m/s."""
     soft_impedance: float = 0.9
     """Constant impedance d of the ``mujoco_soft`` contact (``solimp`` = (d, d, 0.001))."""
     stiffness_jump_depth: float | None = None
@@ -111,6 +124,11 @@ class ContactParams:
         if not (np.isfinite(self.stiffness_jump_factor) and self.stiffness_jump_factor >= 1.0):
             raise ValueError(f"stiffness_jump_factor must be a finite number >= 1, got "
                              f"{self.stiffness_jump_factor!r}")
+        if self.native_impedance is not None and not (
+                isinstance(self.native_impedance, (int, float, np.floating, np.integer))
+                and 0.2 <= self.native_impedance < 0.95):
+            raise ValueError("native_impedance must be None or a number in [0.2, 0.95), got "
+                             f"{self.native_impedance!r}")
         if not 0.0 < self.soft_impedance < 1.0:
             raise ValueError(f"soft_impedance must lie in (0, 1), got {self.soft_impedance!r}")
         if self.native_timeconst < 0.002:
@@ -118,6 +136,19 @@ class ContactParams:
                 "native_timeconst must be >= 0.002 s (4 simulation steps; stiffer native contact "
                 f"makes the compliant ball hop), got {self.native_timeconst!r}"
             )
+        if self.native_solref()[0] < 0.002:
+            raise ValueError(
+                f"native_impedance={self.native_impedance!r} with native_timeconst="
+                f"{self.native_timeconst!r} gives a native time constant of "
+                f"{self.native_solref()[0]:.4g} s, below 0.002 s (4 simulation steps): raise either"
+            )
+
+    def native_solref(self) -> tuple[float, float]:
+        """The native ball-table contact's (time constant s, impedance d) (viscoelastic model)."""
+        if self.native_impedance is None:
+            return self.native_timeconst, _NATIVE_IMPEDANCE
+        d = float(self.native_impedance)
+        return self.native_timeconst * float(np.sqrt((1.0 - _NATIVE_IMPEDANCE) / (1.0 - d))), d
 
 
 @dataclasses.dataclass
@@ -218,9 +249,11 @@ def _combine_tool_inertia(
 # Static stiffness of the native ball-table contact (N/m), in series with the slide spring:
 # k/((1 − d)·invweight) with k = 1/(d²·timeconst²) for solref = (timeconst, 1) and constant
 # d = 0.95 (solimp (0.95, 0.95, 0.001)). Used to raise the slide stiffness so that the series
-# stiffness is K; tests/test_contact.py checks the result.
+# stiffness is K; tests/test_contact.py checks the result (9.5e3-9.6e3 N/m: the native
+# contact's measured static stiffness is d² times this, 1/(timeconst²·(1 − d)·invweight)).
+# Always evaluated at native_timeconst and d = 0.95: native_impedance keeps that stiffness.
 def _native_ball_stiffness(params: ContactParams, ball_invweight: float) -> float:
-    d = 0.95
+    d = _NATIVE_IMPEDANCE
     k = 1.0 / (d**2 * params.native_timeconst**2)
     return k / ((1.0 - d) * ball_invweight)
 
@@ -242,6 +275,9 @@ def build_scene(
     if contact not in CONTACT_MODELS:
         raise ValueError(f"contact must be one of {CONTACT_MODELS}, got {contact!r}")
     params = params if params is not None else ContactParams()
+    if params.native_impedance is not None and contact != "viscoelastic":
+        raise ValueError("native_impedance needs the 'viscoelastic' contact (its native "
+                         f"ball-table contact), got contact={contact!r}")
     if params.stiffness_jump_depth is not None and contact != "viscoelastic":
         raise ValueError("stiffness_jump_depth needs the 'viscoelastic' contact (its foam "
                          f"compresses), got contact={contact!r}")
@@ -287,6 +323,7 @@ def build_scene(
         tool.ipos = rest_com
         tool.fullinertia = rest_full
         spec.delete(tip)
+        native_timeconst, native_impedance = params.native_solref()
         ball = tool.add_body(name=TIP_BODY, pos=tip_pos.tolist())
         ball.add_joint(
             name=TIP_SLIDE_JOINT, type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0.0, 0.0, 1.0],
@@ -301,7 +338,8 @@ def build_scene(
             name=TIP_GEOM, type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[TIP_RADIUS_M, 0, 0],
             rgba=[0.1, 0.1, 0.1, 1.0], contype=1, conaffinity=1, condim=3, priority=1,
             friction=[params.friction, 0.005, 0.0001],
-            solref=[params.native_timeconst, 1.0], solimp=[0.95, 0.95, 0.001, 0.5, 2.0],
+            solref=[native_timeconst, 1.0],
+            solimp=[native_impedance, native_impedance, 0.001, 0.5, 2.0],
         )
         model = spec.compile()
         # Raise the foam stiffness so that foam and native contact in series give K.
