@@ -1,0 +1,221 @@
+"""Why every controller's contact bounces on the 6 rad/s circle: the compliant tip's native
+ball-table contact lifts while it slides, and the ball leaves the table.
+
+Run: ``.venv/bin/python benchmarks/contact_lift.py tip|env|experiments [--out DIR]``.
+
+``tip``
+    The compliant tip alone, no arm and no controller: the tool is a 1.3 kg carriage on
+    three slide joints, pushed down with a constant 50 N (gravity compensated) and driven
+    along +x by a stiff position servo (1e5 N/m) that ramps up to a constant speed; below it
+    the env's ball (0.02 kg) on the foam slide joint and the native contact, built like
+    :func:`fbmpc_gym.envs.scene.build_scene`'s (K = 1e4 N/m in series, B = 1e2 N·s/m,
+    elliptic cone, impratio 10). Per variant (default, ``native_impedance`` 0.5, μ 0.3 and
+    0.1, implicitfast, a 0.25 ms step, impratio 1, pyramidal cone, ``noslip_iterations``
+    10): the static native penetration, the penetration while sliding at 0.1 m/s, and the
+    normal-force std at speeds 0.3-1.2 m/s (the hop: std > 5 N).
+``env``
+    The closed loop: each controller on the circle at several speeds, with the default tip
+    and with ``contact_native_impedance=0.5`` (6 s episodes, 3 s of circle, seed 0, paper
+    preset, PID on): E_λ over t >= 3.5 s, the share of zero-force samples and the peak
+    frequency of the normal force.
+``experiments``
+    ``fast-circle-tilt`` and ``fast-circle-pushes`` in full with
+    ``contact_native_impedance=0.5`` (the built-in definitions with that one plant option),
+    one worker, into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+import fbmpc_gym
+from fbmpc_gym.envs.scene import ContactParams, _native_ball_stiffness
+from fbmpc_gym.evaluation.registry import resolve_controller
+from fbmpc_gym.robot import TIP_RADIUS_M
+
+PUSH_N = 50.0
+CARRIAGE_KG = 1.0
+TOOL_KG = 0.28
+SERVO_N_PER_M = 1e5
+SPEEDS = (0.3, 0.36, 0.42, 0.5, 0.6, 0.7, 0.8, 1.0, 1.2)
+"""Sliding speeds of the tip rig, m/s (0.42 m/s: the 6 rad/s circle of radius 0.07 m)."""
+
+
+def tip_rig(params: ContactParams, *, timestep: float = 0.0005, integrator: str = "euler",
+            impratio: float = 10.0, cone: str = "elliptic", noslip: int = 0) -> mujoco.MjModel:
+    """The compliant tip under a carriage on x, y, z slides (see the module docstring)."""
+    spec = mujoco.MjSpec()
+    spec.option.timestep = timestep
+    spec.option.integrator = {"euler": mujoco.mjtIntegrator.mjINT_EULER,
+                              "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST}[integrator]
+    spec.option.cone = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC,
+                        "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}[cone]
+    spec.option.impratio = impratio
+    spec.option.noslip_iterations = noslip
+    friction = [params.friction, 0.005, 0.0001]
+    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[3.0, 3.0, 0.02], pos=[0, 0, -0.02],
+                            friction=friction)
+    carriage = spec.worldbody.add_body(name="carriage", pos=[0, 0, 0.13 + TIP_RADIUS_M])
+    for axis, name in (([1, 0, 0], "x"), ([0, 1, 0], "y"), ([0, 0, 1], "z")):
+        carriage.add_joint(name=name, type=mujoco.mjtJoint.mjJNT_SLIDE, axis=axis,
+                           damping=20.0 if name == "z" else 0.0)
+    carriage.mass = CARRIAGE_KG + TOOL_KG
+    carriage.fullinertia = [0.01, 0.01, 0.01, 0, 0, 0]
+    carriage.explicitinertial = True
+    ball = carriage.add_body(name="ball", pos=[0, 0, -0.13])
+    ball.add_joint(name="slide", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 0, 1], stiffness=1.0,
+                   damping=params.damping, range=[-0.04, 0.01], limited=mujoco.mjtLimited.mjLIMITED_TRUE)
+    ball.mass = params.tip_mass
+    ball.fullinertia = [0.4 * params.tip_mass * TIP_RADIUS_M**2] * 3 + [0.0] * 3
+    ball.explicitinertial = True
+    timeconst, impedance = params.native_solref()
+    ball.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[TIP_RADIUS_M, 0, 0], priority=1,
+                  friction=friction, solref=[timeconst, 1.0],
+                  solimp=[impedance, impedance, 0.001, 0.5, 2.0])
+    servo_damping = 2.0 * np.sqrt(SERVO_N_PER_M * (CARRIAGE_KG + TOOL_KG + params.tip_mass))
+    for name in ("x", "y"):
+        actuator = spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        actuator.set_to_position(kp=SERVO_N_PER_M, kv=servo_damping)
+    model = spec.compile()
+    ball_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "ball")
+    native = _native_ball_stiffness(params, float(model.body_invweight0[ball_id, 0]))
+    model.jnt_stiffness[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "slide")] = (
+        1.0 / (1.0 / params.stiffness - 1.0 / native))
+    return model
+
+
+def slide(model: mujoco.MjModel, speed: float) -> dict[str, float]:
+    """Slide the rig at ``speed`` (m/s; ramped up over 0.3 s from t = 0.3 s) for 1.8 s: the
+    normal force (N) and native penetration (mm) over the last 0.9 s."""
+    data = mujoco.MjData(model)
+    z = model.jnt_dofadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "z")]
+    weight = float(np.sum(model.body_mass)) * 9.81
+    n = int(round(1.8 / model.opt.timestep))
+    start = int(round(0.9 / model.opt.timestep))
+    forces, depths, wrench = [], [], np.zeros(6)
+    for i in range(n):
+        tau = max(0.0, i * model.opt.timestep - 0.3)
+        data.ctrl[:] = [speed * (tau**2 / 0.6 if tau < 0.3 else tau - 0.15), 0.0]
+        data.qfrc_applied[z] = weight - PUSH_N
+        mujoco.mj_step(model, data)
+        if i >= start:
+            total = 0.0
+            for c in range(data.ncon):
+                mujoco.mj_contactForce(model, data, c, wrench)
+                total += wrench[0]
+            forces.append(total)
+            depths.append(max([-data.contact[c].dist for c in range(data.ncon)] or [0.0]))
+    forces = np.array(forces)
+    return {"force_std_n": float(np.std(forces)), "zero_force_pct": float(100 * np.mean(forces <= 1e-3)),
+            "native_penetration_mm": float(1000 * np.mean(depths))}
+
+
+TIP_VARIANTS = {
+    "default": ({}, {}),
+    "native_impedance=0.5": ({"native_impedance": 0.5}, {}),
+    "friction=0.3": ({"friction": 0.3}, {}),
+    "friction=0.1": ({"friction": 0.1}, {}),
+    "implicitfast": ({}, {"integrator": "implicitfast"}),
+    "timestep=0.25ms": ({}, {"timestep": 0.00025}),
+    "impratio=1": ({}, {"impratio": 1.0}),
+    "pyramidal": ({}, {"cone": "pyramidal"}),
+    "noslip_iterations=10": ({}, {"noslip": 10}),
+}
+
+
+def run_tip() -> list[dict]:
+    rows = []
+    for label, (contact, option) in TIP_VARIANTS.items():
+        params = ContactParams(**contact)
+        model = tip_rig(params, **option)
+        rest, slow = slide(model, 0.0), slide(model, 0.1)
+        stds = {v: round(slide(model, v)["force_std_n"], 2) for v in SPEEDS}
+        hop = next((v for v, s in stds.items() if s > 5.0), None)
+        timeconst, _ = params.native_solref()
+        rows.append({"variant": label, "rest_mm": round(rest["native_penetration_mm"], 3),
+                     "lift_at_0.1_mm": round(rest["native_penetration_mm"] - slow["native_penetration_mm"], 3),
+                     "2_timeconst_mu_v_mm": round(2000 * timeconst * params.friction * 0.1, 3),
+                     "first_hop_m_per_s": hop, "force_std_n": stds})
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def run_env(controller: str, speed: float, native_impedance: float | None, tilt: float = 0.0,
+            seed: int = 0) -> dict:
+    """One 6 s episode of ``controller`` on the circle at ``speed`` rad/s (see the docstring)."""
+    spec = resolve_controller(controller)
+    env = gym.make(fbmpc_gym.ENV_ID, state_variant=spec.state_variant, torque_pid=True,
+                   task={"circle_angular_speed": speed, "duration": 6.0}, max_episode_steps=3000,
+                   contact_native_impedance=native_impedance)
+    policy = spec.build(env)
+    obs, _ = env.reset(seed=seed, options={"tilt_deg": tilt})
+    times, forces, errors, state, step, reason = [], [], [], None, 0, None
+    while True:
+        action, state = policy.predict(obs, state=state, episode_start=np.array([step == 0]),
+                                       deterministic=True)
+        obs, _, terminated, truncated, info = env.step(action)
+        times.append(info["time"])
+        forces.append(info["contact_force_normal"])
+        errors.append(info["force_error"])
+        step += 1
+        if terminated or truncated:
+            reason = info["termination_reason"]
+            break
+    env.close()
+    t, f, e = np.array(times), np.array(forces), np.array(errors)
+    window = t >= 3.5
+    ripple = f[window] - f[window].mean()
+    spectrum = np.abs(np.fft.rfft(ripple * np.hanning(ripple.size)))
+    peak = np.fft.rfftfreq(ripple.size, env.unwrapped.dt)[1 + int(np.argmax(spectrum[1:]))]
+    return {"controller": controller, "rad_per_s": speed, "native_impedance": native_impedance,
+            "tilt_deg": tilt, "termination": reason, "force_mae_n": round(float(np.mean(np.abs(e[window]))), 2),
+            "zero_force_pct": round(float(100 * np.mean(f[window] <= 1e-3)), 2),
+            "peak_hz": round(float(peak), 1)}
+
+
+ENV_GRID = (
+    *((c, w, None) for c in ("force", "impedance") for w in (3.0, 3.5, 3.75, 4.0, 4.5, 5.0, 6.0)),
+    *((c, w, 0.5) for c in ("force", "impedance") for w in (3.0, 6.0, 8.0, 10.0, 12.0)),
+)
+
+
+def run_experiments(out: str) -> None:
+    from fbmpc_gym.evaluation.experiments import EXPERIMENTS, run_experiment  # noqa: PLC0415
+
+    for name in ("fast-circle-tilt", "fast-circle-pushes"):
+        base = EXPERIMENTS[name]
+        experiment = dataclasses.replace(
+            base, name=f"{name}-low-lift", plant={**base.plant, "contact_native_impedance": 0.5},
+            description=base.description + " The tip's native contact at native_impedance 0.5.")
+        outcome = run_experiment(experiment, f"{out}/{experiment.name}", workers=1)
+        print(f"{experiment.name}: {outcome.wall_time_s:.0f} s, {outcome.out_dir}/experiment.md", flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("what", choices=("tip", "env", "experiments"))
+    parser.add_argument("--out", default="results/contact_lift", help="experiments: output directory")
+    args = parser.parse_args()
+    start = time.perf_counter()
+    if args.what == "tip":
+        run_tip()
+    elif args.what == "env":
+        for controller, speed, impedance in ENV_GRID:
+            print(json.dumps(run_env(controller, speed, impedance)), flush=True)
+        for controller in ("classical", "torque", "force", "impedance"):
+            for impedance in (None, 0.5):
+                print(json.dumps(run_env(controller, 6.0, impedance, tilt=4.0)), flush=True)
+    else:
+        run_experiments(args.out)
+    print(f"wall time {time.perf_counter() - start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
