@@ -89,8 +89,9 @@ def test_quick_run_of_every_experiment(name, tmp_path):
         for g in table.groups:  # the MPCs finish the nominal quick runs
             assert g.n_failed == 0
             suffix = "@out" if experiment.layout == "pushes" else ""
-            # On the 6 rad/s circle every controller's contact bounces at 13-20 Hz in our plant
-            # (E_λ 14-27 N, the impedance baseline too): bound the tracking, not the force.
+            # On the 6 rad/s circle every controller's contact bounces at 12-21 Hz on the
+            # default tip (E_λ 14-28 N, the impedance baseline too: its ball leaves the table
+            # above about 0.3 m/s, docs/contact.md): bound the tracking, not the force.
             metric, bound = ("position_mae_mm", 20.0) if fast else ("force_mae_n", 20.0)
             assert 0.0 < g.stats[metric + suffix]["mean"] < bound, (g.controller, g.stats)
     CHECKS.get(name, lambda t: None)(table)
@@ -146,3 +147,27 @@ def test_cli_list_and_errors(capsys, tmp_path):
     assert main(["experiment", "horizon", "--workers", "0", "--out", str(tmp_path / "h")]) == 2
     assert "--workers" in capsys.readouterr().err
     assert not (tmp_path / "h").exists()
+
+
+def test_the_low_lift_tip_stops_the_fast_circles_bounce():
+    """The force-feedback MPC on 0.7 s of the 6 rad/s circle from t = 3.3 s (seed 0, 4°
+    tilt): the default tip hops (E_λ 26.1 N, 1.1 % out of contact, measured) and with
+    contact_native_impedance 0.5 it tracks (2.75 N): the bounce is the tip's, not the
+    controller's."""
+    import gymnasium as gym
+
+    import fbmpc_gym
+    from fbmpc_gym.evaluation import MetricsConfig, run_episode
+    from fbmpc_gym.evaluation.registry import resolve_controller
+
+    spec = resolve_controller("force")
+    errors = {}
+    for impedance in (None, 0.5):
+        env = gym.make(fbmpc_gym.ENV_ID, state_variant="force", task={"circle_angular_speed": 6.0},
+                       contact_native_impedance=impedance)
+        result = run_episode(env, spec.build(env), seed=0, options={"tilt_deg": 4.0}, max_steps=2000,
+                             metrics_config=MetricsConfig(t_start=3.3))
+        env.close()
+        assert result.status == "ok", result.reason
+        errors[impedance] = result.metrics.force_mae_n
+    assert errors[None] > 10.0 and errors[0.5] < 5.0, errors
