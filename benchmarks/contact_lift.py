@@ -1,7 +1,7 @@
 """Why every controller's contact bounces on the 6 rad/s circle: the compliant tip's native
 ball-table contact lifts while it slides, and the ball leaves the table.
 
-Run: ``.venv/bin/python benchmarks/contact_lift.py tip|env|experiments [--out DIR]``.
+Run: ``.venv/bin/python benchmarks/contact_lift.py tip|env|observer|experiments [--out DIR]``.
 
 ``tip``
     The compliant tip alone, no arm and no controller: the tool is a 1.3 kg carriage on
@@ -18,6 +18,11 @@ Run: ``.venv/bin/python benchmarks/contact_lift.py tip|env|experiments [--out DI
     and with ``contact_native_impedance=0.5`` (6 s episodes, 3 s of circle, seed 0, paper
     preset, PID on): E_λ over t >= 3.5 s, the share of zero-force samples and the peak
     frequency of the normal force.
+``observer``
+    The stiffness experiment's corner: the force-feedback MPC with model K = 300 or 1e3 N/m
+    on the 1e4 N/m plant, its disturbance observer on or off, on the default tip and with
+    ``contact_native_impedance=0.5`` (4 s, 1 s of 3 rad/s circle, seed 0, untilted): E_λ and
+    the share of zero-force samples over t >= 3 s.
 ``experiments``
     ``fast-circle-tilt`` and ``fast-circle-pushes`` in full with
     ``contact_native_impedance=0.5`` (the built-in definitions with that one plant option),
@@ -186,6 +191,34 @@ ENV_GRID = (
 )
 
 
+def run_observer(stiffness: float, observer: bool, native_impedance: float | None) -> dict:
+    """One 4 s episode of the force-feedback MPC with model K ``stiffness`` (N/m), see the
+    module docstring."""
+    from fbmpc_gym.agents.mpc import ForceFeedbackMPC  # noqa: PLC0415
+
+    env = gym.make(fbmpc_gym.ENV_ID, state_variant="force", torque_pid=True,
+                   contact_native_impedance=native_impedance)
+    estimator = ForceFeedbackMPC.default_estimator
+    if not observer:
+        estimator = dataclasses.replace(estimator, disturbance_cutoff_hz=None)
+    agent = ForceFeedbackMPC(env, contact_stiffness=stiffness, estimator=estimator)
+    obs, _ = env.reset(seed=0, options={"tilt_deg": 0.0})
+    state, forces, errors = None, [], []
+    for step in range(2000):
+        action, state = agent.predict(obs, state=state, episode_start=np.array([step == 0]),
+                                      deterministic=True)
+        obs, _, terminated, _, info = env.step(action)
+        if info["time"] >= 3.0:
+            forces.append(info["contact_force_normal"])
+            errors.append(info["force_error"])
+        if terminated:
+            break
+    env.close()
+    return {"model_stiffness": stiffness, "observer": observer, "native_impedance": native_impedance,
+            "force_mae_n": round(float(np.mean(np.abs(errors))), 2),
+            "zero_force_pct": round(float(100 * np.mean(np.array(forces) <= 1e-3)), 2)}
+
+
 def run_experiments(out: str) -> None:
     from fbmpc_gym.evaluation.experiments import EXPERIMENTS, run_experiment  # noqa: PLC0415
 
@@ -200,7 +233,7 @@ def run_experiments(out: str) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("what", choices=("tip", "env", "experiments"))
+    parser.add_argument("what", choices=("tip", "env", "observer", "experiments"))
     parser.add_argument("--out", default="results/contact_lift", help="experiments: output directory")
     args = parser.parse_args()
     start = time.perf_counter()
@@ -212,6 +245,11 @@ def main() -> None:
         for controller in ("classical", "torque", "force", "impedance"):
             for impedance in (None, 0.5):
                 print(json.dumps(run_env(controller, 6.0, impedance, tilt=4.0)), flush=True)
+    elif args.what == "observer":
+        for impedance in (None, 0.5):
+            for stiffness in (300.0, 1000.0):
+                for observer in (True, False):
+                    print(json.dumps(run_observer(stiffness, observer, impedance)), flush=True)
     else:
         run_experiments(args.out)
     print(f"wall time {time.perf_counter() - start:.0f} s")
