@@ -1,7 +1,7 @@
 """Why every controller's contact bounces on the 6 rad/s circle: the compliant tip's native
 ball-table contact lifts while it slides, and the ball leaves the table.
 
-Run: ``.venv/bin/python benchmarks/contact_lift.py tip|env|observer|experiments [--out DIR]``.
+Run: ``.venv/bin/python benchmarks/contact_lift.py tip|env|observer|stiffness|experiments [--out DIR]``.
 
 ``tip``
     The compliant tip alone, no arm and no controller: the tool is a 1.3 kg carriage on
@@ -23,6 +23,10 @@ Run: ``.venv/bin/python benchmarks/contact_lift.py tip|env|observer|experiments 
     on the 1e4 N/m plant, its disturbance observer on or off, on the default tip and with
     ``contact_native_impedance=0.5`` (4 s, 1 s of 3 rad/s circle, seed 0, untilted): E_λ and
     the share of zero-force samples over t >= 3 s.
+``stiffness``
+    Full 10 s episodes of the force-feedback MPC with model K = 100, 300 and 1e3 N/m on the
+    1e4 N/m plant with ``contact_native_impedance=0.5`` (seeds 0 and 1 for K = 300): the
+    stiffness experiment's failing cells on the tip that does not lift.
 ``experiments``
     ``fast-circle-tilt`` and ``fast-circle-pushes`` in full with
     ``contact_native_impedance=0.5`` (the built-in definitions with that one plant option),
@@ -219,6 +223,22 @@ def run_observer(stiffness: float, observer: bool, native_impedance: float | Non
             "zero_force_pct": round(float(100 * np.mean(np.array(forces) <= 1e-3)), 2)}
 
 
+def run_stiffness(stiffness: float, seed: int) -> dict:
+    """One full episode of the force-feedback MPC with model K ``stiffness`` (N/m) on the
+    low-lift tip (see the module docstring)."""
+    from fbmpc_gym.agents.mpc import ForceFeedbackMPC  # noqa: PLC0415
+    from fbmpc_gym.evaluation import run_episode  # noqa: PLC0415
+
+    env = gym.make(fbmpc_gym.ENV_ID, state_variant="force", torque_pid=True, contact_native_impedance=0.5)
+    result = run_episode(env, ForceFeedbackMPC(env, contact_stiffness=stiffness), seed=seed,
+                         options={"tilt_deg": 0.0})
+    env.close()
+    metrics = result.metrics
+    return {"model_stiffness": stiffness, "seed": seed, "status": result.status, "reason": result.reason,
+            "force_mae_n": None if metrics is None else round(metrics.force_mae_n, 2),
+            "position_mae_mm": None if metrics is None else round(metrics.position_mae_mm, 2)}
+
+
 def run_experiments(out: str) -> None:
     from fbmpc_gym.evaluation.experiments import EXPERIMENTS, run_experiment  # noqa: PLC0415
 
@@ -233,7 +253,7 @@ def run_experiments(out: str) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("what", choices=("tip", "env", "observer", "experiments"))
+    parser.add_argument("what", choices=("tip", "env", "observer", "stiffness", "experiments"))
     parser.add_argument("--out", default="results/contact_lift", help="experiments: output directory")
     args = parser.parse_args()
     start = time.perf_counter()
@@ -250,6 +270,9 @@ def main() -> None:
             for stiffness in (300.0, 1000.0):
                 for observer in (True, False):
                     print(json.dumps(run_observer(stiffness, observer, impedance)), flush=True)
+    elif args.what == "stiffness":
+        for stiffness, seed in ((100.0, 0), (300.0, 0), (300.0, 1), (1000.0, 0)):
+            print(json.dumps(run_stiffness(stiffness, seed)), flush=True)
     else:
         run_experiments(args.out)
     print(f"wall time {time.perf_counter() - start:.0f} s")
