@@ -36,10 +36,9 @@ def test_static_stiffness(contact: str, tilt_deg: float) -> None:
     assert slope == pytest.approx(1e4, rel=0.10)
 
 
-@pytest.mark.parametrize("contact", CONTACTS)
-def test_sliding_friction(contact: str) -> None:
-    """Dragging the tool at 5 cm/s while pushing 30 N: |f_t| / f_n = 0.5 ± 0.05."""
-    probe = Probe(contact, 0.0)
+def _drag(probe: Probe) -> tuple[np.ndarray, np.ndarray]:
+    """Push ``probe`` down with 30 N, then drag it at 5 cm/s: the tangential and normal contact
+    force (N) over 1500 probe steps, after 600 steps at that speed."""
     probe.push = 30.0
     probe.step(600)
     probe.velocity = 0.05 * np.array([0.6, 0.8, 0.0])
@@ -52,6 +51,13 @@ def test_sliding_friction(contact: str) -> None:
         fn = probe.normal @ f
         normal.append(fn)
         tangential.append(np.linalg.norm(f - fn * probe.normal))
+    return np.array(tangential), np.array(normal)
+
+
+@pytest.mark.parametrize("contact", CONTACTS)
+def test_sliding_friction(contact: str) -> None:
+    """Dragging the tool at 5 cm/s while pushing 30 N: |f_t| / f_n = 0.5 ± 0.05."""
+    tangential, normal = _drag(Probe(contact, 0.0))
     mu = np.sum(tangential) / np.sum(normal)
     assert mu == pytest.approx(0.5, abs=0.05)
     assert np.median(np.array(tangential) / np.maximum(normal, 1e-9)) == pytest.approx(0.5, abs=0.05)
@@ -132,18 +138,7 @@ def test_the_default_tip_hops_at_the_fast_circles_speed_and_the_low_lift_one_doe
 def test_the_low_lift_tip_keeps_friction_and_force_dynamics() -> None:
     """native_impedance 0.5: the same sliding friction (0.5 ± 0.05 at 5 cm/s, 30 N) and
     still < 20 % of a torque step's 20 ms force change in the first step."""
-    probe = Probe("viscoelastic", 0.0, LOW_LIFT)
-    probe.push = 30.0
-    probe.step(600)
-    probe.velocity = 0.05 * np.array([0.6, 0.8, 0.0])
-    probe.time = 0.0
-    probe.step(600)
-    tangential, normal = [], []
-    for _ in range(1500):
-        probe.step()
-        f = tip_contact_force(probe.scene, probe.data)
-        normal.append(probe.normal @ f)
-        tangential.append(np.linalg.norm(f - normal[-1] * probe.normal))
+    tangential, normal = _drag(Probe("viscoelastic", 0.0, LOW_LIFT))
     assert np.sum(tangential) / np.sum(normal) == pytest.approx(0.5, abs=0.05)
     first, second, after_20ms = _torque_step_response("viscoelastic", LOW_LIFT)
     assert after_20ms > 3.0
