@@ -7,8 +7,8 @@ Run: ``.venv/bin/python benchmarks/contact_lift.py tip|env|observer|stiffness|ex
     The compliant tip alone, no arm and no controller: the tool is a 1.3 kg carriage on
     three slide joints, pushed down with a constant 50 N (gravity compensated) and driven
     along +x by a stiff position servo (1e5 N/m) that ramps up to a constant speed; below it
-    the env's ball (0.02 kg) on the foam slide joint and the native contact, built like
-    :func:`fbmpc_gym.envs.scene.build_scene`'s (K = 1e4 N/m in series, B = 1e2 N·s/m,
+    the env's ball (0.02 kg) on the foam slide joint and the native contact, built by
+    :func:`fbmpc_gym.envs.scene.add_compliant_tip` as in the env (K = 1e4 N/m in series, B = 1e2 N·s/m,
     elliptic cone, impratio 10). Per variant (default, ``native_impedance`` 0.5, μ 0.3 and
     0.1, implicitfast, a 0.25 ms step, impratio 1, pyramidal cone, ``noslip_iterations``
     10): the static native penetration, the penetration while sliding at 0.1 m/s, and the
@@ -45,7 +45,7 @@ import mujoco
 import numpy as np
 
 import fbmpc_gym
-from fbmpc_gym.envs.scene import ContactParams, _native_ball_stiffness
+from fbmpc_gym.envs.scene import ContactParams, add_compliant_tip, set_foam_stiffness
 from fbmpc_gym.evaluation.registry import resolve_controller
 from fbmpc_gym.robot import TIP_RADIUS_M
 
@@ -78,25 +78,13 @@ def tip_rig(params: ContactParams, *, timestep: float = 0.0005, integrator: str 
     carriage.mass = CARRIAGE_KG + TOOL_KG
     carriage.fullinertia = [0.01, 0.01, 0.01, 0, 0, 0]
     carriage.explicitinertial = True
-    ball = carriage.add_body(name="ball", pos=[0, 0, -0.13])
-    ball.add_joint(name="slide", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 0, 1], stiffness=1.0,
-                   damping=params.damping, range=[-0.04, 0.01], limited=mujoco.mjtLimited.mjLIMITED_TRUE)
-    ball.mass = params.tip_mass
-    ball.fullinertia = [0.4 * params.tip_mass * TIP_RADIUS_M**2] * 3 + [0.0] * 3
-    ball.explicitinertial = True
-    timeconst, impedance = params.native_solref()
-    ball.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[TIP_RADIUS_M, 0, 0], priority=1,
-                  friction=friction, solref=[timeconst, 1.0],
-                  solimp=[impedance, impedance, 0.001, 0.5, 2.0])
+    add_compliant_tip(carriage, params, np.array([0.0, 0.0, -0.13]))
     servo_damping = 2.0 * np.sqrt(SERVO_N_PER_M * (CARRIAGE_KG + TOOL_KG + params.tip_mass))
     for name in ("x", "y"):
         actuator = spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
         actuator.set_to_position(kp=SERVO_N_PER_M, kv=servo_damping)
     model = spec.compile()
-    ball_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "ball")
-    native = _native_ball_stiffness(params, float(model.body_invweight0[ball_id, 0]))
-    model.jnt_stiffness[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "slide")] = (
-        1.0 / (1.0 / params.stiffness - 1.0 / native))
+    set_foam_stiffness(model, params)
     return model
 
 

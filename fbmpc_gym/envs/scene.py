@@ -258,6 +258,59 @@ def _native_ball_stiffness(params: ContactParams, ball_invweight: float) -> floa
     return k / ((1.0 - d) * ball_invweight)
 
 
+def add_compliant_tip(parent: mujoco.MjsBody, params: ContactParams, position: np.ndarray) -> None:
+    """Add the viscoelastic tip to the body spec ``parent`` at ``position`` (m, in its frame):
+    the ball :data:`TIP_BODY` (``params.tip_mass``, a solid sphere of radius
+    :data:`~fbmpc_gym.robot.TIP_RADIUS_M`) on the foam slide joint :data:`TIP_SLIDE_JOINT` along
+    z (damping ``params.damping``; its stiffness is set on the compiled model by
+    :func:`set_foam_stiffness`), touching the table through the native contact geom
+    :data:`TIP_GEOM` (``params.native_solref()``, friction ``params.friction``)."""
+    native_timeconst, native_impedance = params.native_solref()
+    ball = parent.add_body(name=TIP_BODY, pos=np.asarray(position, dtype=float).tolist())
+    ball.add_joint(
+        name=TIP_SLIDE_JOINT, type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0.0, 0.0, 1.0],
+        stiffness=params.stiffness, damping=params.damping, range=[-0.04, 0.01],
+        limited=mujoco.mjtLimited.mjLIMITED_TRUE, armature=0.0,
+    )
+    ball.mass = params.tip_mass
+    ball.ipos = [0.0, 0.0, 0.0]
+    ball.fullinertia = [0.4 * params.tip_mass * TIP_RADIUS_M**2] * 3 + [0.0] * 3
+    ball.explicitinertial = True
+    ball.add_geom(
+        name=TIP_GEOM, type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[TIP_RADIUS_M, 0, 0],
+        rgba=[0.1, 0.1, 0.1, 1.0], contype=1, conaffinity=1, condim=3, priority=1,
+        friction=[params.friction, 0.005, 0.0001],
+        solref=[native_timeconst, 1.0],
+        solimp=[native_impedance, native_impedance, 0.001, 0.5, 2.0],
+    )
+
+
+def set_foam_stiffness(model: mujoco.MjModel, params: ContactParams) -> float:
+    """Raise the foam slide joint's stiffness in the compiled ``model`` (with a tip from
+    :func:`add_compliant_tip`) so that foam and native contact in series give
+    ``params.stiffness``; returns that slide stiffness, N/m.
+
+    :raises ValueError: if ``params.stiffness`` is too close to the native contact's stiffness
+        for the explicit step to simulate the slide spring stably (the limit is named).
+    """
+    ball_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, TIP_BODY)
+    native = _native_ball_stiffness(params, float(model.body_invweight0[ball_id, 0]))
+    # The slide spring must be stiffer than K, by 1/(1/K − 1/K_native): it diverges as K
+    # reaches K_native, and past ω·dt = 1 (ω² = K_s / tip mass) the explicit step rings
+    # (K = 2e4 N/m left the table at the 4th step, 3e4 read 3258 N before any contact).
+    stable_slide = params.tip_mass / model.opt.timestep**2
+    limit = 1.0 / (1.0 / stable_slide + 1.0 / native)
+    if params.stiffness >= limit:
+        raise ValueError(
+            f"contact_stiffness must be < {limit:.4g} N/m for the viscoelastic tip (its foam "
+            f"spring in series with the {native:.4g} N/m ball-table contact, simulated stably "
+            f"at {model.opt.timestep} s steps), got {params.stiffness!r}"
+        )
+    slide_stiffness = 1.0 / (1.0 / params.stiffness - 1.0 / native)
+    model.jnt_stiffness[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, TIP_SLIDE_JOINT)] = slide_stiffness
+    return slide_stiffness
+
+
 def build_scene(
     robot: Robot,
     contact: Literal["viscoelastic", "mujoco_soft"] | str = "viscoelastic",
@@ -323,42 +376,10 @@ def build_scene(
         tool.ipos = rest_com
         tool.fullinertia = rest_full
         spec.delete(tip)
-        native_timeconst, native_impedance = params.native_solref()
-        ball = tool.add_body(name=TIP_BODY, pos=tip_pos.tolist())
-        ball.add_joint(
-            name=TIP_SLIDE_JOINT, type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0.0, 0.0, 1.0],
-            stiffness=params.stiffness, damping=params.damping, range=[-0.04, 0.01],
-            limited=mujoco.mjtLimited.mjLIMITED_TRUE, armature=0.0,
-        )
-        ball.mass = params.tip_mass
-        ball.ipos = [0.0, 0.0, 0.0]
-        ball.fullinertia = [0.4 * params.tip_mass * TIP_RADIUS_M**2] * 3 + [0.0] * 3
-        ball.explicitinertial = True
-        ball.add_geom(
-            name=TIP_GEOM, type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[TIP_RADIUS_M, 0, 0],
-            rgba=[0.1, 0.1, 0.1, 1.0], contype=1, conaffinity=1, condim=3, priority=1,
-            friction=[params.friction, 0.005, 0.0001],
-            solref=[native_timeconst, 1.0],
-            solimp=[native_impedance, native_impedance, 0.001, 0.5, 2.0],
-        )
+        add_compliant_tip(tool, params, tip_pos)
         model = spec.compile()
-        # Raise the foam stiffness so that foam and native contact in series give K.
-        ball_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, TIP_BODY)
-        native = _native_ball_stiffness(params, float(model.body_invweight0[ball_id, 0]))
-        # The slide spring must be stiffer than K, by 1/(1/K − 1/K_native): it diverges as K
-        # reaches K_native, and past ω·dt = 1 (ω² = K_s / tip mass) the explicit step rings
-        # (K = 2e4 N/m left the table at the 4th step, 3e4 read 3258 N before any contact).
-        stable_slide = params.tip_mass / model.opt.timestep**2
-        limit = 1.0 / (1.0 / stable_slide + 1.0 / native)
-        if params.stiffness >= limit:
-            raise ValueError(
-                f"contact_stiffness must be < {limit:.4g} N/m for the viscoelastic tip (its foam "
-                f"spring in series with the {native:.4g} N/m ball-table contact, simulated stably "
-                f"at {model.opt.timestep} s steps), got {params.stiffness!r}"
-            )
-        slide_stiffness = 1.0 / (1.0 / params.stiffness - 1.0 / native)
+        slide_stiffness = set_foam_stiffness(model, params)
         jnt = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, TIP_SLIDE_JOINT)
-        model.jnt_stiffness[jnt] = slide_stiffness
         slide_qpos_adr = int(model.jnt_qposadr[jnt])
         slide_dof_adr = int(model.jnt_dofadr[jnt])
         soft_solref = None
