@@ -13,8 +13,9 @@ $(VENV)/.created:
 	$(PIP) install --quiet --upgrade pip
 	touch $@
 
-# The install builds the env's plant loop, a C extension (setup.py): it needs a C compiler.
-$(VENV)/.installed: $(VENV)/.created pyproject.toml setup.py fbmpc_gym/envs/_step.c
+# The install builds the package's C extensions (setup.py: the env's plant loop and the MPC
+# agents' pre-solve stage): it needs a C compiler.
+$(VENV)/.installed: $(VENV)/.created pyproject.toml setup.py fbmpc_gym/envs/_step.c fbmpc_gym/agents/_presolve.c
 	$(PIP) install --quiet -e .
 	touch $@
 
@@ -75,4 +76,4 @@ bench: $(VENV)/.installed
 endif
 
 clean:
-	rm -rf $(VENV) build *.egg-info fbmpc_gym/envs/_step*.so
+	rm -rf $(VENV) build *.egg-info fbmpc_gym/envs/_step*.so fbmpc_gym/agents/_presolve*.so

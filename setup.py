@@ -1,8 +1,10 @@
-"""Build of the env's plant loop, the C extension ``fbmpc_gym.envs._step`` (the package
-metadata is in pyproject.toml).
+"""Build of the package's C extensions (the package metadata is in pyproject.toml): the env's
+plant loop ``fbmpc_gym.envs._step`` and the MPC agents' pre-solve stage
+``fbmpc_gym.agents._presolve``.
 
 The flags keep the arithmetic exactly as written (no reassociation, no fused multiply-add), so
-that the loop matches its Python oracle in ``tests/plant_oracle.py`` bit for bit. The loop reads
+that each matches its numpy oracle (``tests/plant_oracle.py``, ``tests/agents/presolve_oracle.py``)
+bit for bit. The loop reads
 mjData and mjContact through the headers that ship with the ``mujoco`` wheel of the build
 environment (a build requirement in pyproject.toml); at run time the package checks that they
 are those of the MuJoCo it loads.
@@ -16,11 +18,11 @@ from setuptools.command.build_ext import build_ext
 from setuptools.errors import CCompilerError, CompileError, ExecError, LinkError, PlatformError
 
 C_FLAGS = ["-std=c11", "-O2", "-fno-fast-math", "-ffp-contract=off"]
-"""Flags of the plant loop (after Python's own CFLAGS, so that they win)."""
+"""Flags of both extensions (after Python's own CFLAGS, so that they win)."""
 
 COMPILER_HELP = (
-    "fbmpc-gym: building the env's plant loop (fbmpc_gym/envs/_step.c, the C extension "
-    "fbmpc_gym.envs._step) failed. Installing from source needs a C compiler and the Python "
+    "fbmpc-gym: building its C extensions (fbmpc_gym/envs/_step.c, the env's plant loop, and "
+    "fbmpc_gym/agents/_presolve.c, the MPC agents' pre-solve stage) failed. Installing from source needs a C compiler and the Python "
     "headers: on Debian/Ubuntu `apt-get install gcc python3-dev`, on Fedora `dnf install gcc "
     "python3-devel`, on macOS `xcode-select --install`; or set CC to a working compiler. Then "
     "install again. The compiler said: {error}"
@@ -49,8 +51,13 @@ def mujoco_include_dir() -> str:
         problem=f"the mujoco package at {list(spec.submodule_search_locations)} has none"))
 
 
+PLANT_LOOP = "fbmpc_gym.envs._step"
+"""The extension that reads MuJoCo's headers."""
+
+
 class BuildPlantLoop(build_ext):
-    """``build_ext`` that names the fix when there is no working C compiler."""
+    """``build_ext`` that names the fix when there is no working C compiler, and gives the plant
+    loop MuJoCo's headers."""
 
     def run(self) -> None:
         try:
@@ -59,8 +66,9 @@ class BuildPlantLoop(build_ext):
             raise SystemExit(COMPILER_HELP.format(error=exc)) from None
 
     def build_extension(self, ext: Extension) -> None:
-        # looked up here, not at import: `setup.py --help` and sdists need no MuJoCo
-        ext.include_dirs = [*ext.include_dirs, mujoco_include_dir()]
+        if ext.name == PLANT_LOOP:
+            # looked up here, not at import: `setup.py --help` and sdists need no MuJoCo
+            ext.include_dirs = [*ext.include_dirs, mujoco_include_dir()]
         try:
             super().build_extension(ext)
         except (CCompilerError, CompileError, ExecError, LinkError, PlatformError) as exc:
@@ -69,7 +77,8 @@ class BuildPlantLoop(build_ext):
 
 setup(
     ext_modules=[
-        Extension("fbmpc_gym.envs._step", sources=["fbmpc_gym/envs/_step.c"],
+        Extension(PLANT_LOOP, sources=["fbmpc_gym/envs/_step.c"], extra_compile_args=C_FLAGS),
+        Extension("fbmpc_gym.agents._presolve", sources=["fbmpc_gym/agents/_presolve.c"],
                   extra_compile_args=C_FLAGS),
     ],
     cmdclass={"build_ext": BuildPlantLoop},

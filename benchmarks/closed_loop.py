@@ -5,9 +5,9 @@ tilt ``--tilt``, default 2 deg; ``--steps`` steps of 2 ms, default 5000 = 10 s) 
 formulation's agent through ``gym.make``, and every step is split into
 
 * **solve**: the wall time of ``GaussNewtonSQP.solve`` (``SolverStats.solve_time_s``);
-* **agent overhead**: the rest of ``agent.predict`` (observation handling, estimator,
-  disturbance observer, delay predictor, node parameters and reference, command rule,
-  clipping);
+* **agent overhead**: the rest of ``agent.predict`` (observation handling, the pre-solve
+  stage's one C call (estimator, disturbance observer, delay predictor), node parameters and
+  reference, command rule, clipping);
 * **env.step**: the wall time of ``env.step`` (through the ``gym.make`` wrappers).
 
 All figures are medians and means over the episode in microseconds, printed with their ratio
@@ -101,9 +101,7 @@ _ENV_C = "env.step: C call"
 # timed in the second pass
 _STAGES = (
     ("agent", "_state_from_observation", "measured state"),
-    ("estimator", "update", "estimator"),
-    ("agent", "_observe_disturbance", "disturbance observer"),
-    ("predictor", "predict", "delay predictor"),
+    ("presolve", "run", "pre-solve stage (C: estimator, observer, predictor)"),
     ("agent", "solve_parameters", "node parameters + reference"),
     ("agent", "_command", "command rule"),
     ("agent", "_clip", "clip"),
@@ -117,8 +115,7 @@ def run(formulation: str, steps: int, preset: str, tilt: float, seed: int, instr
     agent = _agent_class(formulation)(env)
     stage_totals: dict[str, float] = {}
     if instrument:
-        owners = {"agent": agent, "estimator": agent.estimator,
-                  "predictor": getattr(agent, "_predictor", None), "plant": env.unwrapped._plant}
+        owners = {"agent": agent, "presolve": agent._presolve, "plant": env.unwrapped._plant}
         for where, name, label in _STAGES:
             owner = owners[where]
             if owner is not None and hasattr(owner, name):

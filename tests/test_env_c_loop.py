@@ -227,6 +227,18 @@ def test_missing_extension_names_the_fix(tmp_path) -> None:
         out.stderr[-2000:]
 
 
+def test_missing_presolve_extension_names_the_fix(tmp_path) -> None:
+    code = ("import sys; sys.modules['fbmpc_gym.agents._presolve'] = None\n"
+            "from fbmpc_gym.agents.estimation import StateEstimator, EstimatorConfig\n"
+            "import numpy as np\n"
+            "StateEstimator(EstimatorConfig(), 2, 4, 0.002).update(np.zeros(4), np.ones(4))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300, cwd=tmp_path, env=_subprocess_env())
+    assert out.returncode != 0
+    assert ("ImportError: the MPC agents' pre-solve stage fbmpc_gym.agents._presolve is not built"
+            in out.stderr and "`python -m pip install -e .`" in out.stderr), out.stderr[-2000:]
+
+
 def test_build_without_a_compiler_names_the_fix(tmp_path) -> None:
     # setup.py of this checkout, with a compiler that does not exist
     out = subprocess.run(
@@ -236,7 +248,7 @@ def test_build_without_a_compiler_names_the_fix(tmp_path) -> None:
         env=_subprocess_env(CC="fbmpc-no-such-compiler"),
     )
     assert out.returncode != 0
-    assert "building the env's plant loop" in out.stderr, out.stderr[-2000:]
+    assert "building its C extensions" in out.stderr and "_presolve.c" in out.stderr, out.stderr[-2000:]
     assert "needs a C compiler and the Python headers" in out.stderr
     assert "apt-get install gcc python3-dev" in out.stderr
     assert "fbmpc-no-such-compiler" in out.stderr  # the compiler's own complaint

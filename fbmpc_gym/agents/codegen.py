@@ -14,11 +14,14 @@ are atomic, so concurrent processes building the same function at worst compile 
 
 from __future__ import annotations
 
+import ctypes
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import casadi as ca
+import numpy as np
 
 from fbmpc_gym._compile import (
     CompilationError,
@@ -32,6 +35,7 @@ from fbmpc_gym._compile import (
 )
 
 __all__ = [
+    "BoundFunction",
     "CACHE_FORMAT",
     "CompilationError",
     "CompiledLibrary",
@@ -40,6 +44,7 @@ __all__ = [
     "cpu_identity",
     "default_cache_dir",
     "function_key",
+    "work_sizes",
 ]
 
 CACHE_FORMAT = "fbmpc-codegen-1"
@@ -135,3 +140,59 @@ def compile_function(
     except RuntimeError as exc:
         raise CompilationError(f"compiled {library} but casadi.external could not load it: {exc}") from exc
     return loaded, CompiledLibrary(library, symbol, key, False, elapsed)
+
+
+def work_sizes(lib: ctypes.CDLL, symbol: str) -> tuple[int, int, int, int]:
+    """The sizes (each >= 1) of the argument and result pointer arrays and of the integer and
+    real work arrays that the CasADi-generated function ``symbol`` of ``lib`` is called with."""
+    sizes = [ctypes.c_longlong() for _ in range(4)]
+    getattr(lib, symbol + "_work")(*(ctypes.byref(v) for v in sizes))
+    sz_arg, sz_res, sz_iw, sz_w = (max(int(v.value), 1) for v in sizes)
+    return sz_arg, sz_res, sz_iw, sz_w
+
+
+class BoundFunction:
+    """A compiled CasADi function bound, once, to float64 arrays: its inputs read from
+    ``inputs`` and its one output written to ``output``.
+
+    C code calls it through :attr:`address` with :attr:`arg`, :attr:`res`, :attr:`iw` and
+    :attr:`w` (the CasADi calling convention ``f(arg, res, iw, w, 0)``); Python calls the
+    instance. Either way it is the same machine code.
+
+    :param function: the CasADi function (one output).
+    :param name: C identifier prefix of its library (:func:`compile_function`).
+    :param inputs: one C-contiguous float64 array per input, of the input's size.
+    :param output: a C-contiguous float64 array of the output's size.
+    :param compile_options: ``cache_dir``, ``optimization_flag``, ``compiler``, ``native_cpu``
+        of :func:`compile_function`.
+    """
+
+    def __init__(self, function: ca.Function, *, name: str, inputs: Sequence[np.ndarray],
+                 output: np.ndarray, **compile_options) -> None:
+        for k, array in enumerate((*inputs, output)):
+            size = function.nnz_in(k) if k < len(inputs) else function.nnz_out(0)
+            if not (array.dtype == np.float64 and array.flags.c_contiguous and array.size == size):
+                raise ValueError(f"{name}: array {k} must be C-contiguous float64 of size {size}")
+        if len(inputs) != function.n_in() or function.n_out() != 1:
+            raise ValueError(f"{name}: {function.n_in()} inputs and 1 output expected")
+        self.function, self.library = compile_function(function, name=name, **compile_options)
+        self._lib = ctypes.CDLL(str(self.library.path))
+        symbol = getattr(self._lib, self.library.symbol)
+        sz_arg, sz_res, sz_iw, sz_w = work_sizes(self._lib, self.library.symbol)
+        self.inputs, self.output = tuple(inputs), output  # kept alive: C holds their addresses
+        self.arg = (ctypes.c_void_p * sz_arg)(*(a.ctypes.data for a in inputs))
+        self.res = (ctypes.c_void_p * sz_res)(output.ctypes.data)
+        self.iw = np.zeros(sz_iw, dtype=np.int64)
+        self.w = np.zeros(sz_w)
+        self.address: int = ctypes.cast(symbol, ctypes.c_void_p).value
+        """The C function's address."""
+        symbol.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
+        symbol.restype = ctypes.c_int
+        self._call_args = (self.arg, self.res, self.iw.ctypes.data, self.w.ctypes.data, 0)
+        self._symbol = symbol
+
+    def __call__(self) -> np.ndarray:
+        """Evaluate from the current contents of the input arrays; returns :attr:`output`."""
+        if self._symbol(*self._call_args) != 0:
+            raise RuntimeError(f"{self.library.symbol} returned an error")
+        return self.output

@@ -54,6 +54,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 
 from fbmpc_gym.agents._config import check_nonnegative_fields
+from fbmpc_gym.agents.presolve import estimate_update, observer_update
 
 __all__ = [
     "DISTURBANCE_LIMIT_FRACTION",
@@ -220,6 +221,16 @@ class StateEstimator:
         """True when :meth:`update` returns the measurement unchanged."""
         return self.config.kind == "none" and self.extra_gain == 1.0
 
+    def gains(self, dt: float | None) -> _Gains:
+        """The filter of an update interval ``dt`` (s, > 0; None is the construction's ``dt``)."""
+        # times are sums of control periods: an interval within 1 ns of one is one
+        if dt is None or abs(dt - self.dt) <= 1e-9:
+            return self._period_gains
+        dt = float(dt)
+        if not dt > 0:
+            raise ValueError(f"dt must be > 0 s, got {dt}")
+        return self._gains_for(round(dt, 9))  # rounded so that gains are reused
+
     def update(self, previous: np.ndarray | None, measured: np.ndarray,
                dt: float | None = None) -> np.ndarray:
         """The estimate after one more measurement.
@@ -234,18 +245,8 @@ class StateEstimator:
         measured = np.asarray(measured, dtype=float)
         if previous is None or self.passthrough:
             return measured.copy()
-        # times are sums of control periods: an interval within 1 ns of one is one
-        if dt is None or abs(dt - self.dt) <= 1e-9:
-            gains = self._period_gains
-        else:
-            dt = float(dt)
-            if not dt > 0:
-                raise ValueError(f"dt must be > 0 s, got {dt}")
-            gains = self._gains_for(round(dt, 9))  # rounded so that gains are reused
-        out = gains.A.dot(previous)
-        out += gains.B.dot(measured)
-        return out
-
+        gains = self.gains(dt)
+        return estimate_update(gains.A, gains.B, previous, measured)
 
 
 DISTURBANCE_LIMIT_FRACTION = 0.2
@@ -284,8 +285,8 @@ class DisturbanceObserver:
         self.dt = float(dt)
         self.gain = _lowpass_gain(config.disturbance_cutoff_hz, self.dt)
         """β of the observer's low-pass."""
-        self.limit = DISTURBANCE_LIMIT_FRACTION * np.asarray(torque_limits, dtype=float)
-        self._lower = -self.limit
+        self.limit = np.ascontiguousarray(DISTURBANCE_LIMIT_FRACTION * np.asarray(torque_limits, dtype=float))
+        """The bound on |d̂ᵢ|, N·m, (nq,)."""
         self._residual = residual
 
     def update(self, disturbance: np.ndarray, x_previous: np.ndarray, torque: np.ndarray,
@@ -303,8 +304,5 @@ class DisturbanceObserver:
         if not -1e-9 <= dt - self.dt <= 1e-9:
             return disturbance.copy()
         r = self._residual(x_previous, torque, contact, dq)
-        if not math.isfinite(r.dot(r)):  # also a residual too large to square: not a torque
-            return disturbance.copy()
-        out = disturbance + self.gain * (r - disturbance)
-        np.minimum(out, self.limit, out=out)
-        return np.maximum(out, self._lower, out=out)
+        # unchanged for a residual whose square is not finite: that is not a torque
+        return observer_update(self.gain, self.limit, disturbance, r)

@@ -24,8 +24,11 @@ One solve goes through the same stages for every formulation (paper Fig. 1, plus
 path of Fig. 2):
 
     observation → measured x̂ → :class:`~fbmpc_gym.agents.estimation.StateEstimator` →
-    delay predictor (the agent's own model over the OCP delay) → OCP (:mod:`.ocp`, one
-    Gauss-Newton SQP) → command rule → τd
+    disturbance observer → delay predictor (the agent's own model over the OCP delay) → OCP
+    (:mod:`.ocp`, one Gauss-Newton SQP) → command rule → τd
+
+The stages before the OCP are one compiled call per step
+(:class:`~fbmpc_gym.agents.presolve.PresolveStage`).
 
 An agent remembers, per env of a batch, its warm start, its estimate, its reach start pose and
 the commands in flight. It forgets them when ``episode_start`` is True, when ``reset()`` is
@@ -39,7 +42,6 @@ actions.
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import math
 from typing import Any, ClassVar, Mapping, NamedTuple
@@ -47,6 +49,7 @@ from typing import Any, ClassVar, Mapping, NamedTuple
 import numpy as np
 import pinocchio as pin
 
+from fbmpc_gym.agents import codegen
 from fbmpc_gym.agents._config import check_nonnegative_fields
 from fbmpc_gym.agents.costs import ROTATION_REFERENCE, PolishingStageModel, rotation_parameter
 from fbmpc_gym.agents.dynamics import (
@@ -58,8 +61,9 @@ from fbmpc_gym.agents.dynamics import (
 from fbmpc_gym.agents.estimation import DisturbanceObserver, EstimatorConfig, StateEstimator
 from fbmpc_gym.agents.ocp import OptimalControlProblem
 from fbmpc_gym.agents.policy import BatchedPolicy, single_env
+from fbmpc_gym.agents.presolve import PresolveStage, SentCommands
 from fbmpc_gym.agents.reach import REACH_PROFILES, ReachProfile, ReachReference
-from fbmpc_gym.agents.solver import GaussNewtonSQP, SolverStats, SQPOptions, all_finite, shift_trajectory
+from fbmpc_gym.agents.solver import GaussNewtonSQP, SolverStats, SQPOptions, shift_trajectory
 from fbmpc_gym.agents.symbolic import SymbolicRobot
 from fbmpc_gym.envs.task import Phase, PolishingTask
 from fbmpc_gym.robot import Robot
@@ -378,7 +382,7 @@ class MPCAgent(BatchedPolicy):
         # The commands that can still act within the next delay window, and no more (the
         # disturbance observer looks back to t − period/2 − δ, also within them).
         self._sent_capacity = int(math.ceil(self.delay_compensation / self.control_dt - 1e-9)) + 2
-        self._sent: dict[int, collections.deque[tuple[float, np.ndarray]]] = {}
+        self._sent: dict[int, SentCommands] = {}
         self._init_args: dict[str, Any] = dict(
             robot=robot, task=task, control_dt=self.control_dt, torque_limits=limits.copy(),
             state_variant=state_variant, weights=self.weights, horizon=horizon,
@@ -386,18 +390,26 @@ class MPCAgent(BatchedPolicy):
             delay_compensation=self.delay_compensation, estimator=self.estimator.config,
             reach=reach,
         )
+        options = solver_options or SQPOptions()
         self._predictor = (
-            _DelayPredictor(self, symbolic, solver_options or SQPOptions())
-            if self.delay_compensation > 0
-            else None
+            _DelayPredictor(self, symbolic, options) if self.delay_compensation > 0 else None
         )
         self.disturbance_observer: DisturbanceObserver | None = None
         """The input-disturbance observer, when ``estimator.disturbance_cutoff_hz`` is set."""
+        residual = None
         if self.estimator.config.disturbance_cutoff_hz is not None:
-            residual = _ModelResidual(self, symbolic, solver_options or SQPOptions())
+            residual = _ModelResidual(self, symbolic, options)
             self.disturbance_observer = DisturbanceObserver(
                 self.estimator.config, residual, limits, self.control_dt)
         self._records_sent = self._predictor is not None or self.disturbance_observer is not None
+        self._presolve = PresolveStage(
+            self.estimator, torque_in_state=self.torque_in_state,
+            observer=self.disturbance_observer,
+            residual=None if residual is None else residual.bound,
+            predictor=None if self._predictor is None else self._predictor.bound,
+            substep_offsets=np.zeros(0) if self._predictor is None else self._predictor.offsets,
+            delay=self.delay_compensation, task=task,
+        )
         self.solver_stats: SolverStats | None = None
         """Statistics of the latest solve (status, iterations, KKT residual, solve time)."""
         self.failure_count = 0
@@ -427,20 +439,6 @@ class MPCAgent(BatchedPolicy):
     def _command(self, row: Mapping[str, np.ndarray], xs, us) -> np.ndarray:
         return us[0]
 
-
-    def _merge_prediction(self, predicted: np.ndarray, measured: np.ndarray) -> np.ndarray:
-        """Initial OCP state (a new array): (q, dq) predicted over the delay, the sensed τ̂ or λ̂
-        as measured.
-
-        The augmented state is what makes these MPCs torque- or force-*feedback*: replacing it
-        by a model prediction would cut the feedback. For the force, the prediction would also
-        be poor: the MPC's contact model is deliberately softer than the plant (K = 1e3 against
-        1e4 N/m); predicting λ too gave E_λ ≈ 70 N against ≈ 13 N with the measured λ̂ in our
-        first delay-compensated runs.
-        """
-        merged = predicted.copy()
-        merged[2 * self.nq :] = measured[2 * self.nq :]
-        return merged
 
     # ----------------------------------------------------------- weights schedule
     def _weight_templates(self) -> dict[Phase, np.ndarray]:
@@ -670,7 +668,7 @@ class MPCAgent(BatchedPolicy):
         if self._records_sent:
             sent = self._sent.get(i)
             if sent is None:
-                sent = self._sent[i] = collections.deque(maxlen=self._sent_capacity)
+                sent = self._sent[i] = SentCommands(self._sent_capacity, self.nq)
             if repeated and sent and sent[-1][0] == t:
                 sent.pop()  # the command sent at t is replaced, not sent twice
             sent.append((t, command))
@@ -680,33 +678,27 @@ class MPCAgent(BatchedPolicy):
               repeated: bool) -> np.ndarray:
         self.solve_count += 1
         warm = self._warm.get(i)
-        if not all_finite(measured):
+        memory = self._estimates.get(i)
+        if repeated and memory is not None:
+            previous, dt, disturbance = memory.previous, memory.dt, memory.previous_disturbance
+        elif memory is not None:
+            previous, dt, disturbance = memory.estimate, t - memory.time, memory.disturbance
+        else:
+            previous = dt = disturbance = None
+        stage = self._presolve
+        stage.measured[:] = measured
+        if stage.run(t, previous, dt, disturbance, self._sent.get(i),
+                     self.gravity_compensation) == stage.not_finite:
             self.failure_count += 1
             self.solver_stats = None  # no solve at this step
             return self._fallback(row, i, warm)
-        memory = self._estimates.get(i)
-        if repeated and memory is not None:
-            previous, dt = memory.previous, memory.dt
-        elif memory is not None:
-            previous, dt = memory.estimate, t - memory.time
-        else:
-            previous, dt = None, None
-        x0 = self.estimator.update(previous, measured, dt)
-        sent = self._sent.get(i, ())  # the commands in flight: the observer's and the predictor's
-        disturbance = previous_disturbance = None
-        if self.disturbance_observer is not None:
-            if memory is not None:
-                previous_disturbance = memory.previous_disturbance if repeated else memory.disturbance
-            disturbance = self._observe_disturbance(previous_disturbance, previous, x0, t, dt, sent)
-        self._estimates[i] = _Estimate(t, x0, measured, previous, dt, disturbance,
-                                       previous_disturbance)
+        estimate = stage.estimate.copy()
+        new_disturbance = stage.disturbance.copy() if stage.observer_on else None
+        self._estimates[i] = _Estimate(t, estimate, measured, previous, dt, new_disturbance,
+                                       disturbance)
         if previous is None:
-            self._start_reach(i, x0[: self.nq], t)
-        if disturbance is not None and self.torque_in_state:
-            x0 = x0.copy()
-            x0[2 * self.nq : 3 * self.nq] += disturbance  # the torque that acts is τ̂ + d
-        if self._predictor is not None:
-            x0 = self._predictor.predict(x0, t, sent, disturbance)
+            self._start_reach(i, estimate[: self.nq], t)
+        x0 = stage.plan_state
         params = self.solve_parameters(t + self.delay_compensation, i)
         solver = self.solver
         if warm is None:
@@ -728,32 +720,9 @@ class MPCAgent(BatchedPolicy):
         xs, us = solver.xs, solver.us  # copies, finite by the solver's contract
         self._warm[i] = (xs, us)
         command = self._command(row, xs, us)
-        if disturbance is not None:
-            command = command - disturbance  # the plan's torque is what acts: command + d
+        if new_disturbance is not None:
+            command = command - new_disturbance  # the plan's torque is what acts: command + d
         return self._clip(command)
-
-    def _observe_disturbance(self, disturbance: np.ndarray | None, previous: np.ndarray | None,
-                             estimate: np.ndarray, t: float, dt: float | None,
-                             sent) -> np.ndarray:
-        """d̂ (N·m) at time ``t`` (s) from the previous d̂ and state estimate (None at an
-        episode start: d̂ = 0), the new estimate and the (time s, command N·m) pairs ``sent``;
-        unchanged when the command that acted over the interval is not known yet."""
-        if disturbance is None or previous is None or dt is None:
-            return np.zeros(self.nq)
-        # the command acting at the middle of [t − dt, t) was sent δ earlier
-        acting_time = t - 0.5 * dt - self.delay_compensation + 1e-9
-        acting = None
-        for sent_time, command in sent:
-            if sent_time > acting_time:
-                break
-            acting = command
-        if acting is None:
-            return disturbance
-        n = self.nq
-        torque = previous[2 * n : 3 * n] if self.torque_in_state else acting
-        return self.disturbance_observer.update(
-            disturbance, previous, torque, self.task.in_contact_phase(t - dt),
-            estimate[n : 2 * n], dt)
 
     def _clip(self, torque: np.ndarray) -> np.ndarray:
         """``torque`` (N·m) clipped to the torque limits, a new array."""
@@ -777,43 +746,44 @@ class MPCAgent(BatchedPolicy):
         return self._clip(self.gravity_compensation(q))
 
 
-def _compiled_call(function: Any, name: str, options: SQPOptions, inputs: tuple[np.ndarray, ...],
-                   output: np.ndarray) -> tuple[Any, Any]:
-    """Compile ``function`` like the solver (which has already checked the compiler) and bind
-    it to the float64 arrays ``inputs`` and ``output``: the returned trigger evaluates it in
-    place, with no argument conversion. Returns (buffer, trigger); keep the buffer alive."""
-    from fbmpc_gym.agents import codegen
-
-    function, _ = codegen.compile_function(
-        function, name=name, cache_dir=options.cache_dir,
+def _bind(function: Any, name: str, options: SQPOptions, inputs: tuple[np.ndarray, ...],
+          output: np.ndarray) -> codegen.BoundFunction:
+    """``function`` compiled like the solver (which has already checked the compiler) and
+    bound to the float64 arrays ``inputs`` and ``output``."""
+    return codegen.BoundFunction(
+        function, name=name, inputs=inputs, output=output, cache_dir=options.cache_dir,
         optimization_flag=options.optimization_flag, compiler=options.compiler,
         native_cpu=options.native_cpu,
     )
-    buffer, trigger = function.buffer()
-    for k, array in enumerate(inputs):
-        buffer.set_arg(k, memoryview(array))
-    buffer.set_res(0, memoryview(output))
-    return buffer, trigger
 
 
 class _DelayPredictor:
-    """Predicts the measured state over the command delay with the agent's own model.
+    """The model that predicts the measured state over the command delay, compiled like the
+    solver; the pre-solve stage (:class:`~fbmpc_gym.agents.presolve.PresolveStage`) runs it.
 
     A command sent at time s acts on the plant during [s + δ, s + δ + control period). Before
     solving at time t, the state is integrated over [t, t + δ) in sub-steps of at most 1 ms with
     the commands already sent that act in that window (gravity compensation before the first),
-    so that the plan's first control is computed for the state it will act on. The model is the
-    formulation's own (rigid, low-pass or soft contact), compiled like the solver.
+    plus the disturbance estimate d̂, so that the plan's first control is computed for the state
+    it will act on. The model is the formulation's own (rigid, low-pass or soft contact). A
+    prediction that is not finite is dropped (the plan starts from the estimate).
+
+    Only (q, dq) are taken from the prediction; the sensed τ̂ or λ̂ stays as estimated. The
+    augmented state is what makes these MPCs torque- or force-*feedback*: replacing it by a
+    model prediction would cut the feedback. For the force, the prediction would also be poor:
+    the MPC's contact model is deliberately softer than the plant (K = 1e3 against 1e4 N/m);
+    predicting λ too gave E_λ ≈ 70 N against ≈ 13 N with the measured λ̂ in our first
+    delay-compensated runs.
     """
 
     def __init__(self, agent: "MPCAgent", robot: SymbolicRobot, options: SQPOptions) -> None:
         import casadi as ca
 
-        self.agent = agent
-        self.delay = agent.delay_compensation
-        self.substeps = max(1, int(round(self.delay / 1e-3)))
-        self.substep_dt = self.delay / self.substeps
-        dynamics = agent._make_dynamics(robot, self.substep_dt)
+        delay = agent.delay_compensation
+        self.substeps = max(1, int(round(delay / 1e-3)))
+        """Number of sub-steps over δ."""
+        substep_dt = delay / self.substeps
+        dynamics = agent._make_dynamics(robot, substep_dt)
         n, nx = agent.nq, dynamics.nx
         x = ca.SX.sym("x", nx)
         torques = ca.SX.sym("torques", n, self.substeps)
@@ -824,44 +794,13 @@ class _DelayPredictor:
             state = dynamics.with_plant_torque(state, torques[:, j])
             state = dynamics.step(state, torques[:, j], contact).x_next
         function = ca.Function("delay_predictor", [x, torques, contact], [state], {"cse": True})
-        self._x = np.zeros(nx)
-        self._torques = np.zeros((self.substeps, n))  # (n, substeps) column-major
-        self._contact = np.zeros(1)
-        self._out = np.zeros(nx)
-        self._buffer, self._trigger = _compiled_call(
-            function, "fbmpc_delay", options, (self._x, self._torques, self._contact), self._out)
+        buffers = (np.zeros(nx), np.zeros((self.substeps, n)), np.zeros(1))  # torques: (n, substeps) column-major
+        self.bound = _bind(function, "fbmpc_delay", options, buffers, np.zeros(nx))
+        """The compiled model of (x, torques (n, substeps), contact) -> x(t + δ)."""
         # t_j + 1e-9 - t of each sub-step's middle t_j (the tolerance absorbs the rounding of
         # sent times)
-        self._offsets = tuple((j + 0.5) * self.substep_dt - self.delay + 1e-9 for j in range(self.substeps))
-
-    def predict(self, x0: np.ndarray, t: float, sent,
-                disturbance: np.ndarray | None = None) -> np.ndarray:
-        """State (same layout as x0, a new array) predicted at t + delay from x0 measured at
-        t (s), with ``sent`` the (time s, command N·m) pairs sent so far, oldest first, and the
-        disturbance estimate d̂ (N·m) added to each (None: no observer)."""
-        agent = self.agent
-        torques = self._torques
-        # the last command sent by the middle of sub-step j acts during it; ``sent`` is in time
-        # order, so one walk through it serves every sub-step
-        pending = iter(sent)
-        entry = next(pending, None)
-        active = None
-        for j, offset in enumerate(self._offsets):
-            t_j = t + offset
-            while entry is not None and entry[0] <= t_j:
-                active = entry[1]
-                entry = next(pending, None)
-            if active is None:
-                active = agent.gravity_compensation(x0[: agent.nq])
-            torques[j] = active
-        if disturbance is not None:
-            torques += disturbance
-        self._x[:] = x0
-        self._contact[0] = 1.0 if agent.task.in_contact_phase(t) else 0.0
-        self._trigger()
-        if not all_finite(self._out):
-            return x0
-        return agent._merge_prediction(self._out, x0)
+        self.offsets = np.array([(j + 0.5) * substep_dt - delay + 1e-9 for j in range(self.substeps)])
+        """(substeps,) s."""
 
 
 class _ModelResidual:
@@ -882,23 +821,18 @@ class _ModelResidual:
         predicted = dynamics.step(state, torque, contact).x_next[n : 2 * n]
         residual = ca.mtimes(robot.mass_matrix(x[:n]), dq - predicted) / dt
         function = ca.Function("model_residual", [x, torque, contact, dq], [residual], {"cse": True})
-        self._x = np.zeros(nx)
-        self._torque = np.zeros(n)
-        self._contact = np.zeros(1)
-        self._dq = np.zeros(n)
-        self._out = np.zeros(n)
-        self._buffer, self._trigger = _compiled_call(
-            function, "fbmpc_residual", options, (self._x, self._torque, self._contact, self._dq),
-            self._out)
+        buffers = (np.zeros(nx), np.zeros(n), np.zeros(1), np.zeros(n))
+        self.bound = _bind(function, "fbmpc_residual", options, buffers, np.zeros(n))
+        """The compiled residual of (x_previous, torque, contact, dq)."""
 
     def __call__(self, x_previous: np.ndarray, torque: np.ndarray, contact: bool,
                  dq: np.ndarray) -> np.ndarray:
-        self._x[:] = x_previous
-        self._torque[:] = torque
-        self._contact[0] = 1.0 if contact else 0.0
-        self._dq[:] = dq
-        self._trigger()
-        return self._out  # overwritten by the next call
+        x, torque_in, contact_in, dq_in = self.bound.inputs
+        x[:] = x_previous
+        torque_in[:] = torque
+        contact_in[0] = 1.0 if contact else 0.0
+        dq_in[:] = dq
+        return self.bound()  # overwritten by the next call
 
 
 class ClassicalMPC(MPCAgent):

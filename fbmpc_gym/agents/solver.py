@@ -458,9 +458,7 @@ class GaussNewtonSQP:
             ``traced``, one row per iteration in ``self._trace`` (layout ``_TRACE_FIELDS``).
         """
         lib = ctypes.CDLL(str(library.path))
-        sizes = [ctypes.c_longlong() for _ in range(4)]
-        getattr(lib, library.symbol + "_work")(*(ctypes.byref(v) for v in sizes))
-        sz_arg, sz_res, sz_iw, sz_w = (max(int(v.value), 1) for v in sizes)
+        sz_arg, sz_res, sz_iw, sz_w = codegen.work_sizes(lib, library.symbol)
         # the pointer arrays of the two ping-pong buffers
         pointers = []
         for cur in (0, 1):

@@ -47,7 +47,6 @@ from __future__ import annotations
 import ctypes
 import dataclasses
 import functools
-import importlib
 import math
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
@@ -55,6 +54,7 @@ from typing import Any, Callable, NamedTuple, Sequence
 import mujoco
 import numpy as np
 
+from fbmpc_gym._extensions import c_struct, load_extension, missing_message
 from fbmpc_gym.envs.disturbances import PUSH_COLUMNS
 from fbmpc_gym.envs.scene import Scene
 from fbmpc_gym.validation import check_int, check_pair, check_real
@@ -388,12 +388,7 @@ _CMD_RING = 16  # command history length, control periods; > largest OCP delay (
 
 EXTENSION = "fbmpc_gym.envs._step"
 """The extension module of the plant loop (``_step.c``), built when the package is installed."""
-EXTENSION_MISSING = (
-    f"the env's plant loop {EXTENSION} is not built. It is a C extension compiled when the "
-    "package is installed: run `python -m pip install -e .` (or `pip install .`) in the "
-    "source tree, which needs a C compiler and the Python headers (Debian/Ubuntu: "
-    "`apt-get install gcc python3-dev`)"
-)
+EXTENSION_MISSING = missing_message(EXTENSION, "fbmpc_gym/envs/_step.c", "the env's plant loop")
 MUJOCO_MISMATCH = (
     "the env's plant loop {extension} was compiled against the MuJoCo headers of version "
     "{built} (mjVERSION_HEADER), but the loaded MuJoCo is version {loaded} (mujoco.mj_version()):"
@@ -433,39 +428,6 @@ class CFunctions(NamedTuple):
     """Address of ``mj_contactForce``."""
 
 
-class _CField(ctypes.Structure):
-    """A row of a layout table of ``_step.c`` (``fbmpc_field``)."""
-
-    _fields_ = [("name", ctypes.c_char_p), ("offset", ctypes.c_int64), ("kind", ctypes.c_int64)]
-
-
-_C_KINDS = {ord("p"): ctypes.c_void_p, ord("i"): ctypes.c_int64, ord("d"): ctypes.c_double}
-
-
-def c_struct(lib: ctypes.CDLL, symbol: str) -> type[ctypes.Structure]:
-    """The ctypes mirror of a struct of ``_step.c``, built from the layout table the library
-    exports under ``symbol`` (names, kinds and offsets), and checked field by field against it.
-
-    :raises RuntimeError: if ctypes would lay the struct out otherwise.
-    """
-    fn = getattr(lib, symbol)
-    fn.argtypes, fn.restype = [], ctypes.POINTER(_CField)
-    table = fn()
-    rows = []
-    while table[len(rows)].name is not None:
-        row = table[len(rows)]
-        rows.append((row.name.decode(), _C_KINDS[row.kind], row.offset))
-    size = table[len(rows)].offset
-    mirror = type(symbol, (ctypes.Structure,), {"_fields_": [(n, t) for n, t, _ in rows]})
-    for name, _, offset in rows:
-        if getattr(mirror, name).offset != offset:
-            raise RuntimeError(f"{symbol}: field {name} at offset {offset} in C but "
-                               f"{getattr(mirror, name).offset} in ctypes")
-    if ctypes.sizeof(mirror) != size:
-        raise RuntimeError(f"{symbol}: {size} bytes in C but {ctypes.sizeof(mirror)} in ctypes")
-    return mirror
-
-
 def _mujoco_library() -> ctypes.CDLL:
     """The libmujoco the bindings use: the wheel ships it next to them, and dlopen of a file
     already loaded returns that library (the C loop must step the very library that owns the
@@ -501,11 +463,7 @@ def c_functions() -> CFunctions:
 
     :raises ImportError: if the extension is not built (:data:`EXTENSION_MISSING`).
     """
-    try:
-        module = importlib.import_module(EXTENSION)
-    except ImportError as exc:
-        raise ImportError(f"{EXTENSION_MISSING} ({exc})") from exc
-    lib = ctypes.CDLL(module.__file__)  # the library the import loaded (same handle)
+    lib = load_extension(EXTENSION, EXTENSION_MISSING)
     header_version = lib.fbmpc_mujoco_header_version
     header_version.argtypes, header_version.restype = [], ctypes.c_int64
     check_mujoco_headers(header_version(), mujoco.mj_version())

@@ -1,0 +1,249 @@
+/* The MPC agents' pre-solve stage, one call per control step (the one implementation;
+ * tests/agents/presolve_oracle.py keeps a numpy oracle of it that the tests compare bit for
+ * bit):
+ *
+ *   measured x̂ -> state estimate -> disturbance observer d̂ -> plan state -> delay predictor
+ *
+ *   fbmpc_presolve_estimate  the estimate x = A·x_previous + B·x̂, the observer's d̂ and the
+ *                            plan state (τ̂ + d̂ for the torque-feedback state);
+ *   fbmpc_presolve_predict   the plan state predicted over the command delay δ with the
+ *                            formulation's compiled model and the commands in flight;
+ *   fbmpc_presolve           both, as the agent calls them;
+ *   fbmpc_estimate, fbmpc_observe   the estimator's and the observer's update alone.
+ *
+ * The equations are in the docstrings of fbmpc_gym/agents/estimation.py (StateEstimator,
+ * DisturbanceObserver) and fbmpc_gym/agents/mpc.py (the delay predictor). The formulation's
+ * models (the observer's one-period residual and the predictor's sub-steps) are CasADi
+ * functions compiled at run time like the solver; this file calls them through their C
+ * symbols, so they run the very machine code the CasADi bindings would.
+ *
+ * Built by setuptools as the extension module fbmpc_gym.agents._presolve when the package is
+ * installed, with the plant loop's flags (-O2 -fno-fast-math -ffp-contract=off): no fused
+ * multiply-add, no reassociation, every expression rounded as numpy rounds it. The matrix-
+ * vector products sum each row in column order; the estimator's matrices have at most two
+ * non-zeros per row, for which every summation order (numpy's BLAS included) gives the same
+ * double. The module has no Python functions; estimation.py loads the file with ctypes.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <math.h>
+#include <stddef.h>
+#include <stdint.h>
+
+/* A CasADi-generated function: int f(const double** arg, double** res, casadi_int* iw,
+ * double* w, int mem). */
+typedef int (*casadi_fn)(const double **arg, double **res, int64_t *iw, double *w, int mem);
+
+/* The struct layout, declared once: each X(type, kind, name) line is a field of the C struct
+ * and a row of the layout table the Python side builds its ctypes mirror from (kind: p a
+ * pointer, i an int64_t, d a double). Arrays are C-contiguous float64. */
+#define FBMPC_PRESOLVE_FIELDS(X)                                                               \
+    X(int64_t, i, nq)                                                                          \
+    X(int64_t, i, nx)              /* 2 nq, 3 nq or 2 nq + 1 */                                \
+    X(int64_t, i, torque_in_state) /* 1: x[2nq:3nq] is the sensed torque τ̂ */                 \
+    X(const double *, p, gain_a)   /* (nx, nx) A of the estimate's update interval */          \
+    X(const double *, p, gain_b)   /* (nx, nx) B */                                            \
+    X(int64_t, i, passthrough)     /* 1: the estimate is the measurement */                    \
+    X(const double *, p, measured) /* (nx,) x̂ */                                              \
+    X(const double *, p, previous) /* (nx,) previous estimate (used if has_previous) */        \
+    X(int64_t, i, has_previous)                                                                \
+    X(double, d, dt)               /* s since the previous estimate (if has_previous) */       \
+    X(double, d, t)                /* s, the time of the measurement */                        \
+    X(double *, p, estimate)       /* (nx,) out */                                             \
+    X(double *, p, plan_state)     /* (nx,) out: the solve's initial state */                  \
+    /* disturbance observer (observer_on = 0: none) */                                         \
+    X(int64_t, i, observer_on)                                                                 \
+    X(double, d, observer_period)  /* s, the residual model's step */                          \
+    X(double, d, observer_gain)    /* β */                                                     \
+    X(const double *, p, observer_limit) /* (nq,) |d̂| bound, N·m */                           \
+    X(const double *, p, disturbance_previous) /* (nq,) (used if has_disturbance) */           \
+    X(int64_t, i, has_disturbance)                                                             \
+    X(double, d, contact_previous) /* 1.0: the model's contact is active over [t − dt, t) */   \
+    X(double *, p, disturbance)    /* (nq,) out: d̂, N·m */                                    \
+    X(casadi_fn, p, residual)      /* r(x_previous, torque, contact, dq), N·m */               \
+    X(const double **, p, residual_arg) /* its argument pointers: the four buffers below */    \
+    X(double **, p, residual_res)                                                              \
+    X(int64_t *, p, residual_iw)                                                               \
+    X(double *, p, residual_w)                                                                 \
+    X(double *, p, residual_x)     /* (nx,) */                                                 \
+    X(double *, p, residual_torque) /* (nq,) */                                                \
+    X(double *, p, residual_contact) /* (1,) */                                                \
+    X(double *, p, residual_dq)    /* (nq,) */                                                 \
+    X(const double *, p, residual_out) /* (nq,) */                                             \
+    /* the commands in flight, oldest first (sent_count of them) */                            \
+    X(const double *, p, sent_times) /* (capacity,) s */                                       \
+    X(const double *, p, sent_commands) /* (capacity, nq) N·m */                               \
+    X(int64_t, i, sent_count)                                                                  \
+    X(double, d, delay)            /* δ, s */                                                  \
+    /* delay predictor (predictor_on = 0: none) */                                             \
+    X(int64_t, i, predictor_on)                                                                \
+    X(int64_t, i, substeps)                                                                    \
+    X(const double *, p, substep_offsets) /* (substeps,) t_j − t of each sub-step's middle */  \
+    X(double, d, contact_now)      /* 1.0: the model's contact is active at t */               \
+    X(const double *, p, gravity)  /* (nq,) the torque before the first command, N·m */        \
+    X(casadi_fn, p, predictor)     /* x(t + δ) of (x, torques (nq, substeps), contact) */      \
+    X(const double **, p, predictor_arg)                                                       \
+    X(double **, p, predictor_res)                                                             \
+    X(int64_t *, p, predictor_iw)                                                              \
+    X(double *, p, predictor_w)                                                                \
+    X(double *, p, predictor_x)    /* (nx,) */                                                 \
+    X(double *, p, predictor_torques) /* (substeps, nq): column j of CasADi's (nq, substeps) */ \
+    X(double *, p, predictor_contact) /* (1,) */                                               \
+    X(const double *, p, predictor_out) /* (nx,) */
+
+#define DECLARE(type, kind, name) type name;
+typedef struct { FBMPC_PRESOLVE_FIELDS(DECLARE) } fbmpc_presolve_state;
+
+/* One row of a layout table; the last row has name NULL and offset sizeof(struct). */
+typedef struct {
+    const char *name;
+    int64_t offset;
+    int64_t kind;
+} fbmpc_field;
+
+#define DESCRIBE(type, kind, name) {#name, (int64_t)offsetof(fbmpc_presolve_state, name), #kind[0]},
+static const fbmpc_field presolve_layout[] = {
+    FBMPC_PRESOLVE_FIELDS(DESCRIBE){NULL, (int64_t)sizeof(fbmpc_presolve_state), 0}};
+
+const fbmpc_field *fbmpc_presolve_layout(void) { return presolve_layout; }
+
+/* Return codes of fbmpc_presolve and fbmpc_presolve_predict. */
+enum {
+    FBMPC_PRESOLVE_OK = 0,
+    FBMPC_PRESOLVE_NOT_FINITE = -1,   /* the measurement has a NaN or inf: nothing computed */
+    FBMPC_PRESOLVE_NEEDS_GRAVITY = 1, /* no command acts at the first sub-step and gravity is
+                                         NULL: fill it from the estimate, call predict */
+};
+
+int64_t fbmpc_presolve_code_not_finite(void) { return FBMPC_PRESOLVE_NOT_FINITE; }
+int64_t fbmpc_presolve_code_needs_gravity(void) { return FBMPC_PRESOLVE_NEEDS_GRAVITY; }
+
+/* out = a·x + b·y, (n, n) row-major a and b, each product row summed in column order from
+ * 0.0 (numpy's a.dot(x) then += b.dot(y)). */
+void fbmpc_estimate(int64_t n, const double *a, const double *b, const double *x, const double *y,
+                    double *out) {
+    for (int64_t i = 0; i < n; ++i) {
+        double sa = 0.0, sb = 0.0;
+        const double *ra = a + i * n, *rb = b + i * n;
+        for (int64_t j = 0; j < n; ++j) sa += ra[j] * x[j];
+        for (int64_t j = 0; j < n; ++j) sb += rb[j] * y[j];
+        out[i] = sa + sb;
+    }
+}
+
+/* The observer's low-pass and bound: out = clip(d + β·(r − d), −limit, limit); returns 0, or
+ * 1 (out = d) when r·r is not finite (a residual too large to be a torque). */
+int64_t fbmpc_observe(int64_t nq, double gain, const double *limit, const double *d,
+                      const double *r, double *out) {
+    double rr = 0.0;
+    for (int64_t k = 0; k < nq; ++k) rr += r[k] * r[k];
+    if (!isfinite(rr)) {
+        for (int64_t k = 0; k < nq; ++k) out[k] = d[k];
+        return 1;
+    }
+    for (int64_t k = 0; k < nq; ++k) {
+        double v = d[k] + gain * (r[k] - d[k]);
+        if (v > limit[k]) v = limit[k];  /* np.minimum then np.maximum; NaN is not possible */
+        if (v < -limit[k]) v = -limit[k];
+        out[k] = v;
+    }
+    return 0;
+}
+
+static int all_finite(const double *x, int64_t n) {
+    for (int64_t k = 0; k < n; ++k)
+        if (!isfinite(x[k])) return 0;
+    return 1;
+}
+
+/* The command acting at time tau: the last one sent by tau (entries in time order), or NULL. */
+static const double *acting_at(const fbmpc_presolve_state *s, double tau) {
+    const double *acting = NULL;
+    for (int64_t k = 0; k < s->sent_count; ++k) {
+        if (s->sent_times[k] > tau) break;
+        acting = s->sent_commands + k * s->nq;
+    }
+    return acting;
+}
+
+int64_t fbmpc_presolve_estimate(fbmpc_presolve_state *s) {
+    const int64_t nq = s->nq, nx = s->nx;
+    if (!all_finite(s->measured, nx)) return FBMPC_PRESOLVE_NOT_FINITE;
+    if (s->has_previous && !s->passthrough)
+        fbmpc_estimate(nx, s->gain_a, s->gain_b, s->previous, s->measured, s->estimate);
+    else
+        for (int64_t k = 0; k < nx; ++k) s->estimate[k] = s->measured[k];
+    for (int64_t k = 0; k < nx; ++k) s->plan_state[k] = s->estimate[k];
+    if (!s->observer_on) return FBMPC_PRESOLVE_OK;
+    double *d = s->disturbance;
+    if (!s->has_disturbance || !s->has_previous) {
+        for (int64_t k = 0; k < nq; ++k) d[k] = 0.0;  /* an episode's start: d̂ = 0 */
+    } else {
+        const double *d_previous = s->disturbance_previous;
+        /* the command acting at the middle of [t − dt, t) was sent δ earlier */
+        const double *acting = acting_at(s, s->t - 0.5 * s->dt - s->delay + 1e-9);
+        const double step = s->dt - s->observer_period;
+        if (acting == NULL || !(-1e-9 <= step && step <= 1e-9)) {
+            /* the command that acted is not known yet, or the interval is not the model's
+             * step: d̂ unchanged */
+            for (int64_t k = 0; k < nq; ++k) d[k] = d_previous[k];
+        } else {
+            const double *torque = s->torque_in_state ? s->previous + 2 * nq : acting;
+            for (int64_t k = 0; k < nx; ++k) s->residual_x[k] = s->previous[k];
+            for (int64_t k = 0; k < nq; ++k) s->residual_torque[k] = torque[k];
+            s->residual_contact[0] = s->contact_previous;
+            for (int64_t k = 0; k < nq; ++k) s->residual_dq[k] = s->estimate[nq + k];
+            s->residual(s->residual_arg, s->residual_res, s->residual_iw, s->residual_w, 0);
+            fbmpc_observe(nq, s->observer_gain, s->observer_limit, d_previous, s->residual_out, d);
+        }
+    }
+    if (s->torque_in_state)  /* the torque that acts is τ̂ + d̂ */
+        for (int64_t k = 0; k < nq; ++k) s->plan_state[2 * nq + k] = s->estimate[2 * nq + k] + d[k];
+    return FBMPC_PRESOLVE_OK;
+}
+
+int64_t fbmpc_presolve_predict(fbmpc_presolve_state *s) {
+    const int64_t nq = s->nq, nx = s->nx;
+    if (!s->predictor_on) return FBMPC_PRESOLVE_OK;
+    /* the last command sent by the middle of sub-step j acts during it */
+    const double *active = NULL;
+    int64_t next = 0;
+    for (int64_t j = 0; j < s->substeps; ++j) {
+        const double t_j = s->t + s->substep_offsets[j];
+        while (next < s->sent_count && s->sent_times[next] <= t_j) {
+            active = s->sent_commands + next * nq;
+            ++next;
+        }
+        if (active == NULL) {
+            if (s->gravity == NULL) return FBMPC_PRESOLVE_NEEDS_GRAVITY;
+            active = s->gravity;
+        }
+        double *row = s->predictor_torques + j * nq;
+        if (s->observer_on)
+            for (int64_t k = 0; k < nq; ++k) row[k] = active[k] + s->disturbance[k];
+        else
+            for (int64_t k = 0; k < nq; ++k) row[k] = active[k];
+    }
+    for (int64_t k = 0; k < nx; ++k) s->predictor_x[k] = s->plan_state[k];
+    s->predictor_contact[0] = s->contact_now;
+    s->predictor(s->predictor_arg, s->predictor_res, s->predictor_iw, s->predictor_w, 0);
+    if (!all_finite(s->predictor_out, nx)) return FBMPC_PRESOLVE_OK;  /* plan from the estimate */
+    /* (q, dq) predicted; the sensed τ̂ or λ̂ stays the feedback (mpc._DelayPredictor) */
+    for (int64_t k = 0; k < 2 * nq; ++k) s->plan_state[k] = s->predictor_out[k];
+    return FBMPC_PRESOLVE_OK;
+}
+
+int64_t fbmpc_presolve(fbmpc_presolve_state *s) {
+    const int64_t status = fbmpc_presolve_estimate(s);
+    if (status != FBMPC_PRESOLVE_OK) return status;
+    return fbmpc_presolve_predict(s);
+}
+
+static struct PyModuleDef presolve_module = {
+    PyModuleDef_HEAD_INIT, "_presolve",
+    "The MPC agents' pre-solve stage (C, loaded with ctypes by fbmpc_gym.agents.estimation).",
+    -1, NULL,
+};
+
+PyMODINIT_FUNC PyInit__presolve(void) { return PyModule_Create(&presolve_module); }

@@ -1,0 +1,308 @@
+"""The MPC agents' pre-solve stage: one C call per control step from the measured state to the
+solve's initial state.
+
+    measured x̂ → state estimate → disturbance observer d̂ → plan state → delay predictor → x₀
+
+The stage is one object shared by the three formulations (:class:`PresolveStage`); what differs
+is the state layout (``torque_in_state``) and the compiled models it is given: the observer's
+one-period residual and the delay predictor's sub-steps, both built from the formulation's own
+dynamics by :mod:`fbmpc_gym.agents.mpc`. The equations are those of
+:class:`~fbmpc_gym.agents.estimation.StateEstimator`,
+:class:`~fbmpc_gym.agents.estimation.DisturbanceObserver` and the agents' delay predictor.
+
+The arithmetic is the C extension ``fbmpc_gym.agents._presolve`` (``_presolve.c``), built when
+the package is installed with no fused multiply-add, so that it rounds as numpy does; a numpy
+oracle of the whole stage in the tests checks it bit for bit. Python keeps only the choices:
+which memory is the previous estimate, which update interval's gains apply, and the task's
+contact phase.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from fbmpc_gym._extensions import c_struct, load_extension, missing_message
+
+__all__ = [
+    "EXTENSION",
+    "PresolveStage",
+    "SentCommands",
+    "estimate_update",
+    "observer_update",
+    "presolve_functions",
+]
+
+EXTENSION = "fbmpc_gym.agents._presolve"
+"""The extension module of the pre-solve stage (``_presolve.c``), built when the package is
+installed."""
+EXTENSION_MISSING = missing_message(EXTENSION, "fbmpc_gym/agents/_presolve.c",
+                                    "the MPC agents' pre-solve stage")
+
+
+class PresolveFunctions(NamedTuple):
+    """The functions of ``_presolve.c`` and its struct mirror."""
+
+    presolve: Any
+    """``fbmpc_presolve(state*) -> 0, NOT_FINITE or NEEDS_GRAVITY``."""
+    predict: Any
+    """``fbmpc_presolve_predict(state*) -> 0 or NEEDS_GRAVITY``."""
+    estimate: Any
+    """``fbmpc_estimate(n, A*, B*, x*, y*, out*)``: out = A·x + B·y."""
+    observe: Any
+    """``fbmpc_observe(nq, gain, limit*, d*, r*, out*) -> 0, or 1 if r·r is not finite``."""
+    state_struct: type
+    """ctypes mirror of ``fbmpc_presolve_state``."""
+    not_finite: int
+    """Return code: the measurement is not finite."""
+    needs_gravity: int
+    """Return code: the predictor needs the gravity torque of the estimate."""
+
+
+@functools.lru_cache(maxsize=None)
+def presolve_functions() -> PresolveFunctions:
+    """The functions of the extension module :data:`EXTENSION`, loaded once per process.
+
+    :raises ImportError: if the extension is not built (the message says how to build it).
+    """
+    lib = load_extension(EXTENSION, EXTENSION_MISSING)
+    pointer, integer = ctypes.c_void_p, ctypes.c_int64
+    functions = {}
+    for name in ("presolve", "presolve_predict"):
+        fn = getattr(lib, "fbmpc_" + name)
+        fn.argtypes, fn.restype = [pointer], integer
+        functions[name] = fn
+    estimate = lib.fbmpc_estimate
+    estimate.argtypes, estimate.restype = [integer] + [pointer] * 5, None
+    observe = lib.fbmpc_observe
+    observe.argtypes = [integer, ctypes.c_double] + [pointer] * 4
+    observe.restype = integer
+    codes = []
+    for name in ("not_finite", "needs_gravity"):
+        fn = getattr(lib, "fbmpc_presolve_code_" + name)
+        fn.argtypes, fn.restype = [], integer
+        codes.append(int(fn()))
+    return PresolveFunctions(functions["presolve"], functions["presolve_predict"], estimate,
+                             observe, c_struct(lib, "fbmpc_presolve_layout"), *codes)
+
+
+def _float_array(value: Any, name: str, size: int) -> np.ndarray:
+    array = np.ascontiguousarray(value, dtype=np.float64)
+    if array.size != size:
+        raise ValueError(f"{name} must have {size} entries, got shape {array.shape}")
+    return array
+
+
+def estimate_update(gain_a: np.ndarray, gain_b: np.ndarray, previous: np.ndarray,
+                    measured: np.ndarray) -> np.ndarray:
+    """``A·previous + B·measured`` (a new array) in the pre-solve stage's arithmetic: the
+    linear update of :class:`~fbmpc_gym.agents.estimation.StateEstimator`.
+
+    :param gain_a: A, (nx, nx), C-contiguous float64.
+    :param gain_b: B, (nx, nx), C-contiguous float64.
+    :param previous: the previous estimate, (nx,) (rad, rad/s, N·m or N).
+    :param measured: the measurement, (nx,).
+    """
+    nx = gain_a.shape[0]
+    previous = _float_array(previous, "previous", nx)
+    measured = _float_array(measured, "measured", nx)
+    out = np.empty(nx)
+    presolve_functions().estimate(nx, gain_a.ctypes.data, gain_b.ctypes.data,
+                                  previous.ctypes.data, measured.ctypes.data, out.ctypes.data)
+    return out
+
+
+def observer_update(gain: float, limit: np.ndarray, disturbance: np.ndarray,
+                    residual: np.ndarray) -> np.ndarray:
+    """``clip(d + β·(r − d), −limit, limit)`` (a new array) in the pre-solve stage's
+    arithmetic: the low-pass of :class:`~fbmpc_gym.agents.estimation.DisturbanceObserver`;
+    d unchanged when r·r is not finite.
+
+    :param gain: β.
+    :param limit: the bound on |d̂|, N·m, (nq,), C-contiguous float64.
+    :param disturbance: the previous d̂, N·m, (nq,).
+    :param residual: r, N·m, (nq,).
+    """
+    nq = limit.shape[0]
+    disturbance = _float_array(disturbance, "disturbance", nq)
+    residual = _float_array(residual, "residual", nq)
+    out = np.empty(nq)
+    presolve_functions().observe(nq, float(gain), limit.ctypes.data, disturbance.ctypes.data,
+                                 residual.ctypes.data, out.ctypes.data)
+    return out
+
+
+class SentCommands:
+    """The last commands sent to one env, oldest first, as (time s, command N·m) pairs: at most
+    ``capacity`` (an older one is dropped), in the arrays the pre-solve stage reads.
+
+    ``len``, indexing (``sent[-1]`` is the newest pair; the command is a view), iteration,
+    :meth:`append` and :meth:`pop` work as on a deque of pairs.
+    """
+
+    __slots__ = ("times", "commands", "count")
+
+    def __init__(self, capacity: int, nq: int) -> None:
+        self.times = np.zeros(capacity)
+        """(capacity,) send times, s; the first :attr:`count` in use."""
+        self.commands = np.zeros((capacity, nq))
+        """(capacity, nq) commands, N·m."""
+        self.count = 0
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __getitem__(self, k: int) -> tuple[float, np.ndarray]:
+        if not -self.count <= k < self.count:
+            raise IndexError("SentCommands index out of range")
+        k %= self.count
+        return float(self.times[k]), self.commands[k]
+
+    def __iter__(self):
+        return (self[k] for k in range(self.count))
+
+    def append(self, entry: tuple[float, np.ndarray]) -> None:
+        """Record ``(time s, command N·m)``, sent after every recorded one."""
+        if self.count == len(self.times):
+            self.times[:-1] = self.times[1:]
+            self.commands[:-1] = self.commands[1:]
+            self.count -= 1
+        self.times[self.count], self.commands[self.count] = entry
+        self.count += 1
+
+    def pop(self) -> tuple[float, np.ndarray]:
+        """Forget the newest pair (a command replaced before it was sent), and return it."""
+        entry = self[-1]
+        self.count -= 1
+        return entry
+
+
+class PresolveStage:
+    """The pre-solve stage of one agent, bound to its buffers: :meth:`run` once per step.
+
+    :param estimator: the agent's :class:`~fbmpc_gym.agents.estimation.StateEstimator`.
+    :param torque_in_state: whether state entries 2n..3n are the sensed torque τ̂.
+    :param observer: the agent's :class:`~fbmpc_gym.agents.estimation.DisturbanceObserver`,
+        or None.
+    :param residual: the observer's compiled residual (a
+        :class:`~fbmpc_gym.agents.codegen.BoundFunction` of (x_previous, torque, contact, dq)),
+        or None without an observer.
+    :param predictor: the delay predictor's compiled model (a ``BoundFunction`` of (x, torques
+        (nq, substeps), contact)), or None without delay compensation.
+    :param substep_offsets: t_j − t of each predictor sub-step's middle, s, (substeps,).
+    :param delay: the command delay δ the agent compensates, s.
+    :param task: the agent's task (its contact phase).
+    """
+
+    def __init__(self, estimator: Any, *, torque_in_state: bool, observer: Any, residual: Any,
+                 predictor: Any, substep_offsets: np.ndarray, delay: float, task: Any) -> None:
+        functions = presolve_functions()
+        self._presolve, self._predict = functions.presolve, functions.predict
+        self.not_finite, self.needs_gravity = functions.not_finite, functions.needs_gravity
+        nq, nx = estimator.nq, estimator.nx
+        self.estimator = estimator
+        self.task = task
+        self.observer_on = observer is not None
+        self.predictor_on = predictor is not None
+        self.measured = np.zeros(nx)
+        """(nx,) the measurement x̂ the next :meth:`run` reads (fill it first)."""
+        self._previous = np.zeros(nx)
+        self._disturbance_previous = np.zeros(nq)
+        self.estimate = np.zeros(nx)
+        """(nx,) out: the state estimate."""
+        self.plan_state = np.zeros(nx)
+        """(nx,) out: the solve's initial state (estimate, + d̂ on τ̂, predicted over δ)."""
+        self.disturbance = np.zeros(nq)
+        """(nq,) out: d̂, N·m (zeros without an observer)."""
+        self.gravity = np.zeros(nq)
+        """(nq,) the torque the predictor applies before the first command, N·m."""
+        self._offsets = np.ascontiguousarray(substep_offsets, dtype=np.float64)
+        self._keep = (residual, predictor)  # their buffers must outlive the struct
+        s = self.state = functions.state_struct()
+        s.nq, s.nx, s.torque_in_state = nq, nx, int(torque_in_state)
+        s.passthrough = int(estimator.passthrough)
+        s.measured, s.previous = self.measured.ctypes.data, self._previous.ctypes.data
+        s.estimate, s.plan_state = self.estimate.ctypes.data, self.plan_state.ctypes.data
+        s.disturbance = self.disturbance.ctypes.data
+        s.disturbance_previous = self._disturbance_previous.ctypes.data
+        s.delay = float(delay)
+        self._bound_gains: Any = None
+        self._bound_sent: SentCommands | None = None
+        s.sent_count = 0
+        s.observer_on = int(self.observer_on)
+        if observer is not None:
+            s.observer_period, s.observer_gain = observer.dt, observer.gain
+            self._limit = np.ascontiguousarray(observer.limit, dtype=np.float64)
+            s.observer_limit = self._limit.ctypes.data
+            s.residual = residual.address
+            s.residual_arg, s.residual_res = ctypes.addressof(residual.arg), ctypes.addressof(residual.res)
+            s.residual_iw, s.residual_w = residual.iw.ctypes.data, residual.w.ctypes.data
+            x, torque, contact, dq = residual.inputs
+            s.residual_x, s.residual_torque = x.ctypes.data, torque.ctypes.data
+            s.residual_contact, s.residual_dq = contact.ctypes.data, dq.ctypes.data
+            s.residual_out = residual.output.ctypes.data
+        s.predictor_on = int(self.predictor_on)
+        if predictor is not None:
+            x, torques, contact = predictor.inputs
+            s.substeps = len(self._offsets)
+            s.substep_offsets = self._offsets.ctypes.data
+            s.predictor = predictor.address
+            s.predictor_arg = ctypes.addressof(predictor.arg)
+            s.predictor_res = ctypes.addressof(predictor.res)
+            s.predictor_iw, s.predictor_w = predictor.iw.ctypes.data, predictor.w.ctypes.data
+            s.predictor_x, s.predictor_torques = x.ctypes.data, torques.ctypes.data
+            s.predictor_contact = contact.ctypes.data
+            s.predictor_out = predictor.output.ctypes.data
+        s.gravity = None
+        self._gravity_address = self.gravity.ctypes.data
+        self._address = ctypes.addressof(s)
+
+    def run(self, t: float, previous: np.ndarray | None, dt: float | None,
+            disturbance: np.ndarray | None, sent: SentCommands | None,
+            gravity: Any) -> int:
+        """One step from the measurement in :attr:`measured` taken at ``t`` (s).
+
+        :param previous: the previous estimate, or None (an episode's start).
+        :param dt: s since ``previous`` (None with it).
+        :param disturbance: the previous d̂ (N·m), or None (an episode's start).
+        :param sent: the commands sent so far (none: None).
+        :param gravity: ``gravity(q) -> g(q)`` N·m, called when no command acts yet.
+        :return: 0 (outputs in :attr:`estimate`, :attr:`disturbance`, :attr:`plan_state`), or
+            :attr:`not_finite` (the measurement has a NaN or inf; nothing computed).
+        """
+        s = self.state
+        s.t = t
+        if previous is None:
+            s.has_previous = 0
+        else:
+            s.has_previous = 1
+            self._previous[:] = previous
+            s.dt = dt
+            gains = self.estimator.gains(dt)
+            if gains is not self._bound_gains:
+                s.gain_a, s.gain_b = gains.A.ctypes.data, gains.B.ctypes.data
+                self._bound_gains = gains
+        if self.observer_on:
+            if disturbance is None or previous is None:
+                s.has_disturbance = 0
+            else:
+                s.has_disturbance = 1
+                self._disturbance_previous[:] = disturbance
+                s.contact_previous = 1.0 if self.task.in_contact_phase(t - dt) else 0.0
+        if sent is not self._bound_sent:
+            if sent is not None:
+                s.sent_times, s.sent_commands = sent.times.ctypes.data, sent.commands.ctypes.data
+            self._bound_sent = sent
+        s.sent_count = 0 if sent is None else sent.count
+        if self.predictor_on:
+            s.contact_now = 1.0 if self.task.in_contact_phase(t) else 0.0
+        status = self._presolve(self._address)
+        if status == self.needs_gravity:
+            self.gravity[:] = gravity(self.estimate[: self.estimator.nq])
+            s.gravity = self._gravity_address
+            status = self._predict(self._address)
+            s.gravity = None
+        return status

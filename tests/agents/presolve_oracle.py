@@ -1,0 +1,95 @@
+"""A numpy oracle of the MPC agents' pre-solve stage (``fbmpc_gym/agents/_presolve.c``).
+
+It is the stage as the agents computed it in Python before it moved to C: the estimator's two
+matrix-vector products through numpy (its BLAS), the observer's low-pass in numpy, the delay
+predictor's walk over the commands in flight. The compiled models (the observer's residual and
+the predictor's sub-steps) are called through their :class:`~fbmpc_gym.agents.codegen.BoundFunction`,
+the same machine code the C stage calls. The tests compare the C stage with it bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def estimate(gain_a: np.ndarray, gain_b: np.ndarray, previous: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """A·previous + B·measured, as numpy computes it."""
+    out = gain_a.dot(previous)
+    out += gain_b.dot(measured)
+    return out
+
+
+def observe(gain: float, limit: np.ndarray, disturbance: np.ndarray, residual: np.ndarray) -> np.ndarray:
+    """The observer's clipped low-pass; d unchanged for a residual whose square is not finite."""
+    if not math.isfinite(residual.dot(residual)):
+        return disturbance.copy()
+    out = disturbance + gain * (residual - disturbance)
+    np.minimum(out, limit, out=out)
+    return np.maximum(out, -limit, out=out)
+
+
+def _call(bound, *inputs) -> np.ndarray:
+    for buffer, value in zip(bound.inputs, inputs):
+        buffer[...] = np.reshape(value, buffer.shape)
+    return bound().copy()
+
+
+def presolve(agent, t: float, measured: np.ndarray, previous, dt, disturbance, sent):
+    """(estimate, d̂ or None, plan state) of ``agent`` at time ``t`` (s) from the measurement,
+    the previous estimate and d̂ (None at an episode start), the interval ``dt`` (s) and the
+    (time, command) pairs ``sent``, oldest first; None when the measurement is not finite."""
+    if not np.all(np.isfinite(measured)):
+        return None
+    n = agent.nq
+    estimator = agent.estimator
+    if previous is None or estimator.passthrough:
+        x = measured.copy()
+    else:
+        gains = estimator.gains(dt)
+        x = estimate(gains.A, gains.B, previous, measured)
+    sent = list(sent or ())
+    d = None
+    observer = agent.disturbance_observer
+    if observer is not None:
+        if disturbance is None or previous is None:
+            d = np.zeros(n)
+        else:
+            acting_time = t - 0.5 * dt - agent.delay_compensation + 1e-9
+            acting = None
+            for sent_time, command in sent:
+                if sent_time > acting_time:
+                    break
+                acting = command
+            if acting is None or not -1e-9 <= dt - observer.dt <= 1e-9:
+                d = disturbance.copy()
+            else:
+                torque = previous[2 * n : 3 * n] if agent.torque_in_state else acting
+                contact = 1.0 if agent.task.in_contact_phase(t - dt) else 0.0
+                r = _call(agent._presolve._keep[0], previous, torque, contact, x[n : 2 * n])
+                d = observe(observer.gain, observer.limit, disturbance, r)
+    plan = x.copy()
+    if d is not None and agent.torque_in_state:
+        plan[2 * n : 3 * n] += d
+    predictor = agent._predictor
+    if predictor is not None:
+        torques = np.zeros((predictor.substeps, n))
+        pending = iter(sent)
+        entry = next(pending, None)
+        active = None
+        for j, offset in enumerate(predictor.offsets):
+            t_j = t + offset
+            while entry is not None and entry[0] <= t_j:
+                active = entry[1]
+                entry = next(pending, None)
+            if active is None:
+                active = agent.gravity_compensation(plan[:n])
+            torques[j] = active
+        if d is not None:
+            torques += d
+        contact = 1.0 if agent.task.in_contact_phase(t) else 0.0
+        out = _call(predictor.bound, plan, torques, contact)
+        if np.all(np.isfinite(out)):
+            plan[: 2 * n] = out[: 2 * n]
+    return x, d, plan

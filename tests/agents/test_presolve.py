@@ -1,0 +1,125 @@
+"""The MPC agents' pre-solve stage (C) against its numpy oracle, bit for bit."""
+
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import fbmpc_gym  # noqa: F401  (registers the env)
+from fbmpc_gym.agents import presolve
+from fbmpc_gym.agents.estimation import EstimatorConfig, StateEstimator
+from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, TorqueFeedbackMPC
+from fbmpc_gym.agents.presolve import SentCommands
+
+import presolve_oracle
+
+ENV_ID = "fbmpc_gym/IiwaPolishing-v0"
+
+
+@pytest.mark.parametrize("kind,nq,extra", [("kalman", 7, 0), ("kalman", 6, 6), ("lowpass", 6, 1),
+                                           ("none", 7, 7), ("kalman", 6, 1)])
+def test_the_estimate_equals_numpys_products(kind, nq, extra):
+    config = EstimatorConfig(kind=kind, extra_cutoff_hz=None if extra == 0 else 30.0)
+    estimator = StateEstimator(config, nq, 2 * nq + extra, 0.002)
+    rng = np.random.default_rng(1)
+    for dt in (0.002, 0.004, 0.0031):
+        gains = estimator.gains(dt)
+        for _ in range(2000):
+            scale = 10.0 ** rng.integers(-4, 4, size=(2, estimator.nx))
+            previous, measured = rng.normal(size=(2, estimator.nx)) * scale
+            np.testing.assert_array_equal(
+                presolve.estimate_update(gains.A, gains.B, previous, measured),
+                presolve_oracle.estimate(gains.A, gains.B, previous, measured))
+
+
+def test_the_observer_update_equals_numpys_and_ignores_a_residual_too_large_to_square():
+    rng = np.random.default_rng(2)
+    limit = np.array([32.0, 32.0, 17.6, 17.6, 6.0, 4.0])
+    for _ in range(5000):
+        d = rng.normal(size=6) * 10.0
+        r = rng.normal(size=6) * 10.0 ** rng.integers(-2, 3)
+        np.testing.assert_array_equal(presolve.observer_update(0.0251, limit, d, r),
+                                      presolve_oracle.observe(0.0251, limit, d, r))
+    d = np.ones(6)
+    for bad in (np.inf, np.nan, 1e200):
+        r = np.zeros(6)
+        r[3] = bad
+        np.testing.assert_array_equal(presolve.observer_update(0.5, limit, d, r), d)
+    # bounded by the limit on both sides
+    out = presolve.observer_update(1.0, limit, np.zeros(6), np.array([1e3, -1e3, 0, 0, 0, 0]))
+    assert out[0] == limit[0] and out[1] == -limit[1]
+
+
+def test_sent_commands_keep_the_newest_in_time_order_and_pickle():
+    sent = SentCommands(3, 2)
+    assert len(sent) == 0 and not sent
+    for k in range(5):
+        sent.append((0.002 * k, np.array([k, -k], dtype=float)))
+    assert len(sent) == 3
+    assert [t for t, _ in sent] == [0.004, 0.006, 0.008]
+    assert sent[-1][1].tolist() == [4.0, -4.0] and sent[0][1].tolist() == [2.0, -2.0]
+    assert sent.pop()[0] == 0.008 and len(sent) == 2
+    copy = pickle.loads(pickle.dumps(sent))
+    assert [t for t, _ in copy] == [0.004, 0.006]
+    np.testing.assert_array_equal(copy.commands[:2], sent.commands[:2])
+    with pytest.raises(IndexError):
+        sent[2]
+
+
+def _checked(agent, calls):
+    """Wrap ``agent``'s stage so that every step is compared with the oracle; counts the
+    steps that predicted and those that observed in ``calls``."""
+    stage = agent._presolve
+    run = stage.run
+
+    def checked(t, previous, dt, disturbance, sent, gravity):
+        measured = stage.measured.copy()
+        sent_pairs = [(s, c.copy()) for s, c in sent] if sent is not None else None
+        status = run(t, previous, dt, disturbance, sent, gravity)
+        expected = presolve_oracle.presolve(agent, t, measured, previous, dt, disturbance, sent_pairs)
+        if expected is None:
+            assert status == stage.not_finite
+            return status
+        assert status == 0
+        x, d, plan = expected
+        np.testing.assert_array_equal(stage.estimate, x)
+        np.testing.assert_array_equal(stage.plan_state, plan)
+        if d is not None:
+            np.testing.assert_array_equal(stage.disturbance, d)
+            calls["observed"] += bool(np.any(d != 0.0))
+        calls["steps"] += 1
+        return status
+
+    stage.run = checked
+
+
+@pytest.mark.parametrize("cls,agent_kwargs,every", [
+    (ClassicalMPC, {}, 1),
+    (TorqueFeedbackMPC, {}, 1),
+    (ForceFeedbackMPC, {}, 1),
+    (ForceFeedbackMPC, {}, 2),  # queried every other step: other gains, d̂ held
+    (TorqueFeedbackMPC, {"estimator": EstimatorConfig(kind="lowpass", extra_cutoff_hz=40.0,
+                                                      disturbance_cutoff_hz=2.0)}, 1),
+    (ForceFeedbackMPC, {"estimator": EstimatorConfig(kind="none"), "delay_compensation": 0.0}, 1),
+])
+def test_the_closed_loop_stage_equals_the_oracle_bit_for_bit(cls, agent_kwargs, every):
+    env = gym.make(ENV_ID, state_variant=cls.formulation, preset="paper", tilt_deg=2.0)
+    agent = cls(env, **agent_kwargs)
+    calls = {"steps": 0, "observed": 0}
+    _checked(agent, calls)
+    obs, _ = env.reset(seed=4)
+    steps = 900  # through the reach and the approach into contact (t >= 1 s)
+    for k in range(steps):
+        if k % every == 0:
+            action, _ = agent.predict(obs)
+            if k % 97 == 5:
+                action, _ = agent.predict(obs)  # the same observation again: planned again
+        obs, _, terminated, truncated, _ = env.step(action)
+        assert not terminated
+    env.close()
+    assert calls["steps"] >= steps // every
+    if agent.disturbance_observer is not None and every == 1:
+        assert calls["observed"] > steps // 2
+    elif agent.disturbance_observer is not None:
+        assert calls["observed"] == 0  # the observer's model is one period: other intervals hold d̂
