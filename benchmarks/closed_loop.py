@@ -18,6 +18,10 @@ timer, which adds about one empty call each) to show where the overhead goes, an
 ``env.step`` into its one C call (``fbmpc_env_step``: the plant period with its 4 ``mj_step``,
 the ground truth with the contact force, the observation) and the Python around it.
 
+After the episode, the pre-solve stage is also timed alone, in a tight loop with warm caches
+(its whole call, its C call and the compiled models inside): the in-loop stage time minus this
+is what the solve's and the env step's eviction of its code and data costs.
+
 Goal: agent overhead <= 30 us per step (median). On a shared machine, run ``--repeat 3`` and
 read the range (the summary gives each figure's median over the episode, min-max over repeats).
 
@@ -141,13 +145,42 @@ def run(formulation: str, steps: int, preset: str, tilt: float, seed: int, instr
         done = k + 1
         if terminated or truncated:
             break
+    alone = _stage_alone(agent) if not instrument else {}
     env.close()
     predict_s, solve_s, env_s = predict_s[:done], solve_s[:done], env_s[:done]
     return {
         "formulation": formulation, "steps": done, "failures": agent.failure_count,
         "predict_s": predict_s, "solve_s": solve_s, "overhead_s": predict_s - solve_s, "env_s": env_s,
         "stages_s": {label: total / done for label, total in stage_totals.items()},
+        "alone_s": alone,
     }
+
+
+def _stage_alone(agent, repeats: int = 5000) -> dict[str, float]:
+    """Seconds per call of the pre-solve stage timed alone, in a tight loop from the agent's
+    last memory (no solve, no env step in between: warm caches): the whole ``run``, its one C
+    call, and the compiled models the C call runs."""
+    stage = agent._presolve
+    memory, sent = agent._estimates.get(0), agent._sent.get(0)
+    if memory is None:
+        return {}
+    t = memory.time + agent.control_dt
+    calls = {"PresolveStage.run": lambda: stage.run(t, memory.estimate, agent.control_dt,
+                                                    memory.disturbance, sent, agent.gravity_compensation),
+             "  its C call": lambda: stage._presolve(stage._address)}
+    residual, predictor = stage._keep
+    if residual is not None:
+        calls["    observer's residual model"] = residual
+    if predictor is not None:
+        calls["    predictor's model"] = predictor
+    out = {}
+    for label, call in calls.items():
+        call()
+        start = time.perf_counter()
+        for _ in range(repeats):
+            call()
+        out[label] = (time.perf_counter() - start) / repeats
+    return out
 
 
 def _us(seconds: float) -> str:
@@ -165,6 +198,8 @@ def print_result(result: dict, base: dict[str, float]) -> None:
         median = float(np.median(values))
         print(f"  {name:28s} {_us(median)} {_us(float(np.mean(values)))}  "
               f"{median / empty:7.0f} empty calls, {median / phys:5.2f} x {base['mj_steps_per_env_step']} mj_step")
+    for label, seconds in result["alone_s"].items():
+        print(f"  {label:28s} {_us(seconds)}           {seconds / empty:7.0f} empty calls (alone, warm caches)")
     overhead = float(np.median(result["overhead_s"]))
     ratio = overhead / float(np.median(result["solve_s"]))
     verdict = "ok" if 1e6 * overhead <= OVERHEAD_GOAL_US else "ABOVE GOAL"
