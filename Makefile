@@ -15,7 +15,7 @@ $(VENV)/.created:
 
 # The install builds the package's C extensions (setup.py: the env's plant loop and the MPC
 # agents' pre-solve stage): it needs a C compiler.
-$(VENV)/.installed: $(VENV)/.created pyproject.toml setup.py fbmpc_gym/envs/_step.c fbmpc_gym/agents/_presolve.c
+$(VENV)/.installed: $(VENV)/.created pyproject.toml setup.py fbmpc_gym/envs/_step.c fbmpc_gym/agents/_presolve.c fbmpc_gym/_layout.h
 	$(PIP) install --quiet -e .
 	touch $@
 

@@ -77,9 +77,11 @@ class BuildPlantLoop(build_ext):
 
 setup(
     ext_modules=[
-        Extension(PLANT_LOOP, sources=["fbmpc_gym/envs/_step.c"], extra_compile_args=C_FLAGS),
+        Extension(PLANT_LOOP, sources=["fbmpc_gym/envs/_step.c"], extra_compile_args=C_FLAGS,
+                  include_dirs=["fbmpc_gym"], depends=["fbmpc_gym/_layout.h"]),
         Extension("fbmpc_gym.agents._presolve", sources=["fbmpc_gym/agents/_presolve.c"],
-                  extra_compile_args=C_FLAGS),
+                  extra_compile_args=C_FLAGS, include_dirs=["fbmpc_gym"],
+                  depends=["fbmpc_gym/_layout.h"]),
     ],
     cmdclass={"build_ext": BuildPlantLoop},
 )

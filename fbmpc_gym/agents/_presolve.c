@@ -31,13 +31,13 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#include "_layout.h"
+
 /* A CasADi-generated function: int f(const double** arg, double** res, casadi_int* iw,
  * double* w, int mem). */
 typedef int (*casadi_fn)(const double **arg, double **res, int64_t *iw, double *w, int mem);
 
-/* The struct layout, declared once: each X(type, kind, name) line is a field of the C struct
- * and a row of the layout table the Python side builds its ctypes mirror from (kind: p a
- * pointer, i an int64_t, d a double). Arrays are C-contiguous float64. */
+/* The struct, declared once (_layout.h): arrays are C-contiguous float64. */
 #define FBMPC_PRESOLVE_FIELDS(X)                                                               \
     X(int64_t, i, nq)                                                                          \
     X(int64_t, i, nx)              /* 2 nq, 3 nq or 2 nq + 1 */                                \
@@ -92,19 +92,11 @@ typedef int (*casadi_fn)(const double **arg, double **res, int64_t *iw, double *
     X(double *, p, predictor_contact) /* (1,) */                                               \
     X(const double *, p, predictor_out) /* (nx,) */
 
-#define DECLARE(type, kind, name) type name;
-typedef struct { FBMPC_PRESOLVE_FIELDS(DECLARE) } fbmpc_presolve_state;
+typedef struct { FBMPC_PRESOLVE_FIELDS(FBMPC_DECLARE_FIELD) } fbmpc_presolve_state;
 
-/* One row of a layout table; the last row has name NULL and offset sizeof(struct). */
-typedef struct {
-    const char *name;
-    int64_t offset;
-    int64_t kind;
-} fbmpc_field;
-
-#define DESCRIBE(type, kind, name) {#name, (int64_t)offsetof(fbmpc_presolve_state, name), #kind[0]},
+#define DESCRIBE(type, kind, name) FBMPC_LAYOUT_ROW(fbmpc_presolve_state, kind, name)
 static const fbmpc_field presolve_layout[] = {
-    FBMPC_PRESOLVE_FIELDS(DESCRIBE){NULL, (int64_t)sizeof(fbmpc_presolve_state), 0}};
+    FBMPC_PRESOLVE_FIELDS(DESCRIBE) FBMPC_LAYOUT_END(fbmpc_presolve_state)};
 
 const fbmpc_field *fbmpc_presolve_layout(void) { return presolve_layout; }
 

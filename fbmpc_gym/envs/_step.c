@@ -32,6 +32,8 @@
 
 #include <mujoco/mujoco.h>
 
+#include "_layout.h"
+
 typedef void (*mj_fn)(const mjModel *model, mjData *data);
 typedef void (*mj_error_fn)(const char *message);
 typedef void (*mj_contact_force_fn)(const mjModel *model, const mjData *data, int id,
@@ -40,9 +42,7 @@ typedef void (*mj_contact_force_fn)(const mjModel *model, const mjData *data, in
 /* The mjVERSION_HEADER this file was compiled with (the layouts it assumes). */
 int64_t fbmpc_mujoco_header_version(void) { return mjVERSION_HEADER; }
 
-/* The struct layouts, declared once: each X(type, kind, name) line is a field of the C struct
- * and a row of the layout table the Python side builds its ctypes mirror from (kind: p a
- * pointer, i an int64_t, d a double). The scalar fields named like a plant parameter
+/* The struct layouts, declared once (_layout.h). The scalar fields named like a plant parameter
  * (perturbations.PLANT_PARAMETERS) are filled from the config of that name. Arrays are
  * C-contiguous float64 (int64 for need_force, obs_kind, obs_index); histories are rings of
  * `ring` rows. */
@@ -139,23 +139,15 @@ int64_t fbmpc_mujoco_header_version(void) { return mjVERSION_HEADER; }
     X(int64_t, i, warn2)                                                                        \
     X(int64_t, i, warn_base)
 
-#define DECLARE(type, kind, name) type name;
-typedef struct { FBMPC_PLANT_FIELDS(DECLARE) } fbmpc_plant;
-typedef struct { FBMPC_TRUTH_FIELDS(DECLARE) } fbmpc_truth;
+typedef struct { FBMPC_PLANT_FIELDS(FBMPC_DECLARE_FIELD) } fbmpc_plant;
+typedef struct { FBMPC_TRUTH_FIELDS(FBMPC_DECLARE_FIELD) } fbmpc_truth;
 
-/* One row of a layout table; the last row has name NULL and offset sizeof(struct). */
-typedef struct {
-    const char *name;
-    int64_t offset;
-    int64_t kind;
-} fbmpc_field;
-
-#define DESCRIBE_PLANT(type, kind, name) {#name, (int64_t)offsetof(fbmpc_plant, name), #kind[0]},
-#define DESCRIBE_TRUTH(type, kind, name) {#name, (int64_t)offsetof(fbmpc_truth, name), #kind[0]},
+#define DESCRIBE_PLANT(type, kind, name) FBMPC_LAYOUT_ROW(fbmpc_plant, kind, name)
+#define DESCRIBE_TRUTH(type, kind, name) FBMPC_LAYOUT_ROW(fbmpc_truth, kind, name)
 static const fbmpc_field plant_layout[] = {
-    FBMPC_PLANT_FIELDS(DESCRIBE_PLANT){NULL, (int64_t)sizeof(fbmpc_plant), 0}};
+    FBMPC_PLANT_FIELDS(DESCRIBE_PLANT) FBMPC_LAYOUT_END(fbmpc_plant)};
 static const fbmpc_field truth_layout[] = {
-    FBMPC_TRUTH_FIELDS(DESCRIBE_TRUTH){NULL, (int64_t)sizeof(fbmpc_truth), 0}};
+    FBMPC_TRUTH_FIELDS(DESCRIBE_TRUTH) FBMPC_LAYOUT_END(fbmpc_truth)};
 
 const fbmpc_field *fbmpc_plant_layout(void) { return plant_layout; }
 const fbmpc_field *fbmpc_truth_layout(void) { return truth_layout; }
