@@ -18,6 +18,7 @@ A user adds an arm by registering one entry (:func:`register_robot`), no code.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib.metadata
 import math
 import os
@@ -51,11 +52,13 @@ __all__ = [
     "model_agreement",
     "per_joint",
     "prepare_urdf",
+    "reference_damping",
     "reference_joints",
     "register_robot",
     "robot_choices",
     "solve_ik",
     "torque_scale",
+    "velocity_scale",
 ]
 
 ERD_DISTRIBUTION = "example-robot-data"
@@ -254,6 +257,10 @@ validation runs (tilts ±5/±3/±1°, seeds 110-117) with E_λ 1.5-4.3 N. One va
 models, so the MPC's model stays exact: a property of the simulated arms, not a controller
 tuning."""
 _ARMATURE = {"armature": ERD_ARMATURE_KGM2}
+_UR3_ARM_SPEED = math.pi
+"""UR3 datasheet: 180°/s on the base, shoulder and elbow joints, rad/s."""
+_UR3_WRIST_SPEED = 2.0 * math.pi
+"""UR3 datasheet: 360°/s on the three wrist joints, rad/s."""
 ROBOTS: dict[str, UrdfArm | IiwaArm] = {
     "iiwa14": IiwaArm(),
     "panda": UrdfArm(
@@ -275,12 +282,17 @@ ROBOTS: dict[str, UrdfArm | IiwaArm] = {
         ik_seed=(0.0, -1.2, 1.6, -1.97, -1.571, 0.0),
         joint_overrides={
             "*": _ARMATURE,
-            "shoulder_pan_joint": {"effort": 56.0}, "shoulder_lift_joint": {"effort": 56.0},
-            "elbow_joint": {"effort": 28.0}, "wrist_1_joint": {"effort": 12.0},
-            "wrist_2_joint": {"effort": 12.0}, "wrist_3_joint": {"effort": 12.0},
+            "shoulder_pan_joint": {"effort": 56.0, "velocity": _UR3_ARM_SPEED},
+            "shoulder_lift_joint": {"effort": 56.0, "velocity": _UR3_ARM_SPEED},
+            "elbow_joint": {"effort": 28.0, "velocity": _UR3_ARM_SPEED},
+            "wrist_1_joint": {"effort": 12.0, "velocity": _UR3_WRIST_SPEED},
+            "wrist_2_joint": {"effort": 12.0, "velocity": _UR3_WRIST_SPEED},
+            "wrist_3_joint": {"effort": 12.0, "velocity": _UR3_WRIST_SPEED},
         },
-        notes="The file carries the UR10's effort limits (330/330/150/54/54/54 N·m); the UR3 "
-              "datasheet gives 56/56/28/12/12/12 N·m. The joint-limited file (±π) is used.",
+        notes="The file carries the UR10's effort limits (330/330/150/54/54/54 N·m) and "
+              "velocity limits (2.16/2.16/3.15/3.2/3.2/3.2 rad/s); the UR3 datasheet gives "
+              "56/56/28/12/12/12 N·m, 180°/s for the first three joints and 360°/s for the "
+              "wrists. The joint-limited file (±π) is used.",
     ),
     "ur5": UrdfArm(
         urdf="ur_description/urdf/ur5_robot.urdf",
@@ -937,6 +949,30 @@ def torque_scale(robot: Any) -> np.ndarray:
     """
     reference = np.asarray(_iiwa.TORQUE_LIMITS_NM)[list(reference_joints(robot))]
     return np.asarray(robot.torque_limits, dtype=float) / reference
+
+
+def velocity_scale(robot: Any) -> np.ndarray:
+    """The same rule for joint velocities: v_i = dq_max_i / dq_max_ref(i), the joint's velocity
+    limit over its reference joint's (:func:`reference_joints`), shape (nq,).
+
+    Exactly 1 on the iiwa. The MPCs weigh their joint-velocity regularisation (rad/s) by 1/v_i,
+    so that a joint velocity costs what the same fraction of its limit costs on the iiwa; as
+    for torques, a weight tuned on the iiwa then means the same on a faster arm.
+    """
+    reference = np.asarray(_iiwa.VELOCITY_LIMITS_RAD_S)[list(reference_joints(robot))]
+    return np.asarray(robot.velocity_limits, dtype=float) / reference
+
+
+@functools.lru_cache(maxsize=1)
+def _reference_joint_damping() -> tuple[float, ...]:
+    return tuple(float(v) for v in
+                 _iiwa.load_robot(locked_joints=()).pinocchio_model().damping)
+
+
+def reference_damping(robot: Any) -> np.ndarray:
+    """The viscous joint damping (N·m·s/rad) of each joint's reference joint on the iiwa, the
+    arm the controllers were tuned on (:func:`reference_joints`), shape (nq,)."""
+    return np.asarray(_reference_joint_damping())[list(reference_joints(robot))]
 
 
 def per_joint(robot: Any, name: str, value: Any) -> np.ndarray:

@@ -63,7 +63,7 @@ from fbmpc_gym.agents.solver import GaussNewtonSQP, SolverStats, SQPOptions, all
 from fbmpc_gym.agents.symbolic import SymbolicRobot
 from fbmpc_gym.envs.task import Phase, PolishingTask
 from fbmpc_gym.robot import Robot
-from fbmpc_gym.robots import per_joint, torque_scale
+from fbmpc_gym.robots import per_joint, torque_scale, velocity_scale
 
 __all__ = [
     "MPCWeights",
@@ -88,7 +88,9 @@ class MPCWeights:
     field is one number (every joint), one number per joint of the arm, or 7 numbers for the
     reference joints (:func:`fbmpc_gym.robots.per_joint`). The torque terms (N·m) are weighed
     by 1/sᵢ on every arm, sᵢ the arm's torque scale (:func:`fbmpc_gym.robots.torque_scale`,
-    1 on the iiwa), so that the weights tuned on the iiwa carry over.
+    1 on the iiwa), and the joint velocities (rad/s) by 1/vᵢ, vᵢ its velocity scale
+    (:func:`fbmpc_gym.robots.velocity_scale`, 1 on the iiwa), so that the weights tuned on the
+    iiwa carry over.
     """
 
     posture: float = 0.02
@@ -351,9 +353,11 @@ class MPCAgent(BatchedPolicy):
         self.stage_model = PolishingStageModel(self.dynamics)
         self.problem = OptimalControlProblem(self.stage_model, horizon)
         self.solver = GaussNewtonSQP(self.problem, solver_options or SQPOptions())
-        # The per-joint weights on this arm; torque residuals in units of its torque scale.
+        # The per-joint weights on this arm; torque residuals in units of its torque scale,
+        # joint velocities in units of its velocity scale.
         self._posture_q = per_joint(robot, "weights.posture_q", self.weights.posture_q)
-        self._posture_dq = per_joint(robot, "weights.posture_dq", self.weights.posture_dq)
+        self._posture_dq = (per_joint(robot, "weights.posture_dq", self.weights.posture_dq)
+                            / velocity_scale(robot))
         self._torque_weight_scale = 1.0 / torque_scale(robot)
         self._templates = self._weight_templates()
         # indexed by (phase, node): the templates of every phase in one array
