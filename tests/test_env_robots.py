@@ -17,15 +17,17 @@ from fbmpc_gym.agents.baselines import ImpedanceController, ImpedanceGains
 from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, TorqueFeedbackMPC
 from fbmpc_gym.envs.perturbations import DEFAULT_TORQUE_NOISE_STD
 from fbmpc_gym.evaluation.episodes import run_episode
-from fbmpc_gym.robot import TORQUE_LIMITS_NM
+from fbmpc_gym.robot import TORQUE_LIMITS_NM, VELOCITY_LIMITS_RAD_S
 from fbmpc_gym.robots import (
     ERD_ARMATURE_KGM2,
     ROBOTS,
     load_robot,
     per_joint,
+    reference_damping,
     reference_joints,
     register_robot,
     torque_scale,
+    velocity_scale,
 )
 
 URDF_ARMS = ("panda", "ur3", "ur5", "ur10", "xarm7", "z1")
@@ -102,11 +104,15 @@ def test_bad_robot_arguments_name_the_parameter(kwargs, error, message) -> None:
 def test_torque_scale_rule_on_a_synthetic_arm() -> None:
     # 8 joints: joint i has the iiwa's i-th joint as reference, the last ones A7
     limits = np.array([160.0, 64.0, 88.0, 17.6, 11.0, 4.0, 20.0, 8.0])
+    speeds = np.array([2.96, 1.48, 1.75, 2.62, 2.27, 4.72, 2.36, 1.18])
     arm = types.SimpleNamespace(name="synthetic", joint_names=tuple(f"j{i}" for i in range(8)),
-                                torque_limits=limits)
+                                torque_limits=limits, velocity_limits=speeds)
     assert reference_joints(arm) == (0, 1, 2, 3, 4, 5, 6, 6)
     np.testing.assert_allclose(torque_scale(arm), [0.5, 0.2, 0.5, 0.1, 0.1, 0.1, 0.5, 0.2],
                                rtol=1e-15)
+    np.testing.assert_allclose(velocity_scale(arm), [2.0, 1.0, 1.0, 2.0, 1.0, 2.0, 1.0, 0.5],
+                               rtol=1e-12)
+    np.testing.assert_array_equal(reference_damping(arm), 0.5)  # the iiwa's joints
     # per-joint settings: one number, one per joint, or one per reference joint
     np.testing.assert_array_equal(per_joint(arm, "w", 2.0), np.full(8, 2.0))
     np.testing.assert_array_equal(per_joint(arm, "w", np.arange(8.0)), np.arange(8.0))
@@ -119,10 +125,16 @@ def test_torque_scale_rule_on_a_synthetic_arm() -> None:
     for locked in (("A7",), (), ("A3",)):
         iiwa = load_robot("iiwa14", locked_joints=locked)
         np.testing.assert_array_equal(torque_scale(iiwa), 1.0)
+        np.testing.assert_array_equal(velocity_scale(iiwa), 1.0)
         assert reference_joints(iiwa) == tuple(
             int(j[1]) - 1 for j in iiwa.joint_names)
-    np.testing.assert_array_equal(load_robot("ur3").torque_limits / torque_scale(load_robot("ur3")),
-                                  TORQUE_LIMITS_NM[:6])
+    ur3 = load_robot("ur3")
+    np.testing.assert_array_equal(ur3.torque_limits / torque_scale(ur3), TORQUE_LIMITS_NM[:6])
+    # the UR3 datasheet's speeds, not the file's UR10 ones: 180°/s, and 360°/s on the wrists
+    np.testing.assert_allclose(ur3.velocity_limits, np.radians([180] * 3 + [360] * 3),
+                               rtol=1e-15)
+    np.testing.assert_allclose(ur3.velocity_limits / velocity_scale(ur3),
+                               VELOCITY_LIMITS_RAD_S[:6], rtol=1e-15)
 
 
 def _base(robot: str, variant: str):
@@ -142,6 +154,11 @@ def test_mpc_weights_follow_the_rule(agent_class) -> None:
     np.testing.assert_allclose(row[layout["w_posture"]],
                                np.sqrt(w.posture) * root * per_joint(base.robot, "", w.posture_q),
                                rtol=1e-15)
+    # joint velocities in fractions of the limit: the UR3's wrists weigh 1/2.8-1/4.8 of 2.0
+    np.testing.assert_allclose(row[layout["w_velocity_q"]],
+                               np.sqrt(w.posture) * root * w.posture_dq
+                               / velocity_scale(base.robot), rtol=1e-15)
+    assert velocity_scale(base.robot).min() > 1.7
     extra = row[layout["w_extra"]]
     expected = np.sqrt(w.extra) * root
     np.testing.assert_allclose(extra, expected / scale if agent_class is TorqueFeedbackMPC
@@ -167,9 +184,15 @@ def test_impedance_joint_gains_follow_the_rule() -> None:
     controller = ImpedanceController(base, gains=gains)
     scale = torque_scale(base.robot)
     np.testing.assert_allclose(controller.posture_gain, gains.posture_stiffness * scale)
+    # the xArm7's own damping (2-10 N·m·s/rad) exceeds the iiwa's 0.5: nothing added
     np.testing.assert_allclose(controller.joint_damping, 0.5 * scale)
     iiwa = ImpedanceController(_base("iiwa14", "classical"))
     np.testing.assert_array_equal(iiwa.posture_gain, ImpedanceGains().posture_stiffness)
+    np.testing.assert_array_equal(iiwa.joint_damping, 0.0)
+    # the UR3 has no joint damping: the controller adds the iiwa's 0.5 N·m·s/rad, unscaled
+    ur3 = ImpedanceController(_base("ur3", "classical"), gains=gains)
+    np.testing.assert_allclose(ur3.joint_damping, 0.5 * torque_scale(ur3.robot) + 0.5,
+                               rtol=1e-15)
 
 
 def test_robot_plant_defaults_and_user_registered_dict_arm(tmp_path) -> None:
@@ -205,14 +228,16 @@ def _episode(robot: str, steps: int | None, seed: int = 0, tilt: float = 0.0):
 
 
 def test_force_feedback_mpc_short_episode_on_ur5() -> None:
-    # 2.4 s: reach, approach, the force ramp (5 -> 50 N over [1, 2) s) and 0.4 s at 50 N. With
-    # the disturbance observer the first touch (1.1 s) bounces once on this light arm (61 N,
-    # then off at 1.38-1.40 s); from 1.5 s the contact holds
+    # 2.4 s: reach, approach, the force ramp (5 -> 50 N over [1, 2) s) and 0.4 s at 50 N. At
+    # 0.3 kg·m² of armature the first touch (1.05 s) peaks at 27 N against a 9.5 N reference
+    # and lifts off once, for 14 ms (1.102-1.116 s); from 1.116 s the contact holds
     result, agent = _episode("ur5", 1200)
     assert result.status == "ok", result.reason
     assert agent.failure_count == 0
     s = result.series
-    assert s.in_contact[s.time >= 1.5].all()
+    assert s.in_contact[s.time >= 1.2].all()
+    first_touch = (s.time >= 1.0) & (s.time < 1.1)
+    assert s.force_normal[first_touch].max() < 40.0
     late = s.time >= 2.0
     assert np.abs(s.force_normal[late] - s.force_reference[late]).mean() < 2.0
     assert np.linalg.norm(s.tangential_error[late], axis=1).max() < 3e-3
@@ -227,3 +252,39 @@ def test_force_feedback_mpc_full_episode(name: str) -> None:
     metrics = result.metrics
     assert metrics.position_mae_mm <= 5.0
     assert metrics.force_mae_n <= 5.0
+
+
+# Measured (tilt 0°, seed 0, PID on, paper preset): E_P / E_λ / λ_max = 0.66 mm / 17.2 N /
+# 92 N classical, 0.56 mm / 17.4 N / 93 N torque-feedback, 6.1 mm / 5.1 N / 59 N impedance.
+# Before the velocity scale of the MPCs' joint-velocity weights the MPCs were still 30 mm
+# above the table when their rigid contact models switched on (1 s), hit it at 355 N and left
+# the joint range at 2.0-2.2 s; before the impedance's damping top-up, its tool pitch swung
+# until wrist 1 left its range at 7.2 s.
+_UR3_BOUNDS = {  # controller: (E_P mm, E_λ N, λ_max N)
+    "classical": (2.0, 22.0, 130.0),
+    "torque": (2.0, 22.0, 130.0),
+    "impedance": (9.0, 8.0, 90.0),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("controller", sorted(_UR3_BOUNDS))
+def test_other_controllers_full_episode_on_ur3(controller: str) -> None:
+    if controller == "impedance":
+        env = _make("ur3", state_variant="classical", torque_pid=True, preset="paper")
+        agent = ImpedanceController(env)
+    else:
+        cls = {"classical": ClassicalMPC, "torque": TorqueFeedbackMPC}[controller]
+        env = _make("ur3", state_variant=cls.formulation, torque_pid=True, preset="paper")
+        agent = cls(env)
+    result = run_episode(env, agent, seed=0, options={"tilt_deg": 0.0})
+    env.close()
+    assert result.status == "ok", result.reason
+    assert result.series.time[-1] == pytest.approx(10.0, abs=0.01)
+    assert getattr(agent, "failure_count", 0) == 0
+    metrics = result.metrics
+    position, force, peak = _UR3_BOUNDS[controller]
+    assert metrics.break_pct == 0.0
+    assert metrics.position_mae_mm <= position
+    assert metrics.force_mae_n <= force
+    assert metrics.force_max_n <= peak

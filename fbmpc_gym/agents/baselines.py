@@ -56,7 +56,7 @@ from fbmpc_gym.agents.costs import ROTATION_REFERENCE
 from fbmpc_gym.agents.policy import BatchedPolicy
 from fbmpc_gym.envs.task import PolishingTask
 from fbmpc_gym.robot import Robot
-from fbmpc_gym.robots import torque_scale
+from fbmpc_gym.robots import reference_damping, torque_scale
 
 __all__ = ["ImpedanceGains", "ImpedanceController"]
 
@@ -67,7 +67,8 @@ class ImpedanceGains:
     preset on the iiwa (see the module docstring). On another arm the joint-space gains
     (``posture_stiffness``, ``joint_damping``) are multiplied per joint by the arm's torque
     scale (:func:`fbmpc_gym.robots.torque_scale`, 1 on the iiwa); the Cartesian ones are the
-    task's and stay."""
+    task's and stay. A joint with less viscous damping than its iiwa reference joint gets the
+    difference added to ``joint_damping`` (:attr:`ImpedanceController.joint_damping`)."""
 
     stiffness_xy: float = 6000.0
     """Translational stiffness along world x and y, N/m."""
@@ -132,8 +133,17 @@ class ImpedanceController(BatchedPolicy):
         scale = torque_scale(robot)
         self.posture_gain = self.gains.posture_stiffness * scale
         """Kq per joint, N·m/rad: ``gains.posture_stiffness`` times the torque scale."""
-        self.joint_damping = self.gains.joint_damping * scale
-        """D_joint per joint, N·m·s/rad: ``gains.joint_damping`` times the torque scale."""
+        # The gains were tuned on the iiwa, whose joints have 0.5 N·m·s/rad of viscous damping;
+        # an arm with less (the UR arms and the Panda have about none) gets the difference, so
+        # that the loop keeps the damping it was tuned with. Without it the UR3's tool pitch
+        # swings up to 0.35 rad at the circle's frequency until wrist 1 leaves its range (7.2 s,
+        # tilt 0°, seed 0, PID on). A physical damping, so not scaled by the torque scale.
+        damping = np.asarray(self.model.damping, dtype=float)
+        self.joint_damping = self.gains.joint_damping * scale + np.maximum(
+            reference_damping(robot) - damping, 0.0)
+        """D_joint per joint, N·m·s/rad: ``gains.joint_damping`` times the torque scale, plus
+        what the arm's own joint damping lacks of its reference joint's on the iiwa
+        (:func:`fbmpc_gym.robots.reference_damping`; 0 on the iiwa)."""
         self.torque_limits = (
             robot.torque_limits if torque_limits is None else np.asarray(torque_limits, float)
         )
