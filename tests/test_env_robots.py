@@ -159,6 +159,13 @@ def test_mpc_weights_follow_the_rule(agent_class) -> None:
                                np.sqrt(w.posture) * root * w.posture_dq
                                / velocity_scale(base.robot), rtol=1e-15)
     assert velocity_scale(base.robot).min() > 1.7
+    # in contact the force-feedback MPC's are per rad/s again, the rigid-contact MPCs' not
+    contact_row = agent._templates[max(agent._templates)][0]
+    unscaled = np.sqrt(w.posture) * root * w.posture_dq
+    np.testing.assert_allclose(
+        contact_row[layout["w_velocity_q"]],
+        unscaled if agent_class is ForceFeedbackMPC else unscaled / velocity_scale(base.robot),
+        rtol=1e-15)
     extra = row[layout["w_extra"]]
     expected = np.sqrt(w.extra) * root
     np.testing.assert_allclose(extra, expected / scale if agent_class is TorqueFeedbackMPC

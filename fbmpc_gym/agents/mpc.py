@@ -89,8 +89,8 @@ class MPCWeights:
     reference joints (:func:`fbmpc_gym.robots.per_joint`). The torque terms (N·m) are weighed
     by 1/sᵢ on every arm, sᵢ the arm's torque scale (:func:`fbmpc_gym.robots.torque_scale`,
     1 on the iiwa), and the joint velocities (rad/s) by 1/vᵢ, vᵢ its velocity scale
-    (:func:`fbmpc_gym.robots.velocity_scale`, 1 on the iiwa), so that the weights tuned on the
-    iiwa carry over.
+    (:func:`fbmpc_gym.robots.velocity_scale`, 1 on the iiwa; in the contact phases only with
+    ``velocity_scale_in_contact``), so that the weights tuned on the iiwa carry over.
     """
 
     posture: float = 0.02
@@ -118,6 +118,10 @@ class MPCWeights:
     to a high c₄ asks for the whole speed at once."""
     track_z_in_contact: bool = True
     """Whether the position term keeps its z axis in contact (False: x, y only)."""
+    velocity_scale_in_contact: bool = True
+    """Whether the joint-velocity weights keep the 1/vᵢ of the velocity scale in the contact
+    phases (False: per rad/s there, as on the iiwa; before contact they always have it). No
+    effect on the iiwa, where vᵢ = 1."""
     velocity: float = 0.05
     """c₅ of the contact-frame linear velocity."""
     velocity_terminal: float = 1.0
@@ -137,7 +141,7 @@ class MPCWeights:
             if not isinstance(value, (int, float, tuple)) or value == ():
                 raise TypeError(f"{name} must be a number or a non-empty tuple of numbers (one "
                                 f"per joint), got {value!r}")
-        check_nonnegative_fields(self, skip=("track_z_in_contact",))
+        check_nonnegative_fields(self, skip=("track_z_in_contact", "velocity_scale_in_contact"))
 
 
 # The shipped values are the best trials of benchmarks/tune.py (Optuna, the same budget for
@@ -192,6 +196,12 @@ class ForceFeedbackWeights(MPCWeights):
     translation_circle: float = 6.01e4
     translation_circle_ramp: float = 0.1
     track_z_in_contact: bool = False
+    # UR3, 18 runs of the paper grid (tilts ±6/0°, seeds 0-2, PID off/on): with the velocity
+    # scale in contact too, 7 runs failed (force or joint limit at 3.3-6.9 s); per rad/s in
+    # contact, the 7 complete (E_λ 1.6-6.2 N). The rigid-contact MPCs need it the other way:
+    # the classical one per rad/s in contact hits the table at 224 N and leaves the joint
+    # range at 2.3 s (tilt 0°, seed 0, PID on); scaled, its 18 runs complete.
+    velocity_scale_in_contact: bool = False
     velocity: float = 0.273
     extra: float = 3.75e-4
 
@@ -354,10 +364,14 @@ class MPCAgent(BatchedPolicy):
         self.problem = OptimalControlProblem(self.stage_model, horizon)
         self.solver = GaussNewtonSQP(self.problem, solver_options or SQPOptions())
         # The per-joint weights on this arm; torque residuals in units of its torque scale,
-        # joint velocities in units of its velocity scale.
+        # joint velocities in units of its velocity scale (in contact only if the weights say
+        # so: velocity_scale_in_contact).
         self._posture_q = per_joint(robot, "weights.posture_q", self.weights.posture_q)
-        self._posture_dq = (per_joint(robot, "weights.posture_dq", self.weights.posture_dq)
-                            / velocity_scale(robot))
+        self._posture_dq_free = (per_joint(robot, "weights.posture_dq", self.weights.posture_dq)
+                                 / velocity_scale(robot))
+        self._posture_dq_contact = (
+            self._posture_dq_free if self.weights.velocity_scale_in_contact
+            else per_joint(robot, "weights.posture_dq", self.weights.posture_dq))
         self._torque_weight_scale = 1.0 / torque_scale(robot)
         self._templates = self._weight_templates()
         # indexed by (phase, node): the templates of every phase in one array
@@ -468,7 +482,8 @@ class MPCAgent(BatchedPolicy):
                 row[layout["q_ref"]] = q_ref
                 row[layout["R_ref"]] = _ROTATION_REFERENCE_PARAMETER
                 row[layout["w_posture"]] = root(w.posture) * self._posture_q
-                row[layout["w_velocity_q"]] = root(w.posture) * self._posture_dq
+                row[layout["w_velocity_q"]] = root(w.posture) * (
+                    self._posture_dq_contact if contact else self._posture_dq_free)
                 row[layout["w_torque"]] = 0.0 if terminal else root(w.torque) * torque_scale
                 if phase == Phase.REACH:
                     c_translation = w.translation_terminal if terminal else w.translation_reach
