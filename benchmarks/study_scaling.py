@@ -8,6 +8,12 @@ percent of the pool's wall time. Then, once, a fresh node: Ray with 2 CPUs and a
 compile cache (``XDG_CACHE_HOME`` of a new directory), giving the per-node warm-up (the
 compilations) and the first-task latency (Ray up -> the first run saved).
 
+Per configuration it also prints the medians over the runs of each run's own wall time, its
+thread CPU time and their difference, and its involuntary context switches (the run records'
+``wall_time_s``, ``cpu_time_s``, ``involuntary_context_switches``). On a machine that other
+jobs load, wall times alone cannot tell a backend whose runs execute slower (CPU time up)
+from one whose runs are preempted more (wall − CPU and the switches up).
+
     python benchmarks/study_scaling.py --controllers classical,torque,force --pid on \\
         --tilts 4,-4 --seeds 2 --max-steps 1600          # small: about 2 min here
     python benchmarks/study_scaling.py --pid both --tilts 6,4,2,0,-2,-4,-6 --seeds 10  # 420 runs
@@ -20,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -29,15 +36,36 @@ from fbmpc_gym.evaluation.backends import RaySession
 from fbmpc_gym.evaluation.studies import StudyConfig, run_study
 
 
+RUN_FIELDS = ("wall_time_s", "cpu_time_s", "waited_s", "involuntary_context_switches")
+"""Per-run figures whose medians are reported (``waited_s`` = wall − CPU time, s)."""
+
+
+def run_medians(records: list[dict]) -> dict:
+    """Medians over the ok runs of :data:`RUN_FIELDS` (None for a field no run has)."""
+    rows = [{**r, "waited_s": r["wall_time_s"] - r["cpu_time_s"]} if r.get("cpu_time_s") is not None
+            else dict(r) for r in records if r.get("status") == "ok"]
+    medians = {}
+    for field in RUN_FIELDS:
+        values = [r[field] for r in rows if r.get(field) is not None]
+        medians[field] = statistics.median(values) if values else None
+    return medians
+
+
 def timed_study(config: StudyConfig) -> dict:
-    """Run ``config`` (fresh directory) and return its wall time, s, and what it reported."""
+    """Run ``config`` (fresh directory) and return its wall time, s, what it reported and
+    the medians of its runs' own figures (:func:`run_medians`)."""
     epoch, start = time.time(), time.perf_counter()
     outcome = run_study(config, progress=False)
     wall = time.perf_counter() - start
     stamps = [p.stat().st_mtime for p in Path(config.out_dir, "runs").glob("*.json")]
     return {"wall_s": wall, "n_runs": outcome.n_new, "n_failed": outcome.n_failed,
             "first_saved_s": min(stamps) - epoch if stamps else None,
+            "runs": run_medians(list(outcome.records)),
             "backend_info": outcome.backend_info}
+
+
+def _cell(value: float | None, digits: int) -> str:
+    return "" if value is None else f"{value:.{digits}f}"
 
 
 def main() -> int:
@@ -90,6 +118,15 @@ def main() -> int:
                 per_task = f"{(r['wall_s'] - pool) / n:+.3f}"
                 over = f"{(r['wall_s'] - pool) / pool:+.1%}"
             print(f"| {name} | {k} | {r['wall_s']:.1f} | {eff} | {per_task} | {over} |")
+    print("\nper run, median over the runs (a run's own wall time, its thread's CPU time, the "
+          "difference, its involuntary context switches):")
+    print("\n| backend | workers | run wall (s) | run CPU (s) | wall − CPU (s) | preemptions |\n"
+          "|---|---|---|---|---|---|")
+    for name in ("pool", "ray"):
+        for k in (1, 2):
+            m = results[f"{name}{k}"]["runs"]
+            print(f"| {name} | {k} | {_cell(m['wall_time_s'], 3)} | {_cell(m['cpu_time_s'], 3)} | "
+                  f"{_cell(m['waited_s'], 3)} | {_cell(m['involuntary_context_switches'], 0)} |")
     if "ray2_fresh" in results:
         r = results["ray2_fresh"]
         for node in r["backend_info"]["nodes"]:

@@ -24,6 +24,11 @@ from typing import Any, Callable, Iterable, Literal, Mapping, Protocol, runtime_
 
 import numpy as np
 
+try:
+    import resource
+except ImportError:  # pragma: no cover - Windows
+    resource = None  # type: ignore[assignment]
+
 from fbmpc_gym.evaluation.metrics import EpisodeMetrics, MetricsConfig, compute_metrics
 
 __all__ = [
@@ -35,6 +40,7 @@ __all__ = [
 ]
 
 Status = Literal["ok", "failed"]
+_RUSAGE_THREAD = getattr(resource, "RUSAGE_THREAD", None)  # Linux only
 
 
 @runtime_checkable
@@ -150,6 +156,14 @@ class EpisodeResult:
     """The options passed to ``env.reset`` (e.g. ``{"tilt_deg": 4.0}``)."""
     wall_time_s: float = 0.0
     """Wall-clock duration of the rollout, s."""
+    cpu_time_s: float | None = None
+    """CPU time of the thread that ran the rollout, over the same span as ``wall_time_s``,
+    s (``time.thread_time``). ``wall_time_s - cpu_time_s`` is the time the rollout waited:
+    preempted by other processes, or blocked. None in records saved before it was logged."""
+    involuntary_context_switches: int | None = None
+    """Times the rollout's thread was preempted (``ru_nivcsw`` of ``RUSAGE_THREAD``) during
+    the rollout; None where the platform has no per-thread usage (only Linux has it) and in
+    records saved before it was logged."""
     policy_failure_count: int | None = None
     """The policy's ``failure_count`` at the end (MPC solves that fell back), if it has one."""
 
@@ -186,6 +200,8 @@ class EpisodeResult:
                 "n_steps": self.series.n_steps,
                 "final_time_s": float(self.series.time[-1]) if self.series.n_steps else 0.0,
                 "wall_time_s": self.wall_time_s,
+                "cpu_time_s": self.cpu_time_s,
+                "involuntary_context_switches": self.involuntary_context_switches,
                 "metrics": self.metrics.as_dict() if self.metrics is not None else None,
                 "policy_failure_count": self.policy_failure_count,
                 "solver": self.solver_summary(),
@@ -241,6 +257,8 @@ class EpisodeResult:
             seed=record.get("seed"),
             options=dict(record.get("options") or {}),
             wall_time_s=float(record.get("wall_time_s", 0.0)),
+            cpu_time_s=record.get("cpu_time_s"),
+            involuntary_context_switches=record.get("involuntary_context_switches"),
             policy_failure_count=record.get("policy_failure_count"),
         )
 
@@ -314,6 +332,14 @@ def _all_finite(arrays: Iterable[np.ndarray], obs: Any) -> bool:
     return bool(np.isfinite(flat.astype(float, copy=False)).all())
 
 
+def _thread_preemptions() -> int | None:
+    """Involuntary context switches of the calling thread so far, None where the platform
+    has no per-thread resource usage."""
+    if _RUSAGE_THREAD is None:
+        return None
+    return int(resource.getrusage(_RUSAGE_THREAD).ru_nivcsw)
+
+
 _INFO_KEYS = (
     "contact_force",
     "contact_force_normal",
@@ -379,7 +405,7 @@ def run_episode(
     has_stats = hasattr(policy, "solver_stats")
     status: Status = "ok"
     reason: str | None = None
-    start = _time.perf_counter()
+    start, cpu_start, switches_start = _time.perf_counter(), _time.thread_time(), _thread_preemptions()
 
     def fail(why: str) -> None:
         nonlocal status, reason
@@ -463,7 +489,9 @@ def run_episode(
             break
         if truncated:
             break
-    wall = _time.perf_counter() - start
+    wall, cpu = _time.perf_counter() - start, _time.thread_time() - cpu_start
+    switches_end = _thread_preemptions()
+    switches = None if switches_end is None or switches_start is None else switches_end - switches_start
 
     if rows["time"]:
         times = np.asarray(rows["time"], dtype=float)
@@ -516,5 +544,7 @@ def run_episode(
         seed=seed,
         options=options,
         wall_time_s=wall,
+        cpu_time_s=cpu,
+        involuntary_context_switches=switches,
         policy_failure_count=int(failures) if isinstance(failures, (int, np.integer)) else None,
     )

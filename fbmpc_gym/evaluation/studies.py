@@ -305,7 +305,8 @@ def _failed_record(key: RunKey, config: StudyConfig, reason: str) -> dict[str, A
     return json_safe({
         **key.as_dict(), "status": "failed", "reason": reason, "seed": key.seed,
         "options": {"tilt_deg": key.tilt_deg}, "n_steps": 0, "final_time_s": 0.0,
-        "wall_time_s": 0.0, "metrics": None, "policy_failure_count": None, "solver": None,
+        "wall_time_s": 0.0, "cpu_time_s": None, "involuntary_context_switches": None,
+        "metrics": None, "policy_failure_count": None, "solver": None,
         "study": config.fingerprint(),
     })
 
@@ -581,7 +582,8 @@ def write_study_outputs(out_dir: str | os.PathLike, table: StudyTable,
     with open(runs_csv, "w", newline="") as handle:
         metric_names = (*METRIC_NAMES, *BEHAVIOUR_METRIC_NAMES)
         fields = [*RECORD_KEYS, "status", "reason", *metric_names,
-                  "n_steps", "wall_time_s", "policy_failure_count"]
+                  "n_steps", "wall_time_s", "cpu_time_s", "involuntary_context_switches",
+                  "policy_failure_count"]
         writer = csv.DictWriter(handle, fieldnames=fields)
         writer.writeheader()
         for r in sort_records(records, controllers, robots):

@@ -1,6 +1,11 @@
 """run_episode on the analytic fake env (known answers) and on the real env."""
 
 import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -129,3 +134,70 @@ def test_real_env_short_episode_is_finite_and_seeded():
     np.testing.assert_array_equal(a.series.applied_torque, b.series.applied_torque)
     assert a.series.desired_torque.shape == (1600, env.action_space.shape[0])
     env.close()
+
+
+class SleepingPolicy(ZeroTorquePolicy):
+    """Sleeps ``pause_s`` at the first step: the rollout waits without using the CPU."""
+
+    def __init__(self, env, pause_s):
+        super().__init__(env)
+        self.pause_s = pause_s
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        if bool(np.asarray(episode_start).item()):
+            time.sleep(self.pause_s)
+        return super().predict(observation, state, episode_start, deterministic)
+
+
+CLOCK_TOLERANCE_S = 0.01  # the thread and wall clocks are read one after the other
+
+
+def test_cpu_time_and_preemptions_are_recorded_and_waiting_is_not_cpu_time(tmp_path):
+    env = FakePolishingEnv()
+    r = run_episode(env, SleepingPolicy(env, pause_s=0.3), seed=0, max_steps=1600)
+    assert r.ok and r.cpu_time_s > 0
+    assert r.cpu_time_s <= r.wall_time_s + CLOCK_TOLERANCE_S
+    assert r.wall_time_s - r.cpu_time_s >= 0.3  # the sleep is wall time, not CPU time
+    if sys.platform.startswith("linux"):
+        assert isinstance(r.involuntary_context_switches, int) and r.involuntary_context_switches >= 0
+    record = r.to_record()
+    assert (record["cpu_time_s"], record["involuntary_context_switches"]) == \
+        (r.cpu_time_s, r.involuntary_context_switches)
+    back = EpisodeResult.load(r.save(tmp_path, "run"))
+    assert (back.cpu_time_s, back.involuntary_context_switches) == \
+        (r.cpu_time_s, r.involuntary_context_switches)
+
+
+def test_a_record_saved_before_cpu_time_was_logged_still_loads(tmp_path):
+    env = FakePolishingEnv()
+    path = run_episode(env, ZeroTorquePolicy(env), seed=0, max_steps=1600).save(tmp_path, "old")
+    record = json.loads(path.read_text())
+    del record["cpu_time_s"], record["involuntary_context_switches"]
+    path.write_text(json.dumps(record))
+    back = EpisodeResult.load(path)
+    assert back.ok and back.wall_time_s > 0
+    assert (back.cpu_time_s, back.involuntary_context_switches) == (None, None)
+
+
+_CONTENDED_EPISODE = """
+import os, subprocess, sys
+from fbmpc_gym.evaluation import run_episode
+from fbmpc_gym.evaluation.testing import FakePolishingEnv, ZeroTorquePolicy
+os.sched_setaffinity(0, {0})  # this process and the spinner below share one core
+spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+try:
+    env = FakePolishingEnv()
+    r = run_episode(env, ZeroTorquePolicy(env), seed=0)
+finally:
+    spinner.kill()
+print(r.wall_time_s, r.cpu_time_s, r.involuntary_context_switches)
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="needs Linux CPU affinity")
+def test_an_episode_sharing_its_core_counts_its_preemptions():
+    out = subprocess.run([sys.executable, "-c", _CONTENDED_EPISODE], capture_output=True, text=True,
+                         timeout=120, check=True).stdout.split()
+    wall, cpu, switches = float(out[0]), float(out[1]), int(out[2])
+    # the scheduler shares the core by preempting the rollout's thread
+    assert switches >= 1 and 0 < cpu <= wall + CLOCK_TOLERANCE_S

@@ -85,6 +85,12 @@ def test_cli_mini_study_writes_every_file_and_resumes(tmp_path, capsys):
     record = json.loads((out / "runs" / f"{stems[1]}.json").read_text())
     assert record["status"] == "ok" and record["metrics"]["n_samples"] == 101
     assert record["options"] == {"tilt_deg": 4.0} and record["seed"] == 0
+    # the run's thread CPU time and preemptions beside its wall time, in the record and runs.csv
+    assert 0 < record["cpu_time_s"] <= record["wall_time_s"] + 0.01
+    assert isinstance(record["involuntary_context_switches"], int)
+    assert record["involuntary_context_switches"] >= 0
+    header = (out / "runs.csv").read_text().splitlines()[0].split(",")
+    assert {"wall_time_s", "cpu_time_s", "involuntary_context_switches"} <= set(header)
     table = json.loads((out / "table.json").read_text())
     assert {g["pid"] for g in table["groups"]} == {True, False}
 
@@ -112,6 +118,8 @@ def test_failing_policy_is_recorded_and_the_study_goes_on(tmp_path):
     assert "policy raised RuntimeError: deliberate failure at step 20" in by["failing", 0]["reason"]
     assert "controller construction failed: RuntimeError" in by["broken", 1]["reason"]
     assert by["hold", 0]["status"] == by["hold", 1]["status"] == "ok"
+    # a controller that was never built ran no episode: no CPU time to report
+    assert by["broken", 0]["cpu_time_s"] is None and by["failing", 0]["cpu_time_s"] > 0
     assert outcome.table.group("failing", True).n_failed == 2
     assert outcome.table.group("hold", True).n_ok == 2
     md = (tmp_path / "table.md").read_text()
@@ -147,5 +155,7 @@ def test_process_pool_study(tmp_path):
                          tilts=(4.0, -4.0), seeds=(0,), workers=2, max_steps=SHORT)
     outcome = run_study(config, progress=False)
     assert outcome.n_new == 2 and outcome.n_failed == 0
+    for r in outcome.records:  # measured in the worker process
+        assert 0 < r["cpu_time_s"] <= r["wall_time_s"] + 0.01
     assert sorted(p.name for p in Path(tmp_path, "runs").glob("*.json")) == [
         "hold_pid-off_tilt+4.0_seed000.json", "hold_pid-off_tilt-4.0_seed000.json"]
