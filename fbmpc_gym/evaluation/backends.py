@@ -1,6 +1,7 @@
 """Running study tasks on Ray: a local Ray runtime or a cluster (the ``distributed`` extra).
 
-This module knows nothing about studies: it connects to Ray (:class:`RaySession`), checks
+This module knows nothing about studies (:func:`stop_pool` and :func:`exclusive_lock` serve
+the process pool too): it connects to Ray (:class:`RaySession`), checks
 that every node writes to a directory the driver reads (:meth:`RaySession.check_store`), runs
 a function once on every node (:meth:`RaySession.on_each_node`, e.g. to build the compiled
 libraries there before any run starts) and runs one task per item, reporting each result or
@@ -13,6 +14,7 @@ advertise and bind the machine's network address even for a one-machine runtime.
 
 from __future__ import annotations
 
+import concurrent.futures as futures
 import contextlib
 import dataclasses
 import os
@@ -30,6 +32,7 @@ __all__ = [
     "RaySession",
     "exclusive_lock",
     "import_ray",
+    "stop_pool",
     "summarise_nodes",
 ]
 
@@ -82,6 +85,27 @@ def exclusive_lock(path: str | os.PathLike) -> Iterator[None]:
             yield
         finally:
             fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def stop_pool(pool: futures.ProcessPoolExecutor) -> None:
+    """Cancel the calls still queued in ``pool`` and end its worker processes now (SIGTERM),
+    for a driver that stops on Ctrl-C.
+
+    Left to itself the pool would not stop: leaving its ``with`` block first runs every call
+    already submitted, and a worker whose call ended with the KeyboardInterrupt of a terminal's
+    Ctrl-C goes on with the next call (up to one per worker is handed over in advance, where
+    it cannot be cancelled)."""
+    terminate = getattr(pool, "terminate_workers", None)  # Python >= 3.14 (shuts down too)
+    if terminate is not None:
+        terminate()
+        return
+    # older Pythons have no public way to end the workers of a running pool; shutdown()
+    # forgets them, so they are looked up first
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        with contextlib.suppress(Exception):
+            process.terminate()
 
 
 WORKER_NICENESS_ENV = "RAY_worker_niceness"

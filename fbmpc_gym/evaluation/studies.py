@@ -495,22 +495,26 @@ def _run_pool(pending: list[RunKey], resolved: Mapping[str, ControllerSpec], con
                 pool.submit(_execute, key, _spec_for(resolved, key), config, env_factory): key
                 for key in batch
             }
-            for future in futures.as_completed(submitted):
-                key = submitted[future]
-                try:
-                    finished(future.result())
-                except BrokenProcessPool:
-                    attempts[key] = attempts.get(key, 0) + 1
-                    if attempts[key] < 2:
-                        queue.append(key)
-                    else:
-                        record = _failed_record(key, config, "worker process died (twice) during the run")
+            try:
+                for future in futures.as_completed(submitted):
+                    key = submitted[future]
+                    try:
+                        finished(future.result())
+                    except BrokenProcessPool:
+                        attempts[key] = attempts.get(key, 0) + 1
+                        if attempts[key] < 2:
+                            queue.append(key)
+                        else:
+                            record = _failed_record(key, config, "worker process died (twice) during the run")
+                            write_json(key.record_path(config.out_dir), record)
+                            finished(record)
+                    except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable factory
+                        record = _failed_record(key, config, f"worker error: {type(exc).__name__}: {exc}")
                         write_json(key.record_path(config.out_dir), record)
                         finished(record)
-                except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable factory
-                    record = _failed_record(key, config, f"worker error: {type(exc).__name__}: {exc}")
-                    write_json(key.record_path(config.out_dir), record)
-                    finished(record)
+            except BaseException:  # Ctrl-C: runs not saved are simply not there (resume)
+                backends.stop_pool(pool)
+                raise
 
 
 WARM_UP_LOCK = ".fbmpc-warm-up.lock"

@@ -586,12 +586,16 @@ def run_sweep(config: SweepConfig, *, progress: bool = True, title: str = "") ->
                 with futures.ProcessPoolExecutor(max_workers=len(batch), mp_context=context) as pool:
                     submitted = {pool.submit(_trial_task, c, config.score_max_steps): (t, c)
                                  for t, c in batch}
-                    for future in futures.as_completed(submitted):
-                        t, c = submitted[future]
-                        try:
-                            tell(t, future.result())
-                        except Exception as exc:  # noqa: BLE001 - a dead worker, a pickling error
-                            lost(t, c.out_dir, f"worker error: {type(exc).__name__}: {exc}")
+                    try:
+                        for future in futures.as_completed(submitted):
+                            t, c = submitted[future]
+                            try:
+                                tell(t, future.result())
+                            except Exception as exc:  # noqa: BLE001 - a dead worker, a pickling error
+                                lost(t, c.out_dir, f"worker error: {type(exc).__name__}: {exc}")
+                    except BaseException:  # Ctrl-C: the trials not told stay RUNNING (resume)
+                        backends.stop_pool(pool)
+                        raise
 
             run_batches(pool_batch)
     finally:

@@ -328,18 +328,22 @@ def _run_pool(pending: list[TrainConfig], evaluation: EvalSettings | None, worke
         with futures.ProcessPoolExecutor(max_workers=min(workers, len(batch)), mp_context=context,
                                          initializer=_one_thread) as pool:
             submitted = {pool.submit(_train_task, c, evaluation): c for c in batch}
-            for future in futures.as_completed(submitted):
-                c = submitted[future]
-                try:
-                    record(future.result())
-                except BrokenProcessPool:
-                    attempts[c.seed] = attempts.get(c.seed, 0) + 1
-                    if attempts[c.seed] < 2:
-                        queue.append(c)
-                    else:
-                        record(_failed(c, "worker process died (twice) during training"))
-                except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable argument
-                    record(_failed(c, f"worker error: {type(exc).__name__}: {exc}"))
+            try:
+                for future in futures.as_completed(submitted):
+                    c = submitted[future]
+                    try:
+                        record(future.result())
+                    except BrokenProcessPool:
+                        attempts[c.seed] = attempts.get(c.seed, 0) + 1
+                        if attempts[c.seed] < 2:
+                            queue.append(c)
+                        else:
+                            record(_failed(c, "worker process died (twice) during training"))
+                    except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable argument
+                        record(_failed(c, f"worker error: {type(exc).__name__}: {exc}"))
+            except BaseException:  # Ctrl-C: the seeds not trained to the end keep no run.json
+                backends.stop_pool(pool)
+                raise
 
 
 def _run_ray(pending: list[TrainConfig], evaluation: EvalSettings | None, out: Path, workers: int,

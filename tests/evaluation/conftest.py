@@ -1,6 +1,16 @@
 """Shared fixtures of the evaluation tests."""
 
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import pytest
+
+REPO = Path(__file__).resolve().parents[2]
 
 TINY_PPO = """\
 fbmpc_gym/IiwaPolishing-v0:
@@ -25,3 +35,52 @@ def tiny_yaml(tmp_path, tiny_ppo_text):
     path = tmp_path / "tiny.yaml"
     path.write_text(tiny_ppo_text)
     return path
+
+
+def _group_alive(pgid):
+    """Processes of process group ``pgid`` that are alive (not zombies)."""
+    alive = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                fields = Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[2]) == pgid and fields[0] != "Z":
+                alive.append(int(entry))
+    return alive
+
+
+def interrupt_cli(argv, ready, cwd, timeout_s=180.0):
+    """Run ``python -m fbmpc_gym.cli ARGV`` in a session of its own, wait until ``ready()``,
+    then press Ctrl-C (SIGINT to its whole process group, as a terminal does).
+
+    :return: (exit code, stderr, the group's processes still alive 30 s after the exit).
+    """
+    path = os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])
+    proc = subprocess.Popen([sys.executable, "-m", "fbmpc_gym.cli", *argv], cwd=cwd,
+                            env={**os.environ, "PYTHONPATH": path}, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        end = time.monotonic() + timeout_s
+        while not ready():
+            assert proc.poll() is None, f"ended before the interrupt: {proc.communicate()}"
+            assert time.monotonic() < end, "never became ready to interrupt"
+            time.sleep(0.1)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, stderr = proc.communicate(timeout=120)
+        end = time.monotonic() + 30
+        while (left := _group_alive(proc.pid)) and time.monotonic() < end:
+            time.sleep(0.2)
+        return proc.returncode, stderr, left
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+@pytest.fixture(scope="session")
+def ctrl_c():
+    """:func:`interrupt_cli` (Linux: it reads process groups from /proc)."""
+    if not Path("/proc/self/stat").is_file():
+        pytest.skip("needs /proc")
+    return interrupt_cli

@@ -159,3 +159,23 @@ def test_process_pool_study(tmp_path):
         assert 0 < r["cpu_time_s"] <= r["wall_time_s"] + 0.01
     assert sorted(p.name for p in Path(tmp_path, "runs").glob("*.json")) == [
         "hold_pid-off_tilt+4.0_seed000.json", "hold_pid-off_tilt-4.0_seed000.json"]
+
+
+def test_ctrl_c_stops_a_pool_study_keeps_complete_runs_and_a_rerun_resumes(tmp_path, capsys, ctrl_c):
+    out = tmp_path / "study"
+    argv = ["study", "--controllers", "hold", "--pid", "on", "--tilts", "4,-4", "--seeds", "20",
+            "--workers", "2", "--max-steps", str(SHORT), "--no-progress", "--out", str(out)]
+    code, stderr, left = ctrl_c(argv, ready=lambda: len(list(out.glob("runs/*.json"))) >= 2,
+                                cwd=tmp_path)
+    assert code == 130, stderr[-2000:]
+    assert left == []  # the workers do not go on with the queued runs
+    saved = sorted(out.glob("runs/*.json"))
+    assert 2 <= len(saved) < 40
+    for path in saved:  # every saved run is complete: its record and its series
+        assert json.loads(path.read_text())["status"] == "ok" and path.with_suffix(".npz").is_file()
+    assert cli.main(argv) == 0
+    assert f"new runs: {40 - len(saved)}, skipped (already saved): {len(saved)}, failed: 0" in \
+        capsys.readouterr().out
+    # a write cut off by the Ctrl-C left at most a hidden temporary file, which the re-run's
+    # save of that run replaced
+    assert not list(out.glob("runs/.*.tmp"))

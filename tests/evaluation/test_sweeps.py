@@ -171,3 +171,33 @@ def test_the_package_ppo_space_holds_the_shipped_values():
     assert {d.path for d in space} >= {"model.learning_rate", "model.n_steps"}
     for d in space:  # trial 0 of a sweep is what ships
         assert d.contains(_get(section, d.path)), d.path
+
+
+def test_ctrl_c_leaves_the_journal_consistent_and_a_rerun_resumes(tmp_path, tiny_ppo_text, capsys,
+                                                                  ctrl_c):
+    from optuna.storages.journal import JournalFileBackend, JournalStorage  # noqa: PLC0415
+
+    space = tmp_path / "tiny_space.yaml"
+    space.write_text(tiny_ppo_text + SPACE)
+    out = tmp_path / "sweep"
+    argv = ["sweep", "--hyperparams", str(space), "--score-steps", "1600", "--workers", "2",
+            "--no-progress", "--out", str(out)]
+    assert main([*argv, "--trials", "1", "--timesteps", "64"]) == 0
+    capsys.readouterr()
+    # trials 1 and 2 train for far longer than the test waits
+    started = [out / "trials" / f"trial_{n}" / "hyperparams.yaml" for n in (1, 2)]
+    code, stderr, left = ctrl_c([*argv, "--trials", "3", "--timesteps", "10000000"],
+                                ready=lambda: all(p.is_file() for p in started), cwd=tmp_path)
+    assert code == 130, stderr[-2000:]
+    assert left == []  # no worker goes on training after the Ctrl-C
+    journal = optuna.load_study(study_name="fbmpc-sweep",
+                                storage=JournalStorage(JournalFileBackend(str(out / JOURNAL_FILE))))
+    assert [t.state.name for t in journal.trials] == ["COMPLETE", "RUNNING", "RUNNING"]
+    assert not (out / "trials" / "trial_1" / "trial.json").exists()
+    # the re-run marks the cut-off trials interrupted, not counted, and runs two more
+    assert main([*argv, "--trials", "3", "--timesteps", "64"]) == 0
+    assert "new trials: 2" in capsys.readouterr().out
+    rows = json.loads((out / "sweep.json").read_text())["rows"]
+    assert [(r["trial"], r["state"]) for r in rows] == [
+        (0, "COMPLETE"), (1, "FAIL"), (2, "FAIL"), (3, "COMPLETE"), (4, "COMPLETE")]
+    assert {rows[1]["reason"], rows[2]["reason"]} == {"interrupted: the sweep stopped before the trial ended"}

@@ -105,3 +105,29 @@ def test_two_seeds_on_a_local_ray_runtime(tmp_path, tiny_yaml, monkeypatch):
         assert (seed_dir(tmp_path / "ray", seed) / "model.zip").is_file()
     again = train_seeds(config, (0, 1), tmp_path / "ray", evaluation=None, backend="ray", workers=2)
     assert (again.n_new, again.n_skipped) == (0, 2) and "cpus" not in again.backend_info
+
+
+def test_ctrl_c_stops_every_seed_keeps_the_finished_one_and_a_rerun_resumes(tmp_path, tiny_yaml,
+                                                                            capsys, ctrl_c):
+    out = tmp_path / "seeds"
+    argv = ["train", "--algo", "ppo", "--hyperparams", str(tiny_yaml), "--workers", "2",
+            "--eval-freq", "100000", "--eval-tilts", "0", "--no-progress", "--out", str(out)]
+    assert main([*argv, "--seeds", "0"]) == 0
+    capsys.readouterr()
+    finished = (seed_dir(out, 0) / "model.zip").stat().st_mtime_ns
+    # seeds 1 and 2 train for far longer than the test waits; seed 3 waits for a worker
+    started = [seed_dir(out, s) for s in (1, 2)]
+    code, stderr, left = ctrl_c([*argv, "--seeds", "0-3", "--timesteps", "10000000"],
+                                ready=lambda: all(d.is_dir() for d in started), cwd=tmp_path)
+    assert code == 130, stderr[-2000:]
+    assert left == []  # no worker goes on training after the Ctrl-C
+    assert (seed_dir(out, 0) / "model.zip").stat().st_mtime_ns == finished
+    for s in (1, 2, 3):  # no seed recorded as trained, or as failed, by the interrupted run
+        assert not (seed_dir(out, s) / RUN_FILE).exists(), s
+        assert not (seed_dir(out, s) / "model.zip").exists(), s
+    assert main([*argv, "--seeds", "0-3"]) == 0
+    assert "new seeds: 3, skipped (already trained): 1, failed: 0" in capsys.readouterr().out
+    assert (seed_dir(out, 0) / "model.zip").stat().st_mtime_ns == finished
+    runs = json.loads((out / SEEDS_FILE).read_text())["runs"]
+    assert [(r["seed"], r["status"], r["timesteps"]) for r in runs] == [
+        (0, "done", 64), (1, "done", 64), (2, "done", 64), (3, "done", 64)]
