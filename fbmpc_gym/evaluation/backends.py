@@ -333,9 +333,15 @@ class RaySession:
         on_lost: Callable[[Any, str], None],
         *,
         max_retries: int,
+        max_in_flight: int | None = None,
     ) -> dict[str, Any]:
         """Run ``fn(*args(item))`` as one Ray task (1 CPU) per item, in as many at a time as
         the cluster has CPUs, and report each item as it ends.
+
+        Items are submitted in their order and at most ``max_in_flight`` tasks exist at a
+        time (default: twice the cluster's CPUs, so that no CPU waits for the driver), not
+        all at once: the driver and Ray then hold a few task specs, not one per item of a
+        large study, and Ctrl-C has only those to cancel.
 
         :param on_done: ``on_done(item, result)`` for a task that returned.
         :param on_lost: ``on_lost(item, reason)`` for a task whose worker died ``max_retries
@@ -343,23 +349,31 @@ class RaySession:
             not); the reason names what Ray reported.
         :param max_retries: re-runs of a task after its worker died (Ray's ``max_retries``),
             >= 0; an exception raised by ``fn`` is never retried.
+        :param max_in_flight: tasks submitted and not yet ended, >= 1; None = 2 x the CPUs.
         :return: ``{"tasks", "lost", "wall_time_s", "per_node"}``, ``per_node`` the number of
             tasks that returned, by node address.
         :raises KeyboardInterrupt: after cancelling (and killing) every task not yet ended.
         """
         if not isinstance(max_retries, int) or max_retries < 0:
             raise ValueError(f"max_retries must be an int >= 0, got {max_retries!r}")
+        if max_in_flight is not None and (not isinstance(max_in_flight, int) or max_in_flight < 1):
+            raise ValueError(f"max_in_flight must be an int >= 1 or None, got {max_in_flight!r}")
         ray = self.ray
         # SPREAD: without it Ray keeps feeding the workers it already leased (the local node)
         task = ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=False,
                           scheduling_strategy="SPREAD")(_call_here)
         addresses = {n["node_id"]: n["address"] for n in self.nodes()}
+        window = max_in_flight if max_in_flight is not None else max(1, 2 * self.cpus())
         start = time.perf_counter()
-        pending: dict[Any, Any] = {task.remote(fn, args(item)): item for item in items}
+        queue = list(items)[::-1]  # popped from the end: in the items' order
+        pending: dict[Any, Any] = {}
         lost = 0
         per_node: dict[str, int] = {}
         try:
-            while pending:
+            while queue or pending:
+                while queue and len(pending) < window:
+                    item = queue.pop()
+                    pending[task.remote(fn, args(item))] = item
                 ready, _ = ray.wait(list(pending), num_returns=1)
                 item = pending.pop(ready[0])
                 try:

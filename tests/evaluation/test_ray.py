@@ -286,3 +286,30 @@ def test_study_and_experiment_take_the_same_backend_options():
         args = parser.parse_args(argv + ["--backend", "ray", "--address", "auto", "--max-retries", "0"])
         assert (args.backend, args.address, args.max_retries) == ("ray", "auto", 0)
         assert parser.parse_args(argv).backend == "pool"
+
+
+def _alone(marker_dir):
+    """True if no other such task ran at the same time (an exclusive marker file)."""
+    marker = Path(marker_dir) / "running"
+    try:
+        fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        return False
+    time.sleep(0.05)
+    os.close(fd)
+    os.unlink(marker)
+    return True
+
+
+def test_map_unordered_keeps_at_most_max_in_flight_tasks(tmp_path, ray_session):
+    done, lost = [], []
+    info = ray_session.map_unordered(
+        _alone, list(range(6)), lambda item: (str(tmp_path),),
+        lambda item, alone: done.append((item, alone)), lambda item, why: lost.append(why),
+        max_retries=0, max_in_flight=1)
+    # one task at a time on 2 CPUs: none overlapped, and they ended in the items' order
+    assert done == [(i, True) for i in range(6)] and lost == []
+    assert (info["tasks"], info["lost"]) == (6, 0)
+    with pytest.raises(ValueError, match=r"max_in_flight must be an int >= 1 or None, got 0"):
+        ray_session.map_unordered(_alone, [0], lambda item: (str(tmp_path),), print, print,
+                                  max_retries=0, max_in_flight=0)
