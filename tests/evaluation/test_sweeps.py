@@ -16,6 +16,7 @@ optuna = pytest.importorskip("optuna")
 yaml = pytest.importorskip("yaml")
 
 from fbmpc_gym import ENV_ID  # noqa: E402
+from fbmpc_gym.agents.rl import CONFIG_FILE  # noqa: E402
 from fbmpc_gym.cli import main  # noqa: E402
 from fbmpc_gym.evaluation.metrics import EpisodeMetrics  # noqa: E402
 from fbmpc_gym.evaluation.objective import (  # noqa: E402
@@ -184,8 +185,8 @@ def test_ctrl_c_leaves_the_journal_consistent_and_a_rerun_resumes(tmp_path, tiny
             "--no-progress", "--out", str(out)]
     assert main([*argv, "--trials", "1", "--timesteps", "64"]) == 0
     capsys.readouterr()
-    # trials 1 and 2 train for far longer than the test waits
-    started = [out / "trials" / f"trial_{n}" / "hyperparams.yaml" for n in (1, 2)]
+    # trials 1 and 2 train for far longer than the test waits; config.yaml: training started
+    started = [out / "trials" / f"trial_{n}" / CONFIG_FILE for n in (1, 2)]
     code, stderr, left = ctrl_c([*argv, "--trials", "3", "--timesteps", "10000000"],
                                 ready=lambda: all(p.is_file() for p in started), cwd=tmp_path)
     assert code == 130, stderr[-2000:]

@@ -12,7 +12,7 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-from fbmpc_gym.agents.rl import TrainConfig  # noqa: E402
+from fbmpc_gym.agents.rl import CONFIG_FILE, TrainConfig  # noqa: E402
 from fbmpc_gym.cli import main  # noqa: E402
 from fbmpc_gym.evaluation.training import (  # noqa: E402
     RUN_FILE, SEEDS_FILE, parse_seed_range, seed_dir, train_seeds,
@@ -116,9 +116,9 @@ def test_ctrl_c_stops_every_seed_keeps_the_finished_one_and_a_rerun_resumes(tmp_
     capsys.readouterr()
     finished = (seed_dir(out, 0) / "model.zip").stat().st_mtime_ns
     # seeds 1 and 2 train for far longer than the test waits; seed 3 waits for a worker
-    started = [seed_dir(out, s) for s in (1, 2)]
+    started = [seed_dir(out, s) / CONFIG_FILE for s in (1, 2)]  # written as training starts
     code, stderr, left = ctrl_c([*argv, "--seeds", "0-3", "--timesteps", "10000000"],
-                                ready=lambda: all(d.is_dir() for d in started), cwd=tmp_path)
+                                ready=lambda: all(p.is_file() for p in started), cwd=tmp_path)
     assert code == 130, stderr[-2000:]
     assert left == []  # no worker goes on training after the Ctrl-C
     assert (seed_dir(out, 0) / "model.zip").stat().st_mtime_ns == finished
