@@ -1,6 +1,7 @@
 """Running study tasks on Ray: a local Ray runtime or a cluster (the ``distributed`` extra).
 
-This module knows nothing about studies: it connects to Ray (:class:`RaySession`), checks
+This module knows nothing about studies (:func:`stop_pool` and :func:`exclusive_lock` serve
+the process pool too): it connects to Ray (:class:`RaySession`), checks
 that every node writes to a directory the driver reads (:meth:`RaySession.check_store`), runs
 a function once on every node (:meth:`RaySession.on_each_node`, e.g. to build the compiled
 libraries there before any run starts) and runs one task per item, reporting each result or
@@ -13,6 +14,7 @@ advertise and bind the machine's network address even for a one-machine runtime.
 
 from __future__ import annotations
 
+import concurrent.futures as futures
 import contextlib
 import dataclasses
 import os
@@ -30,6 +32,7 @@ __all__ = [
     "RaySession",
     "exclusive_lock",
     "import_ray",
+    "stop_pool",
     "summarise_nodes",
 ]
 
@@ -82,6 +85,27 @@ def exclusive_lock(path: str | os.PathLike) -> Iterator[None]:
             yield
         finally:
             fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def stop_pool(pool: futures.ProcessPoolExecutor) -> None:
+    """Cancel the calls still queued in ``pool`` and end its worker processes now (SIGTERM),
+    for a driver that stops on Ctrl-C.
+
+    Left to itself the pool would not stop: leaving its ``with`` block first runs every call
+    already submitted, and a worker whose call ended with the KeyboardInterrupt of a terminal's
+    Ctrl-C goes on with the next call (up to one per worker is handed over in advance, where
+    it cannot be cancelled)."""
+    terminate = getattr(pool, "terminate_workers", None)  # Python >= 3.14 (shuts down too)
+    if terminate is not None:
+        terminate()
+        return
+    # older Pythons have no public way to end the workers of a running pool; shutdown()
+    # forgets them, so they are looked up first
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        with contextlib.suppress(Exception):
+            process.terminate()
 
 
 WORKER_NICENESS_ENV = "RAY_worker_niceness"
@@ -309,9 +333,15 @@ class RaySession:
         on_lost: Callable[[Any, str], None],
         *,
         max_retries: int,
+        max_in_flight: int | None = None,
     ) -> dict[str, Any]:
         """Run ``fn(*args(item))`` as one Ray task (1 CPU) per item, in as many at a time as
         the cluster has CPUs, and report each item as it ends.
+
+        Items are submitted in their order and at most ``max_in_flight`` tasks exist at a
+        time (default: twice the cluster's CPUs, so that no CPU waits for the driver), not
+        all at once: the driver and Ray then hold a few task specs, not one per item of a
+        large study, and Ctrl-C has only those to cancel.
 
         :param on_done: ``on_done(item, result)`` for a task that returned.
         :param on_lost: ``on_lost(item, reason)`` for a task whose worker died ``max_retries
@@ -319,23 +349,31 @@ class RaySession:
             not); the reason names what Ray reported.
         :param max_retries: re-runs of a task after its worker died (Ray's ``max_retries``),
             >= 0; an exception raised by ``fn`` is never retried.
+        :param max_in_flight: tasks submitted and not yet ended, >= 1; None = 2 x the CPUs.
         :return: ``{"tasks", "lost", "wall_time_s", "per_node"}``, ``per_node`` the number of
             tasks that returned, by node address.
         :raises KeyboardInterrupt: after cancelling (and killing) every task not yet ended.
         """
         if not isinstance(max_retries, int) or max_retries < 0:
             raise ValueError(f"max_retries must be an int >= 0, got {max_retries!r}")
+        if max_in_flight is not None and (not isinstance(max_in_flight, int) or max_in_flight < 1):
+            raise ValueError(f"max_in_flight must be an int >= 1 or None, got {max_in_flight!r}")
         ray = self.ray
         # SPREAD: without it Ray keeps feeding the workers it already leased (the local node)
         task = ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=False,
                           scheduling_strategy="SPREAD")(_call_here)
         addresses = {n["node_id"]: n["address"] for n in self.nodes()}
+        window = max_in_flight if max_in_flight is not None else max(1, 2 * self.cpus())
         start = time.perf_counter()
-        pending: dict[Any, Any] = {task.remote(fn, args(item)): item for item in items}
+        queue = list(items)[::-1]  # popped from the end: in the items' order
+        pending: dict[Any, Any] = {}
         lost = 0
         per_node: dict[str, int] = {}
         try:
-            while pending:
+            while queue or pending:
+                while queue and len(pending) < window:
+                    item = queue.pop()
+                    pending[task.remote(fn, args(item))] = item
                 ready, _ = ray.wait(list(pending), num_returns=1)
                 item = pending.pop(ready[0])
                 try:

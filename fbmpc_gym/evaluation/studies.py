@@ -305,7 +305,8 @@ def _failed_record(key: RunKey, config: StudyConfig, reason: str) -> dict[str, A
     return json_safe({
         **key.as_dict(), "status": "failed", "reason": reason, "seed": key.seed,
         "options": {"tilt_deg": key.tilt_deg}, "n_steps": 0, "final_time_s": 0.0,
-        "wall_time_s": 0.0, "metrics": None, "policy_failure_count": None, "solver": None,
+        "wall_time_s": 0.0, "cpu_time_s": None, "involuntary_context_switches": None,
+        "metrics": None, "policy_failure_count": None, "solver": None,
         "study": config.fingerprint(),
     })
 
@@ -494,22 +495,26 @@ def _run_pool(pending: list[RunKey], resolved: Mapping[str, ControllerSpec], con
                 pool.submit(_execute, key, _spec_for(resolved, key), config, env_factory): key
                 for key in batch
             }
-            for future in futures.as_completed(submitted):
-                key = submitted[future]
-                try:
-                    finished(future.result())
-                except BrokenProcessPool:
-                    attempts[key] = attempts.get(key, 0) + 1
-                    if attempts[key] < 2:
-                        queue.append(key)
-                    else:
-                        record = _failed_record(key, config, "worker process died (twice) during the run")
+            try:
+                for future in futures.as_completed(submitted):
+                    key = submitted[future]
+                    try:
+                        finished(future.result())
+                    except BrokenProcessPool:
+                        attempts[key] = attempts.get(key, 0) + 1
+                        if attempts[key] < 2:
+                            queue.append(key)
+                        else:
+                            record = _failed_record(key, config, "worker process died (twice) during the run")
+                            write_json(key.record_path(config.out_dir), record)
+                            finished(record)
+                    except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable factory
+                        record = _failed_record(key, config, f"worker error: {type(exc).__name__}: {exc}")
                         write_json(key.record_path(config.out_dir), record)
                         finished(record)
-                except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable factory
-                    record = _failed_record(key, config, f"worker error: {type(exc).__name__}: {exc}")
-                    write_json(key.record_path(config.out_dir), record)
-                    finished(record)
+            except BaseException:  # Ctrl-C: runs not saved are simply not there (resume)
+                backends.stop_pool(pool)
+                raise
 
 
 WARM_UP_LOCK = ".fbmpc-warm-up.lock"
@@ -581,7 +586,8 @@ def write_study_outputs(out_dir: str | os.PathLike, table: StudyTable,
     with open(runs_csv, "w", newline="") as handle:
         metric_names = (*METRIC_NAMES, *BEHAVIOUR_METRIC_NAMES)
         fields = [*RECORD_KEYS, "status", "reason", *metric_names,
-                  "n_steps", "wall_time_s", "policy_failure_count"]
+                  "n_steps", "wall_time_s", "cpu_time_s", "involuntary_context_switches",
+                  "policy_failure_count"]
         writer = csv.DictWriter(handle, fieldnames=fields)
         writer.writeheader()
         for r in sort_records(records, controllers, robots):
