@@ -204,7 +204,10 @@ class ForceFeedbackWeights(MPCWeights):
     # scale in contact too, 7 runs failed (force or joint limit at 3.3-6.9 s); per rad/s in
     # contact, the 7 complete (E_λ 1.6-6.2 N). The rigid-contact MPCs need it the other way:
     # the classical one per rad/s in contact hits the table at 224 N and leaves the joint
-    # range at 2.3 s (tilt 0°, seed 0, PID on); scaled, its 18 runs complete.
+    # range at 2.3 s (tilt 0°, seed 0, PID on); scaled, its 18 runs complete. Chosen on that
+    # grid, so checked out of it (tilts ±5/±3°, seeds 110-112, PID off/on): force-feedback 24
+    # of 24 complete per rad/s in contact, 6 of 24 scaled; classical 0 of 24 per rad/s, 16 of
+    # 24 scaled.
     velocity_scale_in_contact: bool = False
     velocity: float = 0.273
     extra: float = 3.75e-4
