@@ -17,10 +17,12 @@ from __future__ import annotations
 import concurrent.futures as futures
 import contextlib
 import dataclasses
+import multiprocessing
 import os
 import socket
 import time
 import uuid
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
@@ -32,6 +34,7 @@ __all__ = [
     "RaySession",
     "exclusive_lock",
     "import_ray",
+    "map_on_pool",
     "stop_pool",
     "summarise_nodes",
 ]
@@ -106,6 +109,57 @@ def stop_pool(pool: futures.ProcessPoolExecutor) -> None:
     for process in processes:
         with contextlib.suppress(Exception):
             process.terminate()
+
+
+def map_on_pool(
+    fn: Callable[..., Any],
+    items: Sequence[Any],
+    args: Callable[[Any], tuple],
+    on_done: Callable[[Any, Any], None],
+    on_lost: Callable[[Any, str], None],
+    *,
+    workers: int,
+    initializer: Callable[[], None] | None = None,
+    max_retries: int = 1,
+) -> None:
+    """Run ``fn(*args(item))`` for every item in spawned worker processes, ``workers`` at a
+    time, and report each item as it ends: the process pool's counterpart of
+    :meth:`RaySession.map_unordered`.
+
+    A worker process that dies breaks its pool; the items it took are run again in a new pool,
+    up to ``max_retries`` times each, then reported lost. Ctrl-C (or any other exception in
+    the driver) stops the pool at once (:func:`stop_pool`) and propagates.
+
+    :param on_done: ``on_done(item, result)`` for a call that returned.
+    :param on_lost: ``on_lost(item, reason)`` for an item whose worker died ``max_retries + 1``
+        times, or whose call raised (or could not be sent: an unpicklable argument); the
+        reason says which.
+    :param initializer: run once in each worker process before its first call.
+    """
+    attempts: dict[int, int] = {}
+    queue = list(enumerate(items))
+    context = multiprocessing.get_context("spawn")
+    while queue:
+        batch, queue = queue, []
+        with futures.ProcessPoolExecutor(max_workers=min(workers, len(batch)), mp_context=context,
+                                         initializer=initializer) as pool:
+            submitted = {pool.submit(fn, *args(item)): (index, item) for index, item in batch}
+            try:
+                for future in futures.as_completed(submitted):
+                    index, item = submitted[future]
+                    try:
+                        on_done(item, future.result())
+                    except BrokenProcessPool:
+                        attempts[index] = attempts.get(index, 0) + 1
+                        if attempts[index] <= max_retries:
+                            queue.append((index, item))
+                        else:
+                            on_lost(item, f"worker process died {attempts[index]} time(s)")
+                    except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable argument
+                        on_lost(item, f"worker error: {type(exc).__name__}: {exc}")
+            except BaseException:  # Ctrl-C: stop the pool now, not after the queued calls
+                stop_pool(pool)
+                raise
 
 
 WORKER_NICENESS_ENV = "RAY_worker_niceness"

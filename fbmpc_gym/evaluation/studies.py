@@ -23,12 +23,9 @@ The registry's and the store's public names are importable from here too.
 
 from __future__ import annotations
 
-import concurrent.futures as futures
-from concurrent.futures.process import BrokenProcessPool
 import csv
 import dataclasses
 import json
-import multiprocessing
 import os
 import sys
 import time as _time
@@ -483,38 +480,19 @@ def _run_pool(pending: list[RunKey], resolved: Mapping[str, ControllerSpec], con
         except Exception:  # noqa: BLE001
             pass
     _clear_cache()
-    attempts: dict[RunKey, int] = {}
-    queue = list(pending)
-    context = multiprocessing.get_context("spawn")
-    while queue:
-        batch, queue = queue, []
-        with futures.ProcessPoolExecutor(
-            max_workers=min(config.workers, len(batch)), mp_context=context, initializer=_worker_init
-        ) as pool:
-            submitted = {
-                pool.submit(_execute, key, _spec_for(resolved, key), config, env_factory): key
-                for key in batch
-            }
-            try:
-                for future in futures.as_completed(submitted):
-                    key = submitted[future]
-                    try:
-                        finished(future.result())
-                    except BrokenProcessPool:
-                        attempts[key] = attempts.get(key, 0) + 1
-                        if attempts[key] < 2:
-                            queue.append(key)
-                        else:
-                            record = _failed_record(key, config, "worker process died (twice) during the run")
-                            write_json(key.record_path(config.out_dir), record)
-                            finished(record)
-                    except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable factory
-                        record = _failed_record(key, config, f"worker error: {type(exc).__name__}: {exc}")
-                        write_json(key.record_path(config.out_dir), record)
-                        finished(record)
-            except BaseException:  # Ctrl-C: runs not saved are simply not there (resume)
-                backends.stop_pool(pool)
-                raise
+
+    def lost(key: RunKey, reason: str) -> None:
+        # a run whose worker died is one that never saved; a call that raised is a harness error
+        record = _failed_record(key, config, f"{reason} during the run"
+                                if reason.startswith("worker process died") else reason)
+        write_json(key.record_path(config.out_dir), record)
+        finished(record)
+
+    backends.map_on_pool(
+        _execute, pending, lambda key: (key, _spec_for(resolved, key), config, env_factory),
+        lambda key, record: finished(record), lost, workers=config.workers,
+        initializer=_worker_init, max_retries=1,
+    )
 
 
 WARM_UP_LOCK = ".fbmpc-warm-up.lock"

@@ -20,15 +20,12 @@ torch thread. Every seed ends with ``OUT/seed_<s>/run.json``:
 
 from __future__ import annotations
 
-import concurrent.futures as futures
 import dataclasses
 import json
-import multiprocessing
 import os
 import shutil
 import sys
 import time
-from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -320,30 +317,14 @@ def _run_pool(pending: list[TrainConfig], evaluation: EvalSettings | None, worke
               record: Callable[[dict[str, Any]], None]) -> None:
     """One spawned process per seed, ``workers`` at a time; a seed whose process died is
     run once more, then recorded as failed."""
-    attempts: dict[int, int] = {}
-    queue = list(pending)
-    context = multiprocessing.get_context("spawn")
-    while queue:
-        batch, queue = queue, []
-        with futures.ProcessPoolExecutor(max_workers=min(workers, len(batch)), mp_context=context,
-                                         initializer=_one_thread) as pool:
-            submitted = {pool.submit(_train_task, c, evaluation): c for c in batch}
-            try:
-                for future in futures.as_completed(submitted):
-                    c = submitted[future]
-                    try:
-                        record(future.result())
-                    except BrokenProcessPool:
-                        attempts[c.seed] = attempts.get(c.seed, 0) + 1
-                        if attempts[c.seed] < 2:
-                            queue.append(c)
-                        else:
-                            record(_failed(c, "worker process died (twice) during training"))
-                    except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable argument
-                        record(_failed(c, f"worker error: {type(exc).__name__}: {exc}"))
-            except BaseException:  # Ctrl-C: the seeds not trained to the end keep no run.json
-                backends.stop_pool(pool)
-                raise
+
+    def lost(c: TrainConfig, reason: str) -> None:
+        record(_failed(c, f"{reason} during training"
+                       if reason.startswith("worker process died") else reason))
+
+    backends.map_on_pool(_train_task, pending, lambda c: (c, evaluation),
+                         lambda c, summary: record(summary), lost, workers=workers,
+                         initializer=_one_thread, max_retries=1)
 
 
 def _run_ray(pending: list[TrainConfig], evaluation: EvalSettings | None, out: Path, workers: int,
