@@ -168,7 +168,7 @@ def _stage_alone(agent, repeats: int = 5000) -> dict[str, float]:
     calls = {"PresolveStage.run": lambda: stage.run(t, memory.estimate, agent.control_dt,
                                                     memory.disturbance, sent, agent.gravity_compensation),
              "  its C call": lambda: stage._presolve(stage._address)}
-    residual, predictor = stage._keep
+    residual, predictor = stage.residual_model, stage.predictor_model
     if residual is not None:
         calls["    observer's residual model"] = residual
     if predictor is not None:

@@ -220,7 +220,11 @@ class PresolveStage:
         self.gravity = np.zeros(nq)
         """(nq,) the torque the predictor applies before the first command, N·m."""
         self._offsets = np.ascontiguousarray(substep_offsets, dtype=np.float64)
-        self._keep = (residual, predictor)  # their buffers must outlive the struct
+        # the struct holds the models' buffer addresses: the stage keeps the models alive
+        self.residual_model = residual
+        """The observer's compiled residual (None without an observer)."""
+        self.predictor_model = predictor
+        """The delay predictor's compiled model (None without delay compensation)."""
         s = self.state = functions.state_struct()
         s.nq, s.nx, s.torque_in_state = nq, nx, int(torque_in_state)
         s.passthrough = int(estimator.passthrough)

@@ -67,7 +67,7 @@ def presolve(agent, t: float, measured: np.ndarray, previous, dt, disturbance, s
             else:
                 torque = previous[2 * n : 3 * n] if agent.torque_in_state else acting
                 contact = 1.0 if agent.task.in_contact_phase(t - dt) else 0.0
-                r = _call(agent._presolve._keep[0], previous, torque, contact, x[n : 2 * n])
+                r = _call(agent._presolve.residual_model, previous, torque, contact, x[n : 2 * n])
                 d = observe(observer.gain, observer.limit, disturbance, r)
     plan = x.copy()
     if d is not None and agent.torque_in_state:
