@@ -482,9 +482,7 @@ def _run_pool(pending: list[RunKey], resolved: Mapping[str, ControllerSpec], con
     _clear_cache()
 
     def lost(key: RunKey, reason: str) -> None:
-        # a run whose worker died is one that never saved; a call that raised is a harness error
-        record = _failed_record(key, config, f"{reason} during the run"
-                                if reason.startswith("worker process died") else reason)
+        record = _failed_record(key, config, reason)
         write_json(key.record_path(config.out_dir), record)
         finished(record)
 

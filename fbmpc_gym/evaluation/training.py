@@ -318,12 +318,9 @@ def _run_pool(pending: list[TrainConfig], evaluation: EvalSettings | None, worke
     """One spawned process per seed, ``workers`` at a time; a seed whose process died is
     run once more, then recorded as failed."""
 
-    def lost(c: TrainConfig, reason: str) -> None:
-        record(_failed(c, f"{reason} during training"
-                       if reason.startswith("worker process died") else reason))
-
     backends.map_on_pool(_train_task, pending, lambda c: (c, evaluation),
-                         lambda c, summary: record(summary), lost, workers=workers,
+                         lambda c, summary: record(summary),
+                         lambda c, reason: record(_failed(c, reason)), workers=workers,
                          initializer=_one_thread, max_retries=1)
 
 
