@@ -77,7 +77,12 @@ def main() -> int:
     parser.add_argument("--max-steps", type=int, default=None, help="steps per episode (default 10 s)")
     parser.add_argument("--no-fresh-node", action="store_true", help="skip the empty-cache run")
     parser.add_argument("--json", default=None, help="also write the results to this file")
+    parser.add_argument("--workers", default="1,2",
+                        help="worker counts to run for each backend, from 1,2 (default both)")
     args = parser.parse_args()
+    counts = tuple(int(k) for k in args.workers.split(","))
+    if not counts or any(k not in (1, 2) for k in counts):
+        parser.error(f"--workers must list counts from 1,2; got {args.workers!r}")
     grid = dict(controllers=tuple(args.controllers.split(",")), pid=StudyConfig.parse_pid(args.pid),
                 tilts=StudyConfig.parse_tilts(args.tilts), seeds=StudyConfig.parse_seeds(args.seeds),
                 max_steps=args.max_steps)
@@ -86,11 +91,11 @@ def main() -> int:
     n = StudyConfig(out_dir="x", **grid).n_runs
     print(f"grid: {n} runs ({args.controllers}, pid {args.pid}, tilts {args.tilts}, seeds "
           f"{args.seeds}, max_steps {args.max_steps})", flush=True)
-    for workers in (1, 2):
+    for workers in counts:
         results[f"pool{workers}"] = timed_study(
             StudyConfig(out_dir=str(root / f"pool{workers}"), workers=workers, **grid))
         print(f"pool {workers}: {results[f'pool{workers}']['wall_s']:.1f} s", flush=True)
-    for cpus in (1, 2):
+    for cpus in counts:
         start = time.perf_counter()
         with RaySession(num_cpus=cpus):
             startup = time.perf_counter() - start
@@ -109,9 +114,10 @@ def main() -> int:
     print(f"\n| backend | workers | wall time (s) | efficiency 1->2 | Ray overhead per task (s) | "
           f"Ray overhead (% of pool) |\n|---|---|---|---|---|---|")
     for name in ("pool", "ray"):
-        for k in (1, 2):
+        for k in counts:
             r = results[f"{name}{k}"]
-            eff = (f"{results[f'{name}1']['wall_s'] / (2 * r['wall_s']):.1%}" if k == 2 else "")
+            eff = (f"{results[f'{name}1']['wall_s'] / (2 * r['wall_s']):.1%}"
+                   if k == 2 and f"{name}1" in results else "")
             over = per_task = ""
             if name == "ray":
                 pool = results[f"pool{k}"]["wall_s"]
@@ -123,7 +129,7 @@ def main() -> int:
     print("\n| backend | workers | run wall (s) | run CPU (s) | wall − CPU (s) | preemptions |\n"
           "|---|---|---|---|---|---|")
     for name in ("pool", "ray"):
-        for k in (1, 2):
+        for k in counts:
             m = results[f"{name}{k}"]["runs"]
             print(f"| {name} | {k} | {_cell(m['wall_time_s'], 3)} | {_cell(m['cpu_time_s'], 3)} | "
                   f"{_cell(m['waited_s'], 3)} | {_cell(m['involuntary_context_switches'], 0)} |")
