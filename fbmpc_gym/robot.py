@@ -170,19 +170,39 @@ class Robot:
         joint_id = full.getJointId("A7")
         merged = full.inertias[joint_id]
         tool = self._tool_inertia_in_link7()
-        own_mass = merged.mass - tool.mass
-        own_com = (merged.mass * merged.lever - tool.mass * tool.lever) / own_mass
-        # Inertia about each COM, with the parallel-axis terms of both parts removed.
-        def about_com(inertia: pin.Inertia) -> np.ndarray:
-            return inertia.inertia
+        mass, com, inertia = remove_rigid_part(merged.mass, merged.lever, merged.inertia,
+                                               tool.mass, tool.lever, tool.inertia)
+        return pin.Inertia(mass, com, inertia)
 
-        def shift(mass: float, offset: np.ndarray) -> np.ndarray:
-            return mass * (offset @ offset * np.eye(3) - np.outer(offset, offset))
 
-        merged_at_origin = about_com(merged) + shift(merged.mass, merged.lever)
-        tool_at_origin = about_com(tool) + shift(tool.mass, tool.lever)
-        own_at_com = merged_at_origin - tool_at_origin - shift(own_mass, own_com)
-        return pin.Inertia(own_mass, own_com, own_at_com)
+def parallel_axis_term(mass: float, offset: np.ndarray) -> np.ndarray:
+    """What a point mass ``mass`` (kg) at ``offset`` (m, 3,) adds to an inertia about the
+    origin (kg·m², 3×3): m·(|r|²·I − r·rᵀ), Steiner's parallel-axis theorem."""
+    return mass * (offset @ offset * np.eye(3) - np.outer(offset, offset))
+
+
+def remove_rigid_part(
+    mass: float, com: np.ndarray, inertia: np.ndarray,
+    part_mass: float, part_com: np.ndarray, part_inertia: np.ndarray,
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """A rigid body with one of its parts taken out, so that remainder + part = the body.
+
+    :param mass: the whole body's mass, kg.
+    :param com: its centre of mass, m, shape (3,), in the body frame.
+    :param inertia: its inertia about ``com``, kg·m², shape (3, 3).
+    :param part_mass: the part's mass, kg (less than ``mass``).
+    :param part_com: the part's centre of mass, m, (3,), same frame.
+    :param part_inertia: the part's inertia about ``part_com``, kg·m², (3, 3).
+    :return: the remainder's mass (kg), centre of mass (m, (3,)) and inertia about that centre
+        (kg·m², (3, 3)). Both inertias are carried to the frame origin, subtracted there and
+        carried back; the scene (splitting the compliant tip off the tool) and the Pinocchio
+        model (splitting the tool off link 7) use this one computation.
+    """
+    rest_mass = mass - part_mass
+    rest_com = (mass * com - part_mass * part_com) / rest_mass
+    rest_at_origin = (inertia + parallel_axis_term(mass, com) - part_inertia
+                      - parallel_axis_term(part_mass, part_com))
+    return rest_mass, rest_com, rest_at_origin - parallel_axis_term(rest_mass, rest_com)
 
 
 def load_robot(

@@ -7,7 +7,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from fbmpc_gym.robot import CONTACT_FRAME, load_robot
+from fbmpc_gym.robot import CONTACT_FRAME, load_robot, remove_rigid_part
 
 N_STATES = 100
 TOL = 1e-8
@@ -91,3 +91,23 @@ def test_reference_variant_is_lighter() -> None:
 def test_load_robot_errors(kwargs, exc, words) -> None:
     with pytest.raises(exc, match=words):
         load_robot(**kwargs)
+
+
+def test_remove_rigid_part_is_the_inverse_of_adding_the_part() -> None:
+    """The remainder plus the part, added by Pinocchio's own inertia sum (the oracle), is the
+    body again, for an off-centre part with a full (non-diagonal) inertia."""
+    rng = np.random.default_rng(3)
+
+    def random_inertia(mass: float) -> pin.Inertia:
+        a = rng.normal(size=(3, 3))
+        return pin.Inertia(mass, rng.normal(scale=0.1, size=3), a @ a.T * 1e-3 + 1e-3 * np.eye(3))
+
+    body, part = random_inertia(2.5), random_inertia(0.4)
+    whole = body + part
+    mass, com, inertia = remove_rigid_part(whole.mass, whole.lever, whole.inertia,
+                                           part.mass, part.lever, part.inertia)
+    np.testing.assert_allclose(mass, body.mass, rtol=1e-14)
+    np.testing.assert_allclose(com, body.lever, atol=1e-14)
+    np.testing.assert_allclose(inertia, body.inertia, atol=1e-14)
+    # the remainder is a physical inertia: symmetric, positive definite
+    assert np.all(np.linalg.eigvalsh(inertia) > 0)

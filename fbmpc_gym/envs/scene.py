@@ -51,7 +51,8 @@ from typing import Literal
 import mujoco
 import numpy as np
 
-from fbmpc_gym.robot import CONTACT_FRAME, FT_SENSOR_SITE, TIP_GEOM, TIP_RADIUS_M, TOOL_BODY, Robot
+from fbmpc_gym.robot import (CONTACT_FRAME, FT_SENSOR_SITE, TIP_GEOM, TIP_RADIUS_M, TOOL_BODY, Robot,
+                             remove_rigid_part)
 
 __all__ = [
     "CONTACT_MODELS",
@@ -221,31 +222,6 @@ def set_table_tilt(scene: Scene, theta_rad: float) -> None:
     scene.model.body_quat[scene.table_body] = _tilt_quat(float(theta_rad))
 
 
-def _combine_tool_inertia(
-    mass: float, com: np.ndarray, inertia_diag: np.ndarray, part_mass: float, part_pos: np.ndarray
-) -> tuple[float, np.ndarray, np.ndarray]:
-    """Remove a point-like sphere (mass ``part_mass`` at ``part_pos``) from a rigid body.
-
-    Returns the remaining mass (kg), centre of mass (m) and full inertia about it (kg·m², MJCF
-    ``fullinertia`` order xx yy zz xy xz yz), so that remainder + sphere equal the original.
-    """
-
-    def shift(m: float, r: np.ndarray) -> np.ndarray:
-        return m * (r @ r * np.eye(3) - np.outer(r, r))
-
-    sphere_inertia = 0.4 * part_mass * TIP_RADIUS_M**2 * np.eye(3)
-    total_at_origin = np.diag(inertia_diag) + shift(mass, com)
-    rest_mass = mass - part_mass
-    rest_com = (mass * com - part_mass * part_pos) / rest_mass
-    rest_at_origin = total_at_origin - sphere_inertia - shift(part_mass, part_pos)
-    rest_at_com = rest_at_origin - shift(rest_mass, rest_com)
-    full = np.array(
-        [rest_at_com[0, 0], rest_at_com[1, 1], rest_at_com[2, 2],
-         rest_at_com[0, 1], rest_at_com[0, 2], rest_at_com[1, 2]]
-    )
-    return rest_mass, rest_com, full
-
-
 # Static stiffness of the native ball-table contact (N/m), in series with the slide spring:
 # k/((1 − d)·invweight) with k = 1/(d²·timeconst²) for solref = (timeconst, 1) and constant
 # d = 0.95 (solimp (0.95, 0.95, 0.001)). Used to raise the slide stiffness so that the series
@@ -369,12 +345,15 @@ def build_scene(
         full = np.asarray(tool.fullinertia, dtype=float)
         if np.any(full[3:] != 0):
             raise ValueError("the tool's inertia must be diagonal to split off the compliant tip")
-        rest_mass, rest_com, rest_full = _combine_tool_inertia(
-            tool.mass, np.asarray(tool.ipos, dtype=float), full[:3], params.tip_mass, tip_pos
+        # the tip is a solid sphere of the tip's mass, split off the tool's rigid body
+        sphere_inertia = 0.4 * params.tip_mass * TIP_RADIUS_M**2 * np.eye(3)
+        rest_mass, rest_com, rest = remove_rigid_part(
+            tool.mass, np.asarray(tool.ipos, dtype=float), np.diag(full[:3]),
+            params.tip_mass, tip_pos, sphere_inertia,
         )
         tool.mass = rest_mass
         tool.ipos = rest_com
-        tool.fullinertia = rest_full
+        tool.fullinertia = [rest[0, 0], rest[1, 1], rest[2, 2], rest[0, 1], rest[0, 2], rest[1, 2]]
         spec.delete(tip)
         add_compliant_tip(tool, params, tip_pos)
         model = spec.compile()
