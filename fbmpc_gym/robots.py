@@ -248,14 +248,10 @@ ERD_ARMATURE_KGM2 = 0.3
 """Reflected rotor inertia given to every joint of the example-robot-data arms, kg·m². The
 URDFs carry none, but a geared joint has it (MuJoCo Menagerie's UR5e uses 0.1, untuned).
 Without it the force-feedback MPC tuned on the iiwa oscillates on these light arms under the
-plant's delays (UR3, no disturbance observer: E_λ 63 N without armature). Too much of it
-costs more torque than the light arms have: at 1.0 kg·m² the xArm7's, UR3's and Z1's joints
-sit at their torque limits for most of the circle start (UR3, validation seed 110, 1°: joints
-2-5 saturated 81-85 % of [2.9, 3.6) s, 505 N bounce; xArm7 all 9 study runs with the PID
-fail). At 0.3 kg·m², with the shipped disturbance observer, the six arms complete 46 of 48
-validation runs (tilts ±5/±3/±1°, seeds 110-117) with E_λ 1.5-4.3 N. One value for both
-models, so the MPC's model stays exact: a property of the simulated arms, not a controller
-tuning."""
+plant's delays; with too much of it the light arms run out of torque at the circle start.
+One value for both models, so the MPC's model stays exact: a property of the simulated arms,
+not a controller tuning. The measurements that chose 0.3 are in ``docs/robots.md``
+(No rotor inertia)."""
 _ARMATURE = {"armature": ERD_ARMATURE_KGM2}
 _UR3_ARM_SPEED = math.pi
 """UR3 datasheet: 180°/s on the base, shoulder and elbow joints, rad/s."""
