@@ -78,10 +78,10 @@ class BuildPlantLoop(build_ext):
 setup(
     ext_modules=[
         Extension(PLANT_LOOP, sources=["fbmpc_gym/envs/_step.c"], extra_compile_args=C_FLAGS,
-                  include_dirs=["fbmpc_gym"], depends=["fbmpc_gym/_layout.h"]),
+                  include_dirs=["fbmpc_gym"], depends=["fbmpc_gym/_layout.h", "fbmpc_gym/_pyargs.h"]),
         Extension("fbmpc_gym.agents._presolve", sources=["fbmpc_gym/agents/_presolve.c"],
                   extra_compile_args=C_FLAGS, include_dirs=["fbmpc_gym"],
-                  depends=["fbmpc_gym/_layout.h"]),
+                  depends=["fbmpc_gym/_layout.h", "fbmpc_gym/_pyargs.h"]),
     ],
     cmdclass={"build_ext": BuildPlantLoop},
 )

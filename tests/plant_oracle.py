@@ -222,9 +222,11 @@ def observation(self: PerturbedPlant, extra: Sequence[float]) -> np.ndarray:
         if key in rows:
             row = rows[key]
             flat += (row if self.sensing.measurement_averaging == 1 else row(self))[:n].tolist()
-        else:
+        elif self._extra_columns is None:
             flat += extra[k : k + n]
             k += n
+        else:
+            flat += [extra[c] for c in self._extra_columns[key]]
     arr = np.array(flat)
     if self.sensing.measurement_averaging == 1:
         arr += self._obs_noise[T - self._noise_base]
@@ -314,17 +316,17 @@ def truth_numbers(self: IiwaPolishingEnv, ref: Reference) -> tuple[int, list[flo
 def evaluate(self: IiwaPolishingEnv, ref: Reference) -> int:
     """``IiwaPolishingEnv._evaluate``: ground-truth numbers and observation of the instant."""
     plant = self._plant
-    plant._obs_out[:] = observation(plant, self._obs_extra(ref))
+    plant._obs_out[:] = observation(plant, ref)
     status, numbers = truth_numbers(self, ref)
     self._truth_out[:] = numbers
     return status
 
 
-def advance(self: IiwaPolishingEnv, ref: Reference) -> tuple[int, int, str | None]:
+def advance(self: IiwaPolishingEnv, action: np.ndarray, ref: Reference) -> tuple[int, int, str | None]:
     """``IiwaPolishingEnv._advance`` (``fbmpc_env_step``): check and clip the action, run the
     period, evaluate the new instant."""
     plant = self._plant
-    values = plant.action.tolist()
+    values = action.tolist()
     for i, v in enumerate(values):
         if not math.isfinite(v):
             raise ValueError(f"action must be finite, got {values} (component {i})")

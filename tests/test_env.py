@@ -597,9 +597,9 @@ def test_phase_in_observation() -> None:
 
 def _failing_step(plant):
     """``plant.step`` as it returns after MuJoCo raised inside the period."""
-    def step(extra, truth_address, p_ref):
+    def step(action, truth_address, reference):
         plant.codes[:] = (0, 0, 1)
-        return 0
+        return 65536
     return step
 
 

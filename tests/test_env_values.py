@@ -113,3 +113,18 @@ def test_a_rejected_action_changes_nothing() -> None:
     assert out[-1]["clipped_action"] == 2 and out[-1]["desired_torque"][0] == 320.0
     for key in expected[0]:
         assert out[0][key].tobytes() == expected[0][key].tobytes()
+
+
+def test_a_strided_or_converted_action_steps_as_its_float64_copy() -> None:
+    envs = [IiwaPolishingEnv(tilt_deg=1.0) for _ in range(3)]
+    for env in envs:
+        env.reset(seed=5)
+    hold = np.array(envs[0]._plant.tau_init)
+    strided = np.zeros((6, 2))
+    for k in range(30):
+        strided[:, 0] = hold + 0.5 * k
+        out = [envs[0].step(strided[:, 0]), envs[1].step(strided[:, 0].copy()),
+               envs[2].step(strided[:, 0].tolist())]
+        for key in out[1][0]:
+            assert out[0][0][key].tobytes() == out[1][0][key].tobytes() == out[2][0][key].tobytes()
+        assert out[0][1] == out[1][1] == out[2][1]

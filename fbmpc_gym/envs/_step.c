@@ -6,12 +6,16 @@
  *   fbmpc_plant_force       the F/T reading as the table's force on the tool;
  *   fbmpc_truth_eval        the ground-truth numbers of the info dict, checks and reward terms;
  *   fbmpc_tip_force         the contact force on the tool tip (from MuJoCo's contacts);
- *   fbmpc_env_step          one env step: the action checked and clipped, then the three above.
+ *   fbmpc_env_step          one env step: the action checked and clipped, then the three above
+ *                           (called from Python as the module function env_step).
  *
  * Built by setuptools as the extension module fbmpc_gym.envs._step when the package is
  * installed (setup.py: -O2 -fno-fast-math -ffp-contract=off, so no reassociation and no fused
  * multiply-add: each expression is evaluated as written, in IEEE double, as the oracle does).
- * The module has no Python functions; perturbations.py loads the same file with ctypes.
+ * perturbations.py loads the same file with ctypes for the set-up calls; the env step, once
+ * per control period, is also the module's one Python function (env_step below), which takes
+ * the action array and the reference row as Python objects: no ctypes argument conversion and
+ * no copy of the action per step.
  *
  * MuJoCo is reached through function pointers taken from the libmujoco the Python bindings
  * loaded (no link step: the library must be the very one that owns the mjModel/mjData), and
@@ -33,6 +37,7 @@
 #include <mujoco/mujoco.h>
 
 #include "_layout.h"
+#include "_pyargs.h"
 
 typedef void (*mj_fn)(const mjModel *model, mjData *data);
 typedef void (*mj_error_fn)(const char *message);
@@ -75,7 +80,7 @@ int64_t fbmpc_mujoco_header_version(void) { return mjVERSION_HEADER; }
     X(const double *, p, obs_noise)     /* (rows, obs_width), zero off the measurements */      \
     X(const int64_t *, p, obs_kind)     /* (obs_width,) source: 0 q, 1 dq, 2 tau, 3 force, 4 extra */ \
     X(const int64_t *, p, obs_index)    /* (obs_width,) component in that source */             \
-    X(const double *, p, obs_extra)     /* the noise-free entries (time, references) */         \
+    X(double *, p, obs_extra)           /* the noise-free values (time, references) */          \
     X(double *, p, obs_out)             /* (obs_width,) the observation */                      \
     X(int64_t *, p, codes)              /* (3,) see fbmpc_env_step */                           \
     X(double *, p, xfrc)                /* mjData.xfrc_applied (nbody, 6) */                    \
@@ -96,6 +101,7 @@ int64_t fbmpc_mujoco_header_version(void) { return mjVERSION_HEADER; }
     X(int64_t, i, cmd_ring)                                                                     \
     X(int64_t, i, kinematics)                                                                   \
     X(int64_t, i, obs_width)                                                                    \
+    X(int64_t, i, extra_width)          /* entries of obs_extra */                              \
     X(int64_t, i, measurement_delay)    /* max(sensing_delay, 1): tau and force, cycles */      \
     X(int64_t, i, sensing_delay)                                                                \
     X(int64_t, i, measurement_averaging)                                                        \
@@ -435,37 +441,70 @@ int64_t fbmpc_truth_eval(const fbmpc_truth *t, const fbmpc_plant *p, int64_t T,
     return 0;
 }
 
-/* One env step from instant c: the action (nq,) N m is checked and clipped to the torque
- * limits into cmd_hist, the control period runs, and the ground truth (reference position rx,
- * ry, rz) and the observation are evaluated at the new instant c + cpp. Returns -1 - i if
+/* One env step from instant c: the action (nq,) N m, element i at byte offset i * stride, is
+ * checked and clipped to the torque limits into cmd_hist, the control period runs, and the
+ * ground truth and the observation are evaluated at the new instant c + cpp. reference[6] is
+ * the row of the new instant (time, p_ref x y z, force_ref, phase): its first extra_width values
+ * become the observation's noise-free values, its p_ref the ground truth's. Returns -1 - i if
  * action[i] is not finite (nothing is changed), else 0, with codes[0] the number of clipped
  * components, codes[1] the status of fbmpc_truth_eval and codes[2] 1 if MuJoCo raised an error
  * in the period (message: fbmpc_plant_error; then neither truth nor observation is evaluated). */
-int64_t fbmpc_env_step(const fbmpc_truth *t, const fbmpc_plant *p, int64_t c,
-                       const double *action, double rx, double ry, double rz) {
+static int64_t fbmpc_env_step(const fbmpc_truth *t, const fbmpc_plant *p, int64_t c,
+                              const char *action, int64_t stride, const double *reference) {
     const int64_t nq = p->nq;
     for (int64_t i = 0; i < nq; ++i)
-        if (!isfinite(action[i])) return -1 - i;
+        if (!isfinite(*(const double *)(action + i * stride))) return -1 - i;
     double *cmd = p->cmd_hist + pymod(floordiv(c, p->cpp), p->cmd_ring) * nq;
     int64_t clipped = 0;
     for (int64_t i = 0; i < nq; ++i) {
-        cmd[i] = clip(action[i], p->lim[i]);
-        clipped += cmd[i] != action[i];
+        const double a = *(const double *)(action + i * stride);
+        cmd[i] = clip(a, p->lim[i]);
+        clipped += cmd[i] != a;
     }
     p->codes[0] = clipped;
     p->codes[1] = 0;
     p->codes[2] = fbmpc_plant_run_period(p, c);
     if (p->codes[2]) return 0;
-    p->codes[1] = fbmpc_truth_eval(t, p, c + p->cpp, rx, ry, rz);
+    p->codes[1] = fbmpc_truth_eval(t, p, c + p->cpp, reference[1], reference[2], reference[3]);
+    for (int64_t i = 0; i < p->extra_width && i < 6; ++i) p->obs_extra[i] = reference[i];
     fbmpc_plant_observe(p, c + p->cpp);
     return 0;
 }
 
-/* The extension module itself: no functions (ctypes calls the ones above), so that setuptools
- * builds and installs this file like any extension and the import system can find it. */
+/* Python: env_step(truth_address, plant_address, c, action, time, rx, ry, rz, force_ref, phase)
+ * -> code. action: any buffer of nq float64 (a 1-D numpy array, strided or not); else TypeError.
+ * The code is that of fbmpc_env_step packed into one int: -1 - i for a non-finite action[i],
+ * else clipped + 256 * status + 65536 * mujoco_error (codes[0..2]). The GIL is released
+ * around the period, as ctypes does. */
+static PyObject *py_env_step(PyObject *module, PyObject *const *args, Py_ssize_t nargs) {
+    (void)module;
+    if (fbmpc_check_nargs("env_step", nargs, 10) != 0) return NULL;
+    const fbmpc_truth *t = PyLong_AsVoidPtr(args[0]);
+    const fbmpc_plant *p = PyLong_AsVoidPtr(args[1]);
+    const int64_t c = PyLong_AsLongLong(args[2]);
+    double reference[6];
+    for (int k = 0; k < 6; ++k) reference[k] = PyFloat_AsDouble(args[4 + k]);
+    if (PyErr_Occurred()) return NULL;
+    Py_buffer view;
+    if (fbmpc_float64_vector(args[3], p->nq, "env_step: the action", &view) != 0) return NULL;
+    int64_t status;
+    Py_BEGIN_ALLOW_THREADS
+    status = fbmpc_env_step(t, p, c, (const char *)view.buf, (int64_t)view.strides[0], reference);
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&view);
+    if (status < 0) return PyLong_FromLongLong(status);
+    return PyLong_FromLongLong(p->codes[0] + 256 * p->codes[1] + 65536 * p->codes[2]);
+}
+
+static PyMethodDef step_methods[] = {
+    {"env_step", (PyCFunction)(void (*)(void))py_env_step, METH_FASTCALL,
+     "One env step (see fbmpc_env_step in _step.c): the packed code."},
+    {NULL, NULL, 0, NULL}};
+
+/* The extension module: the set-up calls go through ctypes, the env step through env_step. */
 static struct PyModuleDef step_module = {
     PyModuleDef_HEAD_INIT, "_step",
-    "The env's plant loop in C, called through ctypes (fbmpc_gym.envs.perturbations).", -1,
-    NULL, NULL, NULL, NULL, NULL};
+    "The env's plant loop in C (fbmpc_gym.envs.perturbations calls it).", -1,
+    step_methods, NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__step(void) { return PyModule_Create(&step_module); }

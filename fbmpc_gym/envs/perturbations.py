@@ -47,6 +47,7 @@ from __future__ import annotations
 import ctypes
 import dataclasses
 import functools
+import importlib
 import math
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
@@ -409,7 +410,8 @@ class CFunctions(NamedTuple):
     truth: Any
     """``fbmpc_truth_eval(truth*, plant*, T, rx, ry, rz) -> status`` (the env's)."""
     env_step: Any
-    """``fbmpc_env_step(truth*, plant*, c, action*, rx, ry, rz) -> 0 or -1 - i``."""
+    """The module function ``env_step(truth address, plant address, c, action, *reference)
+    -> packed code`` (``fbmpc_env_step``; see :meth:`PerturbedPlant.step`)."""
     plant_struct: type
     """ctypes mirror of ``fbmpc_plant`` (from its layout table)."""
     truth_struct: type
@@ -479,10 +481,7 @@ def c_functions() -> CFunctions:
     truth.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_double,
                       ctypes.c_double, ctypes.c_double]
     truth.restype = ctypes.c_int64
-    env_step = lib.fbmpc_env_step
-    env_step.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p,
-                         ctypes.c_double, ctypes.c_double, ctypes.c_double]
-    env_step.restype = ctypes.c_int64
+    env_step = importlib.import_module(EXTENSION).env_step
     tip_force = lib.fbmpc_tip_force
     tip_force.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64,
                           ctypes.c_void_p]
@@ -647,7 +646,7 @@ class PerturbedPlant:
         self.err_prev = np.zeros(nq)
         """PID error of the previous tick, N·m."""
         self.action = np.zeros(nq)
-        """The desired torque of the next :meth:`step`, N·m, shape (nq,) (before clipping)."""
+        """A buffer for an action converted to float64 (nq,), N·m (the env's checks write it)."""
         self.codes = np.zeros(3, dtype=np.int64)
         """Of the last :meth:`step`: clipped action components, ground-truth status, whether
         MuJoCo raised an error."""
@@ -666,7 +665,7 @@ class PerturbedPlant:
         self._bind()
 
     _UNPICKLED = ("_qpos", "_qvel", "_ctrl", "_xfrc", "_ft_sens", "_ft_xmat", "_c_plant", "_c_address",
-                  "_c_run", "_c_error", "_c_observe", "_c_force", "_c_step", "_action_address")
+                  "_c_run", "_c_error", "_c_observe", "_c_force", "_c_step")
 
     def _bind(self) -> None:
         """Views into ``data`` and the C loop's state (rebuilt after unpickling)."""
@@ -709,7 +708,6 @@ class PerturbedPlant:
         self._c_observe = fns.observe
         self._c_force = fns.force
         self._c_step = fns.env_step
-        self._action_address = _address(self.action)
         self._bind_noise()
 
     def _jump_fields(self) -> dict[str, Any]:
@@ -739,6 +737,7 @@ class PerturbedPlant:
             s.obs_kind = _address(self._obs_kind)
             s.obs_index = _address(self._obs_index)
             s.obs_extra = _address(self._obs_extra)
+            s.extra_width = len(self._obs_extra)
             s.obs_out = _address(self._obs_out)
             s.obs_width = len(self._obs_kind)
             if self._obs_noise is not None:
@@ -838,11 +837,14 @@ class PerturbedPlant:
 
     _MEASUREMENTS = ("q", "dq", "tau", "force")
 
-    def set_observation_layout(self, layout: Sequence[tuple[str, int]]) -> None:
+    def set_observation_layout(self, layout: Sequence[tuple[str, int]],
+                               extra_columns: dict[str, Sequence[int]] | None = None) -> None:
         """Declare the flat observation layout, ``(key, size)`` in order, for
         :meth:`observation` and :attr:`observation_noise`: keys ``"q"``, ``"dq"``, ``"tau"``,
         ``"force"`` are the noisy measurements (their first ``size`` components), any other key
-        is noise-free (given to :meth:`observation`)."""
+        is noise-free: its components are the values at the positions ``extra_columns[key]``
+        of the ``extra`` values given to :meth:`observation` and :meth:`step` (None: the
+        noise-free entries' values concatenated in layout order)."""
         self._obs_layout = tuple((str(k), int(n)) for k, n in layout)
         kind: list[int] = []
         index: list[int] = []
@@ -855,9 +857,15 @@ class PerturbedPlant:
                 kind += [self._MEASUREMENTS.index(key)] * n
                 index += range(n)
             else:
+                columns = (range(n_extra, n_extra + n) if extra_columns is None
+                           else [int(c) for c in extra_columns[key]])
+                if len(columns) != n:
+                    raise ValueError(f"observation entry {key!r} has {n} components, got the "
+                                     f"columns {list(columns)}")
                 kind += [len(self._MEASUREMENTS)] * n
-                index += range(n_extra, n_extra + n)
-                n_extra += n
+                index += columns
+                n_extra = max(n_extra, max(columns, default=-1) + 1)
+        self._extra_columns = None if extra_columns is None else dict(extra_columns)
         self._obs_kind = np.array(kind, dtype=np.int64)
         self._obs_index = np.array(index, dtype=np.int64)
         self._obs_extra = np.zeros(n_extra)
@@ -882,33 +890,35 @@ class PerturbedPlant:
         """The observation at the current instant in the layout of
         :meth:`set_observation_layout`, a fresh array (width,): the measurements q̂, dq̂, τ̂, λ̂
         (Eq. 30, 32, averaged over ``measurement_averaging`` cycles), and the noise-free
-        entries taken from ``extra`` (their values concatenated in layout order)."""
+        entries taken from ``extra`` (see :meth:`set_observation_layout`)."""
         if self._obs_noise is None:
             raise RuntimeError("PerturbedPlant.observation needs set_observation_layout and reset")
         self._obs_extra[:] = extra
         self._c_observe(self._c_address, self.cycle)
         return self._obs_out.copy()
 
-    def step(self, extra: Sequence[float], truth_address: int,
-             p_ref: tuple[float, float, float]) -> int:
-        """One env step in one C call (``fbmpc_env_step``): :attr:`action` (N·m, written by the
-        caller) checked and clipped into the command history, one control period, then
-        the env's ground truth (its ``fbmpc_truth`` at ``truth_address``, reference position
-        ``p_ref``, m) and the observation (noise-free entries ``extra``) at the new instant.
+    def step(self, action: np.ndarray, truth_address: int, reference: Sequence[float]) -> int:
+        """One env step in one C call (``fbmpc_env_step``): ``action`` ((nq,) float64, N·m)
+        checked and clipped into the command history, one control period, then the env's
+        ground truth (its ``fbmpc_truth`` at ``truth_address``) and the observation at the new
+        instant. ``reference`` is that instant's (time s, p̄ x, y, z m, λ̄ N, phase): p̄ goes to
+        the ground truth, the first values to the observation's noise-free entries (the
+        layout's ``extra_columns`` index them).
 
-        :return: 0, or ``-1 - i`` if ``action[i]`` is not finite (nothing changed); else
-            :attr:`codes` holds the clipped count, the truth status and the MuJoCo-error flag
-            (:meth:`error_message`); after an error the instant is not advanced.
+        :return: ``-1 - i`` if ``action[i]`` is not finite (nothing changed); else ``clipped +
+            256 * status + 65536 * error``: the clipped count, the truth status and whether
+            MuJoCo raised an error (:meth:`error_message`; the instant is then not advanced).
+            The same numbers are in :attr:`codes`.
+        :raises TypeError: if ``action`` is not a 1-D buffer of nq float64.
         """
         c = self.cycle
         cpp = self.cycles_per_period
         if c + cpp + 1 >= self._noise_end:
             self._ensure_noise(c + cpp + 1)
-        self._obs_extra[:] = extra
-        bad = self._c_step(truth_address, self._c_address, c, self._action_address, *p_ref)
-        if bad == 0 and not self.codes[2]:
+        code = self._c_step(truth_address, self._c_address, c, action, *reference)
+        if 0 <= code < 65536:
             self.cycle = c + cpp
-        return bad
+        return code
 
     def error_message(self) -> str:
         """The MuJoCo error of the last failed period in this thread."""

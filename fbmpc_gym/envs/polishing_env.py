@@ -6,7 +6,6 @@ from __future__ import annotations
 import ctypes
 import inspect
 import math
-import operator
 from typing import Any, Callable, NamedTuple, Sequence
 
 import gymnasium as gym
@@ -65,7 +64,9 @@ CYCLES_PER_STEP = int(round(CONTROL_DT / SIM_DT))
 CONTACT_THRESHOLD_N = 1e-3
 """Normal force above which the tool counts as in contact, N (the paper's γ)."""
 _REFERENCE_COLUMNS = {"time": (0,), "p_ref": (1, 2, 3), "force_ref": (4,), "phase": (5,)}
-"""Observation key -> its fields of :class:`~fbmpc_gym.envs.task.Reference`."""
+"""Observation key -> its fields of :class:`~fbmpc_gym.envs.task.Reference` (the plant's
+noise-free observation values are a Reference)."""
+_FLOAT64 = np.dtype(np.float64)
 _STATUS_REASONS = (None, "non_finite_state", "joint_limit")
 """Termination reason of each status code of ``fbmpc_truth_eval``."""
 
@@ -387,17 +388,14 @@ PLANT_PARAMETER_ROWS
         for key, size in self.observation_structure.items():
             self._obs_slices.append((key, slice(start, start + size)))
             start += size
-        self._plant.set_observation_layout(list(self.observation_structure.items()))
+        self._plant.set_observation_layout(list(self.observation_structure.items()),
+                                           _REFERENCE_COLUMNS)
+        self._action_shape = (nq,)
         s3, s8 = 3 + 3, 3 + 3 + 2
         self._reward_index = s8 + 2 * nq
         self._info_slices = (slice(0, 3), slice(3, s3), slice(s3, s8), slice(s8, s8 + nq),
                              slice(s8 + nq, s8 + 2 * nq),
                              slice(self._reward_index + 2, self._reward_index + 2 + nq))
-        # The noise-free observation entries of an instant, in layout order, from its Reference.
-        self._obs_extra = operator.itemgetter(*(
-            i for key in self.observation_structure if key in _REFERENCE_COLUMNS
-            for i in _REFERENCE_COLUMNS[key]
-        ))
         self._warn_ids = (
             int(mujoco.mjtWarning.mjWARN_BADQACC),
             int(mujoco.mjtWarning.mjWARN_BADQVEL),
@@ -523,10 +521,12 @@ PLANT_PARAMETER_ROWS
         :raises ValueError: for a wrong shape, a non-real dtype (bool, complex, ...) or
             non-finite values (out-of-range is clipped).
         """
-        self._check_action(action)  # into the plant's action buffer
+        if not (type(action) is np.ndarray and action.dtype is _FLOAT64
+                and action.shape == self._action_shape):
+            action = self._checked_action(action)
         cycle = self._plant.cycle + CYCLES_PER_STEP
         ref = self.task.reference_at(cycle, SIM_DT, CYCLES_PER_STEP)  # of the instant stepped to
-        clipped, status, simulation_error = self._advance(ref)
+        clipped, status, simulation_error = self._advance(action, ref)
         if simulation_error is not None:
             # MuJoCo gave up inside mj_step (e.g. its arena overflowed): the episode ends here,
             # as for a non-finite state, instead of the exception ending a long evaluation. The
@@ -660,8 +660,6 @@ PLANT_PARAMETER_ROWS
         N·m, world, summed over the pushes) and the pushed body (names joined by "+" when
         several), or None."""
         wrench = np.zeros(6)
-        if not self._push_rows:
-            return wrench, None
         c = cycle - 1
         bodies = []
         for row, push in zip(self._push_rows, self.disturbances):
@@ -671,9 +669,9 @@ PLANT_PARAMETER_ROWS
                     bodies.append(push.body)
         return wrench, "+".join(bodies) if bodies else None
 
-    def _check_action(self, action: Any) -> None:
-        """Write ``action`` into the plant's action buffer after checking its dtype and shape
-        (finiteness and clipping are the C step's)."""
+    def _checked_action(self, action: Any) -> np.ndarray:
+        """``action`` as a float64 (nq,) array (the plant's conversion buffer) after checking
+        its dtype and shape (finiteness and clipping are the C step's)."""
         nq = self._nq
         try:
             arr = np.asarray(action)
@@ -692,33 +690,37 @@ PLANT_PARAMETER_ROWS
                 f"action must have shape ({nq},) (one desired torque per joint, N·m), got shape "
                 f"{arr.shape}"
             )
-        self._plant.action[:] = arr
+        out = self._plant.action
+        out[:] = arr
+        return out
 
     def _reference(self) -> Reference:
         """The task references at the plant's instant."""
         return self.task.reference_at(self._plant.cycle, SIM_DT, CYCLES_PER_STEP)
 
-    def _advance(self, ref: Reference) -> tuple[int, int, str | None]:
-        """One control period with the plant's action, then the ground-truth numbers (into
-        ``_truth_out``) and the observation at the new instant, whose references are ``ref``.
+    def _advance(self, action: np.ndarray, ref: Reference) -> tuple[int, int, str | None]:
+        """One control period with ``action`` ((nq,) float64, N·m), then the ground-truth
+        numbers (into ``_truth_out``) and the observation at the new instant, whose references
+        are ``ref``.
 
         :return: (clipped action components, status of the ground truth, MuJoCo's error
             message if it gave up inside the period, else None).
         :raises ValueError: for a non-finite action component (nothing is changed).
         """
         plant = self._plant
-        bad = plant.step(self._obs_extra(ref), self._c_truth_address, ref.p_ref)
-        if bad:
-            raise ValueError(f"action must be finite, got {plant.action.tolist()} "
-                             f"(component {-1 - bad})")
-        clipped, status, failed = plant.codes.tolist()
-        return clipped, status, plant.error_message() if failed else None
+        code = plant.step(action, self._c_truth_address, ref)
+        if code < 0:
+            raise ValueError(f"action must be finite, got {action.tolist()} "
+                             f"(component {-1 - code})")
+        if code < 65536:
+            return code & 255, code >> 8, None
+        return code & 255, (code >> 8) & 255, plant.error_message()
 
     def _evaluate(self, ref: Reference) -> int:
         """The ground-truth numbers (into ``_truth_out``) and the observation of the plant's
         current instant, whose references are ``ref``; returns the ground truth's status."""
         plant = self._plant
-        plant.observation(self._obs_extra(ref))
+        plant.observation(ref)
         return self._c_truth(self._c_truth_address, plant._c_address, plant.cycle,
                              *ref.p_ref)
 
@@ -761,7 +763,10 @@ PLANT_PARAMETER_ROWS
         and desired torque (laid out by ``_info_slices``); ``fn`` the normal force (N), ``ref``
         the references of the instant."""
         s_f, s_p, s_e, s_a, s_d, s_v = self._info_slices
-        wrench, body = self._push_info(self._plant.cycle)
+        if self._push_rows:
+            wrench, body = self._push_info(self._plant.cycle)
+        else:
+            wrench, body = np.zeros(6), None
         return {
             "contact_force": arr[s_f],
             "contact_force_normal": fn,
