@@ -8,7 +8,10 @@
  *                            plan state (τ̂ + d̂ for the torque-feedback state);
  *   fbmpc_presolve_predict   the plan state predicted over the command delay δ with the
  *                            formulation's compiled model and the commands in flight;
- *   fbmpc_presolve           both, as the agent calls them;
+ *   fbmpc_presolve           both, as the agent calls them (from Python: the module function
+ *                            step, which also takes the step's inputs as Python objects);
+ *   fbmpc_presolve_send      after the solve: the command to send (− d̂, clipped), recorded
+ *                            among the commands in flight (from Python: send);
  *   fbmpc_estimate, fbmpc_observe   the estimator's and the observer's update alone.
  *
  * The equations are in the docstrings of fbmpc_gym/agents/estimation.py (StateEstimator,
@@ -22,7 +25,10 @@
  * multiply-add, no reassociation, every expression rounded as numpy rounds it. The matrix-
  * vector products sum each row in column order; the estimator's matrices have at most two
  * non-zeros per row, for which every summation order (numpy's BLAS included) gives the same
- * double. The module has no Python functions; estimation.py loads the file with ctypes.
+ * double. presolve.py loads the same file with ctypes for the set-up and the one-off calls;
+ * the two per-step calls are the module's Python functions step and send (below), which take
+ * the step's inputs as Python objects: no ctypes argument conversion, no struct field set and
+ * no array copy in Python per step.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -32,6 +38,7 @@
 #include <stdint.h>
 
 #include "_layout.h"
+#include "_pyargs.h"
 
 /* A CasADi-generated function: int f(const double** arg, double** res, casadi_int* iw,
  * double* w, int mem). */
@@ -45,8 +52,8 @@ typedef int (*casadi_fn)(const double **arg, double **res, int64_t *iw, double *
     X(const double *, p, gain_a)   /* (nx, nx) A of the estimate's update interval */          \
     X(const double *, p, gain_b)   /* (nx, nx) B */                                            \
     X(int64_t, i, passthrough)     /* 1: the estimate is the measurement */                    \
-    X(const double *, p, measured) /* (nx,) x̂ */                                              \
-    X(const double *, p, previous) /* (nx,) previous estimate (used if has_previous) */        \
+    X(double *, p, measured)       /* (nx,) x̂ */                                              \
+    X(double *, p, previous)       /* (nx,) previous estimate (used if has_previous) */        \
     X(int64_t, i, has_previous)                                                                \
     X(double, d, dt)               /* s since the previous estimate (if has_previous) */       \
     X(double, d, t)                /* s, the time of the measurement */                        \
@@ -57,7 +64,7 @@ typedef int (*casadi_fn)(const double **arg, double **res, int64_t *iw, double *
     X(double, d, observer_period)  /* s, the residual model's step */                          \
     X(double, d, observer_gain)    /* β */                                                     \
     X(const double *, p, observer_limit) /* (nq,) |d̂| bound, N·m */                           \
-    X(const double *, p, disturbance_previous) /* (nq,) (used if has_disturbance) */           \
+    X(double *, p, disturbance_previous) /* (nq,) (used if has_disturbance) */                 \
     X(int64_t, i, has_disturbance)                                                             \
     X(double, d, contact_previous) /* 1.0: the model's contact is active over [t − dt, t) */   \
     X(double *, p, disturbance)    /* (nq,) out: d̂, N·m */                                    \
@@ -71,10 +78,18 @@ typedef int (*casadi_fn)(const double **arg, double **res, int64_t *iw, double *
     X(double *, p, residual_contact) /* (1,) */                                                \
     X(double *, p, residual_dq)    /* (nq,) */                                                 \
     X(const double *, p, residual_out) /* (nq,) */                                             \
-    /* the commands in flight, oldest first (sent_count of them) */                            \
-    X(const double *, p, sent_times) /* (capacity,) s */                                       \
-    X(const double *, p, sent_commands) /* (capacity, nq) N·m */                               \
+    /* the commands in flight, oldest first: the arrays of a presolve.SentCommands */          \
+    X(double *, p, sent_times_base) /* (sent_rows,) s */                                       \
+    X(double *, p, sent_commands_base) /* (sent_rows, nq) N·m */                               \
+    X(int64_t *, p, sent_window)   /* (2,) first row in use, rows in use; NULL: none */        \
+    X(int64_t, i, sent_capacity)   /* most rows in use */                                      \
+    X(int64_t, i, sent_rows)                                                                   \
+    X(const double *, p, sent_times) /* the window's first row (set from sent_window) */       \
+    X(const double *, p, sent_commands)                                                        \
     X(int64_t, i, sent_count)                                                                  \
+    /* the command to send (fbmpc_presolve_send) */                                            \
+    X(const double *, p, torque_limits) /* (nq,) N·m */                                       \
+    X(double *, p, command)        /* (nq,) out */                                             \
     X(double, d, delay)            /* δ, s */                                                  \
     /* delay predictor (predictor_on = 0: none) */                                             \
     X(int64_t, i, predictor_on)                                                                \
@@ -149,6 +164,41 @@ static int all_finite(const double *x, int64_t n) {
     return 1;
 }
 
+/* The window of the commands in flight from sent_window. */
+static void bind_window(fbmpc_presolve_state *s) {
+    if (s->sent_window == NULL) {
+        s->sent_count = 0;
+        return;
+    }
+    s->sent_times = s->sent_times_base + s->sent_window[0];
+    s->sent_commands = s->sent_commands_base + s->sent_window[0] * s->nq;
+    s->sent_count = s->sent_window[1];
+}
+
+/* Append (t, command) to the commands in flight: the oldest is dropped when capacity are in
+ * use, and the window moves to the arrays' first row when it reaches their end. */
+void fbmpc_sent_append(double *times, double *commands, int64_t *window, int64_t capacity,
+                       int64_t rows, int64_t nq, double t, const double *command) {
+    int64_t start = window[0], count = window[1];
+    if (count == capacity) {
+        ++start;
+        --count;
+    }
+    int64_t end = start + count;
+    if (end == rows) {
+        for (int64_t k = 0; k < count; ++k) {
+            times[k] = times[start + k];
+            for (int64_t j = 0; j < nq; ++j) commands[k * nq + j] = commands[(start + k) * nq + j];
+        }
+        start = 0;
+        end = count;
+    }
+    times[end] = t;
+    for (int64_t j = 0; j < nq; ++j) commands[end * nq + j] = command[j];
+    window[0] = start;
+    window[1] = count + 1;
+}
+
 /* The command acting at time tau: the last one sent by tau (entries in time order), or NULL. */
 static const double *acting_at(const fbmpc_presolve_state *s, double tau) {
     const double *acting = NULL;
@@ -161,6 +211,7 @@ static const double *acting_at(const fbmpc_presolve_state *s, double tau) {
 
 int64_t fbmpc_presolve_estimate(fbmpc_presolve_state *s) {
     const int64_t nq = s->nq, nx = s->nx;
+    bind_window(s);
     if (!all_finite(s->measured, nx)) return FBMPC_PRESOLVE_NOT_FINITE;
     if (s->has_previous && !s->passthrough)
         fbmpc_estimate(nx, s->gain_a, s->gain_b, s->previous, s->measured, s->estimate);
@@ -198,6 +249,7 @@ int64_t fbmpc_presolve_estimate(fbmpc_presolve_state *s) {
 int64_t fbmpc_presolve_predict(fbmpc_presolve_state *s) {
     const int64_t nq = s->nq, nx = s->nx;
     if (!s->predictor_on) return FBMPC_PRESOLVE_OK;
+    bind_window(s);
     /* the last command sent by the middle of sub-step j acts during it */
     const double *active = NULL;
     int64_t next = 0;
@@ -232,10 +284,100 @@ int64_t fbmpc_presolve(fbmpc_presolve_state *s) {
     return fbmpc_presolve_predict(s);
 }
 
+/* The command to send from the command rule's torque u (nq,) N·m: u − d̂ (the plan's torque is
+ * what acts: command + d̂) if subtract_disturbance, clipped to ±torque_limits as numpy's
+ * maximum then minimum do, into command; with record, appended at time t to the commands in
+ * flight. */
+void fbmpc_presolve_send(fbmpc_presolve_state *s, double t, const char *u, int64_t stride,
+                         int64_t subtract_disturbance, int64_t record) {
+    const int64_t nq = s->nq;
+    for (int64_t k = 0; k < nq; ++k) {
+        double v = *(const double *)(u + k * stride);
+        if (subtract_disturbance) v = v - s->disturbance[k];
+        const double lo = -s->torque_limits[k], hi = s->torque_limits[k];
+        v = (v >= lo || isnan(v)) ? v : lo;
+        v = (v <= hi || isnan(v)) ? v : hi;
+        s->command[k] = v;
+    }
+    if (record && s->sent_window != NULL)
+        fbmpc_sent_append(s->sent_times_base, s->sent_commands_base, s->sent_window,
+                          s->sent_capacity, s->sent_rows, nq, t, s->command);
+}
+
+/* The n float64 of a 1-D buffer (strided or not) into out; -1 with a TypeError otherwise. */
+static int read_vector(PyObject *obj, double *out, int64_t n, const char *name) {
+    Py_buffer view;
+    if (fbmpc_float64_vector(obj, n, name, &view) != 0) return -1;
+    const char *buf = view.buf;
+    for (int64_t k = 0; k < n; ++k) out[k] = *(const double *)(buf + k * view.strides[0]);
+    PyBuffer_Release(&view);
+    return 0;
+}
+
+/* Python: step(state_address, t, measured, previous, dt, disturbance, contact_previous,
+ * contact_now) -> the status of fbmpc_presolve. The step's inputs, copied into the state and
+ * its buffers: the time t (s); the measurement x̂ (nx float64); the previous estimate (nx
+ * float64) and dt (s) since it, or None and None at an episode's start; the previous d̂ (nq
+ * float64) or None; the contact flags (1.0 or 0.0) of [t − dt, t) and of t. The commands in
+ * flight are those of the bound SentCommands. The GIL is released around the arithmetic, as
+ * ctypes does. */
+static PyObject *py_step(PyObject *module, PyObject *const *args, Py_ssize_t nargs) {
+    (void)module;
+    if (fbmpc_check_nargs("step", nargs, 8) != 0) return NULL;
+    fbmpc_presolve_state *s = PyLong_AsVoidPtr(args[0]);
+    if (s == NULL) return NULL;
+    s->t = PyFloat_AsDouble(args[1]);
+    if (read_vector(args[2], s->measured, s->nx, "presolve step: measured") != 0) return NULL;
+    s->has_previous = args[3] != Py_None;
+    if (s->has_previous) {
+        if (read_vector(args[3], s->previous, s->nx, "presolve step: previous") != 0) return NULL;
+        s->dt = PyFloat_AsDouble(args[4]);
+    }
+    if (s->observer_on) {
+        s->has_disturbance = s->has_previous && args[5] != Py_None;
+        if (s->has_disturbance) {
+            if (read_vector(args[5], s->disturbance_previous, s->nq, "presolve step: disturbance") != 0)
+                return NULL;
+            s->contact_previous = PyFloat_AsDouble(args[6]);
+        }
+    }
+    if (s->predictor_on) s->contact_now = PyFloat_AsDouble(args[7]);
+    if (PyErr_Occurred()) return NULL;
+    int64_t status;
+    Py_BEGIN_ALLOW_THREADS
+    status = fbmpc_presolve(s);
+    Py_END_ALLOW_THREADS
+    return PyLong_FromLongLong(status);
+}
+
+/* Python: send(state_address, t, u, subtract_disturbance, record) -> None: fbmpc_presolve_send
+ * with the command rule's torque u (nq float64, any 1-D buffer). */
+static PyObject *py_send(PyObject *module, PyObject *const *args, Py_ssize_t nargs) {
+    (void)module;
+    if (fbmpc_check_nargs("send", nargs, 5) != 0) return NULL;
+    fbmpc_presolve_state *s = PyLong_AsVoidPtr(args[0]);
+    if (s == NULL) return NULL;
+    const double t = PyFloat_AsDouble(args[1]);
+    const int subtract = PyObject_IsTrue(args[3]), record = PyObject_IsTrue(args[4]);
+    if (PyErr_Occurred()) return NULL;
+    Py_buffer view;
+    if (fbmpc_float64_vector(args[2], s->nq, "send: the torque", &view) != 0) return NULL;
+    fbmpc_presolve_send(s, t, view.buf, view.strides[0], subtract, record);
+    PyBuffer_Release(&view);
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef presolve_methods[] = {
+    {"step", (PyCFunction)(void (*)(void))py_step, METH_FASTCALL,
+     "One pre-solve step (see fbmpc_presolve in _presolve.c): its status."},
+    {"send", (PyCFunction)(void (*)(void))py_send, METH_FASTCALL,
+     "The command to send (see fbmpc_presolve_send in _presolve.c), into the state's buffer."},
+    {NULL, NULL, 0, NULL}};
+
 static struct PyModuleDef presolve_module = {
     PyModuleDef_HEAD_INIT, "_presolve",
-    "The MPC agents' pre-solve stage (C, loaded with ctypes by fbmpc_gym.agents.estimation).",
-    -1, NULL,
+    "The MPC agents' pre-solve stage in C (fbmpc_gym.agents.presolve calls it).",
+    -1, presolve_methods,
 };
 
 PyMODINIT_FUNC PyInit__presolve(void) { return PyModule_Create(&presolve_module); }

@@ -241,6 +241,7 @@ class _Estimate(NamedTuple):
 
 _JOINT_KEYS = frozenset(("q", "dq", "tau"))
 """Observation entries with one value per joint."""
+_FLOAT64 = np.dtype(np.float64)
 
 
 def _rebuild_agent(cls: type, init_args: dict[str, Any], memory: dict[str, Any]) -> "MPCAgent":
@@ -362,9 +363,10 @@ class MPCAgent(BatchedPolicy):
         self.pin_model = robot.pinocchio_model()
         self._pin_data = self.pin_model.createData()
         self.nq = self.pin_model.nq
+        self._row_shapes = tuple((key, (self.nq,) if key in _JOINT_KEYS else None)
+                                 for key in self.observation_keys)
         limits = robot.torque_limits if torque_limits is None else np.asarray(torque_limits, float)
         self.torque_limits = limits
-        self._torque_lower = -limits
         symbolic = SymbolicRobot(self.pin_model, "contact")
         self.dynamics = self._make_dynamics(symbolic, self.node_dt)
         self.stage_model = PolishingStageModel(self.dynamics)
@@ -429,7 +431,7 @@ class MPCAgent(BatchedPolicy):
             residual=None if residual is None else residual.bound,
             predictor=None if self._predictor is None else self._predictor.bound,
             substep_offsets=np.zeros(0) if self._predictor is None else self._predictor.offsets,
-            delay=self.delay_compensation, task=task,
+            delay=self.delay_compensation, task=task, torque_limits=limits,
         )
         self.solver_stats: SolverStats | None = None
         """Statistics of the latest solve (status, iterations, KKT residual, solve time)."""
@@ -656,23 +658,24 @@ class MPCAgent(BatchedPolicy):
         of float64 arrays of the documented shapes, no ``episode_start``) goes straight to the
         controller, without the batch's conversions."""
         if episode_start is None and type(observation) is dict:
-            joint_shape = (self.nq,)
-            for key in self.observation_keys:
+            for key, shape in self._row_shapes:
                 value = observation.get(key)
-                if type(value) is not np.ndarray or value.dtype != np.float64 or value.ndim != 1 or (
-                    key in _JOINT_KEYS and value.shape != joint_shape
+                # ``is`` on the dtype: the common array's; any other float64 takes the batch path
+                if type(value) is not np.ndarray or value.dtype is not _FLOAT64 or value.ndim != 1 or (
+                    shape is not None and value.shape != shape
                 ):
                     break
             else:
-                return self._act_row(observation, 0).copy(), state
+                return self._act_row(observation, 0), state  # a new array
         return super().predict(observation, state, episode_start, deterministic)
 
     def _act(self, obs: Mapping[str, np.ndarray], i: int) -> np.ndarray:
         return self._act_row({key: obs[key][i] for key in self.observation_keys}, i)
 
     def _act_row(self, row: Mapping[str, np.ndarray], i: int) -> np.ndarray:
-        """The command (nq,) N·m for env ``i`` from its observation entries ``row`` (1-D)."""
-        t = float(row["time"][0])
+        """The command (nq,) N·m, a new array, for env ``i`` from its observation entries
+        ``row`` (1-D)."""
+        t = row["time"].item(0)
         measured = self._state_from_observation(row)
         last = self._last_time.get(i)
         repeated = False
@@ -686,18 +689,21 @@ class MPCAgent(BatchedPolicy):
                 else:
                     repeated = True  # the same observation again: plan again, do not advance
         self._last_time[i] = t
-        command = self._plan(row, i, t, measured, repeated)
+        torque, subtract_disturbance = self._plan(row, i, t, measured, repeated)
+        sent = None
         if self._records_sent:
             sent = self._sent.get(i)
             if sent is None:
                 sent = self._sent[i] = SentCommands(self._sent_capacity, self.nq)
             if repeated and sent and sent[-1][0] == t:
                 sent.pop()  # the command sent at t is replaced, not sent twice
-            sent.append((t, command))
-        return command
+        # − d̂ if the plan's, clipped to the torque limits, recorded among the commands in flight
+        return self._presolve.send(t, torque, subtract_disturbance, sent)
 
     def _plan(self, row: Mapping[str, np.ndarray], i: int, t: float, measured: np.ndarray,
-              repeated: bool) -> np.ndarray:
+              repeated: bool) -> tuple[np.ndarray, bool]:
+        """The torque to send before the clip (N·m, (nq,)), and whether it is the plan's, from
+        which the disturbance estimate is still to be subtracted (else a fallback's)."""
         self.solve_count += 1
         warm = self._warm.get(i)
         memory = self._estimates.get(i)
@@ -708,12 +714,11 @@ class MPCAgent(BatchedPolicy):
         else:
             previous = dt = disturbance = None
         stage = self._presolve
-        stage.measured[:] = measured
-        if stage.run(t, previous, dt, disturbance, self._sent.get(i),
+        if stage.run(t, measured, previous, dt, disturbance, self._sent.get(i),
                      self.gravity_compensation) == stage.not_finite:
             self.failure_count += 1
             self.solver_stats = None  # no solve at this step
-            return self._fallback(row, i, warm)
+            return self._fallback(row, i, warm), False
         estimate = stage.estimate.copy()
         new_disturbance = stage.disturbance.copy() if stage.observer_on else None
         self._estimates[i] = _Estimate(t, estimate, measured, previous, dt, new_disturbance,
@@ -737,35 +742,28 @@ class MPCAgent(BatchedPolicy):
             # the solver keeps its last finite iterate, but a failed plan is not sent
             self.failure_count += 1
             self._solver_env = None
-            return self._fallback(row, i, warm)
+            return self._fallback(row, i, warm), False
         self._solver_env = i
         xs, us = solver.xs, solver.us  # copies, finite by the solver's contract
         self._warm[i] = (xs, us)
-        command = self._command(row, xs, us)
-        if new_disturbance is not None:
-            command = command - new_disturbance  # the plan's torque is what acts: command + d
-        return self._clip(command)
-
-    def _clip(self, torque: np.ndarray) -> np.ndarray:
-        """``torque`` (N·m) clipped to the torque limits, a new array."""
-        out = np.maximum(torque, self._torque_lower)
-        return np.minimum(out, self.torque_limits, out=out)
+        return self._command(row, xs, us), new_disturbance is not None
 
     def _initial_control(self, row: Mapping[str, np.ndarray]) -> np.ndarray:
         return self.gravity_compensation(row["q"])
 
     def _fallback(self, row, i, warm) -> np.ndarray:
-        """The shifted previous plan's first command, else gravity compensation."""
+        """The shifted previous plan's first command, else gravity compensation (N·m, before
+        the clip)."""
         if warm is not None:
             xs, us = shift_trajectory(*warm)
             self._warm[i] = (xs, us)
             command = self._command(row, xs, us)
             if np.all(np.isfinite(command)):
-                return self._clip(command)
+                return command
         q = row["q"]
         if not np.all(np.isfinite(q)):
             return np.zeros(self.nq)
-        return self._clip(self.gravity_compensation(q))
+        return self.gravity_compensation(q)
 
 
 def _bind(function: Any, name: str, options: SQPOptions, inputs: tuple[np.ndarray, ...],

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import importlib
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -46,6 +47,14 @@ EXTENSION_MISSING = missing_message(EXTENSION, "fbmpc_gym/agents/_presolve.c",
 class PresolveFunctions(NamedTuple):
     """The functions of ``_presolve.c`` and its struct mirror."""
 
+    step: Any
+    """The module function ``step(state address, t, measured, previous, dt, disturbance,
+    contact_previous, contact_now) -> status`` (see :meth:`PresolveStage.run`)."""
+    send: Any
+    """The module function ``send(state address, t, torque, subtract_disturbance, record)``
+    (see :meth:`PresolveStage.send`)."""
+    sent_append: Any
+    """``fbmpc_sent_append(times*, commands*, window*, capacity, rows, nq, t, command*)``."""
     presolve: Any
     """``fbmpc_presolve(state*) -> 0, NOT_FINITE or NEEDS_GRAVITY``."""
     predict: Any
@@ -80,13 +89,18 @@ def presolve_functions() -> PresolveFunctions:
     observe = lib.fbmpc_observe
     observe.argtypes = [integer, ctypes.c_double] + [pointer] * 4
     observe.restype = integer
+    sent_append = lib.fbmpc_sent_append
+    sent_append.argtypes = [pointer] * 3 + [integer] * 3 + [ctypes.c_double, pointer]
+    sent_append.restype = None
     codes = []
     for name in ("not_finite", "needs_gravity"):
         fn = getattr(lib, "fbmpc_presolve_code_" + name)
         fn.argtypes, fn.restype = [], integer
         codes.append(int(fn()))
-    return PresolveFunctions(functions["presolve"], functions["presolve_predict"], estimate,
-                             observe, c_struct(lib, "fbmpc_presolve_layout"), *codes)
+    module = importlib.import_module(EXTENSION)
+    return PresolveFunctions(module.step, module.send, sent_append, functions["presolve"],
+                             functions["presolve_predict"], estimate, observe,
+                             c_struct(lib, "fbmpc_presolve_layout"), *codes)
 
 
 def _float_array(value: Any, name: str, size: int) -> np.ndarray:
@@ -141,42 +155,50 @@ class SentCommands:
 
     ``len``, indexing (``sent[-1]`` is the newest pair; the command is a view), iteration,
     :meth:`append` and :meth:`pop` work as on a deque of pairs.
+
+    The pairs in use are rows ``window[0]`` to ``window[0] + window[1]`` of the arrays:
+    dropping the oldest moves the window on, and its rows move back to the front only when it
+    reaches the arrays' end (once every ``spare`` appends), so an append copies one row. The
+    C stage appends the agent's commands itself (:meth:`PresolveStage.send`).
     """
 
-    __slots__ = ("times", "commands", "count")
+    __slots__ = ("times", "commands", "window", "capacity")
 
-    def __init__(self, capacity: int, nq: int) -> None:
-        self.times = np.zeros(capacity)
-        """(capacity,) send times, s; the first :attr:`count` in use."""
-        self.commands = np.zeros((capacity, nq))
-        """(capacity, nq) commands, N·m."""
-        self.count = 0
+    def __init__(self, capacity: int, nq: int, spare: int = 64) -> None:
+        self.capacity = capacity
+        """Most pairs kept."""
+        self.times = np.zeros(capacity + spare)
+        """(capacity + spare,) send times, s; the window's rows in use."""
+        self.commands = np.zeros((capacity + spare, nq))
+        """(capacity + spare, nq) commands, N·m; the same rows."""
+        self.window = np.zeros(2, dtype=np.int64)
+        """(first row in use, rows in use)."""
 
     def __len__(self) -> int:
-        return self.count
+        return int(self.window[1])
 
     def __getitem__(self, k: int) -> tuple[float, np.ndarray]:
-        if not -self.count <= k < self.count:
+        start, count = self.window.tolist()
+        if not -count <= k < count:
             raise IndexError("SentCommands index out of range")
-        k %= self.count
-        return float(self.times[k]), self.commands[k]
+        row = start + k % count
+        return float(self.times[row]), self.commands[row]
 
     def __iter__(self):
-        return (self[k] for k in range(self.count))
+        return (self[k] for k in range(len(self)))
 
     def append(self, entry: tuple[float, np.ndarray]) -> None:
         """Record ``(time s, command N·m)``, sent after every recorded one."""
-        if self.count == len(self.times):
-            self.times[:-1] = self.times[1:]
-            self.commands[:-1] = self.commands[1:]
-            self.count -= 1
-        self.times[self.count], self.commands[self.count] = entry
-        self.count += 1
+        t, command = entry
+        command = _float_array(command, "command", self.commands.shape[1])
+        presolve_functions().sent_append(
+            self.times.ctypes.data, self.commands.ctypes.data, self.window.ctypes.data,
+            self.capacity, len(self.times), self.commands.shape[1], float(t), command.ctypes.data)
 
     def pop(self) -> tuple[float, np.ndarray]:
         """Forget the newest pair (a command replaced before it was sent), and return it."""
         entry = self[-1]
-        self.count -= 1
+        self.window[1] -= 1
         return entry
 
 
@@ -195,11 +217,14 @@ class PresolveStage:
     :param substep_offsets: t_j − t of each predictor sub-step's middle, s, (substeps,).
     :param delay: the command delay δ the agent compensates, s.
     :param task: the agent's task (its contact phase).
+    :param torque_limits: the agent's torque limits, N·m, (nq,): the clip of :meth:`send`.
     """
 
     def __init__(self, estimator: Any, *, torque_in_state: bool, observer: Any, residual: Any,
-                 predictor: Any, substep_offsets: np.ndarray, delay: float, task: Any) -> None:
+                 predictor: Any, substep_offsets: np.ndarray, delay: float, task: Any,
+                 torque_limits: np.ndarray) -> None:
         functions = presolve_functions()
+        self._step, self._send = functions.step, functions.send
         self._presolve, self._predict = functions.presolve, functions.predict
         self.not_finite, self.needs_gravity = functions.not_finite, functions.needs_gravity
         nq, nx = estimator.nq, estimator.nx
@@ -208,7 +233,7 @@ class PresolveStage:
         self.observer_on = observer is not None
         self.predictor_on = predictor is not None
         self.measured = np.zeros(nx)
-        """(nx,) the measurement x̂ the next :meth:`run` reads (fill it first)."""
+        """(nx,) the measurement x̂ of the last :meth:`run`."""
         self._previous = np.zeros(nx)
         self._disturbance_previous = np.zeros(nq)
         self.estimate = np.zeros(nx)
@@ -219,6 +244,9 @@ class PresolveStage:
         """(nq,) out: d̂, N·m (zeros without an observer)."""
         self.gravity = np.zeros(nq)
         """(nq,) the torque the predictor applies before the first command, N·m."""
+        self.command = np.zeros(nq)
+        """(nq,) out of :meth:`send`: the command to send, N·m."""
+        self._torque_limits = _float_array(torque_limits, "torque_limits", nq).copy()
         self._offsets = np.ascontiguousarray(substep_offsets, dtype=np.float64)
         # the struct holds the models' buffer addresses: the stage keeps the models alive
         self.residual_model = residual
@@ -235,7 +263,9 @@ class PresolveStage:
         s.delay = float(delay)
         self._bound_gains: Any = None
         self._bound_sent: SentCommands | None = None
-        s.sent_count = 0
+        s.sent_window = None
+        s.torque_limits = self._torque_limits.ctypes.data
+        s.command = self.command.ctypes.data
         s.observer_on = int(self.observer_on)
         if observer is not None:
             s.observer_period, s.observer_gain = observer.dt, observer.gain
@@ -264,10 +294,10 @@ class PresolveStage:
         self._gravity_address = self.gravity.ctypes.data
         self._address = ctypes.addressof(s)
 
-    def run(self, t: float, previous: np.ndarray | None, dt: float | None,
-            disturbance: np.ndarray | None, sent: SentCommands | None,
+    def run(self, t: float, measured: np.ndarray, previous: np.ndarray | None,
+            dt: float | None, disturbance: np.ndarray | None, sent: SentCommands | None,
             gravity: Any) -> int:
-        """One step from the measurement in :attr:`measured` taken at ``t`` (s).
+        """One step from the measurement ``measured`` (nx,) taken at ``t`` (s).
 
         :param previous: the previous estimate, or None (an episode's start).
         :param dt: s since ``previous`` (None with it).
@@ -278,35 +308,49 @@ class PresolveStage:
             :attr:`not_finite` (the measurement has a NaN or inf; nothing computed).
         """
         s = self.state
-        s.t = t
-        if previous is None:
-            s.has_previous = 0
-        else:
-            s.has_previous = 1
-            self._previous[:] = previous
-            s.dt = dt
+        contact_previous = 0.0
+        if previous is not None:
             gains = self.estimator.gains(dt)
             if gains is not self._bound_gains:
                 s.gain_a, s.gain_b = gains.A.ctypes.data, gains.B.ctypes.data
                 self._bound_gains = gains
-        if self.observer_on:
-            if disturbance is None or previous is None:
-                s.has_disturbance = 0
-            else:
-                s.has_disturbance = 1
-                self._disturbance_previous[:] = disturbance
-                s.contact_previous = 1.0 if self.task.in_contact_phase(t - dt) else 0.0
+            if self.observer_on and disturbance is not None:
+                contact_previous = 1.0 if self.task.in_contact_phase(t - dt) else 0.0
         if sent is not self._bound_sent:
-            if sent is not None:
-                s.sent_times, s.sent_commands = sent.times.ctypes.data, sent.commands.ctypes.data
-            self._bound_sent = sent
-        s.sent_count = 0 if sent is None else sent.count
-        if self.predictor_on:
-            s.contact_now = 1.0 if self.task.in_contact_phase(t) else 0.0
-        status = self._presolve(self._address)
+            self._bind_sent(sent)
+        contact_now = 1.0 if self.predictor_on and self.task.in_contact_phase(t) else 0.0
+        # one call: the inputs into the state, the estimate, d̂, the plan state, the prediction
+        status = self._step(self._address, t, measured, previous, dt, disturbance,
+                            contact_previous, contact_now)
         if status == self.needs_gravity:
             self.gravity[:] = gravity(self.estimate[: self.estimator.nq])
             s.gravity = self._gravity_address
             status = self._predict(self._address)
             s.gravity = None
         return status
+
+    def send(self, t: float, torque: np.ndarray, subtract_disturbance: bool,
+             sent: SentCommands | None) -> np.ndarray:
+        """The command to send at ``t`` (s) from the command rule's ``torque`` ((nq,) N·m):
+        ``torque`` − d̂ of the last :meth:`run` if ``subtract_disturbance`` (the plan's torque
+        is what acts: command + d̂), clipped to the torque limits; appended to ``sent`` unless
+        it is None.
+
+        :return: the command, N·m, a new array.
+        """
+        if sent is not self._bound_sent:
+            self._bind_sent(sent)
+        self._send(self._address, t, torque, subtract_disturbance, sent is not None)
+        return self.command.copy()
+
+    def _bind_sent(self, sent: SentCommands | None) -> None:
+        """Point the C state at the arrays of ``sent`` (None: no command in flight)."""
+        s = self.state
+        if sent is None:
+            s.sent_window = None
+        else:
+            s.sent_times_base = sent.times.ctypes.data
+            s.sent_commands_base = sent.commands.ctypes.data
+            s.sent_window = sent.window.ctypes.data
+            s.sent_capacity, s.sent_rows = sent.capacity, len(sent.times)
+        self._bound_sent = sent

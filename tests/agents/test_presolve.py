@@ -67,16 +67,49 @@ def test_sent_commands_keep_the_newest_in_time_order_and_pickle():
         sent[2]
 
 
+def test_sent_commands_move_their_window_back_to_the_front_and_keep_the_order():
+    sent = SentCommands(3, 2, spare=4)
+    for k in range(20):  # the window reaches the arrays' end every few appends
+        sent.append((0.002 * k, np.array([k, 2 * k], dtype=float)))
+        kept = list(range(max(0, k - 2), k + 1))
+        assert [t for t, _ in sent] == [0.002 * j for j in kept]
+        assert [c.tolist() for _, c in sent] == [[j, 2 * j] for j in kept]
+        assert 0 <= sent.window[0] and sent.window.sum() <= len(sent.times)
+
+
+def test_send_subtracts_the_disturbance_and_clips_as_numpy_and_records():
+    env = gym.make(ENV_ID, state_variant="classical", tilt_deg=0.0)
+    agent = ClassicalMPC(env)
+    env.close()
+    stage, limits = agent._presolve, agent.torque_limits
+    rng = np.random.default_rng(3)
+    sent = SentCommands(agent._sent_capacity, agent.nq)
+    for k in range(200):
+        stage.disturbance[:] = rng.normal(size=agent.nq) * 5.0
+        torque = rng.normal(size=agent.nq) * limits * rng.choice([0.5, 2.0])
+        subtract = bool(k % 2)
+        command = stage.send(0.002 * k, torque, subtract, sent)
+        expected = np.minimum(np.maximum(torque - stage.disturbance if subtract else torque,
+                                         -limits), limits)
+        np.testing.assert_array_equal(command, expected)
+        assert sent[-1][0] == 0.002 * k and sent[-1][1].tolist() == expected.tolist()
+        command[:] = 0.0  # the caller's array: the record stays
+        assert sent[-1][1].tolist() == expected.tolist()
+    assert len(sent) == agent._sent_capacity
+    stage.send(1.0, torque, False, None)  # not recorded
+    assert sent[-1][0] == 0.002 * 199
+
+
 def _checked(agent, calls):
     """Wrap ``agent``'s stage so that every step is compared with the oracle; counts the
     steps that predicted and those that observed in ``calls``."""
     stage = agent._presolve
     run = stage.run
 
-    def checked(t, previous, dt, disturbance, sent, gravity):
-        measured = stage.measured.copy()
+    def checked(t, measured, previous, dt, disturbance, sent, gravity):
+        measured = measured.copy()
         sent_pairs = [(s, c.copy()) for s, c in sent] if sent is not None else None
-        status = run(t, previous, dt, disturbance, sent, gravity)
+        status = run(t, measured, previous, dt, disturbance, sent, gravity)
         expected = presolve_oracle.presolve(agent, t, measured, previous, dt, disturbance, sent_pairs)
         if expected is None:
             assert status == stage.not_finite
