@@ -7,7 +7,7 @@ formulation's agent through ``gym.make``, and every step is split into
 * **solve**: the wall time of ``GaussNewtonSQP.solve`` (``SolverStats.solve_time_s``);
 * **agent overhead**: the rest of ``agent.predict`` (observation handling, the pre-solve
   stage's one C call (estimator, disturbance observer, delay predictor), node parameters and
-  reference, command rule, clipping);
+  reference, command rule, and the C call that subtracts d̂, clips and records the command);
 * **env.step**: the wall time of ``env.step`` (through the ``gym.make`` wrappers).
 
 All figures are medians and means over the episode in microseconds, printed with their ratio
@@ -18,11 +18,16 @@ timer, which adds about one empty call each) to show where the overhead goes, an
 ``env.step`` into its one C call (``fbmpc_env_step``: the plant period with its 4 ``mj_step``,
 the ground truth with the contact force, the observation) and the Python around it.
 
+The same pass then replays the episode's actions on a fresh env (same seed: the same states)
+without the agent in between, and compares per step in contact (t >= the approach's end) the
+C call and ``env.step`` in the loop with the same calls warm, and with 4 ``mj_step`` from
+copies of those states: what the solve's eviction of the plant's code and data costs.
+
 After the episode, the pre-solve stage is also timed alone, in a tight loop with warm caches
 (its whole call, its C call and the compiled models inside): the in-loop stage time minus this
 is what the solve's and the env step's eviction of its code and data costs.
 
-Goal: agent overhead <= 30 us per step (median). On a shared machine, run ``--repeat 3`` and
+Goals: agent overhead <= 30 us and env.step <= 40 us per step (median). On a shared machine, run ``--repeat 3`` and
 read the range (the summary gives each figure's median over the episode, min-max over repeats).
 
 Usage::
@@ -41,6 +46,7 @@ import numpy as np
 
 FORMULATIONS = ("classical", "torque", "force")
 OVERHEAD_GOAL_US = 30.0
+ENV_STEP_GOAL_US = 40.0
 
 
 def _agent_class(formulation: str):
@@ -86,15 +92,20 @@ def baselines(env, repeats: int = 20000) -> dict[str, float]:
             "mj_steps_per_env_step": CYCLES_PER_STEP}
 
 
-def _wrap(owner: Any, name: str, totals: dict[str, float], label: str) -> None:
-    """Shadow ``owner.name`` by a timed wrapper accumulating into ``totals[label]``."""
+def _wrap(owner: Any, name: str, totals: dict[str, float], label: str,
+          samples: list[float] | None = None) -> None:
+    """Shadow ``owner.name`` by a timed wrapper accumulating into ``totals[label]`` (and
+    appending each call's seconds to ``samples``)."""
     inner: Callable = getattr(owner, name)
     clock = time.perf_counter
 
     def timed(*args, **kwargs):
         t0 = clock()
         out = inner(*args, **kwargs)
-        totals[label] += clock() - t0
+        elapsed = clock() - t0
+        totals[label] += elapsed
+        if samples is not None:
+            samples.append(elapsed)
         return out
 
     setattr(owner, name, timed)
@@ -108,7 +119,7 @@ _STAGES = (
     ("presolve", "run", "pre-solve stage (C: estimator, observer, predictor)"),
     ("agent", "solve_parameters", "node parameters + reference"),
     ("agent", "_command", "command rule"),
-    ("agent", "_clip", "clip"),
+    ("presolve", "send", "send (C: - d, clip, record)"),
     ("plant", "_c_step", _ENV_C),
 )
 
@@ -118,19 +129,21 @@ def run(formulation: str, steps: int, preset: str, tilt: float, seed: int, instr
     env = _make_env(formulation, preset, tilt)
     agent = _agent_class(formulation)(env)
     stage_totals: dict[str, float] = {}
+    c_samples: list[float] = []
     if instrument:
         owners = {"agent": agent, "presolve": agent._presolve, "plant": env.unwrapped._plant}
         for where, name, label in _STAGES:
             owner = owners[where]
             if owner is not None and hasattr(owner, name):
                 stage_totals[label] = 0.0
-                _wrap(owner, name, stage_totals, label)
+                _wrap(owner, name, stage_totals, label, c_samples if label == _ENV_C else None)
     obs, _ = env.reset(seed=seed)
     agent.reset()
     clock = time.perf_counter
     predict_s = np.zeros(steps)
     solve_s = np.zeros(steps)
     env_s = np.zeros(steps)
+    actions = np.zeros((steps, env.unwrapped.robot.nq))
     done = 0
     for k in range(steps):
         t0 = clock()
@@ -142,17 +155,66 @@ def run(formulation: str, steps: int, preset: str, tilt: float, seed: int, instr
         predict_s[k] = t1 - t0
         solve_s[k] = stats.solve_time_s if stats is not None else 0.0
         env_s[k] = t2 - t1
+        actions[k] = action
         done = k + 1
         if terminated or truncated:
             break
     alone = _stage_alone(agent) if not instrument else {}
+    contact_from = int(round(env.unwrapped.task.approach_end / env.unwrapped.dt))
     env.close()
     predict_s, solve_s, env_s = predict_s[:done], solve_s[:done], env_s[:done]
-    return {
+    result = {
         "formulation": formulation, "steps": done, "failures": agent.failure_count,
         "predict_s": predict_s, "solve_s": solve_s, "overhead_s": predict_s - solve_s, "env_s": env_s,
         "stages_s": {label: total / done for label, total in stage_totals.items()},
         "alone_s": alone,
+    }
+    if instrument and len(c_samples) == done:
+        result["replay"] = _replay(formulation, preset, tilt, seed, actions[:done], contact_from,
+                                   np.array(c_samples), env_s)
+    return result
+
+
+def _replay(formulation: str, preset: str, tilt: float, seed: int, actions: np.ndarray,
+            contact_from: int, c_loop_s: np.ndarray, env_loop_s: np.ndarray) -> dict[str, float]:
+    """Median seconds per step in contact (steps >= ``contact_from``) of the env's C call and
+    of ``env.step``: in the closed loop (``c_loop_s``, ``env_loop_s``), replayed warm (the same
+    actions on a fresh env of the same seed, nothing in between), and of 4 ``mj_step`` from
+    copies of the replayed states."""
+    import mujoco
+
+    env = _make_env(formulation, preset, tilt)
+    raw = env.unwrapped
+    totals = {_ENV_C: 0.0}
+    c_warm: list[float] = []
+    _wrap(raw._plant, "_c_step", totals, _ENV_C, c_warm)
+    env.reset(seed=seed)
+    scratch = mujoco.MjData(raw.model)
+    clock = time.perf_counter
+    env_warm = np.zeros(len(actions))
+    physics = []
+    for k, action in enumerate(actions):
+        t0 = clock()
+        env.step(action)
+        env_warm[k] = clock() - t0
+        if k >= contact_from:
+            mujoco.mj_copyData(scratch, raw.model, raw.data)
+            t0 = clock()
+            for _ in range(raw._plant.cycles_per_period):
+                mujoco.mj_step(raw.model, scratch)
+            physics.append(clock() - t0)
+    env.close()
+    c_warm_s = np.array(c_warm)
+    if len(actions) <= contact_from or len(c_warm_s) != len(actions):
+        return {}
+    window = slice(contact_from, len(actions))
+    return {
+        "steps in contact": len(actions) - contact_from,
+        "C call in the loop": float(np.median(c_loop_s[window])),
+        "C call replayed warm": float(np.median(c_warm_s[window])),
+        "4 mj_step from the same states": float(np.median(physics)),
+        "env.step in the loop": float(np.median(env_loop_s[window])),
+        "env.step replayed warm": float(np.median(env_warm[window])),
     }
 
 
@@ -165,7 +227,8 @@ def _stage_alone(agent, repeats: int = 5000) -> dict[str, float]:
     if memory is None:
         return {}
     t = memory.time + agent.control_dt
-    calls = {"PresolveStage.run": lambda: stage.run(t, memory.estimate, agent.control_dt,
+    measured = memory.measured
+    calls = {"PresolveStage.run": lambda: stage.run(t, measured, memory.estimate, agent.control_dt,
                                                     memory.disturbance, sent, agent.gravity_compensation),
              "  its C call": lambda: stage._presolve(stage._address)}
     residual, predictor = stage.residual_model, stage.predictor_model
@@ -203,7 +266,10 @@ def print_result(result: dict, base: dict[str, float]) -> None:
     overhead = float(np.median(result["overhead_s"]))
     ratio = overhead / float(np.median(result["solve_s"]))
     verdict = "ok" if 1e6 * overhead <= OVERHEAD_GOAL_US else "ABOVE GOAL"
-    print(f"  overhead / solve = {ratio:.2f}; overhead goal <= {OVERHEAD_GOAL_US:.0f} us: {verdict}")
+    env_step = float(np.median(result["env_s"]))
+    env_verdict = "ok" if 1e6 * env_step <= ENV_STEP_GOAL_US else "ABOVE GOAL"
+    print(f"  overhead / solve = {ratio:.2f}; overhead goal <= {OVERHEAD_GOAL_US:.0f} us: {verdict}; "
+          f"env.step goal <= {ENV_STEP_GOAL_US:.0f} us: {env_verdict}")
 
 
 def print_stages(result: dict) -> None:
@@ -220,6 +286,16 @@ def print_stages(result: dict) -> None:
     if env_c is not None:
         print(f"    {'  C call (fbmpc_env_step)':30s} {_us(env_c)}")
         print(f"    {'  Python and wrappers':30s} {_us(env_s - env_c)}")
+    replay = result.get("replay")
+    if replay:
+        print(f"  {result['formulation']} env step in contact ({replay['steps in contact']} steps, "
+              "median us per step):")
+        for label, seconds in replay.items():
+            if label != "steps in contact":
+                print(f"    {label:30s} {_us(seconds)}")
+        python_loop = replay["env.step in the loop"] - replay["C call in the loop"]
+        python_warm = replay["env.step replayed warm"] - replay["C call replayed warm"]
+        print(f"    {'Python and wrappers, loop/warm':30s} {_us(python_loop)} {_us(python_warm).strip()}")
 
 
 def main(argv: list[str] | None = None) -> int:
