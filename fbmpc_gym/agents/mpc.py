@@ -901,12 +901,12 @@ class TorqueFeedbackMPC(MPCAgent):
 
 
     def _command(self, row, xs, us):
-        # τ₀* is the plan's initial torque, the measured τ̂ (Eq. 15)
-        tau_initial = xs[0, 2 * self.nq : 3 * self.nq]
-        command = xs[1, 2 * self.nq : 3 * self.nq] - tau_initial
-        command *= self.interpolation
-        command += tau_initial
-        return command
+        # τ₀* is the plan's initial torque, the measured τ̂ (Eq. 15); τ is the state's last nq.
+        # In Python floats: the doubles of numpy's (τ₁* − τ₀*)·ε + τ₀*, without three ufunc
+        # calls right after the solve, which leaves their code out of the caches.
+        tau_initial, tau_next = xs[:2, 2 * self.nq :].tolist()
+        epsilon = self.interpolation
+        return np.array([(b - a) * epsilon + a for a, b in zip(tau_initial, tau_next)])
 
 
 class ForceFeedbackMPC(MPCAgent):
