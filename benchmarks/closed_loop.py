@@ -24,11 +24,12 @@ C call and ``env.step`` in the loop with the same calls warm, and with 4 ``mj_st
 copies of those states: what the solve's eviction of the plant's code and data costs.
 
 After the episode, the pre-solve stage is also timed alone, in a tight loop with warm caches
-(its whole call, its C call and the compiled models inside): the in-loop stage time minus this
-is what the solve's and the env step's eviction of its code and data costs.
+(its whole call, its C arithmetic and the compiled models inside): the in-loop stage time
+minus this is what the solve's and the env step's eviction of its code and data costs.
 
-Goals: agent overhead <= 30 us and env.step <= 40 us per step (median). On a shared machine, run ``--repeat 3`` and
-read the range (the summary gives each figure's median over the episode, min-max over repeats).
+Goals: agent overhead <= 30 us and env.step <= 40 us per step (median). On a shared machine,
+run ``--repeat 3`` and read the range (the summary gives each figure's median over the
+episode, min-max over repeats).
 
 Usage::
 
@@ -230,7 +231,7 @@ def _stage_alone(agent, repeats: int = 5000) -> dict[str, float]:
     measured = memory.measured
     calls = {"PresolveStage.run": lambda: stage.run(t, measured, memory.estimate, agent.control_dt,
                                                     memory.disturbance, sent, agent.gravity_compensation),
-             "  its C call": lambda: stage._presolve(stage._address)}
+             "  its arithmetic (fbmpc_presolve)": lambda: stage._presolve(stage._address)}
     residual, predictor = stage.residual_model, stage.predictor_model
     if residual is not None:
         calls["    observer's residual model"] = residual

@@ -1,7 +1,8 @@
 """The MPC agents' pre-solve stage: one C call per control step from the measured state to the
-solve's initial state.
+solve's initial state, and one after the solve for the command it sends.
 
     measured x̂ → state estimate → disturbance observer d̂ → plan state → delay predictor → x₀
+    command rule's torque → − d̂ → clip → recorded among the commands in flight → τd
 
 The stage is one object shared by the three formulations (:class:`PresolveStage`); what differs
 is the state layout (``torque_in_state``) and the compiled models it is given: the observer's
@@ -14,7 +15,8 @@ The arithmetic is the C extension ``fbmpc_gym.agents._presolve`` (``_presolve.c`
 the package is installed with no fused multiply-add, so that it rounds as numpy does; a numpy
 oracle of the whole stage in the tests checks it bit for bit. Python keeps only the choices:
 which memory is the previous estimate, which update interval's gains apply, and the task's
-contact phase.
+contact phase. Both per-step calls are the extension's Python functions (``step``, ``send``),
+which take arrays and numbers as they are; the set-up goes through ctypes.
 """
 
 from __future__ import annotations
@@ -203,7 +205,8 @@ class SentCommands:
 
 
 class PresolveStage:
-    """The pre-solve stage of one agent, bound to its buffers: :meth:`run` once per step.
+    """The pre-solve stage of one agent, bound to its buffers: :meth:`run` once per step before
+    the solve, :meth:`send` once after it.
 
     :param estimator: the agent's :class:`~fbmpc_gym.agents.estimation.StateEstimator`.
     :param torque_in_state: whether state entries 2n..3n are the sensed torque τ̂.
