@@ -46,6 +46,7 @@ __all__ = [
     "CircleLoads",
     "UrdfArm",
     "UrdfRobot",
+    "actuation_offset_bounds",
     "erd_robots_dir",
     "circle_loads",
     "load_robot",
@@ -945,6 +946,21 @@ def torque_scale(robot: Any) -> np.ndarray:
     """
     reference = np.asarray(_iiwa.TORQUE_LIMITS_NM)[list(reference_joints(robot))]
     return np.asarray(robot.torque_limits, dtype=float) / reference
+
+
+def actuation_offset_bounds(robot: Any, offset_range: Sequence[float]) -> np.ndarray:
+    """The range of each joint's actuation offset b on ``robot``, N·m, shape (nq, 2) (low,
+    high): the plant's ``offset_range`` (N·m, given for the iiwa's joints: the paper's
+    U[−2, 2]) times the joint's :func:`torque_scale`, the rule of the actuation noise.
+
+    Exactly ``offset_range`` on the iiwa. Unscaled, the paper's ±2 N·m would be 17 % of a UR3
+    wrist's 12 N·m limit against 1.1 % of the iiwa's A4 (176 N·m), while the controllers' torque
+    weights and gains, scaled by the same rule, expect the iiwa's fractions of the limit.
+    """
+    bounds = np.asarray(offset_range, dtype=float)
+    if bounds.shape != (2,):
+        raise ValueError(f"offset_range must be a (low, high) pair, N·m, got {offset_range!r}")
+    return torque_scale(robot)[:, None] * bounds
 
 
 def velocity_scale(robot: Any) -> np.ndarray:

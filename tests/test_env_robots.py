@@ -21,6 +21,7 @@ from fbmpc_gym.robot import TORQUE_LIMITS_NM, VELOCITY_LIMITS_RAD_S
 from fbmpc_gym.robots import (
     ERD_ARMATURE_KGM2,
     ROBOTS,
+    actuation_offset_bounds,
     load_robot,
     per_joint,
     reference_damping,
@@ -135,6 +136,40 @@ def test_torque_scale_rule_on_a_synthetic_arm() -> None:
                                rtol=1e-15)
     np.testing.assert_allclose(ur3.velocity_limits / velocity_scale(ur3),
                                VELOCITY_LIMITS_RAD_S[:6], rtol=1e-15)
+
+
+def test_actuation_offsets_follow_the_torque_scale() -> None:
+    # the paper's b ~ U[-2, 2] N·m is given for the iiwa's joints: on the UR3 each joint's
+    # range is that times its torque scale (56/320, 56/320, 28/176, 12/176, 12/110, 12/40)
+    ur3 = load_robot("ur3")
+    bounds = actuation_offset_bounds(ur3, (-2.0, 2.0))
+    np.testing.assert_allclose(bounds[:, 1], [0.35, 0.35, 0.3182, 0.1364, 0.2182, 0.6], atol=1e-4)
+    np.testing.assert_array_equal(bounds[:, 0], -bounds[:, 1])
+    with pytest.raises(ValueError, match=r"offset_range must be a \(low, high\) pair"):
+        actuation_offset_bounds(ur3, (-2.0, 0.0, 2.0))
+    env = _make("ur3")
+    base = env.unwrapped
+    np.testing.assert_array_equal(base.actuation_offset_bounds, bounds)
+    draws = []
+    for seed in range(40):
+        env.reset(seed=seed)
+        draws.append(base.bias_b)
+        np.testing.assert_array_equal(base._plant.b, base.bias_b)  # what the plant applies
+    spread = np.abs(draws).max(axis=0)
+    assert np.all(spread <= bounds[:, 1]) and np.all(spread > 0.8 * bounds[:, 1])
+    env.reset(seed=0, options={"bias_b": 1.5})  # an explicit b is N·m as given
+    np.testing.assert_array_equal(base.bias_b, 1.5)
+    env.close()
+    # the iiwa: the preset's range itself, and the same draw as an unscaled U[low, high]
+    for preset, offsets in (("paper", (-2.0, 2.0)), ("reference", (2.0, 2.0))):
+        iiwa = gym.make(fbmpc_gym.ENV_ID, preset=preset).unwrapped
+        np.testing.assert_array_equal(iiwa.actuation_offset_bounds, np.tile(offsets, (6, 1)))
+        iiwa.reset(seed=112)
+        rng = gym.utils.seeding.np_random(112)[0]
+        rng.uniform(-6.0, 6.0)  # the draw order: tilt, a, b
+        rng.uniform(0.8, 1.2, size=6)
+        np.testing.assert_array_equal(iiwa.bias_b, rng.uniform(*offsets, size=6))
+        iiwa.close()
 
 
 def _base(robot: str, variant: str):

@@ -218,7 +218,9 @@ class ActuationConfig:
         f"range of the actuation gain a ~ U[low, high] per joint, within {list(GAIN_LIMITS)}")
     actuation_offset_range: tuple[float, float] = _parameter(
         (-2.0, 2.0), functools.partial(check_pair, low=OFFSET_LIMITS[0], high=OFFSET_LIMITS[1]),
-        f"range of the actuation offset b ~ U[low, high] per joint, N·m, within {list(OFFSET_LIMITS)}")
+        f"range of the actuation offset b ~ U[low, high] per joint, N·m, within {list(OFFSET_LIMITS)} "
+        "(on another arm, joint i's range times its torque-limit ratio, "
+        "robots.actuation_offset_bounds)")
     actuation_noise_std: float | tuple[float, ...] = _parameter(
         DEFAULT_TORQUE_NOISE_STD, _per_joint_std,
         "ντ std, N·m: one number (every joint), or 7 numbers for the iiwa's A1..A7 (on another "

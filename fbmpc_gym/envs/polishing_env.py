@@ -45,6 +45,7 @@ from fbmpc_gym.robots import (
     REFERENCE_ROBOT,
     ROBOTS,
     IiwaArm,
+    actuation_offset_bounds,
     load_robot,
     reference_joints,
     robot_choices,
@@ -150,8 +151,10 @@ class IiwaPolishingEnv(gym.Env):
     ## Starting State
     q = q0 = (0, π/3, 0, −1.13446, 0.2, π/4[, 0]) rad, dq = 0 (the tool above the table). The
     tilt θ, the actuation gain a ~ U[0.8, 1.2] and offset b ~ U[−2, 2] N·m per joint (paper
-    preset) and all noise are drawn from ``self.np_random``. ``reset(options=...)`` fixes
-    ``"tilt_deg"`` (deg), ``"bias_a"``, ``"bias_b"`` (N·m; a number or nq numbers) and
+    preset; on another arm joint i's range is times its torque scale,
+    ``actuation_offset_bounds``) and all noise are drawn from ``self.np_random``.
+    ``reset(options=...)`` fixes ``"tilt_deg"`` (deg), ``"bias_a"``, ``"bias_b"`` (N·m, as
+    given on every arm; a number or nq numbers) and
     ``"noise_seed"`` (int: the noise comes from its own generator). The values of the episode
     are the read-only ``env.unwrapped.tilt_deg`` (deg) and the arrays ``bias_a``, ``bias_b``.
 
@@ -183,7 +186,7 @@ class IiwaPolishingEnv(gym.Env):
     | `contact_stiffness_jump_depth` | float, None | `None`     |       |           | foam compression past which the tip's stiffness jumps, m, in (0, 0.04); viscoelastic contact only (paper VII-A3: the foam bottoms out on the plastic mount); None: off |
     | `contact_stiffness_jump_factor` | float  | `10.0`           |       |           | factor of the foam stiffness past that depth, >= 1 |
     | `contact_native_impedance` | float, None | `None`         |       |           | impedance d of the compliant tip's native ball-table contact, in [0.2, 0.95), its time constant scaled to keep the static stiffness; viscoelastic contact only. 0.5 stops the tip hopping on the 6 rad/s circle (a sliding MuJoCo contact lifts by about 2·timeconst·μ·v); None: d = 0.95, time constant 8 ms |
-    | `robot`                  | str         | `"iiwa14"`       |       |           | the arm, a key of :data:`fbmpc_gym.robots.ROBOTS` (`"iiwa14"`, `"panda"`, `"ur3"`, `"ur5"`, `"ur10"`, `"xarm7"`, `"z1"` or a user's): torque limits, q0, table point and per-joint noise (scaled by :func:`~fbmpc_gym.robots.torque_scale`) come from it |
+    | `robot`                  | str         | `"iiwa14"`       |       |           | the arm, a key of :data:`fbmpc_gym.robots.ROBOTS` (`"iiwa14"`, `"panda"`, `"ur3"`, `"ur5"`, `"ur10"`, `"xarm7"`, `"z1"` or a user's): torque limits, q0, table point, per-joint noise and offset range (scaled by :func:`~fbmpc_gym.robots.torque_scale`) come from it |
     | `robot_variant`          | str, None   | `None`           |       |           | iiwa only: inertial variant of :func:`~fbmpc_gym.robot.load_robot` (`"drake"` or `"reference"`); None: `"drake"` |
     | `locked_joints`          | tuple, None | `None`           |       |           | iiwa only: joints locked at 0; None: `("A7",)`; `()` gives 7 joints |
     | `task`                   | PolishingTask, dict, None | `None` |    |           | the task (force profile, circle, hold-still, phase times); a dict holds fields of :class:`~fbmpc_gym.envs.task.PolishingTask`; None: the paper's. The env truncates at ``task.duration`` |
@@ -348,6 +351,12 @@ PLANT_PARAMETER_ROWS
             kinematics=True, stiffness_jump=_stiffness_jump(self.scene),
             noise_scale=torque_scale(self.robot),
         )
+        self.actuation_offset_bounds = actuation_offset_bounds(
+            self.robot, self.actuation_config.actuation_offset_range)
+        """Range (low, high) of each joint's actuation offset b drawn at reset, N·m, shape
+        (nq, 2): the preset's range times the joint's torque scale
+        (:func:`~fbmpc_gym.robots.actuation_offset_bounds`; the range itself on the iiwa)."""
+        self.actuation_offset_bounds.flags.writeable = False
         self._set_pushes(self.disturbances)
         self._lim = self.torque_limits.tolist()
         self._inv_velocity_limits = 1.0 / self.robot.velocity_limits
@@ -463,7 +472,7 @@ PLANT_PARAMETER_ROWS
             tilt = lo if lo == hi else float(rng.uniform(lo, hi))
         act = self.actuation_config
         a = rng.uniform(*act.actuation_gain_range, size=nq)
-        b = rng.uniform(*act.actuation_offset_range, size=nq)
+        b = rng.uniform(self.actuation_offset_bounds[:, 0], self.actuation_offset_bounds[:, 1])
         if options.get("bias_a") is not None:
             a = _parse_bias("options['bias_a']", options["bias_a"], nq, *GAIN_LIMITS)
         if options.get("bias_b") is not None:
