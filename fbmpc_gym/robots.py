@@ -46,7 +46,6 @@ __all__ = [
     "CircleLoads",
     "UrdfArm",
     "UrdfRobot",
-    "actuation_offset_bounds",
     "erd_robots_dir",
     "circle_loads",
     "load_robot",
@@ -192,7 +191,8 @@ class UrdfArm:
     """Plant parameters of this arm (names of ``fbmpc_gym.envs.PLANT_PARAMETERS``, e.g.
     ``{"pid_kp": 0.5, "actuation_noise_std": 0.02}``): they replace the preset's values, and
     the env's own arguments replace them. Checked when an env is built. Empty: the preset's
-    values, with the per-joint actuation noise scaled by :func:`torque_scale`."""
+    values, with the per-joint actuation noise and offset range scaled by :func:`torque_scale`
+    (both are given for the iiwa's joints)."""
     notes: str = ""
     """Why the overrides: the data problems of the file."""
 
@@ -946,21 +946,6 @@ def torque_scale(robot: Any) -> np.ndarray:
     """
     reference = np.asarray(_iiwa.TORQUE_LIMITS_NM)[list(reference_joints(robot))]
     return np.asarray(robot.torque_limits, dtype=float) / reference
-
-
-def actuation_offset_bounds(robot: Any, offset_range: Sequence[float]) -> np.ndarray:
-    """The range of each joint's actuation offset b on ``robot``, N·m, shape (nq, 2) (low,
-    high): the plant's ``offset_range`` (N·m, given for the iiwa's joints: the paper's
-    U[−2, 2]) times the joint's :func:`torque_scale`, the rule of the actuation noise.
-
-    Exactly ``offset_range`` on the iiwa. Unscaled, the paper's ±2 N·m would be 17 % of a UR3
-    wrist's 12 N·m limit against 1.1 % of the iiwa's A4 (176 N·m), while the controllers' torque
-    weights and gains, scaled by the same rule, expect the iiwa's fractions of the limit.
-    """
-    bounds = np.asarray(offset_range, dtype=float)
-    if bounds.shape != (2,):
-        raise ValueError(f"offset_range must be a (low, high) pair, N·m, got {offset_range!r}")
-    return torque_scale(robot)[:, None] * bounds
 
 
 def velocity_scale(robot: Any) -> np.ndarray:

@@ -15,13 +15,12 @@ import pytest
 import fbmpc_gym
 from fbmpc_gym.agents.baselines import ImpedanceController, ImpedanceGains
 from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, TorqueFeedbackMPC
-from fbmpc_gym.envs.perturbations import DEFAULT_TORQUE_NOISE_STD
+from fbmpc_gym.envs.perturbations import DEFAULT_TORQUE_NOISE_STD, ActuationConfig
 from fbmpc_gym.evaluation.episodes import run_episode
 from fbmpc_gym.robot import TORQUE_LIMITS_NM, VELOCITY_LIMITS_RAD_S
 from fbmpc_gym.robots import (
     ERD_ARMATURE_KGM2,
     ROBOTS,
-    actuation_offset_bounds,
     load_robot,
     per_joint,
     reference_damping,
@@ -142,11 +141,10 @@ def test_actuation_offsets_follow_the_torque_scale() -> None:
     # the paper's b ~ U[-2, 2] N·m is given for the iiwa's joints: on the UR3 each joint's
     # range is that times its torque scale (56/320, 56/320, 28/176, 12/176, 12/110, 12/40)
     ur3 = load_robot("ur3")
-    bounds = actuation_offset_bounds(ur3, (-2.0, 2.0))
+    bounds = ActuationConfig(actuation_offset_range=(-2.0, 2.0)).actuation_offset_bounds(
+        torque_scale(ur3))
     np.testing.assert_allclose(bounds[:, 1], [0.35, 0.35, 0.3182, 0.1364, 0.2182, 0.6], atol=1e-4)
     np.testing.assert_array_equal(bounds[:, 0], -bounds[:, 1])
-    with pytest.raises(ValueError, match=r"offset_range must be a \(low, high\) pair"):
-        actuation_offset_bounds(ur3, (-2.0, 0.0, 2.0))
     env = _make("ur3")
     base = env.unwrapped
     np.testing.assert_array_equal(base.actuation_offset_bounds, bounds)

@@ -45,7 +45,6 @@ from fbmpc_gym.robots import (
     REFERENCE_ROBOT,
     ROBOTS,
     IiwaArm,
-    actuation_offset_bounds,
     load_robot,
     reference_joints,
     robot_choices,
@@ -151,8 +150,8 @@ class IiwaPolishingEnv(gym.Env):
     ## Starting State
     q = q0 = (0, π/3, 0, −1.13446, 0.2, π/4[, 0]) rad, dq = 0 (the tool above the table). The
     tilt θ, the actuation gain a ~ U[0.8, 1.2] and offset b ~ U[−2, 2] N·m per joint (paper
-    preset; on another arm joint i's range is times its torque scale,
-    ``actuation_offset_bounds``) and all noise are drawn from ``self.np_random``.
+    preset; on another arm, joint i's range times its torque scale:
+    ``env.unwrapped.actuation_offset_bounds``) and all noise are drawn from ``self.np_random``.
     ``reset(options=...)`` fixes ``"tilt_deg"`` (deg), ``"bias_a"``, ``"bias_b"`` (N·m, as
     given on every arm; a number or nq numbers) and
     ``"noise_seed"`` (int: the noise comes from its own generator). The values of the episode
@@ -344,18 +343,19 @@ PLANT_PARAMETER_ROWS
             raise ValueError(f"camera_name must be a camera of the scene ('side'), got {camera_name!r}")
         nq = self.robot.nq
         self._nq = nq
+        scale = torque_scale(self.robot)
         self._plant = PerturbedPlant(
             self.model, self.data, nq, reference_joints(self.robot), self.torque_limits, self.sensing_config, self.actuation_config,
             self.torque_control_config, self.scene.ft_site, self.scene.ft_force_adr,
             self.scene.tool_mass, CYCLES_PER_STEP, measure_force=state_variant == "force",
             kinematics=True, stiffness_jump=_stiffness_jump(self.scene),
-            noise_scale=torque_scale(self.robot),
+            noise_scale=scale,
         )
-        self.actuation_offset_bounds = actuation_offset_bounds(
-            self.robot, self.actuation_config.actuation_offset_range)
+        self.actuation_offset_bounds = self.actuation_config.actuation_offset_bounds(scale)
         """Range (low, high) of each joint's actuation offset b drawn at reset, N·m, shape
         (nq, 2): the preset's range times the joint's torque scale
-        (:func:`~fbmpc_gym.robots.actuation_offset_bounds`; the range itself on the iiwa)."""
+        (:meth:`~fbmpc_gym.envs.perturbations.ActuationConfig.actuation_offset_bounds`; the
+        range itself on the iiwa)."""
         self.actuation_offset_bounds.flags.writeable = False
         self._set_pushes(self.disturbances)
         self._lim = self.torque_limits.tolist()
