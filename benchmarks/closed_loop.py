@@ -120,7 +120,7 @@ _STAGES = (
     ("presolve", "run", "pre-solve stage (C: estimator, observer, predictor)"),
     ("agent", "solve_parameters", "node parameters + reference"),
     ("agent", "_command", "command rule"),
-    ("presolve", "send", "send (C: - d, clip, record)"),
+    ("presolve", "send", "send (C: − d̂, clip, record)"),
     ("plant", "_c_step", _ENV_C),
 )
 

@@ -1,5 +1,5 @@
-"""The package's C extension modules, built when the package is installed and called through
-ctypes: the plant loop (``fbmpc_gym.envs._step``) and the MPC agents' pre-solve stage
+"""The package's C extension modules, built when the package is installed, set up through
+ctypes and called once per step through their own Python functions: the plant loop (``fbmpc_gym.envs._step``) and the MPC agents' pre-solve stage
 (``fbmpc_gym.agents._presolve``).
 
 A module's structs are declared once, in C, as an X-macro that also emits a layout table
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import ctypes
 import importlib
+import types
 
 __all__ = ["c_struct", "load_extension"]
 
@@ -60,9 +61,10 @@ def missing_message(module: str, source: str, what: str) -> str:
     )
 
 
-def load_extension(module: str, message: str) -> ctypes.CDLL:
-    """The extension module ``module`` (dotted name) as a ctypes library: the very file the
-    import loaded, so both share one copy of its code and data.
+def load_extension(module: str, message: str) -> tuple[types.ModuleType, ctypes.CDLL]:
+    """The extension module ``module`` (dotted name), and the same file as a ctypes library
+    (the very file the import loaded, so both share one copy of its code and data): the
+    module's Python functions are the per-step calls, the library's symbols the set-up.
 
     :raises ImportError: if it is not built (``message``, then the import's own error).
     """
@@ -70,4 +72,4 @@ def load_extension(module: str, message: str) -> ctypes.CDLL:
         loaded = importlib.import_module(module)
     except ImportError as exc:
         raise ImportError(f"{message} ({exc})") from exc
-    return ctypes.CDLL(loaded.__file__)
+    return loaded, ctypes.CDLL(loaded.__file__)

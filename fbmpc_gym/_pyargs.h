@@ -14,8 +14,18 @@ static inline int fbmpc_check_nargs(const char *name, Py_ssize_t nargs, Py_ssize
     return -1;
 }
 
+/* The struct address an int `obj` holds: non-NULL, or NULL with an error (a ValueError naming
+ * `what` for address 0, which no set-up call gives). */
+static inline void *fbmpc_address(PyObject *obj, const char *what) {
+    void *address = PyLong_AsVoidPtr(obj);
+    if (address == NULL && !PyErr_Occurred())
+        PyErr_Format(PyExc_ValueError, "%s must be the address of a set-up struct, got 0", what);
+    return address;
+}
+
 /* Acquire the buffer of `obj` as n float64 in native byte order, element k at byte offset
- * k * view->strides[0] from view->buf: 0, or -1 with a TypeError naming `what` (nothing held).
+ * k * view->strides[0] from view->buf: 0, or -1 with an error (nothing held): a TypeError naming
+ * `what` for a buffer of another shape or type, the buffer protocol's own for a non-buffer.
  * A 0 is to be followed by PyBuffer_Release(view). */
 static inline int fbmpc_float64_vector(PyObject *obj, int64_t n, const char *what,
                                        Py_buffer *view) {

@@ -217,14 +217,10 @@ def observation(self: PerturbedPlant, extra: Sequence[float]) -> np.ndarray:
         rows = {"q": measured_q, "dq": measured_dq, "tau": measured_tau, "force": measured_force}
     extra = list(extra)
     flat: list[float] = []
-    k = 0
     for key, n in self._obs_layout:
         if key in rows:
             row = rows[key]
             flat += (row if self.sensing.measurement_averaging == 1 else row(self))[:n].tolist()
-        elif self._extra_columns is None:
-            flat += extra[k : k + n]
-            k += n
         else:
             flat += [extra[c] for c in self._extra_columns[key]]
     arr = np.array(flat)

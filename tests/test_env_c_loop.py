@@ -459,3 +459,27 @@ def test_mujoco_header_mismatch_names_the_fix() -> None:
                                           r"3002007 \(mjVERSION_HEADER\), but the loaded MuJoCo "
                                           r"is version 4000001 .*--no-build-isolation"):
         check_mujoco_headers(3002007, 4000001)
+
+
+def test_extension_functions_refuse_address_zero_and_wrong_buffers() -> None:
+    from fbmpc_gym.agents.presolve import presolve_functions
+    from fbmpc_gym.envs.perturbations import c_functions
+
+    env_step = c_functions().env_step
+    with pytest.raises(ValueError, match="env_step: the truth must be the address of a set-up struct"):
+        env_step(0, 0, 0, np.zeros(7), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    functions = presolve_functions()
+    with pytest.raises(ValueError, match="the pre-solve state must be the address"):
+        functions.step(0, 0.0, np.zeros(12), None, 0.0, None, 0.0, 0.0)
+    with pytest.raises(ValueError, match="the pre-solve state must be the address"):
+        functions.send(0, 0.0, np.zeros(6), False, False)
+    with pytest.raises(TypeError, match="takes 10 arguments, got 2"):
+        env_step(0, 0)
+    # a real env: the action must be nq float64
+    env = gym.make("fbmpc_gym/IiwaPolishing-v0").unwrapped
+    env.reset(seed=0)
+    plant = env._plant
+    with pytest.raises(TypeError, match="env_step: the action must be 6 float64 values"):
+        env_step(env._c_truth_address, plant._c_address, plant.cycle, np.zeros(6, dtype=np.float32),
+                 *env._reference())
+    env.close()

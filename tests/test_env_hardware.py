@@ -126,6 +126,19 @@ def _gain(frequency: float, cutoff: float) -> float:
     return amplitude["filtered"] / amplitude["raw"]
 
 
+def test_noise_free_observation_entries_need_their_reference_columns() -> None:
+    model = mujoco.MjModel.from_xml_string(_OSCILLATOR.replace("STIFFNESS", "100.0"))
+    plant = PerturbedPlant(model, mujoco.MjData(model), 1, [0], np.array([50.0]), SensingConfig(),
+                           ActuationConfig(), TorqueControlConfig(torque_pid=False), 0, 0, 0.5)
+    with pytest.raises(ValueError, match=r"extra_columns\['time'\] must be 1 positions in \[0, 6\)"):
+        plant.set_observation_layout([("force", 3), ("time", 1)])
+    with pytest.raises(ValueError, match=r"extra_columns\['phase'\] must be 1 positions"):
+        plant.set_observation_layout([("phase", 1)], {"phase": (6,)})
+    plant.set_observation_layout([("time", 1), ("force_ref", 1)], {"time": (0,), "force_ref": (4,)})
+    plant.reset(np.random.default_rng(0), np.ones(1), np.zeros(1))
+    np.testing.assert_array_equal(plant.observation([0.25, 1, 2, 3, 50.0, 1]), [0.25, 50.0])
+
+
 def test_force_filter_passes_1_hz_attenuates_100_hz_and_is_3_db_at_its_cutoff() -> None:
     assert _gain(1.0, 10.0) == pytest.approx(1.0, abs=0.01)
     assert _gain(10.0, 10.0) == pytest.approx(1 / math.sqrt(2), abs=0.02)  # -3 dB

@@ -175,8 +175,10 @@ static void bind_window(fbmpc_presolve_state *s) {
     s->sent_count = s->sent_window[1];
 }
 
-/* Append (t, command) to the commands in flight: the oldest is dropped when capacity are in
- * use, and the window moves to the arrays' first row when it reaches their end. */
+/* Append (t s, command (nq,) N m) to the commands in flight (times (rows,) s, commands
+ * (rows, nq) N m, window = (first row in use, rows in use)): the oldest is dropped when
+ * capacity are in use, and the window moves to the arrays' first row when it reaches their
+ * end. */
 void fbmpc_sent_append(double *times, double *commands, int64_t *window, int64_t capacity,
                        int64_t rows, int64_t nq, double t, const double *command) {
     int64_t start = window[0], count = window[1];
@@ -324,7 +326,7 @@ static int read_vector(PyObject *obj, double *out, int64_t n, const char *name) 
 static PyObject *py_step(PyObject *module, PyObject *const *args, Py_ssize_t nargs) {
     (void)module;
     if (fbmpc_check_nargs("step", nargs, 8) != 0) return NULL;
-    fbmpc_presolve_state *s = PyLong_AsVoidPtr(args[0]);
+    fbmpc_presolve_state *s = fbmpc_address(args[0], "the pre-solve state");
     if (s == NULL) return NULL;
     s->t = PyFloat_AsDouble(args[1]);
     if (read_vector(args[2], s->measured, s->nx, "presolve step: measured") != 0) return NULL;
@@ -355,7 +357,7 @@ static PyObject *py_step(PyObject *module, PyObject *const *args, Py_ssize_t nar
 static PyObject *py_send(PyObject *module, PyObject *const *args, Py_ssize_t nargs) {
     (void)module;
     if (fbmpc_check_nargs("send", nargs, 5) != 0) return NULL;
-    fbmpc_presolve_state *s = PyLong_AsVoidPtr(args[0]);
+    fbmpc_presolve_state *s = fbmpc_address(args[0], "the pre-solve state");
     if (s == NULL) return NULL;
     const double t = PyFloat_AsDouble(args[1]);
     const int subtract = PyObject_IsTrue(args[3]), record = PyObject_IsTrue(args[4]);

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import importlib
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -79,7 +78,7 @@ def presolve_functions() -> PresolveFunctions:
 
     :raises ImportError: if the extension is not built (the message says how to build it).
     """
-    lib = load_extension(EXTENSION, EXTENSION_MISSING)
+    module, lib = load_extension(EXTENSION, EXTENSION_MISSING)
     pointer, integer = ctypes.c_void_p, ctypes.c_int64
     functions = {}
     for name in ("presolve", "presolve_predict"):
@@ -99,7 +98,6 @@ def presolve_functions() -> PresolveFunctions:
         fn = getattr(lib, "fbmpc_presolve_code_" + name)
         fn.argtypes, fn.restype = [], integer
         codes.append(int(fn()))
-    module = importlib.import_module(EXTENSION)
     return PresolveFunctions(module.step, module.send, sent_append, functions["presolve"],
                              functions["presolve_predict"], estimate, observe,
                              c_struct(lib, "fbmpc_presolve_layout"), *codes)

@@ -479,8 +479,10 @@ static int64_t fbmpc_env_step(const fbmpc_truth *t, const fbmpc_plant *p, int64_
 static PyObject *py_env_step(PyObject *module, PyObject *const *args, Py_ssize_t nargs) {
     (void)module;
     if (fbmpc_check_nargs("env_step", nargs, 10) != 0) return NULL;
-    const fbmpc_truth *t = PyLong_AsVoidPtr(args[0]);
-    const fbmpc_plant *p = PyLong_AsVoidPtr(args[1]);
+    const fbmpc_truth *t = fbmpc_address(args[0], "env_step: the truth");
+    if (t == NULL) return NULL;
+    const fbmpc_plant *p = fbmpc_address(args[1], "env_step: the plant");
+    if (p == NULL) return NULL;
     const int64_t c = PyLong_AsLongLong(args[2]);
     double reference[6];
     for (int k = 0; k < 6; ++k) reference[k] = PyFloat_AsDouble(args[4 + k]);

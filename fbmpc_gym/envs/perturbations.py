@@ -47,10 +47,9 @@ from __future__ import annotations
 import ctypes
 import dataclasses
 import functools
-import importlib
 import math
 from pathlib import Path
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import mujoco
 import numpy as np
@@ -220,7 +219,7 @@ class ActuationConfig:
         (-2.0, 2.0), functools.partial(check_pair, low=OFFSET_LIMITS[0], high=OFFSET_LIMITS[1]),
         f"range of the actuation offset b ~ U[low, high] per joint, N·m, within {list(OFFSET_LIMITS)} "
         "(on another arm, joint i's range times its torque-limit ratio, "
-        "robots.actuation_offset_bounds)")
+        "ActuationConfig.actuation_offset_bounds)")
     actuation_noise_std: float | tuple[float, ...] = _parameter(
         DEFAULT_TORQUE_NOISE_STD, _per_joint_std,
         "ντ std, N·m: one number (every joint), or 7 numbers for the iiwa's A1..A7 (on another "
@@ -255,6 +254,18 @@ class ActuationConfig:
             values = np.array([std[i] for i in joint_indices])
             return values if scale is None else values * np.asarray(scale, dtype=float)
         return np.full(len(joint_indices), std)
+
+    def actuation_offset_bounds(self, scale: Sequence[float]) -> np.ndarray:
+        """Range (low, high) of each joint's actuation offset b, N·m, shape (nq, 2): the
+        ``actuation_offset_range`` (given for the iiwa's joints: the paper's U[−2, 2]) times
+        the joint's ``scale`` (:func:`fbmpc_gym.robots.torque_scale`, exactly 1 on the iiwa).
+
+        Unscaled, ±2 N·m would be 17 % of a UR3 wrist's 12 N·m limit against 1.1 % of the
+        iiwa's A4 (176 N·m), while the controllers' torque weights and gains, scaled by the
+        same rule, expect the iiwa's fractions of the limit. A scaled range may pass
+        ``OFFSET_LIMITS``, which bound the range as given.
+        """
+        return np.asarray(scale, dtype=float)[:, None] * np.asarray(self.actuation_offset_range)
 
 
 @_documented
@@ -467,7 +478,7 @@ def c_functions() -> CFunctions:
 
     :raises ImportError: if the extension is not built (:data:`EXTENSION_MISSING`).
     """
-    lib = load_extension(EXTENSION, EXTENSION_MISSING)
+    module, lib = load_extension(EXTENSION, EXTENSION_MISSING)
     header_version = lib.fbmpc_mujoco_header_version
     header_version.argtypes, header_version.restype = [], ctypes.c_int64
     check_mujoco_headers(header_version(), mujoco.mj_version())
@@ -483,7 +494,7 @@ def c_functions() -> CFunctions:
     truth.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_double,
                       ctypes.c_double, ctypes.c_double]
     truth.restype = ctypes.c_int64
-    env_step = importlib.import_module(EXTENSION).env_step
+    env_step = module.env_step
     tip_force = lib.fbmpc_tip_force
     tip_force.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64,
                           ctypes.c_void_p]
@@ -838,19 +849,26 @@ class PerturbedPlant:
         self._bind_noise()
 
     _MEASUREMENTS = ("q", "dq", "tau", "force")
+    REFERENCE_WIDTH = 6
+    """Values of the reference row :meth:`step` and :meth:`observation` take (time s, p̄ x, y,
+    z m, λ̄ N, phase: a :class:`~fbmpc_gym.envs.task.Reference`); ``fbmpc_env_step`` reads
+    as many."""
 
     def set_observation_layout(self, layout: Sequence[tuple[str, int]],
-                               extra_columns: dict[str, Sequence[int]] | None = None) -> None:
+                               extra_columns: Mapping[str, Sequence[int]] | None = None) -> None:
         """Declare the flat observation layout, ``(key, size)`` in order, for
         :meth:`observation` and :attr:`observation_noise`: keys ``"q"``, ``"dq"``, ``"tau"``,
         ``"force"`` are the noisy measurements (their first ``size`` components), any other key
         is noise-free: its components are the values at the positions ``extra_columns[key]``
-        of the ``extra`` values given to :meth:`observation` and :meth:`step` (None: the
-        noise-free entries' values concatenated in layout order)."""
+        (each in [0, :attr:`REFERENCE_WIDTH`)) of the reference row given to
+        :meth:`observation` and :meth:`step`.
+
+        :raises ValueError: for a noise-free key without its columns, or columns out of range.
+        """
         self._obs_layout = tuple((str(k), int(n)) for k, n in layout)
         kind: list[int] = []
         index: list[int] = []
-        n_extra = 0
+        extra_columns = {} if extra_columns is None else extra_columns
         for key, n in self._obs_layout:
             if key in self._MEASUREMENTS:
                 width = 3 if key == "force" else self.nq
@@ -859,18 +877,20 @@ class PerturbedPlant:
                 kind += [self._MEASUREMENTS.index(key)] * n
                 index += range(n)
             else:
-                columns = (range(n_extra, n_extra + n) if extra_columns is None
-                           else [int(c) for c in extra_columns[key]])
-                if len(columns) != n:
-                    raise ValueError(f"observation entry {key!r} has {n} components, got the "
-                                     f"columns {list(columns)}")
+                columns = [int(c) for c in extra_columns.get(key, ())]
+                if len(columns) != n or not all(0 <= c < self.REFERENCE_WIDTH for c in columns):
+                    raise ValueError(
+                        f"observation entry {key!r} has {n} components: extra_columns[{key!r}] "
+                        f"must be {n} positions in [0, {self.REFERENCE_WIDTH}) of the reference "
+                        f"row, got {columns}")
                 kind += [len(self._MEASUREMENTS)] * n
                 index += columns
-                n_extra = max(n_extra, max(columns, default=-1) + 1)
-        self._extra_columns = None if extra_columns is None else dict(extra_columns)
+        self._extra_columns = {key: tuple(extra_columns[key]) for key, _ in self._obs_layout
+                               if key not in self._MEASUREMENTS}
         self._obs_kind = np.array(kind, dtype=np.int64)
         self._obs_index = np.array(index, dtype=np.int64)
-        self._obs_extra = np.zeros(n_extra)
+        # the reference row, or nothing when every entry is a measurement
+        self._obs_extra = np.zeros(self.REFERENCE_WIDTH if self._extra_columns else 0)
         self._obs_out = np.zeros(len(kind))
         self._build_observation_noise()
         self._bind_noise()
@@ -903,9 +923,9 @@ class PerturbedPlant:
         """One env step in one C call (``fbmpc_env_step``): ``action`` ((nq,) float64, N·m)
         checked and clipped into the command history, one control period, then the env's
         ground truth (its ``fbmpc_truth`` at ``truth_address``) and the observation at the new
-        instant. ``reference`` is that instant's (time s, p̄ x, y, z m, λ̄ N, phase): p̄ goes to
-        the ground truth, the first values to the observation's noise-free entries (the
-        layout's ``extra_columns`` index them).
+        instant. ``reference`` is that instant's row (time s, p̄ x, y, z m, λ̄ N, phase): p̄ goes
+        to the ground truth, the row to the observation's noise-free entries (the layout's
+        ``extra_columns`` index it).
 
         :return: ``-1 - i`` if ``action[i]`` is not finite (nothing changed); else ``clipped +
             256 * status + 65536 * error``: the clipped count, the truth status and whether
