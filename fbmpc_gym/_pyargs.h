@@ -24,12 +24,17 @@ static inline void *fbmpc_address(PyObject *obj, const char *what) {
 }
 
 /* Acquire the buffer of `obj` as n float64 in native byte order, element k at byte offset
- * k * view->strides[0] from view->buf: 0, or -1 with an error (nothing held): a TypeError naming
- * `what` for a buffer of another shape or type, the buffer protocol's own for a non-buffer.
+ * k * view->strides[0] from view->buf: 0, or -1 with a TypeError naming `what` (nothing held).
  * A 0 is to be followed by PyBuffer_Release(view). */
 static inline int fbmpc_float64_vector(PyObject *obj, int64_t n, const char *what,
                                        Py_buffer *view) {
-    if (PyObject_GetBuffer(obj, view, PyBUF_RECORDS_RO) != 0) return -1;
+    if (PyObject_GetBuffer(obj, view, PyBUF_RECORDS_RO) != 0) {
+        if (!PyErr_ExceptionMatches(PyExc_TypeError)) return -1;
+        PyErr_Clear();  /* a list, a float, ...: say what was expected, not "bytes-like" */
+        PyErr_Format(PyExc_TypeError, "%s must be %lld float64 values (a 1-D numpy array), got %s",
+                     what, (long long)n, Py_TYPE(obj)->tp_name);
+        return -1;
+    }
     const char *f = view->format == NULL ? "B" : view->format;
     const int native = f[0] == 'd' || ((f[0] == '@' || f[0] == '=') && f[1] == 'd')
                        || (PY_LITTLE_ENDIAN && f[0] == '<' && f[1] == 'd');

@@ -482,4 +482,6 @@ def test_extension_functions_refuse_address_zero_and_wrong_buffers() -> None:
     with pytest.raises(TypeError, match="env_step: the action must be 6 float64 values"):
         env_step(env._c_truth_address, plant._c_address, plant.cycle, np.zeros(6, dtype=np.float32),
                  *env._reference())
+    with pytest.raises(TypeError, match=r"the action must be 6 float64 values \(a 1-D numpy array\), got list"):
+        env_step(env._c_truth_address, plant._c_address, plant.cycle, [0.0] * 6, *env._reference())
     env.close()

@@ -460,6 +460,10 @@ class MPCAgent(BatchedPolicy):
         return (_rebuild_agent, (type(self), dict(self._init_args), memory))
 
     def _command(self, row: Mapping[str, np.ndarray], xs, us) -> np.ndarray:
+        """The formulation's command rule: the torque to send (N·m) from the plan ``xs``
+        (N+1, nx), ``us`` (N, nu), before − d̂ and the clip. It must be a 1-D float64 array of
+        nq values (a view is fine): the stage's C ``send`` reads it through the buffer protocol
+        and raises a TypeError for anything else."""
         return us[0]
 
 
