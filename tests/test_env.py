@@ -598,7 +598,6 @@ def test_phase_in_observation() -> None:
 def _failing_step(plant):
     """``plant.step`` as it returns after MuJoCo raised inside the period."""
     def step(action, truth_address, reference):
-        plant.codes[:] = (0, 0, 1)
         return 65536
     return step
 

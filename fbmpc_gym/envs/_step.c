@@ -82,7 +82,6 @@ int64_t fbmpc_mujoco_header_version(void) { return mjVERSION_HEADER; }
     X(const int64_t *, p, obs_index)    /* (obs_width,) component in that source */             \
     X(double *, p, obs_extra)           /* the noise-free values (time, references) */          \
     X(double *, p, obs_out)             /* (obs_width,) the observation */                      \
-    X(int64_t *, p, codes)              /* (3,) see fbmpc_env_step */                           \
     X(double *, p, xfrc)                /* mjData.xfrc_applied (nbody, 6) */                    \
     X(const double *, p, push_table)    /* (n_push, 9): body, first cycle, end cycle, wrench */ \
     X(const double *, p, ripple_phase)  /* (nq,) torque-ripple phases of the episode, rad */    \
@@ -446,9 +445,10 @@ int64_t fbmpc_truth_eval(const fbmpc_truth *t, const fbmpc_plant *p, int64_t T,
  * ground truth and the observation are evaluated at the new instant c + cpp. reference[6] is
  * the row of the new instant (time, p_ref x y z, force_ref, phase): its first extra_width values
  * become the observation's noise-free values, its p_ref the ground truth's. Returns -1 - i if
- * action[i] is not finite (nothing is changed), else 0, with codes[0] the number of clipped
- * components, codes[1] the status of fbmpc_truth_eval and codes[2] 1 if MuJoCo raised an error
- * in the period (message: fbmpc_plant_error; then neither truth nor observation is evaluated). */
+ * action[i] is not finite (nothing is changed), else clipped + 256 * status + 65536 * error:
+ * the number of clipped components, the status of fbmpc_truth_eval and 1 if MuJoCo raised an
+ * error in the period (message: fbmpc_plant_error; then neither truth nor observation is
+ * evaluated, and the status is 0). */
 static int64_t fbmpc_env_step(const fbmpc_truth *t, const fbmpc_plant *p, int64_t c,
                               const char *action, int64_t stride, const double *reference) {
     const int64_t nq = p->nq;
@@ -461,21 +461,19 @@ static int64_t fbmpc_env_step(const fbmpc_truth *t, const fbmpc_plant *p, int64_
         cmd[i] = clip(a, p->lim[i]);
         clipped += cmd[i] != a;
     }
-    p->codes[0] = clipped;
-    p->codes[1] = 0;
-    p->codes[2] = fbmpc_plant_run_period(p, c);
-    if (p->codes[2]) return 0;
-    p->codes[1] = fbmpc_truth_eval(t, p, c + p->cpp, reference[1], reference[2], reference[3]);
+    if (fbmpc_plant_run_period(p, c)) return clipped + 65536;
+    const int64_t status = fbmpc_truth_eval(t, p, c + p->cpp, reference[1], reference[2],
+                                            reference[3]);
     for (int64_t i = 0; i < p->extra_width && i < 6; ++i) p->obs_extra[i] = reference[i];
     fbmpc_plant_observe(p, c + p->cpp);
-    return 0;
+    return clipped + 256 * status;
 }
 
 /* Python: env_step(truth_address, plant_address, c, action, time, rx, ry, rz, force_ref, phase)
  * -> code. action: any buffer of nq float64 (a 1-D numpy array, strided or not); else TypeError.
- * The code is that of fbmpc_env_step packed into one int: -1 - i for a non-finite action[i],
- * else clipped + 256 * status + 65536 * mujoco_error (codes[0..2]). The GIL is released
- * around the period, as ctypes does. */
+ * The code is that of fbmpc_env_step: -1 - i for a non-finite action[i], else
+ * clipped + 256 * status + 65536 * mujoco_error. The GIL is released around the period, as
+ * ctypes does. */
 static PyObject *py_env_step(PyObject *module, PyObject *const *args, Py_ssize_t nargs) {
     (void)module;
     if (fbmpc_check_nargs("env_step", nargs, 10) != 0) return NULL;
@@ -489,13 +487,12 @@ static PyObject *py_env_step(PyObject *module, PyObject *const *args, Py_ssize_t
     if (PyErr_Occurred()) return NULL;
     Py_buffer view;
     if (fbmpc_float64_vector(args[3], p->nq, "env_step: the action", &view) != 0) return NULL;
-    int64_t status;
+    int64_t code;
     Py_BEGIN_ALLOW_THREADS
-    status = fbmpc_env_step(t, p, c, (const char *)view.buf, (int64_t)view.strides[0], reference);
+    code = fbmpc_env_step(t, p, c, (const char *)view.buf, (int64_t)view.strides[0], reference);
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&view);
-    if (status < 0) return PyLong_FromLongLong(status);
-    return PyLong_FromLongLong(p->codes[0] + 256 * p->codes[1] + 65536 * p->codes[2]);
+    return PyLong_FromLongLong(code);
 }
 
 static PyMethodDef step_methods[] = {

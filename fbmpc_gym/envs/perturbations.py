@@ -660,9 +660,6 @@ class PerturbedPlant:
         """PID error of the previous tick, N·m."""
         self.action = np.zeros(nq)
         """A buffer for an action converted to float64 (nq,), N·m (the env's checks write it)."""
-        self.codes = np.zeros(3, dtype=np.int64)
-        """Of the last :meth:`step`: clipped action components, ground-truth status, whether
-        MuJoCo raised an error."""
         self.push_table = np.zeros((0, PUSH_COLUMNS))
         """The external wrenches (:func:`~fbmpc_gym.envs.disturbances.push_table`), set by
         :meth:`set_pushes`."""
@@ -703,7 +700,7 @@ class PerturbedPlant:
             tau_hist=_address(self.tau_hist), force_hist=_address(self.force_hist),
             taum_hist=_address(self.taum_hist), cmd_hist=_address(self.cmd_hist),
             integral=_address(self.integral), err_prev=_address(self.err_prev),
-            codes=_address(self.codes), xfrc=_address(self._xfrc),
+            xfrc=_address(self._xfrc),
             ripple_phase=_address(self.ripple_phase), filter_coef=_address(self.filter_coef),
             filter_state=_address(self.filter_state),
             force_filter=int(self.sensing.force_filter_cutoff_hz is not None),
@@ -930,7 +927,6 @@ class PerturbedPlant:
         :return: ``-1 - i`` if ``action[i]`` is not finite (nothing changed); else ``clipped +
             256 * status + 65536 * error``: the clipped count, the truth status and whether
             MuJoCo raised an error (:meth:`error_message`; the instant is then not advanced).
-            The same numbers are in :attr:`codes`.
         :raises TypeError: if ``action`` is not a 1-D buffer of nq float64.
         """
         c = self.cycle
