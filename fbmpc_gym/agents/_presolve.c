@@ -84,9 +84,6 @@ typedef int (*casadi_fn)(const double **arg, double **res, int64_t *iw, double *
     X(int64_t *, p, sent_window)   /* (2,) first row in use, rows in use; NULL: none */        \
     X(int64_t, i, sent_capacity)   /* most rows in use */                                      \
     X(int64_t, i, sent_rows)                                                                   \
-    X(const double *, p, sent_times) /* the window's first row (set from sent_window) */       \
-    X(const double *, p, sent_commands)                                                        \
-    X(int64_t, i, sent_count)                                                                  \
     /* the command to send (fbmpc_presolve_send) */                                            \
     X(const double *, p, torque_limits) /* (nq,) N·m */                                       \
     X(double *, p, command)        /* (nq,) out */                                             \
@@ -164,15 +161,21 @@ static int all_finite(const double *x, int64_t n) {
     return 1;
 }
 
-/* The window of the commands in flight from sent_window. */
-static void bind_window(fbmpc_presolve_state *s) {
-    if (s->sent_window == NULL) {
-        s->sent_count = 0;
-        return;
+/* The commands in flight, in time order: the rows of sent_window. */
+typedef struct {
+    const double *times;     /* (count,) s */
+    const double *commands;  /* (count, nq) N·m */
+    int64_t count;
+} in_flight;
+
+static in_flight sent_in_flight(const fbmpc_presolve_state *s) {
+    in_flight rows = {NULL, NULL, 0};
+    if (s->sent_window != NULL) {
+        rows.times = s->sent_times_base + s->sent_window[0];
+        rows.commands = s->sent_commands_base + s->sent_window[0] * s->nq;
+        rows.count = s->sent_window[1];
     }
-    s->sent_times = s->sent_times_base + s->sent_window[0];
-    s->sent_commands = s->sent_commands_base + s->sent_window[0] * s->nq;
-    s->sent_count = s->sent_window[1];
+    return rows;
 }
 
 /* Append (t s, command (nq,) N m) to the commands in flight (times (rows,) s, commands
@@ -203,17 +206,17 @@ void fbmpc_sent_append(double *times, double *commands, int64_t *window, int64_t
 
 /* The command acting at time tau: the last one sent by tau (entries in time order), or NULL. */
 static const double *acting_at(const fbmpc_presolve_state *s, double tau) {
+    const in_flight sent = sent_in_flight(s);
     const double *acting = NULL;
-    for (int64_t k = 0; k < s->sent_count; ++k) {
-        if (s->sent_times[k] > tau) break;
-        acting = s->sent_commands + k * s->nq;
+    for (int64_t k = 0; k < sent.count; ++k) {
+        if (sent.times[k] > tau) break;
+        acting = sent.commands + k * s->nq;
     }
     return acting;
 }
 
 int64_t fbmpc_presolve_estimate(fbmpc_presolve_state *s) {
     const int64_t nq = s->nq, nx = s->nx;
-    bind_window(s);
     if (!all_finite(s->measured, nx)) return FBMPC_PRESOLVE_NOT_FINITE;
     if (s->has_previous && !s->passthrough)
         fbmpc_estimate(nx, s->gain_a, s->gain_b, s->previous, s->measured, s->estimate);
@@ -251,14 +254,14 @@ int64_t fbmpc_presolve_estimate(fbmpc_presolve_state *s) {
 int64_t fbmpc_presolve_predict(fbmpc_presolve_state *s) {
     const int64_t nq = s->nq, nx = s->nx;
     if (!s->predictor_on) return FBMPC_PRESOLVE_OK;
-    bind_window(s);
+    const in_flight sent = sent_in_flight(s);
     /* the last command sent by the middle of sub-step j acts during it */
     const double *active = NULL;
     int64_t next = 0;
     for (int64_t j = 0; j < s->substeps; ++j) {
         const double t_j = s->t + s->substep_offsets[j];
-        while (next < s->sent_count && s->sent_times[next] <= t_j) {
-            active = s->sent_commands + next * nq;
+        while (next < sent.count && sent.times[next] <= t_j) {
+            active = sent.commands + next * nq;
             ++next;
         }
         if (active == NULL) {
@@ -297,8 +300,9 @@ void fbmpc_presolve_send(fbmpc_presolve_state *s, double t, const char *u, int64
         double v = *(const double *)(u + k * stride);
         if (subtract_disturbance) v = v - s->disturbance[k];
         const double lo = -s->torque_limits[k], hi = s->torque_limits[k];
-        v = (v >= lo || isnan(v)) ? v : lo;
-        v = (v <= hi || isnan(v)) ? v : hi;
+        /* a NaN passes, as through numpy's maximum then minimum */
+        v = v < lo ? lo : v;
+        v = v > hi ? hi : v;
         s->command[k] = v;
     }
     if (record && s->sent_window != NULL)
