@@ -47,7 +47,7 @@ import numpy as np
 import fbmpc_gym
 from fbmpc_gym.envs.scene import ContactParams, add_compliant_tip, set_foam_stiffness
 from fbmpc_gym.evaluation.registry import resolve_controller
-from fbmpc_gym.robot import TIP_RADIUS_M
+from fbmpc_gym.robots.iiwa import TIP_RADIUS_M
 
 PUSH_N = 50.0
 CARRIAGE_KG = 1.0

@@ -16,7 +16,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from fbmpc_gym.envs.perturbations import SIM_DT
+from fbmpc_gym.envs.plant_config import SIM_DT
 
 _XML = """<mujoco><option timestep="{dt}" gravity="0 0 0"/><worldbody><body>
 <joint name="j" type="hinge" axis="0 0 1"/><geom type="capsule" fromto="0 0 0 .3 0 0" size=".02" mass="1"/>

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from fbmpc_gym.evaluation.rl_callbacks import evaluate_policy_on_tilts
+from fbmpc_gym.training.callbacks import evaluate_policy_on_tilts
 from fbmpc_gym.evaluation.studies import StudyConfig, make_study_env, resolve_controller
 
 

@@ -16,7 +16,7 @@ Three steps, each resumable (``OUT`` default ``results/showcase``)::
 
 Step 2 is ``fbmpc study --controllers ppo:OUT/<variant>/seed_<s> (×9) --pid both --tilts
 6,4,2,0,-2,-4,-6 --seeds 10 --preset paper`` into ``OUT/study``. Step 3 picks each variant's
-best seed by the sweep's objective on the sweep's runs (``fbmpc_gym.evaluation.sweeps.
+best seed by the sweep's objective on the sweep's runs (``fbmpc_gym.training.sweeps.
 SWEEP_RUNS``: tilts and seeds the study never uses), not by the study's own numbers, and
 scores the shipped ``ppo_force`` on the same runs. ``--ship`` writes ``ppo_classical`` and
 ``ppo_torque``; ``ppo_force`` is replaced only with ``--replace-force`` and only by a force
@@ -37,8 +37,8 @@ import numpy as np
 from fbmpc_gym.agents.rl import pretrained_dir
 from fbmpc_gym.envs import STATE_VARIANTS
 from fbmpc_gym.evaluation.studies import StudyConfig, run_study
-from fbmpc_gym.evaluation.sweeps import score_run_dir
-from fbmpc_gym.evaluation.training import seed_dir
+from fbmpc_gym.training.sweeps import score_run_dir
+from fbmpc_gym.training.seeds import seed_dir
 
 SEEDS = (0, 1, 2)
 SHIPPED_FILES = ("model.zip", "vecnormalize.json", "config.yaml", "evaluations.csv",

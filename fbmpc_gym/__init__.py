@@ -1,7 +1,7 @@
 """fbmpc-gym: force-feedback MPC versus RL on a MuJoCo KUKA iiwa polishing task.
 
 Importing the package registers the Gymnasium environment ``"fbmpc_gym/Polishing-v0"``
-(:class:`fbmpc_gym.envs.IiwaPolishingEnv`, 2 ms per step, 10 s episodes) on any arm of
+(:class:`fbmpc_gym.envs.PolishingEnv`, 2 ms per step, 10 s episodes) on any arm of
 :data:`fbmpc_gym.robots.ROBOTS` (``robot="iiwa14"`` by default), and its iiwa alias
 ``"fbmpc_gym/IiwaPolishing-v0"``::
 
@@ -36,6 +36,6 @@ for _env_id in (GENERIC_ENV_ID, ENV_ID):
     if _env_id not in registry:
         register(
             id=_env_id,
-            entry_point="fbmpc_gym.envs.polishing_env:IiwaPolishingEnv",
+            entry_point="fbmpc_gym.envs.polishing_env:PolishingEnv",
             max_episode_steps=EPISODE_STEPS,
         )

@@ -442,9 +442,13 @@ def _add_train_parser(sub: Any) -> None:
 def _train(args: argparse.Namespace) -> int:
     import dataclasses  # noqa: PLC0415
 
-    from fbmpc_gym.agents.rl import TrainConfig, check_training_requirements, resolve_settings  # noqa: PLC0415
+    from fbmpc_gym.training.trainer import (
+        TrainConfig,
+        check_training_requirements,
+        resolve_settings,
+    )  # noqa: PLC0415
     from fbmpc_gym.evaluation.studies import StudyConfig  # noqa: PLC0415
-    from fbmpc_gym.evaluation.training import EvalSettings, parse_seed_range  # noqa: PLC0415
+    from fbmpc_gym.training.seeds import EvalSettings, parse_seed_range  # noqa: PLC0415
     from fbmpc_gym.validation import check_int  # noqa: PLC0415
 
     check_training_requirements(tensorboard=args.tensorboard)  # before anything is written
@@ -472,7 +476,7 @@ def _train(args: argparse.Namespace) -> int:
     _output_dir(args.out, "--out")
     if seeds is not None:
         return _train_seeds(args, config, seeds, evaluation)
-    from fbmpc_gym.evaluation.training import run_training  # noqa: PLC0415
+    from fbmpc_gym.training.seeds import run_training  # noqa: PLC0415
 
     run = run_training(config, evaluation)
     last, base = run["last_eval"], run["baseline"] or {}
@@ -488,7 +492,7 @@ def _train(args: argparse.Namespace) -> int:
 
 def _train_seeds(args: argparse.Namespace, config: Any, seeds: tuple[int, ...], evaluation: Any) -> int:
     """``fbmpc train --seeds``: one run per seed in OUT/seed_<s>/, on the pool or on Ray."""
-    from fbmpc_gym.evaluation.training import SEEDS_FILE, train_seeds  # noqa: PLC0415
+    from fbmpc_gym.training.seeds import SEEDS_FILE, train_seeds  # noqa: PLC0415
 
     outcome = train_seeds(config, seeds, args.out, evaluation=evaluation, backend=args.backend,
                           workers=args.workers, address=args.address, max_retries=args.max_retries,
@@ -539,8 +543,8 @@ def _add_sweep_parser(sub: Any) -> None:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from fbmpc_gym.agents.rl import check_training_requirements  # noqa: PLC0415
-    from fbmpc_gym.evaluation.sweeps import SweepConfig, run_sweep  # noqa: PLC0415
+    from fbmpc_gym.training.trainer import check_training_requirements  # noqa: PLC0415
+    from fbmpc_gym.training.sweeps import SweepConfig, run_sweep  # noqa: PLC0415
 
     check_training_requirements()
     if args.pid not in ("on", "off"):

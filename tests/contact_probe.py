@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 
 from fbmpc_gym.envs.scene import ContactParams, Scene, build_scene, set_table_tilt, table_normal
-from fbmpc_gym.robot import load_robot
+from fbmpc_gym.robots.iiwa import load_iiwa
 
 R_DOWN = np.diag([-1.0, 1.0, -1.0])  # tool z down, rpy (π, 0, π)
 
@@ -48,7 +48,7 @@ class Probe:
 
     def __init__(self, contact: str = "viscoelastic", tilt_deg: float = 0.0,
                  params: ContactParams | None = None) -> None:
-        self.robot = load_robot()
+        self.robot = load_iiwa()
         self.scene = build_scene(self.robot, contact, params)
         self.model = self.scene.model
         self.data = mujoco.MjData(self.model)

@@ -7,7 +7,7 @@ to match it bit for bit: ``run_period`` (Eq. 31, 33, delays, F/T conversion, ``m
 ``observation`` (Eq. 30, 32, averaging), ``truth_numbers`` (the info numbers, checks and
 reward terms), ``tip_force`` (the contact force on the tip) and ``advance`` (one env step: the action check and clip, then those). It reads
 and writes the same state arrays as the C code, those of a
-:class:`~fbmpc_gym.envs.perturbations.PerturbedPlant`; :func:`install` makes an env use it.
+:class:`~fbmpc_gym.envs.plant.PerturbedPlant`; :func:`install` makes an env use it.
 """
 
 from __future__ import annotations
@@ -20,12 +20,13 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
-from fbmpc_gym.envs.perturbations import _CMD_RING, _RING, SIM_DT, PerturbedPlant
-from fbmpc_gym.envs.polishing_env import IiwaPolishingEnv
+from fbmpc_gym.envs.plant import _CMD_RING, _RING, PerturbedPlant, c_functions
+from fbmpc_gym.envs.plant_config import SIM_DT
+from fbmpc_gym.envs.polishing_env import PolishingEnv
 from fbmpc_gym.envs.task import Reference
 
 
-def install(env: IiwaPolishingEnv) -> IiwaPolishingEnv:
+def install(env: PolishingEnv) -> PolishingEnv:
     """Make ``env`` (unwrapped) step, observe and evaluate with this oracle instead of C."""
     plant = env._plant
     plant.run_period = types.MethodType(run_period, plant)
@@ -36,7 +37,7 @@ def install(env: IiwaPolishingEnv) -> IiwaPolishingEnv:
 
 
 def run_period(self: PerturbedPlant, tau_d: Sequence[float]) -> None:
-    """``PerturbedPlant.run_period`` with the loop in Python (``mj_step`` raises
+    """:func:`c_run_period` with the loop in Python (``mj_step`` raises
     ``mujoco.FatalError`` itself)."""
     c = self.cycle
     cpp = self.cycles_per_period
@@ -44,6 +45,22 @@ def run_period(self: PerturbedPlant, tau_d: Sequence[float]) -> None:
         self._ensure_noise(c + cpp + 1)
     self.cmd_hist[(c // cpp) % _CMD_RING] = tau_d
     _loop(self)
+
+
+def c_run_period(self: PerturbedPlant, tau_d: Sequence[float]) -> None:
+    """One control period of the C loop alone (``fbmpc_plant_run_period``), without the env
+    step's action check and ground truth: the loop the oracle's :func:`run_period` mirrors.
+
+    :raises mujoco.FatalError: if MuJoCo gave up inside ``mj_step`` (its message).
+    """
+    c = self.cycle
+    cpp = self.cycles_per_period
+    if c + cpp + 1 >= self._noise_end:
+        self._ensure_noise(c + cpp + 1)
+    self.cmd_hist[(c // cpp) % _CMD_RING] = tau_d
+    if c_functions().run_period(self._c_address, c):
+        raise mujoco.FatalError(self.error_message())
+    self.cycle = c + cpp
 
 
 def _loop(self: PerturbedPlant) -> None:
@@ -277,12 +294,12 @@ def tip_force(model: mujoco.MjModel, data: mujoco.MjData, tip: int) -> list[floa
     return out
 
 
-def truth_numbers(self: IiwaPolishingEnv, ref: Reference) -> tuple[int, list[float]]:
+def truth_numbers(self: PolishingEnv, ref: Reference) -> tuple[int, list[float]]:
     """``fbmpc_truth_eval``: the status (0, 1 non-finite or unstable, 2 joint limit) and the
-    numbers of ``IiwaPolishingEnv._truth_out``."""
-    plant = self._plant
+    numbers of :attr:`GroundTruthKernel.out`."""
+    plant, truth = self._plant, self._truth
     cycle = plant.cycle
-    p = self._site_pos.tolist()
+    p = self.data.site_xpos[self.scene.contact_site].tolist()
     rx, ry, rz = ref.p_ref
     ex, ey, ez = p[0] - rx, p[1] - ry, p[2] - rz
     t1, t2 = self._tangents.tolist()
@@ -290,17 +307,17 @@ def truth_numbers(self: IiwaPolishingEnv, ref: Reference) -> tuple[int, list[flo
     e2 = t2[0] * ex + t2[1] * ey + t2[2] * ez
     tau_d = plant.cmd_hist[(cycle // plant.cycles_per_period - 1) % _CMD_RING].tolist()
     acc = 0.0
-    for v, w in zip(tau_d, self._inv_lim2.tolist()):
+    for v, w in zip(tau_d, truth._inv_lim2.tolist()):
         acc += v * v * w
-    ratio = [abs(v) * w for v, w in zip(self._qvel_all.tolist(), self._inv_velocity_limits.tolist())]
+    ratio = [abs(v) * w for v, w in zip(self.data.qvel.tolist(), truth._inv_vel_lim.tolist())]
     status = 0
-    qpos = self._qpos_all.tolist()
-    if self._instability_count() != self._bad_qacc or not (
-        math.isfinite(sum(qpos)) and math.isfinite(sum(self._qvel_all.tolist()))
+    qpos = self.data.qpos.tolist()
+    if truth.instability_count() != truth._warn_base or not (
+        math.isfinite(sum(qpos)) and math.isfinite(sum(self.data.qvel.tolist()))
     ):
         status = 1
     else:
-        for x, lo, hi in zip(qpos, *self._jnt_range.tolist()):
+        for x, lo, hi in zip(qpos, *truth._jnt_range.tolist()):
             if x < lo or x > hi:
                 status = 2
                 break
@@ -309,17 +326,17 @@ def truth_numbers(self: IiwaPolishingEnv, ref: Reference) -> tuple[int, list[flo
     return status, numbers
 
 
-def evaluate(self: IiwaPolishingEnv, ref: Reference) -> int:
-    """``IiwaPolishingEnv._evaluate``: ground-truth numbers and observation of the instant."""
+def evaluate(self: PolishingEnv, ref: Reference) -> int:
+    """``PolishingEnv._evaluate``: ground-truth numbers and observation of the instant."""
     plant = self._plant
     plant._obs_out[:] = observation(plant, ref)
     status, numbers = truth_numbers(self, ref)
-    self._truth_out[:] = numbers
+    self._truth.out[:] = numbers
     return status
 
 
-def advance(self: IiwaPolishingEnv, action: np.ndarray, ref: Reference) -> tuple[int, int, str | None]:
-    """``IiwaPolishingEnv._advance`` (``fbmpc_env_step``): check and clip the action, run the
+def advance(self: PolishingEnv, action: np.ndarray, ref: Reference) -> tuple[int, int, str | None]:
+    """``PolishingEnv._advance`` (``fbmpc_env_step``): check and clip the action, run the
     period, evaluate the new instant."""
     plant = self._plant
     values = action.tolist()

@@ -8,18 +8,21 @@ from pathlib import Path
 
 import fbmpc_gym
 from fbmpc_gym import cli, envs
-from fbmpc_gym.agents import rl
 from fbmpc_gym.envs import polishing_env
-from fbmpc_gym.evaluation import registry, rl_callbacks, studies, testing
+from fbmpc_gym.evaluation import registry, studies
+from fbmpc_gym.training import callbacks, trainer
+
+import fakes
 
 PACKAGE_DIR = Path(fbmpc_gym.__file__).parent
 # The files of the evaluation side: they take the env's facts from the env.
-CONSUMERS = sorted([*(PACKAGE_DIR / "evaluation").glob("*.py"), PACKAGE_DIR / "cli.py",
-                    PACKAGE_DIR / "agents" / "rl.py", PACKAGE_DIR / "__init__.py"])
+CONSUMERS = sorted([*(PACKAGE_DIR / "evaluation").glob("*.py"), *(PACKAGE_DIR / "training").glob("*.py"),
+                    PACKAGE_DIR / "cli.py", PACKAGE_DIR / "agents" / "rl.py",
+                    PACKAGE_DIR / "__init__.py"])
 ENV_NUMBERS = {
     polishing_env.MAX_TILT_DEG: "MAX_TILT_DEG",
     polishing_env.CONTROL_DT: "CONTROL_DT",
-    envs.perturbations.SIM_DT: "SIM_DT",
+    envs.plant_config.SIM_DT: "SIM_DT",
 }
 
 
@@ -74,8 +77,8 @@ def test_the_evaluation_side_writes_none_of_the_envs_numbers():
 
 
 def test_the_imported_constants_are_the_envs_objects():
-    assert rl.ENV_ID is registry.ENV_ID is rl_callbacks.ENV_ID is fbmpc_gym.ENV_ID
-    assert rl.STATE_VARIANTS is registry.STATE_VARIANTS is polishing_env.STATE_VARIANTS
-    assert rl.PRESETS is studies.PRESETS is cli.PRESETS is envs.PRESETS
-    assert studies.MAX_TILT_DEG is cli.MAX_TILT_DEG is rl_callbacks.MAX_TILT_DEG is polishing_env.MAX_TILT_DEG
-    assert testing.FakePolishingEnv().dt == polishing_env.CONTROL_DT
+    assert trainer.ENV_ID is registry.ENV_ID is callbacks.ENV_ID is fbmpc_gym.ENV_ID
+    assert trainer.STATE_VARIANTS is registry.STATE_VARIANTS is polishing_env.STATE_VARIANTS
+    assert trainer.PRESETS is studies.PRESETS is cli.PRESETS is envs.PRESETS
+    assert studies.MAX_TILT_DEG is cli.MAX_TILT_DEG is callbacks.MAX_TILT_DEG is polishing_env.MAX_TILT_DEG
+    assert fakes.FakePolishingEnv().dt == polishing_env.CONTROL_DT

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from contact_probe import Probe
-from fbmpc_gym.envs.perturbations import tip_contact_force
+from fbmpc_gym.envs.plant import tip_contact_force
 from fbmpc_gym.envs.scene import ContactParams, build_scene
-from fbmpc_gym.robot import load_robot
+from fbmpc_gym.robots.iiwa import load_iiwa
 
 CONTACTS = ["viscoelastic", "mujoco_soft"]
 
@@ -148,7 +148,7 @@ def test_the_low_lift_tip_keeps_friction_and_force_dynamics() -> None:
 def test_low_lift_native_contact_values() -> None:
     """native_impedance d: solimp d, time constant 8 ms·sqrt(0.05/(1 − d)), the same foam
     spring as the default; None leaves the default's (0.95, 8 ms)."""
-    robot = load_robot()
+    robot = load_iiwa()
     default, low = build_scene(robot), build_scene(robot, params=LOW_LIFT)
     assert tuple(default.model.geom_solimp[default.tip_geom, :2]) == (0.95, 0.95)
     assert tuple(default.model.geom_solref[default.tip_geom]) == (0.008, 1.0)
@@ -165,7 +165,7 @@ def test_native_soft_contact_is_feedthrough() -> None:
 
 def test_soft_solref_from_model() -> None:
     """mujoco_soft: solref = -(K, B)·(1 − d)·invweight0(tool), computed from the model."""
-    scene = build_scene(load_robot(), "mujoco_soft")
+    scene = build_scene(load_iiwa(), "mujoco_soft")
     inv = scene.model.body_invweight0[scene.tool_body, 0]
     k, b = scene.soft_solref
     assert k == pytest.approx(-1e4 * 0.1 * inv)
@@ -175,7 +175,7 @@ def test_soft_solref_from_model() -> None:
 
 def test_compliant_tip_keeps_tool_inertia() -> None:
     """At zero deflection the tool + ball have the robot file's mass and centre of mass."""
-    robot = load_robot()
+    robot = load_iiwa()
     rigid = robot.mujoco_model()
     scene = build_scene(robot, "viscoelastic")
     tool = rigid.body("tool").id
@@ -208,7 +208,7 @@ def test_native_impedance_needs_the_compliant_tip_and_is_named_as_the_env_argume
     import gymnasium as gym
 
     with pytest.raises(ValueError, match="native_impedance needs the 'viscoelastic' contact"):
-        build_scene(load_robot(), "mujoco_soft", LOW_LIFT)
+        build_scene(load_iiwa(), "mujoco_soft", LOW_LIFT)
     with pytest.raises(ValueError, match=r"^contact_native_impedance must be None or a number"):
         gym.make("fbmpc_gym/IiwaPolishing-v0", contact_native_impedance=1.0)
     with pytest.raises(ValueError, match=r"^contact_native_impedance needs the 'viscoelastic'"):
@@ -217,7 +217,7 @@ def test_native_impedance_needs_the_compliant_tip_and_is_named_as_the_env_argume
 
 def test_unknown_contact_model() -> None:
     with pytest.raises(ValueError, match="contact"):
-        build_scene(load_robot(), "rigid")
+        build_scene(load_iiwa(), "rigid")
 
 
 def test_a_table_stiffer_than_the_tip_can_simulate_is_refused_by_name() -> None:

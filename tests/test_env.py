@@ -16,8 +16,8 @@ import pinocchio as pin
 import pytest
 
 import fbmpc_gym
-from fbmpc_gym.envs import IiwaPolishingEnv, Phase
-from fbmpc_gym.envs.perturbations import PRESETS
+from fbmpc_gym.envs import PolishingEnv, Phase
+from fbmpc_gym.envs.plant_config import PRESETS
 
 ENV_ID = "fbmpc_gym/IiwaPolishing-v0"
 # Perturbations that feed back into the dynamics switched off, so that sensing can be compared.
@@ -88,7 +88,7 @@ def test_registration_and_attributes() -> None:
     env = gym.make(ENV_ID)
     assert env.spec.max_episode_steps == 5000 == fbmpc_gym.EPISODE_STEPS
     u = env.unwrapped
-    assert isinstance(u, IiwaPolishingEnv)
+    assert isinstance(u, PolishingEnv)
     assert u.dt == 0.002 and u.sim_dt == 0.0005 and u.state_variant == "force"
     assert u.torque_limits.shape == (u.robot.nq,) == (6,)
     assert u.task.force_target == 50.0
@@ -157,7 +157,7 @@ def test_async_vector_env() -> None:
 
 
 def test_pickle_roundtrip() -> None:
-    env = IiwaPolishingEnv(render_mode="rgb_array")
+    env = PolishingEnv(render_mode="rgb_array")
     env.reset(seed=3)
     clone = pickle.loads(pickle.dumps(env))
     a = np.full(6, 1.0)
@@ -176,8 +176,8 @@ def test_render_rgb_array() -> None:
 
     code = (
         "import numpy as np\n"
-        "from fbmpc_gym.envs import IiwaPolishingEnv\n"
-        "env = IiwaPolishingEnv(render_mode='rgb_array', width=96, height=64)\n"
+        "from fbmpc_gym.envs import PolishingEnv\n"
+        "env = PolishingEnv(render_mode='rgb_array', width=96, height=64)\n"
         "env.reset(seed=0)\n"
         "image = env.render()\n"
         "assert image.shape == (64, 96, 3) and image.dtype == np.uint8 and image.std() > 0\n"
@@ -214,7 +214,7 @@ def test_reward_terms_sum_to_reward() -> None:
 
 
 def _documented_arguments() -> dict[str, list[str]]:
-    doc = inspect.getdoc(IiwaPolishingEnv)
+    doc = inspect.getdoc(PolishingEnv)
     section = doc.split("## Arguments", 1)[1].split("## Info", 1)[0]
     rows = {}
     for line in section.splitlines():
@@ -230,7 +230,7 @@ def _literal(cell: str):
 
 def test_documented_defaults_match_signature() -> None:
     rows = _documented_arguments()
-    params = inspect.signature(IiwaPolishingEnv.__init__).parameters
+    params = inspect.signature(PolishingEnv.__init__).parameters
     names = [p for p in params if p != "self"]
     assert sorted(rows) == sorted(names)
     for name in names:
@@ -238,7 +238,7 @@ def test_documented_defaults_match_signature() -> None:
 
 
 def test_documented_presets_match_configs() -> None:
-    from fbmpc_gym.envs.perturbations import PLANT_PARAMETERS
+    from fbmpc_gym.envs.plant_config import PLANT_PARAMETERS
 
     rows = _documented_arguments()
     assert set(PLANT_PARAMETERS) <= set(rows)
@@ -315,7 +315,7 @@ def test_noise_statistics() -> None:
     for noisy in (False, True):
         kwargs = dict(IDEAL, state_variant="force", actuation_noise_std=0.05)
         kwargs.update({k: (v if noisy else 0.0) for k, v in sigma.items()})
-        env = IiwaPolishingEnv(**kwargs)
+        env = PolishingEnv(**kwargs)
         obs, _ = env.reset(seed=4)
         if actions is None:
             actions = [GravityPolicy(env)(obs)] * 1500
@@ -331,7 +331,7 @@ def test_averaged_observations_average_noise_from_the_first_step() -> None:
     noise of q̂ is the mean of 4 samples, std σq/2 (the first cycles too)."""
     per_step: dict[int, list[np.ndarray]] = {0: [], 1: []}
     for seed in range(150):
-        env = IiwaPolishingEnv(preset="reference", state_variant="classical", tilt_deg=0.0)
+        env = PolishingEnv(preset="reference", state_variant="classical", tilt_deg=0.0)
         obs, _ = env.reset(seed=seed)
         q0 = env.data.qpos[: env.robot.nq].copy()  # the arm is held still before any command
         per_step[0].append(obs["q"] - q0)
@@ -345,7 +345,7 @@ def test_averaged_observations_average_noise_from_the_first_step() -> None:
 
 def test_configs_store_python_floats() -> None:
     # the validators return Python numbers: a numpy float32 field would reach the C loop as is
-    from fbmpc_gym.envs.perturbations import ActuationConfig, SensingConfig, TorqueControlConfig
+    from fbmpc_gym.envs.plant_config import ActuationConfig, SensingConfig, TorqueControlConfig
 
     s = SensingConfig(q_noise_std=np.float32(2e-3), sensing_delay=np.int64(2))
     a = ActuationConfig(static_friction=np.float32(1.1), actuation_noise_std=np.float32(0.02))
@@ -360,7 +360,7 @@ def test_configs_store_python_floats() -> None:
 def test_actuation_noise_and_bias() -> None:
     """PID off, no delays, no friction: τ̂ = a·τd + b + ντ with ντ of the configured std."""
     std = (0.3, 0.3, 0.2, 0.2, 0.1, 0.1, 0.1)
-    env = IiwaPolishingEnv(**dict(IDEAL, actuation_noise_std=std))
+    env = PolishingEnv(**dict(IDEAL, actuation_noise_std=std))
     obs, _ = env.reset(seed=0, options={"bias_a": 1.2, "bias_b": -1.5})
     policy = GravityPolicy(env)
     residual = []
@@ -374,7 +374,7 @@ def test_actuation_noise_and_bias() -> None:
 
 def test_ft_sensor_gives_the_contact_force() -> None:
     """λ̂ (F/T sensor, tool weight removed, no noise) matches the true contact force."""
-    env = IiwaPolishingEnv(**IDEAL)
+    env = PolishingEnv(**IDEAL)
     policy = PushPolicy(env, push=0.0)
     obs, info = env.reset(seed=0)
     for _ in range(600):  # settle in the air, 2 cm above the table
@@ -395,7 +395,7 @@ def test_sensing_delay_in_samples() -> None:
     actions = None
     runs = {}
     for delay in (4, 8):
-        env = IiwaPolishingEnv(**dict(IDEAL, sensing_delay=delay, state_variant="force"))
+        env = PolishingEnv(**dict(IDEAL, sensing_delay=delay, state_variant="force"))
         obs, _ = env.reset(seed=0)
         if actions is None:
             g = GravityPolicy(env)(obs)
@@ -408,8 +408,8 @@ def test_sensing_delay_in_samples() -> None:
 
 
 def test_torque_measurement_delay() -> None:
-    env4 = IiwaPolishingEnv(**dict(IDEAL, sensing_delay=4, state_variant="torque"))
-    env8 = IiwaPolishingEnv(**dict(IDEAL, sensing_delay=8, state_variant="torque"))
+    env4 = PolishingEnv(**dict(IDEAL, sensing_delay=4, state_variant="torque"))
+    env8 = PolishingEnv(**dict(IDEAL, sensing_delay=8, state_variant="torque"))
     o4, _ = env4.reset(seed=0)
     o8, _ = env8.reset(seed=0)
     g = GravityPolicy(env4)(o4)
@@ -426,7 +426,7 @@ def test_torque_measurement_delay() -> None:
 @pytest.mark.parametrize("ocp_delay, actuation_delay, lag_steps", [(0.0, 0, 0), (0.002, 0, 1), (0.005, 1, 2)])
 def test_ocp_and_actuation_delays(ocp_delay, actuation_delay, lag_steps) -> None:
     """A τd step at step j reaches the applied torque δo + δa later (the last cycle of a step)."""
-    env = IiwaPolishingEnv(**dict(IDEAL, ocp_delay=ocp_delay, actuation_delay=actuation_delay))
+    env = PolishingEnv(**dict(IDEAL, ocp_delay=ocp_delay, actuation_delay=actuation_delay))
     obs, _ = env.reset(seed=0)
     g = GravityPolicy(env)(obs)
     applied = []
@@ -456,7 +456,7 @@ def test_pid_tracks_desired_torque_under_bias() -> None:
 
 # --------------------------------------------------------------------------- termination
 def test_force_safety_bound_terminates() -> None:
-    env = IiwaPolishingEnv(**dict(IDEAL, max_contact_force=10.0))
+    env = PolishingEnv(**dict(IDEAL, max_contact_force=10.0))
     policy = PushPolicy(env, push=30.0)
     obs, _ = env.reset(seed=0)
     for _ in range(1500):
@@ -467,7 +467,7 @@ def test_force_safety_bound_terminates() -> None:
 
 
 def test_joint_limit_terminates_without_raising() -> None:
-    env = IiwaPolishingEnv(**IDEAL)
+    env = PolishingEnv(**IDEAL)
     env.reset(seed=0)
     action = np.zeros(6)
     action[0] = 320.0
@@ -479,7 +479,7 @@ def test_joint_limit_terminates_without_raising() -> None:
 
 
 def test_joint_velocity_ratio_is_true_speed_over_limit() -> None:
-    env = IiwaPolishingEnv(**IDEAL)
+    env = PolishingEnv(**IDEAL)
     env.reset(seed=0)
     action = np.zeros(6)
     action[0] = 320.0  # spins A1 up (its limit is 1.48 rad/s)
@@ -498,7 +498,7 @@ def test_velocity_limit_terminates_only_when_asked() -> None:
     action[0] = 320.0
     steps = {}
     for flag in (False, True):
-        env = IiwaPolishingEnv(**dict(IDEAL, terminate_on_velocity_limit=flag))
+        env = PolishingEnv(**dict(IDEAL, terminate_on_velocity_limit=flag))
         env.reset(seed=0)
         previous = 0.0
         for k in range(1, 400):
@@ -513,12 +513,12 @@ def test_velocity_limit_terminates_only_when_asked() -> None:
     # without the flag the same run goes on past that step, to the joint limit
     assert steps[False][0] > k and steps[False][1] != "joint_velocity_limit"
     with pytest.raises(TypeError, match="terminate_on_velocity_limit"):
-        IiwaPolishingEnv(terminate_on_velocity_limit="yes")
+        PolishingEnv(terminate_on_velocity_limit="yes")
 
 
 def test_non_finite_state_terminates_without_raising(tmp_path, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT into the working directory
-    env = IiwaPolishingEnv()
+    env = PolishingEnv()
     env.reset(seed=0)
     env.data.qvel[0] = np.nan
     obs, reward, terminated, _, info = env.step(np.zeros(6))
@@ -559,7 +559,7 @@ def test_non_finite_state_terminates_without_raising(tmp_path, monkeypatch) -> N
 )
 def test_constructor_errors_name_the_parameter(kwargs, word) -> None:
     with pytest.raises((ValueError, TypeError), match=word):
-        IiwaPolishingEnv(**kwargs)
+        PolishingEnv(**kwargs)
 
 
 @pytest.mark.parametrize(
@@ -568,14 +568,14 @@ def test_constructor_errors_name_the_parameter(kwargs, word) -> None:
      (np.zeros(5), "shape"), (np.zeros((2, 6)), "shape"), ("push", "action")],
 )
 def test_bad_actions_raise(action, word) -> None:
-    env = IiwaPolishingEnv()
+    env = PolishingEnv()
     env.reset(seed=0)
     with pytest.raises(ValueError, match=word):
         env.step(action)
 
 
 def test_out_of_range_actions_are_clipped_and_counted() -> None:
-    env = IiwaPolishingEnv()
+    env = PolishingEnv()
     env.reset(seed=0)
     action = np.array([1000.0, -1000.0, 0, 0, 0, 45.0])
     _, _, _, _, info = env.step(action)
@@ -608,7 +608,7 @@ def test_mujoco_error_ends_the_episode_without_raising(monkeypatch, loop: str) -
     observation), and the env resets normally afterwards."""
     import plant_oracle
 
-    env = IiwaPolishingEnv(tilt_deg=0.0)
+    env = PolishingEnv(tilt_deg=0.0)
     if loop == "oracle":
         plant_oracle.install(env)
     obs, _ = env.reset(seed=0)

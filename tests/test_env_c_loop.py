@@ -27,9 +27,9 @@ import fbmpc_gym  # noqa: F401
 import plant_oracle
 from pushers import DownPusher
 from fbmpc_gym import _compile
-from fbmpc_gym.envs import IiwaPolishingEnv
+from fbmpc_gym.envs import PolishingEnv
 from fbmpc_gym.envs.disturbances import Push
-from fbmpc_gym.envs.perturbations import TorqueControlConfig
+from fbmpc_gym.envs.plant_config import TorqueControlConfig
 from fbmpc_gym.envs.task import PolishingTask
 
 ENV_ID = "fbmpc_gym/IiwaPolishing-v0"
@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 
-def _make(monkeypatch: pytest.MonkeyPatch, loop: str, **kwargs) -> IiwaPolishingEnv:
+def _make(monkeypatch: pytest.MonkeyPatch, loop: str, **kwargs) -> PolishingEnv:
     """An env on the C loop (``"c"``) or on the oracle (``"oracle"``)."""
     env = gym.make(ENV_ID, **kwargs).unwrapped
     return plant_oracle.install(env) if loop == "oracle" else env
@@ -217,8 +217,8 @@ def test_first_make_compiles_nothing(tmp_path) -> None:
 
 def test_missing_extension_names_the_fix(tmp_path) -> None:
     code = ("import sys; sys.modules['fbmpc_gym.envs._step'] = None\n"
-            "from fbmpc_gym.envs import IiwaPolishingEnv\n"
-            "IiwaPolishingEnv()\n")
+            "from fbmpc_gym.envs import PolishingEnv\n"
+            "PolishingEnv()\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=300, cwd=tmp_path, env=_subprocess_env())
     assert out.returncode != 0
@@ -257,11 +257,11 @@ def test_build_without_a_compiler_names_the_fix(tmp_path) -> None:
 
 def test_the_extension_is_the_loop_in_use() -> None:
     from fbmpc_gym.envs import _step
-    from fbmpc_gym.envs.perturbations import EXTENSION, c_functions
+    from fbmpc_gym.envs.plant import EXTENSION, c_functions
 
     assert _step.__name__ == EXTENSION and Path(_step.__file__).suffix in (".so", ".pyd")
-    env = IiwaPolishingEnv()
-    assert env._plant._c_run is c_functions().run_period and env._c_truth is c_functions().truth
+    env = PolishingEnv()
+    assert env._plant._c_step is c_functions().env_step and env._truth._eval is c_functions().truth
 
 
 @pytest.mark.parametrize("how", ["deepcopy", "pickle"])
@@ -274,7 +274,7 @@ def test_copies_keep_the_c_loop_and_continue_identically(
     for _ in range(100):
         env.step(policy())
     clone = copy.deepcopy(env) if how == "deepcopy" else pickle.loads(pickle.dumps(env))
-    assert clone._c_truth is not None
+    assert clone._truth.address != env._truth.address and clone._truth.out is clone._truth_out
     assert clone._plant._c_address != env._plant._c_address
     for k in range(150):
         action = policy()  # from the original's state; both must stay identical
@@ -316,8 +316,8 @@ _ARENA_OVERFLOW = '''
 import mujoco, numpy as np
 import types
 import plant_oracle
-from fbmpc_gym.envs.perturbations import (ActuationConfig, PerturbedPlant, SensingConfig,
-                                          TorqueControlConfig)
+from fbmpc_gym.envs.plant_config import ActuationConfig, SensingConfig, TorqueControlConfig
+from fbmpc_gym.envs.plant import PerturbedPlant
 boxes = "".join(f'<body pos="{(i % 10) * 0.05} {(i // 10) * 0.05} 0.3"><freejoint/>'
                 '<geom type="box" size=".03 .03 .03"/></body>' for i in range(100))
 xml = f"""<mujoco><size memory="250K"/><option timestep="0.0005"/><worldbody>
@@ -331,8 +331,8 @@ d = mujoco.MjData(m)
 mujoco.mj_forward(m, d)
 plant = PerturbedPlant(m, d, 1, [0], np.array([50.0]), SensingConfig(), ActuationConfig(),
                        TorqueControlConfig(), 0, 0, 0.1)
-if LOOP == "python":
-    plant.run_period = types.MethodType(plant_oracle.run_period, plant)
+plant.run_period = types.MethodType(
+    plant_oracle.run_period if LOOP == "python" else plant_oracle.c_run_period, plant)
 plant.reset(np.random.default_rng(0), np.ones(1), np.zeros(1))
 try:
     for _ in range(100):
@@ -384,7 +384,7 @@ def test_reference_cache_stays_bounded_and_correct(monkeypatch: pytest.MonkeyPat
     from fbmpc_gym.envs import task as task_module
 
     monkeypatch.setattr(task_module, "REFERENCE_CACHE_SIZE", 600)
-    env = IiwaPolishingEnv(tilt_deg=0.0)
+    env = PolishingEnv(tilt_deg=0.0)
     obs, _ = env.reset(seed=0)
     hold = np.array(env._plant.tau_init)
     sizes = []
@@ -401,9 +401,9 @@ def test_reference_cache_stays_bounded_and_correct(monkeypatch: pytest.MonkeyPat
 def test_tip_force_is_mj_contact_force_bit_for_bit(cone: str, condim: int) -> None:
     # every condim gives the contact's dim (the tip has the priority), both cones the two
     # branches of mj_contactForce; the C force must equal the Python twin on mj_contactForce
-    from fbmpc_gym.envs.perturbations import tip_contact_force
+    from fbmpc_gym.envs.plant import tip_contact_force
 
-    env = IiwaPolishingEnv(max_contact_force=5000.0)
+    env = PolishingEnv(max_contact_force=5000.0)
     m, d, tip = env.model, env.data, env.scene.tip_geom
     m.opt.cone = (mujoco.mjtCone.mjCONE_ELLIPTIC if cone == "elliptic"
                   else mujoco.mjtCone.mjCONE_PYRAMIDAL)
@@ -422,9 +422,9 @@ def test_tip_force_is_mj_contact_force_bit_for_bit(cone: str, condim: int) -> No
 
 
 def test_tip_force_sign_and_excluded_contacts() -> None:
-    from fbmpc_gym.envs.perturbations import tip_contact_force
+    from fbmpc_gym.envs.plant import tip_contact_force
 
-    env = IiwaPolishingEnv()
+    env = PolishingEnv()
     d, tip = env.data, env.scene.tip_geom
     policy = DownPusher(env, seed=5, depth=0.01)
     env.reset(seed=1)
@@ -449,7 +449,7 @@ def test_tip_force_sign_and_excluded_contacts() -> None:
 
 def test_mujoco_header_mismatch_names_the_fix() -> None:
     from fbmpc_gym.envs import _step
-    from fbmpc_gym.envs.perturbations import check_mujoco_headers
+    from fbmpc_gym.envs.plant import check_mujoco_headers
 
     lib = ctypes.CDLL(_step.__file__)
     lib.fbmpc_mujoco_header_version.restype = ctypes.c_int64
@@ -463,7 +463,7 @@ def test_mujoco_header_mismatch_names_the_fix() -> None:
 
 def test_extension_functions_refuse_address_zero_and_wrong_buffers() -> None:
     from fbmpc_gym.agents.presolve import presolve_functions
-    from fbmpc_gym.envs.perturbations import c_functions
+    from fbmpc_gym.envs.plant import c_functions
 
     env_step = c_functions().env_step
     with pytest.raises(ValueError, match="env_step: the truth must be the address of a set-up struct"):
@@ -480,8 +480,8 @@ def test_extension_functions_refuse_address_zero_and_wrong_buffers() -> None:
     env.reset(seed=0)
     plant = env._plant
     with pytest.raises(TypeError, match="env_step: the action must be 6 float64 values"):
-        env_step(env._c_truth_address, plant._c_address, plant.cycle, np.zeros(6, dtype=np.float32),
+        env_step(env._truth.address, plant._c_address, plant.cycle, np.zeros(6, dtype=np.float32),
                  *env._reference())
     with pytest.raises(TypeError, match=r"the action must be 6 float64 values \(a 1-D numpy array\), got list"):
-        env_step(env._c_truth_address, plant._c_address, plant.cycle, [0.0] * 6, *env._reference())
+        env_step(env._truth.address, plant._c_address, plant.cycle, [0.0] * 6, *env._reference())
     env.close()

@@ -19,11 +19,11 @@ import pytest
 
 from fbmpc_gym.envs import (
     ActuationConfig,
-    IiwaPolishingEnv,
+    PolishingEnv,
     SensingConfig,
     TorqueControlConfig,
 )
-from fbmpc_gym.envs.perturbations import PLANT_PARAMETERS, PRESETS, parameter_table
+from fbmpc_gym.envs.plant_config import PLANT_PARAMETERS, PRESETS, parameter_table
 
 README = pathlib.Path(__file__).parent.parent / "README.md"
 BEGIN, END = "<!-- plant-parameters: begin -->\n", "\n<!-- plant-parameters: end -->"
@@ -50,7 +50,7 @@ def test_readme_table_lists_every_field_with_both_presets() -> None:
 
 
 def test_every_field_is_a_keyword_argument_of_the_env() -> None:
-    params = inspect.signature(IiwaPolishingEnv.__init__).parameters
+    params = inspect.signature(PolishingEnv.__init__).parameters
     for name in PLANT_PARAMETERS:
         assert params[name].kind is inspect.Parameter.KEYWORD_ONLY and params[name].default is None
     assert {"sensing", "actuation", "torque_control"} <= set(params)
@@ -58,12 +58,12 @@ def test_every_field_is_a_keyword_argument_of_the_env() -> None:
 
 def test_flat_arguments_override_the_config_objects() -> None:
     sensing = SensingConfig(q_noise_std=0.0, sensing_delay=3)
-    env = IiwaPolishingEnv(sensing=sensing, sensing_delay=2, ocp_delay=0.002, torque_pid=False)
+    env = PolishingEnv(sensing=sensing, sensing_delay=2, ocp_delay=0.002, torque_pid=False)
     assert env.sensing_config == SensingConfig(q_noise_std=0.0, sensing_delay=2)
     assert env.actuation_config == dataclasses.replace(PRESETS["paper"].actuation, ocp_delay=0.002)
     assert env.torque_control_config.torque_pid is False
     # a config object alone replaces the preset's
-    env = IiwaPolishingEnv(preset="reference", actuation=ActuationConfig(actuation_delay=4))
+    env = PolishingEnv(preset="reference", actuation=ActuationConfig(actuation_delay=4))
     assert env.actuation_config.actuation_delay == 4 and env.actuation_config.ocp_delay == 0.005
     assert env.sensing_config == PRESETS["reference"].sensing
 
@@ -81,11 +81,11 @@ def test_flat_arguments_override_the_config_objects() -> None:
 ])
 def test_bad_plant_arguments_name_the_parameter(kwargs, error, message) -> None:
     with pytest.raises(error, match=message):
-        IiwaPolishingEnv(**kwargs)
+        PolishingEnv(**kwargs)
 
 
 def test_the_c_struct_reads_the_parameters_by_their_names() -> None:
-    env = IiwaPolishingEnv(sensing_delay=3, measurement_averaging=2, actuation_delay=2,
+    env = PolishingEnv(sensing_delay=3, measurement_averaging=2, actuation_delay=2,
                            ocp_delay=0.0035, pid_kp=0.3, pid_period=1, static_friction=0.25,
                            torque_noise_std=0.01, torque_ripple_amplitude=0.2,
                            torque_ripple_cycles_per_rad=300.0, torque_sensor_scale=1.1,

@@ -12,8 +12,15 @@ import numpy as np
 import pytest
 
 import fbmpc_gym
-from fbmpc_gym.envs.perturbations import (
-    SIM_DT, ActuationConfig, PerturbedPlant, SensingConfig, TorqueControlConfig, butterworth)
+from fbmpc_gym.envs.plant_config import (
+    SIM_DT,
+    ActuationConfig,
+    SensingConfig,
+    TorqueControlConfig,
+    butterworth,
+)
+from fbmpc_gym.envs.plant import PerturbedPlant
+import plant_oracle
 from pushers import DownPusher
 
 QUIET = dict(torque_pid=False, static_friction=0.0, viscous_friction=0.0,
@@ -114,7 +121,7 @@ def _gain(frequency: float, cutoff: float) -> float:
         periods = max(int(round(4.0 * max(1.0, 1.0 / frequency) / 0.002)), 1000)
         samples = []
         for _ in range(periods):
-            plant.run_period([0.0])
+            plant_oracle.c_run_period(plant, [0.0])
             samples.append(plant.observation([])[0])
         t = np.arange(1, periods + 1) * 0.002
         keep = t > 1.0  # after the filter's transient

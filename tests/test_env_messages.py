@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import fbmpc_gym  # noqa: F401
-from fbmpc_gym.envs import IiwaPolishingEnv
+from fbmpc_gym.envs import PolishingEnv
 
 ENV_ID = "fbmpc_gym/IiwaPolishing-v0"
 
@@ -24,7 +24,7 @@ ENV_ID = "fbmpc_gym/IiwaPolishing-v0"
 ])
 def test_constructor_errors_name_the_argument_once(kwargs, message):
     with pytest.raises(ValueError, match=message):
-        IiwaPolishingEnv(**kwargs)
+        PolishingEnv(**kwargs)
 
 
 @pytest.mark.parametrize("action, dtype", [
@@ -35,7 +35,7 @@ def test_constructor_errors_name_the_argument_once(kwargs, message):
     (["1"] * 6, "<U1"),
 ])
 def test_actions_of_a_non_real_dtype_are_rejected(action, dtype):
-    env = IiwaPolishingEnv()
+    env = PolishingEnv()
     env.reset(seed=0)
     with pytest.raises(ValueError, match=rf"^action must hold real numbers \(desired joint torques, "
                                          rf"N·m\), got dtype {dtype}"):
@@ -44,9 +44,9 @@ def test_actions_of_a_non_real_dtype_are_rejected(action, dtype):
 
 @pytest.mark.parametrize("action", [np.zeros(6, dtype=np.float32), [0] * 6, np.zeros(6, dtype=np.int8)])
 def test_integer_and_float32_actions_still_step(action):
-    env = IiwaPolishingEnv()
+    env = PolishingEnv()
     env.reset(seed=0)
-    ref = IiwaPolishingEnv()
+    ref = PolishingEnv()
     ref.reset(seed=0)
     obs, *_ = env.step(action)
     expected, *_ = ref.step(np.zeros(6))

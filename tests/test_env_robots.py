@@ -15,9 +15,9 @@ import pytest
 import fbmpc_gym
 from fbmpc_gym.agents.baselines import ImpedanceController, ImpedanceGains
 from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, TorqueFeedbackMPC
-from fbmpc_gym.envs.perturbations import DEFAULT_TORQUE_NOISE_STD, ActuationConfig
+from fbmpc_gym.envs.plant_config import DEFAULT_TORQUE_NOISE_STD, ActuationConfig
 from fbmpc_gym.evaluation.episodes import run_episode
-from fbmpc_gym.robot import TORQUE_LIMITS_NM, VELOCITY_LIMITS_RAD_S
+from fbmpc_gym.robots.iiwa import TORQUE_LIMITS_NM, VELOCITY_LIMITS_RAD_S
 from fbmpc_gym.robots import (
     ERD_ARMATURE_KGM2,
     ROBOTS,

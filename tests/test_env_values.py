@@ -10,13 +10,13 @@ import pickle
 import numpy as np
 import pytest
 
-from fbmpc_gym.envs import IiwaPolishingEnv, PolishingTask
+from fbmpc_gym.envs import PolishingEnv, PolishingTask
 from fbmpc_gym.envs.polishing_env import CYCLES_PER_STEP, GroundTruth
 from fbmpc_gym.envs.task import REFERENCE_BLOCK, Reference, References
 
 
 def test_ground_truth_is_one_value_with_the_step_terms() -> None:
-    env = IiwaPolishingEnv(tilt_deg=2.0)
+    env = PolishingEnv(tilt_deg=2.0)
     env.reset(seed=0)
     hold = np.array(env._plant.tau_init)
     for _ in range(600):
@@ -34,7 +34,7 @@ def test_ground_truth_is_one_value_with_the_step_terms() -> None:
 
 
 def test_evaluation_takes_its_references_as_an_argument() -> None:
-    env = IiwaPolishingEnv()
+    env = PolishingEnv()
     obs, _ = env.reset(seed=1)
     other = Reference(time=7.0, p_ref_x=1.0, p_ref_y=2.0, p_ref_z=3.0, force_ref=4.0, phase=3)
     env._evaluate(other)
@@ -45,7 +45,7 @@ def test_evaluation_takes_its_references_as_an_argument() -> None:
 
 
 def test_envs_sharing_a_task_share_its_reference_cache() -> None:
-    first, second = IiwaPolishingEnv(), IiwaPolishingEnv()
+    first, second = PolishingEnv(), PolishingEnv()
     second.task = first.task
     first.reset(seed=0)
     hold = np.array(first._plant.tau_init)
@@ -101,7 +101,7 @@ def test_task_copies_leave_the_cache_behind(how: str) -> None:
 
 
 def test_a_rejected_action_changes_nothing() -> None:
-    env, ref = IiwaPolishingEnv(), IiwaPolishingEnv()
+    env, ref = PolishingEnv(), PolishingEnv()
     env.reset(seed=3)
     ref.reset(seed=3)
     before = env._plant.cmd_hist.copy()
@@ -116,7 +116,7 @@ def test_a_rejected_action_changes_nothing() -> None:
 
 
 def test_a_strided_or_converted_action_steps_as_its_float64_copy() -> None:
-    envs = [IiwaPolishingEnv(tilt_deg=1.0) for _ in range(3)]
+    envs = [PolishingEnv(tilt_deg=1.0) for _ in range(3)]
     for env in envs:
         env.reset(seed=5)
     hold = np.array(envs[0]._plant.tau_init)

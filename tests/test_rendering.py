@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from fbmpc_gym import _gl
-from fbmpc_gym.envs import IiwaPolishingEnv, rendering
+from fbmpc_gym.envs import PolishingEnv, rendering
 
 ROOT = Path(__file__).resolve().parents[1]
 _DISPLAY_VARS = ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY", "PYOPENGL_PLATFORM")
@@ -154,10 +154,10 @@ def test_falls_back_to_osmesa_when_egl_has_no_device(tmp_path) -> None:
         import json
         import fbmpc_gym
         from fbmpc_gym import _gl
-        from fbmpc_gym.envs import IiwaPolishingEnv
+        from fbmpc_gym.envs import PolishingEnv
         from fbmpc_gym.envs.rendering import RenderingUnavailableError
         out = {"backend": _gl.CHOICE.backend, "failures": _gl.CHOICE.failures}
-        env = IiwaPolishingEnv(render_mode="rgb_array", width=64, height=48)
+        env = PolishingEnv(render_mode="rgb_array", width=64, height=48)
         env.reset(seed=0)
         errors = []
         for _ in range(2):
@@ -184,11 +184,11 @@ def test_falls_back_to_osmesa_when_egl_has_no_device(tmp_path) -> None:
 _TWICE = """
     import json
     {imports}
-    from fbmpc_gym.envs import IiwaPolishingEnv
+    from fbmpc_gym.envs import PolishingEnv
     from fbmpc_gym.envs.rendering import RenderingUnavailableError
     errors = []
     for _ in range(2):
-        env = IiwaPolishingEnv(render_mode="rgb_array", width=64, height=48)
+        env = PolishingEnv(render_mode="rgb_array", width=64, height=48)
         env.reset(seed=0)
         try:
             env.render()
@@ -222,7 +222,7 @@ def test_no_backend_error_names_mujoco_gl_and_never_touches_opengl(monkeypatch) 
         None, "none", (("egl", "no EGL device"), ("osmesa", "libOSMesa not found"))))
     monkeypatch.setattr(rendering, "_failure", None)
     monkeypatch.setattr(mujoco, "Renderer", lambda *a, **k: pytest.fail("an OpenGL context was tried"))
-    env = IiwaPolishingEnv(render_mode="rgb_array")
+    env = PolishingEnv(render_mode="rgb_array")
     env.reset(seed=0)
     for _ in range(2):
         with pytest.raises(rendering.RenderingUnavailableError, match="MUJOCO_GL") as info:
@@ -241,7 +241,7 @@ def test_a_failed_context_is_not_retried_by_another_env(monkeypatch) -> None:
     monkeypatch.setattr(rendering, "_known_failure", lambda: None)
     monkeypatch.setattr(mujoco, "Renderer", broken)
     for _ in range(2):
-        env = IiwaPolishingEnv(render_mode="rgb_array")
+        env = PolishingEnv(render_mode="rgb_array")
         env.reset(seed=0)
         with pytest.raises(rendering.RenderingUnavailableError, match="gladLoadGL error"):
             env.render()
@@ -302,7 +302,7 @@ def test_human_viewer_follows_simulation_time_with_force_overlays(display, tmp_p
         import numpy as np
         import gymnasium as gym
         import fbmpc_gym
-        from fbmpc_gym.evaluation.testing import JointPDPolicy
+        from fbmpc_gym.agents.baselines import JointPDPolicy
         env = gym.make(fbmpc_gym.ENV_ID, render_mode="human", tilt_deg=2.0)
         obs, info = env.reset(seed=0)
         policy = JointPDPolicy(env)
@@ -337,7 +337,7 @@ def test_human_viewer_follows_simulation_time_with_force_overlays(display, tmp_p
 
 def test_human_viewer_rejects_bad_settings() -> None:
     """Checked before any window opens."""
-    env = IiwaPolishingEnv()
+    env = PolishingEnv()
     with pytest.raises(ValueError, match="frame_period_s must be a finite number > 0"):
         rendering.HumanViewer(env.model, env.data, frame_period_s=0.0)
     with pytest.raises(ValueError, match="speed"):

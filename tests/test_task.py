@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import fbmpc_gym
-from fbmpc_gym.envs.perturbations import SIM_DT
+from fbmpc_gym.envs.plant_config import SIM_DT
 from fbmpc_gym.envs.task import FORCE_PROFILES, Phase, PolishingTask
 
 DT = 0.002

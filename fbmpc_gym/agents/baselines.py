@@ -55,10 +55,10 @@ from fbmpc_gym.agents._config import check_nonnegative_fields
 from fbmpc_gym.agents.costs import ROTATION_REFERENCE
 from fbmpc_gym.agents.policy import BatchedPolicy
 from fbmpc_gym.envs.task import PolishingTask
-from fbmpc_gym.robot import Robot
+from fbmpc_gym.robots.iiwa import Robot
 from fbmpc_gym.robots import reference_damping, torque_scale
 
-__all__ = ["ImpedanceGains", "ImpedanceController"]
+__all__ = ["ImpedanceGains", "ImpedanceController", "JointPDPolicy"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -207,3 +207,42 @@ class ImpedanceController(BatchedPolicy):
             - self.joint_damping * dq
         )
         return np.clip(tau, -self.torque_limits, self.torque_limits)
+
+
+class JointPDPolicy:
+    """Gravity compensation plus a joint PD around the first observed configuration: the study's
+    ``hold`` controller.
+
+    ``τ = g(q) + kp (q₀ − q) − kd dq`` (N·m), g from the Pinocchio model of
+    ``env.unwrapped.robot``. It never touches the table: a cheap, deterministic reference for
+    the harness (a smoke test of a study).
+
+    :param env: the real polishing env.
+    :param kp: joint stiffness, N·m/rad.
+    :param kd: joint damping, N·m·s/rad.
+    """
+
+    observation_keys: tuple[str, ...] = ("q", "dq")
+    """The observation entries it reads."""
+
+    def __init__(self, env: Any, kp: float = 50.0, kd: float = 5.0) -> None:
+        import pinocchio as pin  # noqa: PLC0415 - only the real env needs it
+
+        self._pin = pin
+        self.model = env.unwrapped.robot.pinocchio_model()
+        self.data = self.model.createData()
+        self.kp, self.kd = float(kp), float(kd)
+        self._q0: np.ndarray | None = None
+
+    def reset(self) -> None:
+        """Forget the held configuration."""
+        self._q0 = None
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        """Joint torques, shape (nq,), N·m."""
+        q = np.asarray(observation["q"], float)
+        dq = np.asarray(observation["dq"], float)
+        if self._q0 is None or (episode_start is not None and np.any(episode_start)):
+            self._q0 = q.copy()
+        g = self._pin.computeGeneralizedGravity(self.model, self.data, q)
+        return g + self.kp * (self._q0 - q) - self.kd * dq, state

@@ -66,7 +66,7 @@ from fbmpc_gym.agents.reach import REACH_PROFILES, ReachProfile, ReachReference
 from fbmpc_gym.agents.solver import GaussNewtonSQP, SolverStats, SQPOptions, shift_trajectory
 from fbmpc_gym.agents.symbolic import SymbolicRobot
 from fbmpc_gym.envs.task import Phase, PolishingTask
-from fbmpc_gym.robot import Robot
+from fbmpc_gym.robots.iiwa import Robot
 from fbmpc_gym.robots import per_joint, torque_scale, velocity_scale
 
 __all__ = [

@@ -1,13 +1,13 @@
-"""Simulation side: scene, task, perturbations and the polishing environment."""
+"""Simulation side: scene, task, the plant and its configs, and the polishing environment."""
 
 from fbmpc_gym.envs.disturbances import Push, random_pushes
-from fbmpc_gym.envs.perturbations import (
+from fbmpc_gym.envs.plant_config import (
     PRESETS,
     ActuationConfig,
     SensingConfig,
     TorqueControlConfig,
 )
-from fbmpc_gym.envs.polishing_env import STATE_VARIANTS, IiwaPolishingEnv
+from fbmpc_gym.envs.polishing_env import STATE_VARIANTS, IiwaPolishingEnv, PolishingEnv
 from fbmpc_gym.envs.scene import CONTACT_MODELS, ContactParams
 from fbmpc_gym.envs.task import Phase, PolishingTask
 
@@ -16,6 +16,7 @@ __all__ = [
     "CONTACT_MODELS",
     "ContactParams",
     "IiwaPolishingEnv",
+    "PolishingEnv",
     "PRESETS",
     "Phase",
     "PolishingTask",

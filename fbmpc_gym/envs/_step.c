@@ -12,7 +12,7 @@
  * Built by setuptools as the extension module fbmpc_gym.envs._step when the package is
  * installed (setup.py: -O2 -fno-fast-math -ffp-contract=off, so no reassociation and no fused
  * multiply-add: each expression is evaluated as written, in IEEE double, as the oracle does).
- * perturbations.py loads the same file with ctypes for the set-up calls; the env step, once
+ * plant.py loads the same file with ctypes for the set-up calls; the env step, once
  * per control period, is also the module's one Python function (env_step below), which takes
  * the action array and the reference row as Python objects: no ctypes argument conversion and
  * no copy of the action per step.
@@ -401,7 +401,7 @@ static inline int64_t warning(const fbmpc_truth *t, int64_t i) {
  * holds the contact force on the tip, its position, tangential error, applied and desired
  * torque, the reward terms and the joint velocity ratios. Returns 1 for a non-finite state or
  * a new instability warning, 2 for a joint out of its range, else 0.
- * The reward terms are those of IiwaPolishingEnv.step without their weights. */
+ * The reward terms are those of PolishingEnv.step without their weights. */
 int64_t fbmpc_truth_eval(const fbmpc_truth *t, const fbmpc_plant *p, int64_t T,
                          double rx, double ry, double rz) {
     const int64_t nq = t->nq;

@@ -28,7 +28,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from fbmpc_gym.envs.scene import TIP_BODY
-from fbmpc_gym.robot import LINK_BODIES, TOOL_BODY
+from fbmpc_gym.robots.iiwa import LINK_BODIES, TOOL_BODY
 from fbmpc_gym.validation import check_array, check_int, check_pair, check_real
 
 __all__ = ["ARM_BODIES", "PUSH_COLUMNS", "Push", "TOOL_BODIES", "push_table", "random_pushes"]

@@ -3,7 +3,6 @@ drawing a circle (paper Section VI)."""
 
 from __future__ import annotations
 
-import ctypes
 import inspect
 import math
 from typing import Any, Callable, NamedTuple, Sequence
@@ -13,14 +12,12 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from fbmpc_gym.envs.perturbations import (
+from fbmpc_gym.envs.plant_config import (
     SIM_DT,
     ActuationConfig,
-    PerturbedPlant,
     SensingConfig,
     StiffnessJump,
     TorqueControlConfig,
-    c_functions,
     GAIN_LIMITS,
     OFFSET_LIMITS,
     PLANT_PARAMETERS,
@@ -29,6 +26,7 @@ from fbmpc_gym.envs.perturbations import (
     check_bool,
     plant_config,
 )
+from fbmpc_gym.envs.plant import GroundTruthKernel, PerturbedPlant
 from fbmpc_gym.envs.disturbances import ARM_BODIES, TOOL_BODIES, Push, push_table
 from fbmpc_gym.envs.rendering import HumanViewer, offscreen_renderer, viewer_unavailable_reason
 from fbmpc_gym.envs.scene import (
@@ -40,7 +38,7 @@ from fbmpc_gym.envs.scene import (
     table_tangents,
 )
 from fbmpc_gym.envs.task import Phase, PolishingTask, Reference
-from fbmpc_gym.robot import ROBOT_VARIANTS, TIP_RADIUS_M
+from fbmpc_gym.robots.iiwa import ROBOT_VARIANTS, TIP_RADIUS_M
 from fbmpc_gym.robots import (
     REFERENCE_ROBOT,
     ROBOTS,
@@ -52,7 +50,7 @@ from fbmpc_gym.robots import (
 )
 from fbmpc_gym.validation import check_choice, check_int, check_pair, check_real, dataclass_from_fields
 
-__all__ = ["IiwaPolishingEnv", "STATE_VARIANTS"]
+__all__ = ["IiwaPolishingEnv", "PolishingEnv", "STATE_VARIANTS"]
 
 STATE_VARIANTS: tuple[str, ...] = ("classical", "torque", "force")
 MAX_TILT_DEG = 15.0
@@ -84,7 +82,7 @@ class GroundTruth(NamedTuple):
     """-ctrl_cost_weight · Σ (τd,i / τmax,i)²."""
 
 
-class IiwaPolishingEnv(gym.Env):
+class PolishingEnv(gym.Env):
     r"""
     ## Description
     Registered as ``fbmpc_gym/Polishing-v0`` (any arm, ``robot=``) and ``fbmpc_gym/IiwaPolishing-v0``
@@ -102,7 +100,7 @@ class IiwaPolishingEnv(gym.Env):
     The contact has real force dynamics (a compliant tip: K = 1e4 N/m, B = 1e2 N·s/m, μ = 0.5,
     see :mod:`fbmpc_gym.envs.scene`), and the robot is seen through the paper's sensing,
     actuation and low-level torque-control models (Eq. 30-33,
-    :mod:`fbmpc_gym.envs.perturbations`): noisy, delayed measurements; actuation gain a and
+    :mod:`fbmpc_gym.envs.plant_config`): noisy, delayed measurements; actuation gain a and
     offset b drawn per episode, friction, noise and delays; an optional 1 kHz torque PID; the
     desired torque takes effect after an OCP delay δo = 5 ms.
 
@@ -172,7 +170,7 @@ class IiwaPolishingEnv(gym.Env):
     The plant parameters (the fields of ``sensing``, ``actuation`` and ``torque_control``, from
     ``sensing_delay`` on below) are also keyword arguments of their own: one left at ``None``
     takes the value of the config given, else of ``preset`` (columns "paper" and "reference");
-    see :mod:`fbmpc_gym.envs.perturbations` for the model.
+    see :mod:`fbmpc_gym.envs.plant_config` for the model.
 
     | Parameter                | Type        | Default          | paper | reference | Description |
     |--------------------------|-------------|------------------|-------|-----------|-------------|
@@ -186,7 +184,7 @@ class IiwaPolishingEnv(gym.Env):
     | `contact_stiffness_jump_factor` | float  | `10.0`           |       |           | factor of the foam stiffness past that depth, >= 1 |
     | `contact_native_impedance` | float, None | `None`         |       |           | impedance d of the compliant tip's native ball-table contact, in [0.2, 0.95), its time constant scaled to keep the static stiffness; viscoelastic contact only. 0.5 stops the tip hopping on the 6 rad/s circle (a sliding MuJoCo contact lifts by about 2·timeconst·μ·v); None: d = 0.95, time constant 8 ms |
     | `robot`                  | str         | `"iiwa14"`       |       |           | the arm, a key of :data:`fbmpc_gym.robots.ROBOTS` (`"iiwa14"`, `"panda"`, `"ur3"`, `"ur5"`, `"ur10"`, `"xarm7"`, `"z1"` or a user's): torque limits, q0, table point, per-joint noise and offset range (scaled by :func:`~fbmpc_gym.robots.torque_scale`) come from it |
-    | `robot_variant`          | str, None   | `None`           |       |           | iiwa only: inertial variant of :func:`~fbmpc_gym.robot.load_robot` (`"drake"` or `"reference"`); None: `"drake"` |
+    | `robot_variant`          | str, None   | `None`           |       |           | iiwa only: inertial variant of :func:`~fbmpc_gym.robots.iiwa.load_iiwa` (`"drake"` or `"reference"`); None: `"drake"` |
     | `locked_joints`          | tuple, None | `None`           |       |           | iiwa only: joints locked at 0; None: `("A7",)`; `()` gives 7 joints |
     | `task`                   | PolishingTask, dict, None | `None` |    |           | the task (force profile, circle, hold-still, phase times); a dict holds fields of :class:`~fbmpc_gym.envs.task.PolishingTask`; None: the paper's. The env truncates at ``task.duration`` |
     | `disturbances`           | tuple, callable | `()`         |       |           | external pushes: :class:`~fbmpc_gym.envs.disturbances.Push` objects (body, start s, duration s, force N world, torque N·m world), or a callable ``rng -> pushes`` called at every reset with a generator spawned from ``self.np_random`` (e.g. ``functools.partial(random_pushes, n=3)``), which leaves the env's other draws unchanged |
@@ -354,20 +352,17 @@ PLANT_PARAMETER_ROWS
         self.actuation_offset_bounds = self.actuation_config.actuation_offset_bounds(scale)
         """Range (low, high) of each joint's actuation offset b drawn at reset, N·m, shape
         (nq, 2): the preset's range times the joint's torque scale
-        (:meth:`~fbmpc_gym.envs.perturbations.ActuationConfig.actuation_offset_bounds`; the
+        (:meth:`~fbmpc_gym.envs.plant_config.ActuationConfig.actuation_offset_bounds`; the
         range itself on the iiwa)."""
         self.actuation_offset_bounds.flags.writeable = False
         self._set_pushes(self.disturbances)
         self._lim = self.torque_limits.tolist()
-        self._inv_velocity_limits = 1.0 / self.robot.velocity_limits
-        # Inputs and output of the C ground truth (fbmpc_truth_eval), allocated once.
-        self._jnt_range = self.model.jnt_range[:nq].T.copy()
-        self._inv_lim2 = 1.0 / (self.torque_limits * self.torque_limits)
-        self._tangent_arr = np.zeros(6)
-        self._truth_out = np.zeros(8 + 3 * nq + 2)
-        """Contact force, tool position, tangential error, applied and desired torque, then
-        ‖e_t‖ (m), Σ (τd,i/τmax,i)² and the joint-velocity ratios (laid out by
-        ``_info_slices`` and ``_reward_index``)."""
+        self._truth = GroundTruthKernel(
+            self.model, self.data, nq, self.scene.contact_site, self.scene.tip_geom,
+            self.model.jnt_range[:nq].T, self.torque_limits, self.robot.velocity_limits)
+        # Its output: contact force, tool position, tangential error, applied and desired
+        # torque, ‖e_t‖, Σ (τd,i/τmax,i)² and the velocity ratios (_info_slices, _reward_index).
+        self._truth_out = self._truth.out
 
         self.action_space = spaces.Box(
             low=-self.torque_limits, high=self.torque_limits, dtype=np.float64
@@ -405,49 +400,11 @@ PLANT_PARAMETER_ROWS
         self._info_slices = (slice(0, 3), slice(3, s3), slice(s3, s8), slice(s8, s8 + nq),
                              slice(s8 + nq, s8 + 2 * nq),
                              slice(self._reward_index + 2, self._reward_index + 2 + nq))
-        self._warn_ids = (
-            int(mujoco.mjtWarning.mjWARN_BADQACC),
-            int(mujoco.mjtWarning.mjWARN_BADQVEL),
-            int(mujoco.mjtWarning.mjWARN_BADQPOS),
-        )
         self._renderer = None
         self._viewer: HumanViewer | None = None
         self._tilt_deg = 0.0
         self._normal = table_normal(0.0)
         self._tangents = table_tangents(0.0)
-        self._bind_views()
-
-    _VIEWS = ("_qpos_all", "_qvel_all", "_site_pos", "_warn_number", "_c_truth",
-              "_c_truth_state", "_c_truth_address")
-
-    def _bind_views(self) -> None:
-        """Views into ``data`` read by every step, and the C ground truth's state (rebuilt
-        after unpickling: a pickled view would come back as a copy, and ctypes objects do not
-        pickle)."""
-        d = self.data
-        self._qpos_all = d.qpos
-        self._qvel_all = d.qvel
-        self._site_pos = d.site_xpos[self.scene.contact_site]
-        self._warn_number = d.warning.number
-        fns = c_functions()  # already loaded by the plant
-        warn = self._warn_number
-        if warn.dtype != np.int32:
-            raise RuntimeError(f"mjData.warning.number is {warn.dtype}, expected int32")
-        ids = self._warn_ids
-        state = fns.truth_struct(
-            site_pos=self._site_pos.ctypes.data, qpos=d.qpos.ctypes.data,
-            qvel=d.qvel.ctypes.data, jnt_lo=self._jnt_range[0].ctypes.data,
-            jnt_hi=self._jnt_range[1].ctypes.data, warn_number=warn.ctypes.data,
-            tangents=self._tangent_arr.ctypes.data, inv_lim2=self._inv_lim2.ctypes.data,
-            inv_vel_lim=self._inv_velocity_limits.ctypes.data,
-            out=self._truth_out.ctypes.data, contact_force=fns.mj_contact_force,
-            tip_geom=self.scene.tip_geom, nq=self._nq, nq_all=self.model.nq,
-            nv_all=self.model.nv, warn_stride=warn.strides[0], warn0=ids[0], warn1=ids[1],
-            warn2=ids[2], warn_base=getattr(self, "_bad_qacc", 0),
-        )
-        self._c_truth_state = state
-        self._c_truth_address = ctypes.addressof(state)
-        self._c_truth = fns.truth
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(
@@ -507,9 +464,8 @@ PLANT_PARAMETER_ROWS
         """Actuation gains a of the episode, shape (nq,)."""
         self.bias_b = b.copy()
         """Actuation offsets b of the episode, N·m, shape (nq,)."""
-        self._bad_qacc = self._instability_count()
-        self._tangent_arr[:] = self._tangents.ravel()
-        self._c_truth_state.warn_base = self._bad_qacc
+        self._truth.tangents[:] = self._tangents.ravel()
+        self._truth.start_episode()
         ref = self._reference()
         truth = self._ground_truth(ref, 0, self._evaluate(ref))
         if self.render_mode == "human":
@@ -613,7 +569,7 @@ PLANT_PARAMETER_ROWS
         ref = self.task.reference_at(self._plant.cycle, SIM_DT, CYCLES_PER_STEP)
         self._viewer.sync(
             t, float(self._normal @ force), ref.force_ref, phase=Phase(ref.phase).name.lower(),
-            tilt_deg=self._tilt_deg, tool_position=self._site_pos, contact_force=force,
+            tilt_deg=self._tilt_deg, tool_position=self.data.site_xpos[self.scene.contact_site], contact_force=force,
             normal=self._normal,
         )
 
@@ -630,13 +586,7 @@ PLANT_PARAMETER_ROWS
         state = self.__dict__.copy()
         state["_renderer"] = None
         state["_viewer"] = None
-        for key in self._VIEWS:
-            state.pop(key, None)
         return state
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
-        self._bind_views()
 
     # ------------------------------------------------------------------ internals
     def _check_pushes(self, name: str, pushes: Any) -> tuple[Push, ...]:
@@ -717,7 +667,7 @@ PLANT_PARAMETER_ROWS
         :raises ValueError: for a non-finite action component (nothing is changed).
         """
         plant = self._plant
-        code = plant.step(action, self._c_truth_address, ref)
+        code = plant.step(action, self._truth.address, ref)
         if code < 0:
             raise ValueError(f"action must be finite, got {action.tolist()} "
                              f"(component {-1 - code})")
@@ -730,14 +680,7 @@ PLANT_PARAMETER_ROWS
         current instant, whose references are ``ref``; returns the ground truth's status."""
         plant = self._plant
         plant.observation(ref)
-        return self._c_truth(self._c_truth_address, plant._c_address, plant.cycle,
-                             *ref.p_ref)
-
-    def _instability_count(self) -> int:
-        """MuJoCo's count of unstable-state warnings (it resets the data when they fire)."""
-        number = self._warn_number
-        i, j, k = self._warn_ids
-        return int(number[i] + number[j] + number[k])
+        return self._truth.evaluate(plant, ref.p_ref)
 
     def _observation(self) -> dict[str, np.ndarray]:
         """A fresh observation, the last one :meth:`_advance` or :meth:`_evaluate` computed;
@@ -808,7 +751,7 @@ def _plant_parameter_rows() -> str:
 
 def _signature() -> inspect.Signature:
     """The constructor's signature with the plant parameters as keyword-only arguments."""
-    signature = inspect.signature(IiwaPolishingEnv.__init__)
+    signature = inspect.signature(PolishingEnv.__init__)
     params = [p for p in signature.parameters.values() if p.kind is not p.VAR_KEYWORD]
     for name, field, _ in plant_parameters():
         params.append(inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=None,
@@ -816,9 +759,9 @@ def _signature() -> inspect.Signature:
     return signature.replace(parameters=params)
 
 
-IiwaPolishingEnv.__doc__ = IiwaPolishingEnv.__doc__.replace(
+PolishingEnv.__doc__ = PolishingEnv.__doc__.replace(
     "PLANT_PARAMETER_ROWS", _plant_parameter_rows())
-IiwaPolishingEnv.__init__.__signature__ = _signature()
+PolishingEnv.__init__.__signature__ = _signature()
 
 
 def _renamed(err: Exception, field: str, arg: str) -> Exception:
@@ -931,3 +874,7 @@ def _parse_bias(name: str, value: Any, nq: int, low: float, high: float) -> np.n
     if not np.all(np.isfinite(arr)) or np.any(arr < low) or np.any(arr > high):
         raise ValueError(f"{name} must lie in [{low}, {high}], got {value!r}")
     return arr
+
+
+IiwaPolishingEnv = PolishingEnv
+"""The env's earlier name (it serves every arm); kept as an alias."""

@@ -51,7 +51,7 @@ from typing import Literal
 import mujoco
 import numpy as np
 
-from fbmpc_gym.robot import (CONTACT_FRAME, FT_SENSOR_SITE, TIP_GEOM, TIP_RADIUS_M, TOOL_BODY, Robot,
+from fbmpc_gym.robots.iiwa import (CONTACT_FRAME, FT_SENSOR_SITE, TIP_GEOM, TIP_RADIUS_M, TOOL_BODY, Robot,
                              remove_rigid_part)
 
 __all__ = [
@@ -237,7 +237,7 @@ def _native_ball_stiffness(params: ContactParams, ball_invweight: float) -> floa
 def add_compliant_tip(parent: mujoco.MjsBody, params: ContactParams, position: np.ndarray) -> None:
     """Add the viscoelastic tip to the body spec ``parent`` at ``position`` (m, in its frame):
     the ball :data:`TIP_BODY` (``params.tip_mass``, a solid sphere of radius
-    :data:`~fbmpc_gym.robot.TIP_RADIUS_M`) on the foam slide joint :data:`TIP_SLIDE_JOINT` along
+    :data:`~fbmpc_gym.robots.iiwa.TIP_RADIUS_M`) on the foam slide joint :data:`TIP_SLIDE_JOINT` along
     z (damping ``params.damping``; its stiffness is set on the compiled model by
     :func:`set_foam_stiffness`), touching the table through the native contact geom
     :data:`TIP_GEOM` (``params.native_solref()``, friction ``params.friction``)."""

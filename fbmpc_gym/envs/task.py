@@ -46,7 +46,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from fbmpc_gym.robot import TABLE_POINT_M, TIP_RADIUS_M
+from fbmpc_gym.robots.iiwa import TABLE_POINT_M, TIP_RADIUS_M
 from fbmpc_gym.validation import check_choice, check_real
 
 __all__ = ["FORCE_PROFILES", "Phase", "PolishingTask", "Reference", "References"]

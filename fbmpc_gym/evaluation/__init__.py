@@ -3,9 +3,8 @@
 Modules: ``episodes`` (one rollout), ``metrics``, ``registry`` (controller names -> how to
 build them), ``studies`` (the runner: grid, process pool or Ray, outputs), ``backends`` (running the
 runs as Ray tasks), ``store`` (the saved run
-records of a study directory), ``tables``, ``plots``, ``video``, ``rl_callbacks``, ``training``
-(RL runs with the study metrics, one per seed on the pool or Ray), ``sweeps`` (Optuna over a
-yaml's search space) and ``objective`` (the tuning objective).
+records of a study directory), ``tables``, ``plots``, ``video`` and ``objective`` (the tuning
+objective). Training the learned baselines is :mod:`fbmpc_gym.training`, the floor above.
 
 The paper's simulation study (Section VI-C, Tables II-IV) as a library::
 

@@ -34,7 +34,7 @@ import os
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
-from fbmpc_gym.envs.polishing_env import CONTROL_DT, MAX_TILT_DEG, IiwaPolishingEnv
+from fbmpc_gym.envs.polishing_env import CONTROL_DT, MAX_TILT_DEG, PolishingEnv
 from fbmpc_gym.envs.task import PolishingTask
 from fbmpc_gym.evaluation import experiment_tables
 from fbmpc_gym.evaluation.experiment_tables import EXPERIMENT_METRICS
@@ -358,10 +358,10 @@ def missing_features(experiment: Experiment, quick: bool = False) -> list[str]:
     lacks (empty: it can run):
     task fields :class:`PolishingTask` does not have, the env's ``task=`` argument, plant
     parameters the env does not take, and the disturbances module."""
-    from fbmpc_gym.envs.perturbations import plant_parameters  # noqa: PLC0415
+    from fbmpc_gym.envs.plant_config import plant_parameters  # noqa: PLC0415
 
     task_names = {f.name for f in dataclasses.fields(PolishingTask)}
-    env_names = set(inspect.signature(IiwaPolishingEnv.__init__).parameters) - {"self", "plant_parameters"}
+    env_names = set(inspect.signature(PolishingEnv.__init__).parameters) - {"self", "plant_parameters"}
     env_names |= {p.name for p in plant_parameters()}
     missing: list[str] = []
     grid = experiment.grid_for(quick)

@@ -33,7 +33,7 @@ from fbmpc_gym.agents.baselines import ImpedanceController
 from fbmpc_gym.agents.rl import ALGOS, SB3PolicyLoader
 from fbmpc_gym.envs import STATE_VARIANTS
 from fbmpc_gym.evaluation.episodes import Policy
-from fbmpc_gym.evaluation.testing import JointPDPolicy
+from fbmpc_gym.agents.baselines import JointPDPolicy
 from fbmpc_gym.validation import check_choice
 
 __all__ = [

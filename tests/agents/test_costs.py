@@ -11,7 +11,7 @@ from fbmpc_gym.agents.dynamics import (
     DynamicsRigidContact,
     DynamicsSoftContact,
 )
-from fbmpc_gym.robot import load_robot
+from fbmpc_gym.robots.iiwa import load_iiwa
 
 DT = 0.003
 
@@ -67,7 +67,7 @@ def test_rotation_residual_vanishes_at_reference_and_grows_with_error(robot):
         # the fixed tool-down reference, then references the agent's reach moves
         reference = ROTATION_REFERENCE if k < 100 else pin.exp3(rng.normal(0, 0.5, 3))
         params[layout["R_ref"]] = reference.flatten(order="F")
-        q = load_robot().q0 + rng.normal(0, 0.3, 6)
+        q = load_iiwa().q0 + rng.normal(0, 0.3, 6)
         pin.framesForwardKinematics(model, data, q)
         angle = np.linalg.norm(pin.log3(reference.T @ data.oMf[fid].rotation))
         norm = np.linalg.norm(np.array(terminal(np.concatenate([q, np.zeros(7)]), params)))
@@ -90,7 +90,7 @@ def test_soft_extra_term_is_the_force_rate(robot):
     layout = stage.layout
     residual = ca.Function("r", [x, u, p], [stage.running_residual(x, u, p)[-1]])
     rate = ca.Function("rate", [x, u], [dynamics.step(x, u, 1.0).force_rate])
-    x0 = np.concatenate([load_robot().q0, np.full(6, 0.1), [30.0]])
+    x0 = np.concatenate([load_iiwa().q0, np.full(6, 0.1), [30.0]])
     u0 = np.full(6, 4.0)
     params = np.zeros(stage.n_params)
     params[layout["contact_active"]] = 1.0

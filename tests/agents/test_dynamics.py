@@ -10,7 +10,7 @@ from fbmpc_gym.agents.dynamics import (
     DynamicsRigidContact,
     DynamicsSoftContact,
 )
-from fbmpc_gym.robot import load_robot
+from fbmpc_gym.robots.iiwa import load_iiwa
 
 DT = 0.003
 
@@ -116,7 +116,7 @@ def test_soft_force_rate_matches_spring_damper_derivative(robot):
     u = ca.SX.sym("u", dynamics.nu)
     rate = ca.Function("rate", [x, u], [dynamics.step(x, u, 1.0).force_rate])
     fid = model.getFrameId("contact")
-    q = load_robot().q0.copy()
+    q = load_iiwa().q0.copy()
     dq = np.zeros(n)
     pin.framesForwardKinematics(model, data, q)
     anchor_z = data.oMf[fid].translation[2] + 0.002

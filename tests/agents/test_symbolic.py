@@ -6,7 +6,7 @@ import pinocchio as pin
 import pytest
 
 from fbmpc_gym.agents.symbolic import SymbolicRobot
-from fbmpc_gym.robot import load_robot
+from fbmpc_gym.robots.iiwa import load_iiwa
 
 N_STATES = 100
 TOL = 1e-10
@@ -15,7 +15,7 @@ TOL = 1e-10
 @pytest.fixture(scope="module", params=[("drake", ("A7",)), ("reference", ())], ids=["6dof", "7dof-ref"])
 def setup(request):
     variant, locked = request.param
-    model = load_robot(variant, locked).pinocchio_model()
+    model = load_iiwa(variant, locked).pinocchio_model()
     sym = SymbolicRobot(model, "contact")
     n = model.nq
     q, dq, ddq, tau = (ca.SX.sym(name, n) for name in ("q", "dq", "ddq", "tau"))
@@ -94,4 +94,4 @@ def test_dynamics_match_pinocchio(setup):
 
 def test_rejects_unknown_frame():
     with pytest.raises(ValueError, match="frame_name"):
-        SymbolicRobot(load_robot().pinocchio_model(), "no_such_frame")
+        SymbolicRobot(load_iiwa().pinocchio_model(), "no_such_frame")

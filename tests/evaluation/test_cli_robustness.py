@@ -17,7 +17,7 @@ from fbmpc_gym import cli
 from fbmpc_gym.evaluation.registry import ControllerSpec
 from fbmpc_gym.evaluation.store import load_records, read_records
 from fbmpc_gym.evaluation.studies import StudyConfig, run_study
-from fbmpc_gym.evaluation.testing import FakePolishingEnv, ZeroTorquePolicy
+from fakes import FakePolishingEnv, ZeroTorquePolicy
 
 SHORT = 1600  # steps: 3.2 s, so the metrics have circle-phase samples
 PROC_DIR = Path("/proc")

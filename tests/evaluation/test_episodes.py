@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from fbmpc_gym.evaluation import METRIC_NAMES, EpisodeResult, run_episode
-from fbmpc_gym.evaluation.testing import FailingPolicy, FakePolishingEnv, ZeroTorquePolicy
+from fakes import FailingPolicy, FakePolishingEnv, ZeroTorquePolicy
 
 
 def test_ok_episode_metrics_match_the_analytic_env():
@@ -118,7 +118,7 @@ def test_save_and_load_round_trip(tmp_path):
 def test_real_env_short_episode_is_finite_and_seeded():
     gym = pytest.importorskip("gymnasium")
     import fbmpc_gym  # noqa: F401
-    from fbmpc_gym.evaluation.testing import JointPDPolicy
+    from fbmpc_gym.agents.baselines import JointPDPolicy
 
     env = gym.make(fbmpc_gym.ENV_ID, state_variant="classical", torque_pid=False)
     policy = JointPDPolicy(env)
@@ -182,7 +182,7 @@ def test_a_record_saved_before_cpu_time_was_logged_still_loads(tmp_path):
 _CONTENDED_EPISODE = """
 import os, subprocess, sys
 from fbmpc_gym.evaluation import run_episode
-from fbmpc_gym.evaluation.testing import FakePolishingEnv, ZeroTorquePolicy
+from fakes import FakePolishingEnv, ZeroTorquePolicy
 os.sched_setaffinity(0, {0})  # this process and the spinner below share one core
 spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
 try:

@@ -23,7 +23,7 @@ from fbmpc_gym.evaluation import backends  # noqa: E402
 from fbmpc_gym.evaluation.registry import ControllerSpec  # noqa: E402
 from fbmpc_gym.evaluation.store import RunKey  # noqa: E402
 from fbmpc_gym.evaluation.studies import StudyConfig, run_study  # noqa: E402
-from fbmpc_gym.evaluation.testing import JointPDPolicy  # noqa: E402
+from fbmpc_gym.agents.baselines import JointPDPolicy  # noqa: E402
 
 SHORT = 1600  # steps: 3.2 s, the shortest episode with circle-phase metrics
 REPO = Path(__file__).resolve().parents[2]

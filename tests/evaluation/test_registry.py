@@ -9,7 +9,7 @@ from fbmpc_gym.agents.rl import ALGOS
 from fbmpc_gym.evaluation import registry, studies
 from fbmpc_gym.evaluation.registry import ControllerSpec, controller_names, resolve_controller
 from fbmpc_gym.evaluation.studies import StudyConfig, run_study
-from fbmpc_gym.evaluation.testing import FakePolishingEnv, ZeroTorquePolicy
+from fakes import FakePolishingEnv, ZeroTorquePolicy
 
 
 def test_mpc_entries_are_the_agents_formulations_with_their_observation_keys():

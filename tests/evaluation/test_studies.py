@@ -8,7 +8,7 @@ import pytest
 from fbmpc_gym import cli
 from fbmpc_gym.evaluation.registry import ControllerSpec, resolve_controller
 from fbmpc_gym.evaluation.studies import StudyConfig, run_study
-from fbmpc_gym.evaluation.testing import FailingPolicy, FakePolishingEnv
+from fakes import FailingPolicy, FakePolishingEnv
 
 SHORT = 1600  # steps: 3.2 s, so 101 circle-phase samples
 
@@ -134,7 +134,7 @@ def test_failing_policy_is_recorded_and_the_study_goes_on(tmp_path):
 def test_custom_env_factory_and_seeds_reach_reset(tmp_path):
     config = StudyConfig(out_dir=str(tmp_path), controllers=("zero",), pid=(False, True),
                          tilts=(2.0, -2.0), seeds=(3, 7))
-    from fbmpc_gym.evaluation.testing import ZeroTorquePolicy
+    from fakes import ZeroTorquePolicy
 
     specs = {"zero": ControllerSpec("zero", "force", ZeroTorquePolicy)}
     outcome = run_study(config, specs=specs, env_factory=fake_env_factory, progress=False)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fbmpc_gym import cli
-from fbmpc_gym.evaluation.testing import FakePolishingEnv, ZeroTorquePolicy
+from fakes import FakePolishingEnv, ZeroTorquePolicy
 
 
 def test_record_video_on_fake_env_composites_trace(tmp_path):

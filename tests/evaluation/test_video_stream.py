@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fbmpc_gym.evaluation.testing import FakePolishingEnv
+from fakes import FakePolishingEnv
 from fbmpc_gym.evaluation.video import (
     MIN_TRACE_HEIGHT_PX,
     RecordVideoStream,
@@ -123,7 +123,7 @@ def test_record_video_stream_memory_does_not_grow_with_frames(tmp_path) -> None:
         import json, resource
         import gymnasium as gym
         import fbmpc_gym
-        from fbmpc_gym.evaluation.testing import JointPDPolicy
+        from fbmpc_gym.agents.baselines import JointPDPolicy
         from fbmpc_gym.evaluation.video import RecordVideoStream
         env = gym.make(fbmpc_gym.ENV_ID, render_mode="rgb_array", width=640, height=480)
         env.reset(seed=0)

@@ -111,7 +111,7 @@ class StudyEvalCallback(_base_callback()):  # type: ignore[misc]
     :param tilts: table tilts of the evaluation episodes, deg (the fixed evaluation set).
     :param seed: reset seed of every evaluation episode (one actuation-bias draw).
     :param out_dir: where ``evaluations.csv``, ``baseline.json`` and ``best/`` go; None = the
-        training run's directory (set by :func:`fbmpc_gym.agents.rl.train`).
+        training run's directory (set by :func:`fbmpc_gym.training.train`).
     :param state_variant: the env's state variant; None = the training config's.
     :param env_kwargs: more arguments of the raw evaluation env; None = the training env's.
     :param max_steps: steps per evaluation episode (None = the full 10 s).
@@ -236,9 +236,7 @@ class StudyEvalCallback(_base_callback()):  # type: ignore[misc]
             self._save_best(row)
 
     def _save_best(self, row: Mapping[str, Any]) -> None:
-        from fbmpc_gym.agents.rl import (  # noqa: PLC0415
-            CONFIG_FILE, MODEL_FILE, STATS_FILE, ObservationNormalizer,
-        )
+        from fbmpc_gym.agents.rl import CONFIG_FILE, MODEL_FILE, STATS_FILE, ObservationNormalizer
 
         best = self.directory / "best"
         best.mkdir(parents=True, exist_ok=True)

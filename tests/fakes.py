@@ -5,9 +5,6 @@ ground-truth ``info`` keys, with closed-form signals (so tests know the metrics 
 physics. The policies work on the fake env and on the real one:
 
 * :class:`ZeroTorquePolicy`: always 0 N·m.
-* :class:`JointPDPolicy`: gravity compensation plus a joint PD holding the first observed
-  configuration (needs ``env.unwrapped.robot``, i.e. the real env): a cheap stand-in for an
-  MPC in integration tests.
 * :class:`FailingPolicy`: raises after a number of steps, or returns NaN: a deliberately
   failing policy.
 """
@@ -156,44 +153,6 @@ class ZeroTorquePolicy:
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         """Zero joint torques, shape (nq,), N·m."""
         return np.zeros(self.nq), state
-
-
-class JointPDPolicy:
-    """Gravity compensation plus a joint PD around the first observed configuration.
-
-    ``τ = g(q) + kp (q₀ − q) − kd dq`` (N·m), g from the Pinocchio model of
-    ``env.unwrapped.robot`` (the real env only). It never touches the table on purpose: a
-    cheap, deterministic policy for integration tests of the harness.
-
-    :param env: the real polishing env.
-    :param kp: joint stiffness, N·m/rad.
-    :param kd: joint damping, N·m·s/rad.
-    """
-
-    observation_keys: tuple[str, ...] = ("q", "dq")
-    """The observation entries it reads."""
-
-    def __init__(self, env: Any, kp: float = 50.0, kd: float = 5.0) -> None:
-        import pinocchio as pin  # noqa: PLC0415 - only the real env needs it
-
-        self._pin = pin
-        self.model = env.unwrapped.robot.pinocchio_model()
-        self.data = self.model.createData()
-        self.kp, self.kd = float(kp), float(kd)
-        self._q0: np.ndarray | None = None
-
-    def reset(self) -> None:
-        """Forget the held configuration."""
-        self._q0 = None
-
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
-        """Joint torques, shape (nq,), N·m."""
-        q = np.asarray(observation["q"], float)
-        dq = np.asarray(observation["dq"], float)
-        if self._q0 is None or (episode_start is not None and np.any(episode_start)):
-            self._q0 = q.copy()
-        g = self._pin.computeGeneralizedGravity(self.model, self.data, q)
-        return g + self.kp * (self._q0 - q) - self.kd * dq, state
 
 
 class FailingPolicy:

@@ -1,7 +1,7 @@
 """Training runs with the study metrics, one or one per seed in parallel (``fbmpc train``).
 
-:func:`run_training` is one run as ``fbmpc train`` makes it: :func:`fbmpc_gym.agents.rl.train`
-with the periodic study-metric evaluation (:class:`~fbmpc_gym.evaluation.rl_callbacks.
+:func:`run_training` is one run as ``fbmpc train`` makes it: :func:`fbmpc_gym.training.train`
+with the periodic study-metric evaluation (:class:`~fbmpc_gym.training.callbacks.
 StudyEvalCallback`), the best checkpoint's final ``config.yaml`` and the learning curve.
 
 :func:`train_seeds` (``fbmpc train --seeds 0-4``) trains one such run per seed into
@@ -29,7 +29,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from fbmpc_gym.agents.rl import CONFIG_FILE, MODEL_FILE, TrainConfig
+from fbmpc_gym.agents.rl import CONFIG_FILE, MODEL_FILE
+from fbmpc_gym.training.trainer import TrainConfig
 from fbmpc_gym.envs.polishing_env import MAX_TILT_DEG
 from fbmpc_gym.evaluation import backends
 from fbmpc_gym.evaluation.store import write_json
@@ -123,11 +124,11 @@ def run_training(config: TrainConfig, evaluation: EvalSettings | None = EvalSett
     """
     import torch  # noqa: PLC0415 - an optional dependency, checked by train()
 
-    from fbmpc_gym.agents.rl import train  # noqa: PLC0415
+    from fbmpc_gym.training.trainer import train  # noqa: PLC0415
 
     callback = None
     if evaluation is not None:
-        from fbmpc_gym.evaluation.rl_callbacks import StudyEvalCallback  # noqa: PLC0415
+        from fbmpc_gym.training.callbacks import StudyEvalCallback  # noqa: PLC0415
 
         callback = StudyEvalCallback(eval_freq=evaluation.eval_freq, tilts=evaluation.tilts,
                                      seed=evaluation.seed, verbose=verbose)
@@ -137,7 +138,7 @@ def run_training(config: TrainConfig, evaluation: EvalSettings | None = EvalSett
         shutil.copyfile(out / CONFIG_FILE, out / "best" / CONFIG_FILE)
     png = None
     if callback is not None:
-        from fbmpc_gym.evaluation.rl_callbacks import plot_learning_curve  # noqa: PLC0415
+        from fbmpc_gym.training.callbacks import plot_learning_curve  # noqa: PLC0415
 
         png = str(plot_learning_curve(
             out / "evaluations.csv", out / "learning_curve.png", out / "baseline.json",

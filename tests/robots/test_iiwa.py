@@ -7,7 +7,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from fbmpc_gym.robot import CONTACT_FRAME, load_robot, remove_rigid_part
+from fbmpc_gym.robots.iiwa import CONTACT_FRAME, load_iiwa, remove_rigid_part
 
 N_STATES = 100
 TOL = 1e-8
@@ -23,7 +23,7 @@ def _random_states(robot, rng: np.random.Generator, n: int):
 @pytest.mark.parametrize("variant", ["drake", "reference"])
 @pytest.mark.parametrize("locked", [("A7",), ()])
 def test_mujoco_matches_pinocchio(variant: str, locked: tuple[str, ...]) -> None:
-    robot = load_robot(variant=variant, locked_joints=locked)
+    robot = load_iiwa(variant=variant, locked_joints=locked)
     assert robot.nq == 7 - len(locked)
     m = robot.mujoco_model()
     d = mujoco.MjData(m)
@@ -62,17 +62,17 @@ def test_mujoco_matches_pinocchio(variant: str, locked: tuple[str, ...]) -> None
 
 
 def test_robot_limits_and_q0() -> None:
-    robot = load_robot()
+    robot = load_iiwa()
     assert robot.joint_names == ("A1", "A2", "A3", "A4", "A5", "A6")
     np.testing.assert_allclose(robot.torque_limits, [320, 320, 176, 176, 110, 40])
     np.testing.assert_allclose(robot.q0, [0.0, np.pi / 3, 0.0, -1.13446, 0.2, np.pi / 4])
-    full = load_robot(locked_joints=())
+    full = load_iiwa(locked_joints=())
     assert full.nq == 7 and full.torque_limits[-1] == 40
 
 
 def test_reference_variant_is_lighter() -> None:
-    heavy = mujoco.MjData(m_heavy := load_robot("drake").mujoco_model())
-    light = mujoco.MjData(m_light := load_robot("reference").mujoco_model())
+    heavy = mujoco.MjData(m_heavy := load_iiwa("drake").mujoco_model())
+    light = mujoco.MjData(m_light := load_iiwa("reference").mujoco_model())
     links = slice(2, 9)  # iiwa_link_1..7 (body 0 is the world, 1 the base)
     assert m_light.body_mass[links].sum() < 0.85 * m_heavy.body_mass[links].sum()
     del heavy, light
@@ -90,7 +90,7 @@ def test_reference_variant_is_lighter() -> None:
 )
 def test_load_robot_errors(kwargs, exc, words) -> None:
     with pytest.raises(exc, match=words):
-        load_robot(**kwargs)
+        load_iiwa(**kwargs)
 
 
 def test_remove_rigid_part_is_the_inverse_of_adding_the_part() -> None:

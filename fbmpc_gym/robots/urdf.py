@@ -1,24 +1,15 @@
-"""Robot registry: the iiwa 14 of :mod:`fbmpc_gym.robot` and URDF arms of ``example-robot-data``.
+"""URDF arms of ``example-robot-data`` prepared for both models: one URDF string that Pinocchio
+(``pin.buildModelFromXML``) and MuJoCo (``mujoco.MjSpec.from_string``) both read.
 
-``load_robot(name)`` returns a robot object with the interface of :class:`fbmpc_gym.robot.Robot`
-(``joint_names``, ``nq``, ``torque_limits``, ``velocity_limits``, ``q0``, ``mujoco_spec()``,
-``mujoco_model()``, ``pinocchio_model()``), whatever the arm:
-
-- ``"iiwa14"`` is today's hand-written MJCF model, returned unchanged by
-  :func:`fbmpc_gym.robot.load_robot`.
-- every other entry of :data:`ROBOTS` is a :class:`UrdfArm`, pure data: which URDF file, where
-  the tool goes, what to drop and which numbers of the file to correct. :func:`load_robot`
-  turns it into one prepared URDF string that both Pinocchio (``pin.buildModelFromXML``) and
-  MuJoCo (``mujoco.MjSpec.from_string``) read, so the controllers' model and the plant share
-  every number of the file. ``docs/robots.md`` explains each preparation step and each arm.
-
-A user adds an arm by registering one entry (:func:`register_robot`), no code.
+:class:`UrdfArm` is a registry entry, pure data: which file, where the tool goes, what to drop
+and which numbers of the file to correct. :func:`prepare_urdf` turns it into the string,
+:class:`UrdfRobot` is the loaded arm and :func:`solve_ik` its start pose. ``docs/robots.md``
+explains each preparation step.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import importlib.metadata
 import math
 import os
@@ -30,36 +21,8 @@ import mujoco
 import numpy as np
 import pinocchio as pin
 
-from fbmpc_gym import robot as _iiwa
-from fbmpc_gym.robot import CONTACT_FRAME, TOOL_BODY
-from fbmpc_gym.validation import dataclass_from_fields
-
-__all__ = [
-    "ERD_DISTRIBUTION",
-    "ERD_ARMATURE_KGM2",
-    "ERD_VERSION",
-    "IiwaArm",
-    "REFERENCE_ROBOT",
-    "ROBOTS",
-    "RobotDataError",
-    "TOOL_DOWN_ROTATION",
-    "CircleLoads",
-    "UrdfArm",
-    "UrdfRobot",
-    "erd_robots_dir",
-    "circle_loads",
-    "load_robot",
-    "model_agreement",
-    "per_joint",
-    "prepare_urdf",
-    "reference_damping",
-    "reference_joints",
-    "register_robot",
-    "robot_choices",
-    "solve_ik",
-    "torque_scale",
-    "velocity_scale",
-]
+from fbmpc_gym.robots import iiwa as _iiwa
+from fbmpc_gym.robots.iiwa import CONTACT_FRAME, TOOL_BODY
 
 ERD_DISTRIBUTION = "example-robot-data"
 """Distribution name of the robot files (data only; version 6.0.0 has no Python module)."""
@@ -152,7 +115,7 @@ class UrdfArm:
     ``<visual>`` (MuJoCo's import discards them) and every ``.dae`` mesh (MuJoCo cannot read
     COLLADA) removed, the subtrees of
     ``drop`` removed, continuous joints turned into revolute ±2π joints, the overrides
-    applied, and the 0.3 kg ball tool of :mod:`fbmpc_gym.robot` mounted at ``flange``.
+    applied, and the 0.3 kg ball tool of :mod:`fbmpc_gym.robots.iiwa` mounted at ``flange``.
     """
 
     urdf: str
@@ -227,136 +190,6 @@ class UrdfArm:
             raise TypeError(f"plant_defaults must be a mapping of plant parameter names to "
                             f"values, got {self.plant_defaults!r}")
         object.__setattr__(self, "plant_defaults", dict(self.plant_defaults))
-
-
-@dataclasses.dataclass(frozen=True)
-class IiwaArm:
-    """Registry entry of the hand-written iiwa 14 model (:func:`fbmpc_gym.robot.load_robot`)."""
-
-    variant: str = "drake"
-    """Inertial variant, a key of :data:`fbmpc_gym.robot.ROBOT_VARIANTS`."""
-    locked_joints: tuple[str, ...] = ("A7",)
-    """Joints locked at 0 rad (the paper's setup locks A7)."""
-    table_point: tuple[float, float, float] = _iiwa.TABLE_POINT_M
-    """Point of the table surface where the reach ends, m (the scene's table point)."""
-    plant_defaults: Mapping[str, Any] = dataclasses.field(default_factory=dict)
-    """Plant parameters of this arm (see :attr:`UrdfArm.plant_defaults`); the iiwa has the
-    presets' values, which are the paper's."""
-
-
-_UR5_WRIST = "a solid cylinder of radius 0.06 m and length 0.12 m"
-ERD_ARMATURE_KGM2 = 0.3
-"""Reflected rotor inertia given to every joint of the example-robot-data arms, kg·m². The
-URDFs carry none, but a geared joint has it (MuJoCo Menagerie's UR5e uses 0.1, untuned).
-Without it the force-feedback MPC tuned on the iiwa oscillates on these light arms under the
-plant's delays; with too much of it the light arms run out of torque at the circle start.
-One value for both models, so the MPC's model stays exact: a property of the simulated arms,
-not a controller tuning. The measurements that chose 0.3 are in ``docs/robots.md``
-(No rotor inertia)."""
-_ARMATURE = {"armature": ERD_ARMATURE_KGM2}
-_UR3_ARM_SPEED = math.pi
-"""UR3 datasheet: 180°/s on the base, shoulder and elbow joints, rad/s."""
-_UR3_WRIST_SPEED = 2.0 * math.pi
-"""UR3 datasheet: 360°/s on the three wrist joints, rad/s."""
-ROBOTS: dict[str, UrdfArm | IiwaArm] = {
-    "iiwa14": IiwaArm(),
-    "panda": UrdfArm(
-        urdf="panda_description/urdf/panda.urdf",
-        flange="panda_link8",
-        drop=("panda_hand",),
-        # 0.53 m rather than 0.65 m: the circle centre at 0.6 m keeps joint 4 off its limit.
-        table_point=(0.53, 0.0, 0.01),
-        ik_seed=(0.0, 0.3, 0.0, -2.0, 0.0, 2.3, 0.0),
-        # Tool x along −world x with joint 7 mid-range (±2.9 rad): yaw π on the flange.
-        tool_yaw=math.pi,
-        joint_overrides={"*": _ARMATURE},
-        notes="The hand (and its fingers) is removed; the tool sits on the flange link8.",
-    ),
-    "ur3": UrdfArm(
-        urdf="ur_description/urdf/ur3_joint_limited_robot.urdf",
-        flange="tool0",
-        table_point=(0.33, 0.0, 0.01),
-        ik_seed=(0.0, -1.2, 1.6, -1.97, -1.571, 0.0),
-        joint_overrides={
-            "*": _ARMATURE,
-            "shoulder_pan_joint": {"effort": 56.0, "velocity": _UR3_ARM_SPEED},
-            "shoulder_lift_joint": {"effort": 56.0, "velocity": _UR3_ARM_SPEED},
-            "elbow_joint": {"effort": 28.0, "velocity": _UR3_ARM_SPEED},
-            "wrist_1_joint": {"effort": 12.0, "velocity": _UR3_WRIST_SPEED},
-            "wrist_2_joint": {"effort": 12.0, "velocity": _UR3_WRIST_SPEED},
-            "wrist_3_joint": {"effort": 12.0, "velocity": _UR3_WRIST_SPEED},
-        },
-        notes="The file carries the UR10's effort limits (330/330/150/54/54/54 N·m) and "
-              "velocity limits (2.16/2.16/3.15/3.2/3.2/3.2 rad/s); the UR3 datasheet gives "
-              "56/56/28/12/12/12 N·m, 180°/s for the first three joints and 360°/s for the "
-              "wrists. The joint-limited file (±π) is used.",
-    ),
-    "ur5": UrdfArm(
-        urdf="ur_description/urdf/ur5_robot.urdf",
-        flange="tool0",
-        table_point=(0.65, 0.0, 0.01),
-        ik_seed=(0.0, -1.0, 1.6, -2.17, -1.571, 0.0),
-        joint_overrides={"*": _ARMATURE},
-        inertia_overrides={
-            "wrist_1_link": {"ixx": 0.0025599, "iyy": 0.0025599, "izz": 0.0021942},
-            "wrist_2_link": {"ixx": 0.0025599, "iyy": 0.0025599, "izz": 0.0021942},
-            "wrist_3_link": {"ixx": 0.00039459, "iyy": 0.00039459, "izz": 0.00033822},
-        },
-        notes="The wrist links' inertias are those of a cylinder of radius 0.6 m (0.11 kg·m² "
-              f"for a 1.2 kg link); they are replaced by {_UR5_WRIST}, the same masses.",
-    ),
-    "ur10": UrdfArm(
-        urdf="ur_description/urdf/ur10_robot.urdf",
-        flange="tool0",
-        table_point=(0.65, 0.0, 0.01),
-        ik_seed=(0.0, -1.2, 2.0, -2.37, -1.571, 0.0),
-        joint_overrides={"*": _ARMATURE},
-    ),
-    "xarm7": UrdfArm(
-        urdf="xarm_description/urdf/xarm7.urdf",
-        flange="link_eef",
-        table_point=(0.53, 0.0, 0.01),
-        ik_seed=(0.0, 0.2, 0.0, 1.2, 0.0, 1.0, 0.0),
-        tool_yaw=math.pi,
-        joint_overrides={"*": {"friction": 0.0, **_ARMATURE}},
-        notes="Joint damping (10/10/5/5/5/2/2 N·m·s/rad) is kept in both models; the dry "
-              "friction (1 N·m per joint, MuJoCo frictionloss) is zeroed: it cannot enter the "
-              "MPC's smooth dynamics, and the env's actuation model has its own friction.",
-    ),
-    "z1": UrdfArm(
-        urdf="z1_description/urdf/z1.urdf",
-        flange="link06",
-        drop=("gripperStator",),
-        tool_axis=(1.0, 0.0, 0.0),
-        flange_offset=(0.051, 0.0, 0.0),
-        table_point=(0.33, 0.0, 0.01),
-        ik_seed=(0.0, 1.3, -1.2, -1.6, 0.0, 0.0),
-        joint_overrides={"*": {"friction": 0.0, **_ARMATURE}},
-        notes="The gripper (stator and mover) is removed; the tool mounts where the stator was "
-              "(0.051 m along link06's x, the tool axis). Joint damping (1-2 N·m·s/rad) is "
-              "kept, the dry friction (1-2 N·m) zeroed as for the xarm7.",
-    ),
-}
-"""Registered robots: name -> entry. Add one with :func:`register_robot`."""
-
-
-def register_robot(name: str, entry: UrdfArm | Mapping[str, Any], *,
-                   replace: bool = False) -> UrdfArm:
-    """Register a URDF arm under ``name`` so that ``load_robot(name)`` builds it.
-
-    :param name: registry key (non-empty string).
-    :param entry: a :class:`UrdfArm`, or a plain dict of its fields (e.g. read from YAML).
-    :param replace: allow replacing an existing entry.
-    :return: the registered :class:`UrdfArm`.
-    :raises ValueError: for a taken name (unless ``replace``) or a bad entry.
-    """
-    if not isinstance(name, str) or not name:
-        raise TypeError(f"name must be a non-empty string, got {name!r}")
-    if name in ROBOTS and not replace:
-        raise ValueError(f"robot {name!r} is already registered (pass replace=True)")
-    entry = dataclass_from_fields("entry", entry, UrdfArm)
-    ROBOTS[name] = entry
-    return entry
 
 
 # ---------------------------------------------------------------------------------------------
@@ -570,7 +403,7 @@ def prepare_urdf(entry: UrdfArm) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class UrdfRobot:
-    """A URDF arm as the library uses it, with the interface of :class:`fbmpc_gym.robot.Robot`.
+    """A URDF arm as the library uses it, with the interface of :class:`fbmpc_gym.robots.iiwa.Robot`.
 
     Build it with :func:`load_robot`. Both models come from ``urdf``; their joints are
     ``joint_names`` in the same order, so a configuration ``q`` (rad, length ``nq``) means the
@@ -599,7 +432,7 @@ class UrdfRobot:
     """Per-joint reflected rotor inertia, kg·m² (the ``armature`` overrides; empty: none),
     added to both models' joint-space inertia."""
     locked_joints: tuple[str, ...] = ()
-    """No joint is locked on URDF arms (interface of :class:`fbmpc_gym.robot.Robot`)."""
+    """No joint is locked on URDF arms (interface of :class:`fbmpc_gym.robots.iiwa.Robot`)."""
 
     @property
     def nq(self) -> int:
@@ -729,128 +562,7 @@ def solve_ik(
                        f"{max_iter} iterations (target {position}); change the seed or target")
 
 
-def model_agreement(robot: Any, n_states: int = 100, seed: int = 0) -> dict[str, float]:
-    """Largest MuJoCo-Pinocchio differences of a robot's two models at random states.
-
-    States: q uniform within the joint limits (rad), dq uniform in [−2, 2] rad/s. Compared:
-    ``"M"`` the mass matrix (kg·m²), ``"h"`` the bias forces C(q, dq)dq + g(q) + damping·dq
-    (N·m), ``"pos"`` (m) and ``"rot"`` the contact frame's pose, ``"J"`` its world-aligned
-    Jacobian. Run it on a newly registered arm: all five should be around 1e-13.
-
-    :param robot: any robot of :func:`load_robot`.
-    :return: the maximum absolute difference per quantity.
-    """
-    m = robot.mujoco_model()
-    d = mujoco.MjData(m)
-    pm = robot.pinocchio_model()
-    pd = pm.createData()
-    frame = pm.getFrameId(CONTACT_FRAME)
-    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, CONTACT_FRAME)
-    rng = np.random.default_rng(seed)
-    full = np.zeros((m.nv, m.nv))
-    jac = np.zeros((6, m.nv))
-    worst = dict.fromkeys(("M", "h", "pos", "rot", "J"), 0.0)
-    for _ in range(n_states):
-        q = rng.uniform(m.jnt_range[:, 0], m.jnt_range[:, 1])
-        dq = rng.uniform(-2.0, 2.0, size=m.nv)
-        d.qpos[:], d.qvel[:] = q, dq
-        mujoco.mj_forward(m, d)
-        mujoco.mj_fullM(m, d, full)
-        mujoco.mj_jacSite(m, d, jac[:3], jac[3:], site)
-        mass = pin.crba(pm, pd, q)
-        mass = np.triu(mass) + np.triu(mass, 1).T
-        # qfrc_passive holds −damping·dq; Pinocchio's RNEA has no damping.
-        bias = pin.rnea(pm, pd, q, dq, np.zeros(pm.nv)) + pm.damping * dq
-        pin.framesForwardKinematics(pm, pd, q)
-        placement = pd.oMf[frame]
-        J = pin.computeFrameJacobian(pm, pd, q, frame, pin.LOCAL_WORLD_ALIGNED)
-        for key, err in (("M", full - mass), ("h", d.qfrc_bias - d.qfrc_passive - bias),
-                         ("pos", d.site_xpos[site] - placement.translation),
-                         ("rot", d.site_xmat[site].reshape(3, 3) - placement.rotation),
-                         ("J", jac - J)):
-            worst[key] = max(worst[key], float(np.abs(err).max()))
-    return worst
-
-
-@dataclasses.dataclass(frozen=True)
-class CircleLoads:
-    """Joint torques needed to polish along a circle, relative to the torque limits."""
-
-    static_ratio: float
-    """max over the circle and the joints of |g(q) + Jᵀf| / τ_max (gravity and the contact
-    force f only)."""
-    dynamic_ratio: float
-    """The same with the motion: |RNEA(q, dq, ddq) + damping·dq + Jᵀf| / τ_max."""
-    worst_joint: str
-    """Joint of ``static_ratio``."""
-    limit_margin: float
-    """Smallest distance of any joint to its position limit along the circle, rad."""
-    path: np.ndarray
-    """Configurations along the circle (rad), shape (n_points, nq)."""
-
-
-def circle_loads(
-    robot: Any,
-    centre: Sequence[float],
-    radius: float,
-    normal_force: float,
-    friction_force: float,
-    angular_speed: float,
-    n_points: int = 72,
-) -> CircleLoads:
-    """Torques to draw a circle with the tool pressed on a horizontal table.
-
-    The contact frame follows p(a) = centre − radius·(cos a, sin a, 0), counter-clockwise at
-    ``angular_speed`` (rad/s), with the tool down (:data:`TOOL_DOWN_ROTATION`); each point is
-    solved by :func:`solve_ik` from the previous one (the first from ``robot.q0``). The robot
-    pushes ``normal_force`` (N) down and ``friction_force`` (N) along the motion (it must
-    overcome the sliding friction). Joint velocities and accelerations are central
-    differences along the closed path.
-
-    :param robot: any robot of :func:`load_robot`.
-    :param centre: circle centre, contact-frame position (world, m).
-    :param radius: circle radius, m.
-    """
-    model = robot.pinocchio_model()
-    data = model.createData()
-    frame = model.getFrameId(CONTACT_FRAME)
-    centre = np.asarray(centre, dtype=float)
-    angles = np.linspace(0.0, 2.0 * np.pi, n_points, endpoint=False)
-    q = np.asarray(robot.q0, dtype=float)
-    path = []
-    for a in angles:
-        p = centre - radius * np.array([np.cos(a), np.sin(a), 0.0])
-        q = solve_ik(model, CONTACT_FRAME, p, TOOL_DOWN_ROTATION, q)
-        path.append(q)
-    path = np.array(path)
-    dt = (angles[1] - angles[0]) / angular_speed
-    dq = (np.roll(path, -1, 0) - np.roll(path, 1, 0)) / (2 * dt)
-    ddq = (np.roll(path, -1, 0) - 2 * path + np.roll(path, 1, 0)) / dt**2
-    limits = np.asarray(model.effortLimit)
-    static, dynamic = np.zeros_like(path), np.zeros_like(path)
-    for k, a in enumerate(angles):
-        direction = np.array([np.sin(a), -np.cos(a), 0.0])
-        force = friction_force * direction - np.array([0.0, 0.0, normal_force])
-        pin.computeJointJacobians(model, data, path[k])
-        pin.framesForwardKinematics(model, data, path[k])
-        J = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)[:3]
-        contact = J.T @ force
-        g = pin.computeGeneralizedGravity(model, data, path[k])
-        static[k] = np.abs(g + contact) / limits
-        tau = pin.rnea(model, data, path[k], dq[k], ddq[k]) + model.damping * dq[k]
-        dynamic[k] = np.abs(tau + contact) / limits
-    worst = int(np.argmax(static.max(axis=0)))
-    margin = np.minimum(path - model.lowerPositionLimit, model.upperPositionLimit - path)
-    return CircleLoads(
-        static_ratio=float(static.max()),
-        dynamic_ratio=float(dynamic.max()),
-        worst_joint=str(model.names[worst + 1]),
-        limit_margin=float(margin.min()),
-        path=path,
-    )
-
-
-def _build_urdf_robot(name: str, entry: UrdfArm) -> UrdfRobot:
+def build_urdf_robot(name: str, entry: UrdfArm) -> UrdfRobot:
     urdf = prepare_urdf(entry)
     model = pin.buildModelFromXML(urdf)
     joint_names = tuple(model.names[1:])
@@ -880,115 +592,3 @@ def _build_urdf_robot(name: str, entry: UrdfArm) -> UrdfRobot:
     )
 
 
-def load_robot(name: str = "iiwa14", **iiwa_kwargs: Any) -> _iiwa.Robot | UrdfRobot:
-    """Load a registered robot with its polishing tool.
-
-    :param name: a key of :data:`ROBOTS`: ``"iiwa14"`` (default), ``"panda"``, ``"ur3"``,
-        ``"ur5"``, ``"ur10"``, ``"xarm7"``, ``"z1"`` or a user-registered arm.
-    :param iiwa_kwargs: for ``"iiwa14"`` only, ``variant`` and ``locked_joints`` of
-        :func:`fbmpc_gym.robot.load_robot` (they default to the registry entry's).
-    :return: the iiwa's :class:`fbmpc_gym.robot.Robot`, or a :class:`UrdfRobot`.
-    :raises ValueError: for an unknown name (the message lists the choices).
-    :raises RobotDataError: when ``example-robot-data`` is missing (the message names the fix).
-    """
-    if not isinstance(name, str) or name not in ROBOTS:
-        raise ValueError(f"robot must be one of {robot_choices()}, got {name!r}")
-    entry = ROBOTS[name]
-    if isinstance(entry, IiwaArm):
-        kwargs = {"variant": entry.variant, "locked_joints": entry.locked_joints, **iiwa_kwargs}
-        robot = _iiwa.load_robot(**kwargs)
-        return dataclasses.replace(robot, name=name,
-                                   table_point=tuple(float(v) for v in entry.table_point))
-    if iiwa_kwargs:
-        raise TypeError(f"robot {name!r} takes no options, got {sorted(iiwa_kwargs)} "
-                        f"(variant and locked_joints are for 'iiwa14')")
-    return _build_urdf_robot(name, entry)
-
-
-# ---------------------------------------------------------------------------------------------
-# Scaling per joint: the one rule that carries the iiwa's per-joint numbers to any arm
-
-REFERENCE_ROBOT = "iiwa14"
-"""The arm whose per-joint numbers (the paper's noise, the controllers' tuned weights and
-gains) are the reference that :func:`torque_scale` carries to the other arms."""
-
-
-def robot_choices() -> list[str]:
-    """The registered robot names, sorted (for error messages and ``--robots``)."""
-    return sorted(ROBOTS)
-
-
-def reference_joints(robot: Any) -> tuple[int, ...]:
-    """For each joint of ``robot``, the index of its reference joint in the iiwa's A1..A7.
-
-    The iiwa's joints are their own reference (by name, so a locked joint changes nothing).
-    Joint i of any other arm has the iiwa's i-th joint as reference (the seventh for joints
-    past it): arms are serial chains shoulder first, so the same place in the chain carries
-    about the same share of the load.
-    """
-    names = tuple(robot.joint_names)
-    if getattr(robot, "name", None) == REFERENCE_ROBOT and set(names) <= set(_iiwa.ALL_JOINTS):
-        return tuple(_iiwa.ALL_JOINTS.index(j) for j in names)
-    last = len(_iiwa.ALL_JOINTS) - 1
-    return tuple(min(i, last) for i in range(len(names)))
-
-
-def torque_scale(robot: Any) -> np.ndarray:
-    """The rule that sizes every per-joint torque quantity of an arm: s_i = τmax_i / τmax_ref(i),
-    its joint's torque limit over its reference joint's (:func:`reference_joints`), shape (nq,).
-
-    Exactly 1 on the iiwa, so that its numbers are unchanged. Used by the env (the actuation
-    noise, N·m: σ_i = σ_ref(i)·s_i) and by every controller: the MPCs weigh their torque
-    residuals (N·m) by 1/s_i, so a torque costs the same as the same fraction of the limit on
-    the iiwa, and the impedance baseline multiplies its joint-space stiffness and damping
-    (N·m/rad, N·m·s/rad) by s_i. Dimensionless gains (the torque PID's) and task-space ones
-    (N/m, N, the Cartesian weights) are the same on every arm.
-    """
-    reference = np.asarray(_iiwa.TORQUE_LIMITS_NM)[list(reference_joints(robot))]
-    return np.asarray(robot.torque_limits, dtype=float) / reference
-
-
-def velocity_scale(robot: Any) -> np.ndarray:
-    """The same rule for joint velocities: v_i = dq_max_i / dq_max_ref(i), the joint's velocity
-    limit over its reference joint's (:func:`reference_joints`), shape (nq,).
-
-    Exactly 1 on the iiwa. The MPCs weigh their joint-velocity regularisation (rad/s) by 1/v_i,
-    so that a joint velocity costs what the same fraction of its limit costs on the iiwa; as
-    for torques, a weight tuned on the iiwa then means the same on a faster arm.
-    """
-    reference = np.asarray(_iiwa.VELOCITY_LIMITS_RAD_S)[list(reference_joints(robot))]
-    return np.asarray(robot.velocity_limits, dtype=float) / reference
-
-
-@functools.lru_cache(maxsize=1)
-def _reference_joint_damping() -> tuple[float, ...]:
-    return tuple(float(v) for v in
-                 _iiwa.load_robot(locked_joints=()).pinocchio_model().damping)
-
-
-def reference_damping(robot: Any) -> np.ndarray:
-    """The viscous joint damping (N·m·s/rad) of each joint's reference joint on the iiwa, the
-    arm the controllers were tuned on (:func:`reference_joints`), shape (nq,)."""
-    return np.asarray(_reference_joint_damping())[list(reference_joints(robot))]
-
-
-def per_joint(robot: Any, name: str, value: Any) -> np.ndarray:
-    """A per-joint setting of ``robot`` as an array (nq,): ``value`` is one number (every
-    joint), one number per joint of the arm (``robot.nq``), or one per reference joint
-    (the iiwa's 7, A1..A7: joint i takes its reference joint's entry, :func:`reference_joints`).
-
-    :raises ValueError: naming ``name``, the sizes allowed and the arm's joints.
-    """
-    arr = np.asarray(value, dtype=float)
-    nq = len(robot.joint_names)
-    if arr.ndim == 0:
-        return np.full(nq, float(arr))
-    n_ref = len(_iiwa.ALL_JOINTS)
-    if arr.ndim == 1 and arr.size == n_ref:
-        return arr[list(reference_joints(robot))]
-    if arr.ndim == 1 and arr.size == nq:
-        return arr.copy()
-    raise ValueError(
-        f"{name} must be one number, {nq} numbers (the joints {list(robot.joint_names)} of "
-        f"robot {getattr(robot, 'name', '?')!r}) or {n_ref} numbers (the reference joints "
-        f"A1..A7), got {arr.size} numbers: {value!r}")

@@ -17,10 +17,17 @@ pytest.importorskip("yaml")
 import fbmpc_gym  # noqa: E402, F401
 from fbmpc_gym import ENV_ID  # noqa: E402
 from fbmpc_gym.agents.baselines import ImpedanceController  # noqa: E402
-from fbmpc_gym.agents.rl import (  # noqa: E402
-    ALGOS, ObservationNormalizer, SB3Policy, SB3PolicyLoader, TrainConfig, _algo_class, _model_kwargs, load_hyperparams,
-    load_policy, pretrained_dir, read_run_config,
-)
+from fbmpc_gym.agents.rl import (
+    ALGOS,
+    ObservationNormalizer,
+    SB3Policy,
+    SB3PolicyLoader,
+    algo_class,
+    load_policy,
+    pretrained_dir,
+    read_run_config,
+)  # noqa: E402
+from fbmpc_gym.training.trainer import TrainConfig, _model_kwargs, load_hyperparams  # noqa: E402
 from fbmpc_gym.agents.wrappers import (  # noqa: E402
     EPISODE_REWARD_KEYS, REWARD_TERMS, ActionRepeat, ParametrizedAction, WrapperConfig, wrap_env,
 )
@@ -96,7 +103,7 @@ def test_hyperparameter_files_build_a_model(algo):
     hp = load_hyperparams(algo)
     config = WrapperConfig(**hp["wrapper"])
     env = wrap_env(make(), config)
-    model = _algo_class(algo)(hp["policy"], env, device="cpu", **_model_kwargs(algo, hp["model"], 3))
+    model = algo_class(algo)(hp["policy"], env, device="cpu", **_model_kwargs(algo, hp["model"], 3))
     assert model.action_space.shape == (3,)
 
 
@@ -111,7 +118,7 @@ def test_configuration_errors():
         TrainConfig(n_envs=0)
     with pytest.raises(ValueError, match="algo must be one of"):
         load_hyperparams("a2c")
-    from fbmpc_gym.evaluation.rl_callbacks import StudyEvalCallback
+    from fbmpc_gym.training.callbacks import StudyEvalCallback
 
     with pytest.raises(ValueError, match=r"^tilts must lie in \[-15, 15\] deg, got 20$"):
         StudyEvalCallback(tilts=(0.0, 20))

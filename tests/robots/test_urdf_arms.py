@@ -16,8 +16,8 @@ import pytest
 from fbmpc_gym import robots
 from fbmpc_gym.envs.scene import ContactParams
 from fbmpc_gym.envs.task import PolishingTask
-from fbmpc_gym.robot import CONTACT_FRAME, FT_SENSOR_SITE, TIP_GEOM, TIP_RADIUS_M, TOOL_BODY
-from fbmpc_gym.robot import Robot as IiwaRobot
+from fbmpc_gym.robots.iiwa import CONTACT_FRAME, FT_SENSOR_SITE, TIP_GEOM, TIP_RADIUS_M, TOOL_BODY
+from fbmpc_gym.robots.iiwa import Robot as IiwaRobot
 from fbmpc_gym.robots import (
     ERD_ARMATURE_KGM2,
     ROBOTS,
@@ -25,11 +25,10 @@ from fbmpc_gym.robots import (
     RobotDataError,
     UrdfArm,
     UrdfRobot,
-    circle_loads,
     load_robot,
-    model_agreement,
     register_robot,
 )
+from robot_diagnostics import circle_loads, model_agreement
 
 URDF_ARMS = ("panda", "ur3", "ur5", "ur10", "xarm7", "z1")
 N_STATES = 100

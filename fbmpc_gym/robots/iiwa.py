@@ -4,9 +4,9 @@ The robot is the KUKA LBR iiwa 14 R820 of ``assets/iiwa14.xml`` (Drake's publish
 and kinematic numbers) with a polishing tool: a force/torque sensor site ``ft_sensor`` at the
 flange and a ball tip whose centre is the ``contact`` frame. Both models are built from that
 one file, so that the MPC's model and the simulated plant share their kinematics and inertias;
-``tests/test_robot.py`` checks M(q), h(q, dq), the contact-frame pose and its Jacobian agree.
+``tests/robots/test_iiwa.py`` checks M(q), h(q, dq), the contact-frame pose and its Jacobian agree.
 
-Variants (``load_robot(variant=...)``):
+Variants (``load_iiwa(variant=...)``):
 
 ========================  =================================================================
 ``"drake"`` (default)     Drake's iiwa14 link masses 5.76, 6.35, 3.5, 3.5, 3.5, 1.8, 1.2 kg.
@@ -30,7 +30,7 @@ import pinocchio as pin
 __all__ = [
     "ROBOT_VARIANTS",
     "Robot",
-    "load_robot",
+    "load_iiwa",
 ]
 
 ALL_JOINTS: tuple[str, ...] = ("A1", "A2", "A3", "A4", "A5", "A6", "A7")
@@ -205,7 +205,7 @@ def remove_rigid_part(
     return rest_mass, rest_com, rest_at_origin - parallel_axis_term(rest_mass, rest_com)
 
 
-def load_robot(
+def load_iiwa(
     variant: Literal["drake", "reference"] | str = "drake",
     locked_joints: Sequence[str] = ("A7",),
 ) -> Robot:

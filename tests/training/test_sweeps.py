@@ -23,7 +23,7 @@ from fbmpc_gym.evaluation.objective import (  # noqa: E402
     FAILED_RUN_COST, MPC_WEIGHTS, RL_WEIGHTS, objective_value, score_run,
 )
 from fbmpc_gym.evaluation.studies import StudyConfig  # noqa: E402
-from fbmpc_gym.evaluation.sweeps import (  # noqa: E402
+from fbmpc_gym.training.sweeps import (  # noqa: E402
     JOURNAL_FILE, SWEEP_RUNS, SweepConfig, hyperparams_with, parse_search_space, run_sweep,
 )
 
@@ -165,7 +165,7 @@ def test_cli_sweep_errors_are_named_before_writing(tmp_path, capsys, tiny_yaml):
 
 
 def test_the_package_ppo_space_holds_the_shipped_values():
-    from fbmpc_gym.evaluation.sweeps import _get  # noqa: PLC0415
+    from fbmpc_gym.training.sweeps import _get  # noqa: PLC0415
 
     config = SweepConfig(out_dir="unused")
     section, space = config.section(), config.space()

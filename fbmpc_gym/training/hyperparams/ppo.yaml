@@ -25,7 +25,7 @@ fbmpc_gym/IiwaPolishing-v0:
       log_std_init: -1.0
       net_arch: [64, 64]
       activation_fn: tanh
-  search_space:         # what `fbmpc sweep` varies (fbmpc_gym/evaluation/sweeps.py)
+  search_space:         # what `fbmpc sweep` varies (fbmpc_gym/training/sweeps.py)
     model.learning_rate: {log_uniform: [1.0e-4, 1.0e-3]}
     model.n_steps: {choice: [500, 1000, 2000]}
     model.n_epochs: {int: [5, 20]}

@@ -1,4 +1,6 @@
-"""Shared fixtures of the evaluation tests."""
+"""Shared test setup and fixtures. Being the rootdir's conftest, this file puts ``tests/`` on
+``sys.path`` (and on the ``PYTHONPATH`` of the interpreters the tests start), so that every test
+imports the helpers here (``fakes``, ``plant_oracle``, ``pushers``) by name."""
 
 import contextlib
 import os
@@ -10,7 +12,10 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[1]
+TESTS = REPO / "tests"
+# Interpreters the tests start (scripts, CLI runs, pool and Ray workers) import the helpers too.
+os.environ["PYTHONPATH"] = os.pathsep.join([str(TESTS)] + [p for p in [os.environ.get("PYTHONPATH")] if p])
 
 TINY_PPO = """\
 fbmpc_gym/IiwaPolishing-v0:

@@ -12,9 +12,10 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-from fbmpc_gym.agents.rl import CONFIG_FILE, TrainConfig  # noqa: E402
+from fbmpc_gym.agents.rl import CONFIG_FILE
+from fbmpc_gym.training.trainer import TrainConfig  # noqa: E402
 from fbmpc_gym.cli import main  # noqa: E402
-from fbmpc_gym.evaluation.training import (  # noqa: E402
+from fbmpc_gym.training.seeds import (  # noqa: E402
     RUN_FILE, SEEDS_FILE, parse_seed_range, seed_dir, train_seeds,
 )
 

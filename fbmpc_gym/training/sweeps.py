@@ -50,13 +50,14 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from fbmpc_gym import ENV_ID
-from fbmpc_gym.agents.rl import ALGOS, TrainConfig, load_hyperparams
+from fbmpc_gym.agents.rl import ALGOS
+from fbmpc_gym.training.trainer import TrainConfig, load_hyperparams
 from fbmpc_gym.envs import PRESETS, STATE_VARIANTS
 from fbmpc_gym.evaluation import backends
 from fbmpc_gym.evaluation.objective import RL_WEIGHTS, objective_value, score_run
 from fbmpc_gym.evaluation.store import write_json
 from fbmpc_gym.evaluation.tables import rows_as_csv, write_table_files
-from fbmpc_gym.evaluation.training import BACKENDS
+from fbmpc_gym.training.seeds import BACKENDS
 from fbmpc_gym.validation import check_choice, check_int
 
 __all__ = [
@@ -250,7 +251,7 @@ class SweepConfig:
 
         :raises ValueError: if the yaml has none, or it is malformed.
         """
-        source = self.hyperparams_file or f"fbmpc_gym/agents/hyperparams/{self.algo}.yaml"
+        source = self.hyperparams_file or f"fbmpc_gym/training/hyperparams/{self.algo}.yaml"
         section = self.section()
         if "search_space" not in section:
             raise ValueError(f"hyperparams: {source} has no search_space in its {ENV_ID!r} section")
@@ -275,7 +276,7 @@ def _trial_task(train_config: TrainConfig, score_max_steps: int | None) -> dict[
 
 
 def _train_and_score(train_config: TrainConfig, score_max_steps: int | None) -> dict[str, Any]:
-    from fbmpc_gym.agents.rl import train  # noqa: PLC0415
+    from fbmpc_gym.training.trainer import train  # noqa: PLC0415
 
     trained = train(train_config)
     kwargs = dict(train_config.env_kwargs())
