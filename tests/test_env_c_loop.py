@@ -229,9 +229,9 @@ def test_missing_extension_names_the_fix(tmp_path) -> None:
 
 def test_missing_presolve_extension_names_the_fix(tmp_path) -> None:
     code = ("import sys; sys.modules['fbmpc_gym.agents._presolve'] = None\n"
-            "from fbmpc_gym.agents.estimation import StateEstimator, EstimatorConfig\n"
+            "from fbmpc_gym.agents.presolve import SentCommands\n"
             "import numpy as np\n"
-            "StateEstimator(EstimatorConfig(), 2, 4, 0.002).update(np.zeros(4), np.ones(4))\n")
+            "SentCommands(3, 2).append((0.0, np.zeros(2)))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=300, cwd=tmp_path, env=_subprocess_env())
     assert out.returncode != 0

@@ -42,7 +42,9 @@ For every kind, the extra channel (τ̂ or λ̂) goes through its own first-orde
 cutoff :attr:`~EstimatorConfig.extra_cutoff_hz`, or as measured when that is None.
 
 Every kind is linear: one update is ``x = A·x_previous + B·x̂`` with (nx, nx) matrices built once
-per update interval (two small matrix-vector products per control step).
+per update interval (two small matrix-vector products per control step). The classes here hold
+the settings and the gains; the agents' pre-solve stage (:mod:`fbmpc_gym.agents.presolve`)
+applies them.
 """
 
 from __future__ import annotations
@@ -54,7 +56,6 @@ from typing import Literal, NamedTuple
 import numpy as np
 
 from fbmpc_gym.agents._config import check_nonnegative_fields
-from fbmpc_gym.agents.presolve import estimate_update, observer_update
 
 __all__ = [
     "DISTURBANCE_LIMIT_FRACTION",
@@ -155,8 +156,11 @@ class _Gains(NamedTuple):
 class StateEstimator:
     """Filters the measured state of one formulation; the same class for all three.
 
-    The filter's memory is the previous estimate, which the caller keeps per environment
-    (the agents keep one per env of a batch and drop it at an episode start).
+    It holds the filter's gains per update interval (:meth:`gains`); the pre-solve stage
+    computes ``A·previous + B·measured`` with them, or passes the measurement through at an
+    episode start and when :attr:`passthrough`. The filter's memory is the previous estimate,
+    which the caller keeps per environment (the agents keep one per env of a batch and drop it
+    at an episode start).
 
     :param config: the estimator settings.
     :param nq: number of joints n.
@@ -218,7 +222,8 @@ class StateEstimator:
 
     @property
     def passthrough(self) -> bool:
-        """True when :meth:`update` returns the measurement unchanged."""
+        """True when the estimate is the measurement unchanged (kind ``"none"`` and no
+        low-pass on the extra channel)."""
         return self.config.kind == "none" and self.extra_gain == 1.0
 
     def gains(self, dt: float | None) -> _Gains:
@@ -230,23 +235,6 @@ class StateEstimator:
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt}")
         return self._gains_for(round(dt, 9))  # rounded so that gains are reused
-
-    def update(self, previous: np.ndarray | None, measured: np.ndarray,
-               dt: float | None = None) -> np.ndarray:
-        """The estimate after one more measurement.
-
-        :param previous: the estimate of the previous update (nx,), or None at an episode start
-            (the estimate then starts at the measurement).
-        :param measured: the measured state (q̂, dq̂, extra), shape (nx,), rad, rad/s, N·m or N.
-        :param dt: time since the previous update, s (> 0); None is the construction's ``dt``.
-            The filter's gains are those of that interval.
-        :return: the new estimate, shape (nx,), a new array.
-        """
-        measured = np.asarray(measured, dtype=float)
-        if previous is None or self.passthrough:
-            return measured.copy()
-        gains = self.gains(dt)
-        return estimate_update(gains.A, gains.B, previous, measured)
 
 
 DISTURBANCE_LIMIT_FRACTION = 0.2
@@ -270,15 +258,17 @@ class DisturbanceObserver:
     agent then plans with the torque that acts, command + d̂, and sends command − d̂. It is one
     stage shared by the three formulations; only the residual's model is the formulation's.
 
+    This class holds β and the bound; the pre-solve stage (:mod:`fbmpc_gym.agents.presolve`)
+    runs the update with the formulation's compiled residual. An update over an interval other
+    than the control period (a policy queried at another rate) leaves d̂ unchanged, since the
+    residual's model step is one period, and so does a residual whose square is not finite.
+
     :param config: the estimator settings (``disturbance_cutoff_hz`` not None).
-    :param residual: ``residual(x_previous, torque, contact, dq) -> r`` (nq,) N·m: the model's
-        velocity mismatch over one control period as a torque (it may reuse its output array).
     :param torque_limits: τmax, N·m, shape (nq,).
     :param dt: the control period, s.
     """
 
-    def __init__(self, config: EstimatorConfig, residual, torque_limits: np.ndarray,
-                 dt: float) -> None:
+    def __init__(self, config: EstimatorConfig, torque_limits: np.ndarray, dt: float) -> None:
         if config.disturbance_cutoff_hz is None:
             raise ValueError("DisturbanceObserver needs EstimatorConfig.disturbance_cutoff_hz")
         self.config = config
@@ -287,22 +277,3 @@ class DisturbanceObserver:
         """β of the observer's low-pass."""
         self.limit = np.ascontiguousarray(DISTURBANCE_LIMIT_FRACTION * np.asarray(torque_limits, dtype=float))
         """The bound on |d̂ᵢ|, N·m, (nq,)."""
-        self._residual = residual
-
-    def update(self, disturbance: np.ndarray, x_previous: np.ndarray, torque: np.ndarray,
-               contact: bool, dq: np.ndarray, dt: float) -> np.ndarray:
-        """d̂ after one control period (a new array).
-
-        :param disturbance: the previous d̂, N·m, shape (nq,).
-        :param x_previous: the previous state estimate (q, dq, extra) in the formulation's layout.
-        :param torque: the torque the model applies over the interval, N·m (what was sent).
-        :param contact: whether the model's contact is active over the interval.
-        :param dq: the new velocity estimate, rad/s.
-        :param dt: the interval, s; an interval other than the control period (a policy queried
-            at another rate) leaves d̂ unchanged, since the residual's model step is one period.
-        """
-        if not -1e-9 <= dt - self.dt <= 1e-9:
-            return disturbance.copy()
-        r = self._residual(x_previous, torque, contact, dq)
-        # unchanged for a residual whose square is not finite: that is not a torque
-        return observer_update(self.gain, self.limit, disturbance, r)

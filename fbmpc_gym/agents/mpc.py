@@ -421,14 +421,14 @@ class MPCAgent(BatchedPolicy):
         """The input-disturbance observer, when ``estimator.disturbance_cutoff_hz`` is set."""
         residual = None
         if self.estimator.config.disturbance_cutoff_hz is not None:
-            residual = _ModelResidual(self, symbolic, options)
+            residual = _model_residual(self, symbolic, options)
             self.disturbance_observer = DisturbanceObserver(
-                self.estimator.config, residual, limits, self.control_dt)
+                self.estimator.config, limits, self.control_dt)
         self._records_sent = self._predictor is not None or self.disturbance_observer is not None
         self._presolve = PresolveStage(
             self.estimator, torque_in_state=self.torque_in_state,
             observer=self.disturbance_observer,
-            residual=None if residual is None else residual.bound,
+            residual=residual,
             predictor=None if self._predictor is None else self._predictor.bound,
             substep_offsets=np.zeros(0) if self._predictor is None else self._predictor.offsets,
             delay=self.delay_compensation, task=task, torque_limits=limits,
@@ -827,36 +827,26 @@ class _DelayPredictor:
         """(substeps,) s."""
 
 
-class _ModelResidual:
+def _model_residual(agent: "MPCAgent", robot: SymbolicRobot,
+                    options: SQPOptions) -> codegen.BoundFunction:
     """r = M(q)·(dq − dq_model)/dt (N·m): the formulation's one-period velocity mismatch as a
-    joint torque, compiled like the solver; the disturbance observer's model."""
+    joint torque, the disturbance observer's model, compiled like the solver: a bound function
+    of (x_previous, torque, contact, dq) that the pre-solve stage calls."""
+    import casadi as ca
 
-    def __init__(self, agent: "MPCAgent", robot: SymbolicRobot, options: SQPOptions) -> None:
-        import casadi as ca
-
-        dt = agent.control_dt
-        dynamics = agent._make_dynamics(robot, dt)
-        n, nx = agent.nq, dynamics.nx
-        x = ca.SX.sym("x", nx)
-        torque = ca.SX.sym("torque", n)
-        contact = ca.SX.sym("contact")
-        dq = ca.SX.sym("dq", n)
-        state = dynamics.with_plant_torque(x, torque)
-        predicted = dynamics.step(state, torque, contact).x_next[n : 2 * n]
-        residual = ca.mtimes(robot.mass_matrix(x[:n]), dq - predicted) / dt
-        function = ca.Function("model_residual", [x, torque, contact, dq], [residual], {"cse": True})
-        buffers = (np.zeros(nx), np.zeros(n), np.zeros(1), np.zeros(n))
-        self.bound = _bind(function, "fbmpc_residual", options, buffers, np.zeros(n))
-        """The compiled residual of (x_previous, torque, contact, dq)."""
-
-    def __call__(self, x_previous: np.ndarray, torque: np.ndarray, contact: bool,
-                 dq: np.ndarray) -> np.ndarray:
-        x, torque_in, contact_in, dq_in = self.bound.inputs
-        x[:] = x_previous
-        torque_in[:] = torque
-        contact_in[0] = 1.0 if contact else 0.0
-        dq_in[:] = dq
-        return self.bound()  # overwritten by the next call
+    dt = agent.control_dt
+    dynamics = agent._make_dynamics(robot, dt)
+    n, nx = agent.nq, dynamics.nx
+    x = ca.SX.sym("x", nx)
+    torque = ca.SX.sym("torque", n)
+    contact = ca.SX.sym("contact")
+    dq = ca.SX.sym("dq", n)
+    state = dynamics.with_plant_torque(x, torque)
+    predicted = dynamics.step(state, torque, contact).x_next[n : 2 * n]
+    residual = ca.mtimes(robot.mass_matrix(x[:n]), dq - predicted) / dt
+    function = ca.Function("model_residual", [x, torque, contact, dq], [residual], {"cse": True})
+    buffers = (np.zeros(nx), np.zeros(n), np.zeros(1), np.zeros(n))
+    return _bind(function, "fbmpc_residual", options, buffers, np.zeros(n))
 
 
 class ClassicalMPC(MPCAgent):

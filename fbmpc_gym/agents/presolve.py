@@ -33,8 +33,6 @@ __all__ = [
     "EXTENSION",
     "PresolveStage",
     "SentCommands",
-    "estimate_update",
-    "observer_update",
     "presolve_functions",
 ]
 
@@ -60,10 +58,6 @@ class PresolveFunctions(NamedTuple):
     """``fbmpc_presolve(state*) -> 0, NOT_FINITE or NEEDS_GRAVITY``."""
     predict: Any
     """``fbmpc_presolve_predict(state*) -> 0 or NEEDS_GRAVITY``."""
-    estimate: Any
-    """``fbmpc_estimate(n, A*, B*, x*, y*, out*)``: out = A·x + B·y."""
-    observe: Any
-    """``fbmpc_observe(nq, gain, limit*, d*, r*, out*) -> 0, or 1 if r·r is not finite``."""
     state_struct: type
     """ctypes mirror of ``fbmpc_presolve_state``."""
     not_finite: int
@@ -85,11 +79,6 @@ def presolve_functions() -> PresolveFunctions:
         fn = getattr(lib, "fbmpc_" + name)
         fn.argtypes, fn.restype = [pointer], integer
         functions[name] = fn
-    estimate = lib.fbmpc_estimate
-    estimate.argtypes, estimate.restype = [integer] + [pointer] * 5, None
-    observe = lib.fbmpc_observe
-    observe.argtypes = [integer, ctypes.c_double] + [pointer] * 4
-    observe.restype = integer
     sent_append = lib.fbmpc_sent_append
     sent_append.argtypes = [pointer] * 3 + [integer] * 3 + [ctypes.c_double, pointer]
     sent_append.restype = None
@@ -99,7 +88,7 @@ def presolve_functions() -> PresolveFunctions:
         fn.argtypes, fn.restype = [], integer
         codes.append(int(fn()))
     return PresolveFunctions(module.step, module.send, sent_append, functions["presolve"],
-                             functions["presolve_predict"], estimate, observe,
+                             functions["presolve_predict"],
                              c_struct(lib, "fbmpc_presolve_layout"), *codes)
 
 
@@ -108,45 +97,6 @@ def _float_array(value: Any, name: str, size: int) -> np.ndarray:
     if array.size != size:
         raise ValueError(f"{name} must have {size} entries, got shape {array.shape}")
     return array
-
-
-def estimate_update(gain_a: np.ndarray, gain_b: np.ndarray, previous: np.ndarray,
-                    measured: np.ndarray) -> np.ndarray:
-    """``A·previous + B·measured`` (a new array) in the pre-solve stage's arithmetic: the
-    linear update of :class:`~fbmpc_gym.agents.estimation.StateEstimator`.
-
-    :param gain_a: A, (nx, nx), C-contiguous float64.
-    :param gain_b: B, (nx, nx), C-contiguous float64.
-    :param previous: the previous estimate, (nx,) (rad, rad/s, N·m or N).
-    :param measured: the measurement, (nx,).
-    """
-    nx = gain_a.shape[0]
-    previous = _float_array(previous, "previous", nx)
-    measured = _float_array(measured, "measured", nx)
-    out = np.empty(nx)
-    presolve_functions().estimate(nx, gain_a.ctypes.data, gain_b.ctypes.data,
-                                  previous.ctypes.data, measured.ctypes.data, out.ctypes.data)
-    return out
-
-
-def observer_update(gain: float, limit: np.ndarray, disturbance: np.ndarray,
-                    residual: np.ndarray) -> np.ndarray:
-    """``clip(d + β·(r − d), −limit, limit)`` (a new array) in the pre-solve stage's
-    arithmetic: the low-pass of :class:`~fbmpc_gym.agents.estimation.DisturbanceObserver`;
-    d unchanged when r·r is not finite.
-
-    :param gain: β.
-    :param limit: the bound on |d̂|, N·m, (nq,), C-contiguous float64.
-    :param disturbance: the previous d̂, N·m, (nq,).
-    :param residual: r, N·m, (nq,).
-    """
-    nq = limit.shape[0]
-    disturbance = _float_array(disturbance, "disturbance", nq)
-    residual = _float_array(residual, "residual", nq)
-    out = np.empty(nq)
-    presolve_functions().observe(nq, float(gain), limit.ctypes.data, disturbance.ctypes.data,
-                                 residual.ctypes.data, out.ctypes.data)
-    return out
 
 
 class SentCommands:

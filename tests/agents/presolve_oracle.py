@@ -5,10 +5,16 @@ matrix-vector products through numpy (its BLAS), the observer's low-pass in nump
 predictor's walk over the commands in flight. The compiled models (the observer's residual and
 the predictor's sub-steps) are called through their :class:`~fbmpc_gym.agents.codegen.BoundFunction`,
 the same machine code the C stage calls. The tests compare the C stage with it bit for bit.
+
+:func:`update_estimate` and :func:`update_disturbance` are one update of the
+:class:`~fbmpc_gym.agents.estimation.StateEstimator` and of the
+:class:`~fbmpc_gym.agents.estimation.DisturbanceObserver` alone, with their branches: the tests
+of the filters' behaviour run them on known signals.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -30,6 +36,30 @@ def observe(gain: float, limit: np.ndarray, disturbance: np.ndarray, residual: n
     return np.maximum(out, -limit, out=out)
 
 
+def update_estimate(estimator, previous: np.ndarray | None, measured: np.ndarray,
+                    dt: float | None = None) -> np.ndarray:
+    """The estimate after one more measurement (a new array): the measurement itself at an
+    episode start (``previous`` None) or for a pass-through estimator, else
+    A·previous + B·measured with the gains of the interval ``dt`` (s; None is the estimator's
+    own period)."""
+    measured = np.asarray(measured, dtype=float)
+    if previous is None or estimator.passthrough:
+        return measured.copy()
+    gains = estimator.gains(dt)
+    return estimate(gains.A, gains.B, previous, measured)
+
+
+def update_disturbance(observer, residual, disturbance: np.ndarray, x_previous: np.ndarray,
+                       torque: np.ndarray, contact: float, dq: np.ndarray, dt: float) -> np.ndarray:
+    """d̂ after an interval of ``dt`` s (a new array), with ``residual(x_previous, torque,
+    contact, dq) -> r`` (N·m) the model's velocity mismatch; d̂ unchanged over an interval
+    other than the observer's period."""
+    if not -1e-9 <= dt - observer.dt <= 1e-9:
+        return disturbance.copy()
+    r = residual(x_previous, torque, contact, dq)
+    return observe(observer.gain, observer.limit, disturbance, r)
+
+
 def _call(bound, *inputs) -> np.ndarray:
     for buffer, value in zip(bound.inputs, inputs):
         buffer[...] = np.reshape(value, buffer.shape)
@@ -43,12 +73,7 @@ def presolve(agent, t: float, measured: np.ndarray, previous, dt, disturbance, s
     if not np.all(np.isfinite(measured)):
         return None
     n = agent.nq
-    estimator = agent.estimator
-    if previous is None or estimator.passthrough:
-        x = measured.copy()
-    else:
-        gains = estimator.gains(dt)
-        x = estimate(gains.A, gains.B, previous, measured)
+    x = update_estimate(agent.estimator, previous, measured, dt)
     sent = list(sent or ())
     d = None
     observer = agent.disturbance_observer
@@ -62,13 +87,14 @@ def presolve(agent, t: float, measured: np.ndarray, previous, dt, disturbance, s
                 if sent_time > acting_time:
                     break
                 acting = command
-            if acting is None or not -1e-9 <= dt - observer.dt <= 1e-9:
+            if acting is None:
                 d = disturbance.copy()
             else:
                 torque = previous[2 * n : 3 * n] if agent.torque_in_state else acting
                 contact = 1.0 if agent.task.in_contact_phase(t - dt) else 0.0
-                r = _call(agent._presolve.residual_model, previous, torque, contact, x[n : 2 * n])
-                d = observe(observer.gain, observer.limit, disturbance, r)
+                residual = functools.partial(_call, agent._presolve.residual_model)
+                d = update_disturbance(observer, residual, disturbance, previous, torque, contact,
+                                       x[n : 2 * n], dt)
     plan = x.copy()
     if d is not None and agent.torque_in_state:
         plan[2 * n : 3 * n] += d

@@ -1,4 +1,8 @@
-"""The state estimator on known signals: noise attenuation, phase lag at 3 rad/s, the gain."""
+"""The state estimator on known signals: noise attenuation, phase lag at 3 rad/s, the gain.
+
+The updates are the oracle's (``presolve_oracle``), which test_presolve.py holds bit for bit
+to the agents' C pre-solve stage; the gains and bounds are the estimator's and observer's own.
+"""
 
 import numpy as np
 import pytest
@@ -10,6 +14,7 @@ from fbmpc_gym.agents.estimation import (
     StateEstimator,
     steady_state_kalman_gain,
 )
+from presolve_oracle import update_disturbance, update_estimate
 
 DT = 0.002  # s, the control period
 OMEGA = 3.0  # rad/s, the circle's angular speed
@@ -27,7 +32,7 @@ def _sine_run(config: EstimatorConfig, seconds: float = 20.0, seed: int = 0):
     estimator = StateEstimator(config, NQ, 2 * NQ, DT)
     estimate, out = None, np.empty_like(measured)
     for k in range(t.size):
-        estimate = out[k] = estimator.update(estimate, measured[k])
+        estimate = out[k] = update_estimate(estimator, estimate, measured[k])
     return t, q, measured[:, :NQ], out[:, :NQ]
 
 
@@ -66,7 +71,7 @@ def test_lowpass_filter_lags_like_a_first_order_filter():
     noise = np.random.default_rng(3).normal(0.0, 1e-3, (20000, 2 * NQ))
     estimate, out = None, []
     for sample in noise:
-        estimate = estimator.update(estimate, sample)
+        estimate = update_estimate(estimator, estimate, sample)
         out.append(estimate)
     assert np.std(out[100:]) == pytest.approx(1e-3 * np.sqrt(beta / (2 - beta)), rel=0.05)
 
@@ -75,7 +80,7 @@ def test_none_passes_the_measurement_through():
     estimator = StateEstimator(EstimatorConfig(kind="none"), NQ, 2 * NQ + 1, DT)
     x = np.arange(2 * NQ + 1, dtype=float)
     previous = np.zeros_like(x)
-    out = estimator.update(previous, x)
+    out = update_estimate(estimator, previous, x)
     np.testing.assert_array_equal(out, x)
     assert out is not x and estimator.passthrough
 
@@ -86,12 +91,12 @@ def test_extra_channel_low_pass_has_its_time_constant():
     estimator = StateEstimator(
         EstimatorConfig(kind="none", extra_cutoff_hz=cutoff), NQ, 2 * NQ + 1, DT
     )
-    estimate = estimator.update(None, np.zeros(2 * NQ + 1))
+    estimate = update_estimate(estimator, None, np.zeros(2 * NQ + 1))
     step = np.zeros(2 * NQ + 1)
     step[-1] = 1.0
     values = []
     for _ in range(50):
-        estimate = estimator.update(estimate, step)
+        estimate = update_estimate(estimator, estimate, step)
         values.append(estimate[-1])
     time_constant = 1.0 / (2 * np.pi * cutoff)
     k = int(round(time_constant / DT))  # 1.6 -> 2 steps: compare with the exact discrete value
@@ -149,7 +154,7 @@ def _observe(cutoff_hz, disturbance, steps, noise_std=0.0, limits=(100.0, 100.0)
     (N·m), the velocity measured with ``noise_std`` (rad/s) of noise."""
     rng = np.random.default_rng(seed)
     observer = DisturbanceObserver(EstimatorConfig(disturbance_cutoff_hz=cutoff_hz),
-                                   _double_integrator_residual, np.array(limits), DT)
+                                   np.array(limits), DT)
     q, dq = np.zeros(2), np.zeros(2)
     estimate = np.zeros(2)
     history = []
@@ -159,7 +164,8 @@ def _observe(cutoff_hz, disturbance, steps, noise_std=0.0, limits=(100.0, 100.0)
         dq = dq + DT * (torque + disturbance(k * DT)) / INERTIA
         q = q + DT * dq
         measured = dq + noise_std * rng.standard_normal(2)
-        estimate = observer.update(estimate, x_previous, torque, False, measured, DT)
+        estimate = update_disturbance(observer, _double_integrator_residual, estimate, x_previous,
+                                      torque, 0.0, measured, DT)
         history.append(estimate.copy())
     return observer, np.array(history)
 
@@ -201,10 +207,12 @@ def test_disturbance_observer_is_clipped_and_skips_other_intervals():
     observer, history = _observe(5.0, lambda t: np.array([50.0, -50.0]), steps=500, limits=limits)
     np.testing.assert_allclose(history[-1], DISTURBANCE_LIMIT_FRACTION * np.array([1, -1]) * limits)
     d = np.array([0.3, -0.2])
-    same = observer.update(d, np.zeros(4), np.zeros(2), False, np.ones(2), 2 * DT)
+    same = update_disturbance(observer, _double_integrator_residual, d, np.zeros(4), np.zeros(2),
+                              0.0, np.ones(2), 2 * DT)
     np.testing.assert_array_equal(same, d)
     assert same is not d
-    nan = observer.update(d, np.zeros(4), np.zeros(2), False, np.full(2, np.nan), DT)
+    nan = update_disturbance(observer, _double_integrator_residual, d, np.zeros(4), np.zeros(2),
+                             0.0, np.full(2, np.nan), DT)
     np.testing.assert_array_equal(nan, d)
     with pytest.raises(ValueError, match="disturbance_cutoff_hz"):
-        DisturbanceObserver(EstimatorConfig(), _double_integrator_residual, np.ones(2), DT)
+        DisturbanceObserver(EstimatorConfig(), np.ones(2), DT)

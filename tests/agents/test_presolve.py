@@ -1,5 +1,7 @@
 """The MPC agents' pre-solve stage (C) against its numpy oracle, bit for bit."""
 
+import ctypes
+import functools
 import pickle
 
 import gymnasium as gym
@@ -7,6 +9,7 @@ import numpy as np
 import pytest
 
 import fbmpc_gym  # noqa: F401  (registers the env)
+from fbmpc_gym._extensions import load_extension
 from fbmpc_gym.agents import presolve
 from fbmpc_gym.agents.estimation import EstimatorConfig, StateEstimator
 from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, TorqueFeedbackMPC
@@ -15,6 +18,36 @@ from fbmpc_gym.agents.presolve import SentCommands
 import presolve_oracle
 
 ENV_ID = "fbmpc_gym/IiwaPolishing-v0"
+
+
+@functools.lru_cache(maxsize=None)
+def _library() -> ctypes.CDLL:
+    """The stage's C library with its two single updates, fbmpc_estimate and fbmpc_observe,
+    bound (the agents call them only inside the whole stage)."""
+    _, lib = load_extension(presolve.EXTENSION, presolve.EXTENSION_MISSING)
+    pointer, integer = ctypes.c_void_p, ctypes.c_int64
+    lib.fbmpc_estimate.argtypes, lib.fbmpc_estimate.restype = [integer] + [pointer] * 5, None
+    lib.fbmpc_observe.argtypes = [integer, ctypes.c_double] + [pointer] * 4
+    lib.fbmpc_observe.restype = integer
+    return lib
+
+
+def _c_estimate(gain_a, gain_b, previous, measured) -> np.ndarray:
+    """A·previous + B·measured by the C stage's fbmpc_estimate."""
+    previous, measured = (np.ascontiguousarray(v, dtype=np.float64) for v in (previous, measured))
+    out = np.empty(gain_a.shape[0])
+    _library().fbmpc_estimate(len(out), gain_a.ctypes.data, gain_b.ctypes.data,
+                              previous.ctypes.data, measured.ctypes.data, out.ctypes.data)
+    return out
+
+
+def _c_observe(gain, limit, disturbance, residual) -> np.ndarray:
+    """The observer's clipped low-pass by the C stage's fbmpc_observe."""
+    disturbance, residual = (np.ascontiguousarray(v, dtype=np.float64) for v in (disturbance, residual))
+    out = np.empty(limit.shape[0])
+    _library().fbmpc_observe(len(out), float(gain), limit.ctypes.data, disturbance.ctypes.data,
+                             residual.ctypes.data, out.ctypes.data)
+    return out
 
 
 @pytest.mark.parametrize("kind,nq,extra", [("kalman", 7, 0), ("kalman", 6, 6), ("lowpass", 6, 1),
@@ -29,7 +62,7 @@ def test_the_estimate_equals_numpys_products(kind, nq, extra):
             scale = 10.0 ** rng.integers(-4, 4, size=(2, estimator.nx))
             previous, measured = rng.normal(size=(2, estimator.nx)) * scale
             np.testing.assert_array_equal(
-                presolve.estimate_update(gains.A, gains.B, previous, measured),
+                _c_estimate(gains.A, gains.B, previous, measured),
                 presolve_oracle.estimate(gains.A, gains.B, previous, measured))
 
 
@@ -39,15 +72,15 @@ def test_the_observer_update_equals_numpys_and_ignores_a_residual_too_large_to_s
     for _ in range(5000):
         d = rng.normal(size=6) * 10.0
         r = rng.normal(size=6) * 10.0 ** rng.integers(-2, 3)
-        np.testing.assert_array_equal(presolve.observer_update(0.0251, limit, d, r),
+        np.testing.assert_array_equal(_c_observe(0.0251, limit, d, r),
                                       presolve_oracle.observe(0.0251, limit, d, r))
     d = np.ones(6)
     for bad in (np.inf, np.nan, 1e200):
         r = np.zeros(6)
         r[3] = bad
-        np.testing.assert_array_equal(presolve.observer_update(0.5, limit, d, r), d)
+        np.testing.assert_array_equal(_c_observe(0.5, limit, d, r), d)
     # bounded by the limit on both sides
-    out = presolve.observer_update(1.0, limit, np.zeros(6), np.array([1e3, -1e3, 0, 0, 0, 0]))
+    out = _c_observe(1.0, limit, np.zeros(6), np.array([1e3, -1e3, 0, 0, 0, 0]))
     assert out[0] == limit[0] and out[1] == -limit[1]
 
 
