@@ -18,7 +18,8 @@ import time
 import numpy as np
 
 from fbmpc_gym.training.callbacks import evaluate_policy_on_tilts
-from fbmpc_gym.evaluation.studies import StudyConfig, make_study_env, resolve_controller
+from fbmpc_gym.evaluation.registry import make_study_env, resolve_controller
+from fbmpc_gym.evaluation.studies import StudyConfig
 
 
 def main() -> None:

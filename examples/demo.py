@@ -34,7 +34,8 @@ import sys
 import time
 from pathlib import Path
 
-from fbmpc_gym.evaluation.studies import StudyConfig, resolve_controller, run_study
+from fbmpc_gym.evaluation.registry import resolve_controller
+from fbmpc_gym.evaluation.studies import StudyConfig, run_study
 
 CONTROLLERS = ("classical", "torque", "force")
 TILT_DEG = 4.0

@@ -18,7 +18,8 @@ makes each run a Ray task, on a local Ray runtime with ``workers`` CPUs or on th
 policy per (controller, PID setting) and reuses them for all its runs. All backends write the
 same store and give bit-identical run records (wall times aside).
 
-The registry's and the store's public names are importable from here too.
+The registry's and the store's names are imported from their own modules; reading one of them
+from here still works, with a DeprecationWarning.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import json
 import os
 import sys
 import time as _time
+import warnings
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -42,12 +44,8 @@ from fbmpc_gym.evaluation.episodes import json_safe, run_episode
 from fbmpc_gym.evaluation.metrics import BEHAVIOUR_METRIC_NAMES, METRIC_NAMES, MetricsConfig
 from fbmpc_gym.evaluation.registry import (
     MPC_CONTROLLERS,
-    ConfiguredFactory,
     ControllerSpec,
-    controller_names,
     make_study_env,
-    register_controller,
-    register_controller_prefix,
     resolve_controller,
 )
 from fbmpc_gym.evaluation.store import (
@@ -55,19 +53,26 @@ from fbmpc_gym.evaluation.store import (
     RECORD_KEYS,
     RUNS_DIR,
     RunKey,
-    iter_run_results,
     record_robot,
     load_records,
-    read_records,
     write_json,
 )
 from fbmpc_gym.evaluation.tables import StudyTable, aggregate, sort_records, write_table_files
 from fbmpc_gym.robots import robot_choices
 from fbmpc_gym.validation import check_choice, check_int, check_tilt
 
-# The names of the split-off registry and store stay importable from here.
-__all__ = ["StudyConfig", "StudyOutcome", "run_study", "write_study_outputs",
-           *registry.__all__, *store.__all__]
+__all__ = ["StudyConfig", "StudyOutcome", "run_study", "write_study_outputs"]
+
+
+def __getattr__(name: str) -> Any:
+    """A name of the registry or the store read from here, as before they were split off:
+    the defining module's object, with a DeprecationWarning."""
+    for module in (registry, store):
+        if name in module.__all__:
+            warnings.warn(f"fbmpc_gym.evaluation.studies.{name} is deprecated: import it from "
+                          f"{module.__name__}", DeprecationWarning, stacklevel=2)
+            return getattr(module, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # --------------------------------------------------------------------------- config

@@ -68,11 +68,15 @@ def test_spec_rejects_bad_fields():
         resolve_controller("nope")
 
 
-def test_the_runner_reexports_the_registry_and_store_names():
+def test_the_registry_and_store_names_read_from_the_runner_are_deprecated():
     from fbmpc_gym.evaluation import store
 
-    assert {"ControllerSpec", "resolve_controller", "make_study_env", "RunKey", "read_records",
-            "load_records", "iter_run_results"} <= set(studies.__all__)
-    for module in (registry, store):
-        for name in module.__all__:
+    assert set(studies.__all__) == {"StudyConfig", "StudyOutcome", "run_study", "write_study_outputs"}
+    moved = [(name, module) for module in (registry, store) for name in module.__all__
+             if name not in vars(studies)]  # the others are imported for the runner's own use
+    assert {"register_controller", "read_records", "iter_run_results"} <= {n for n, _ in moved}
+    for name, module in moved:
+        with pytest.warns(DeprecationWarning, match=f"import it from {module.__name__}"):
             assert getattr(studies, name) is getattr(module, name), name
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        studies.nope
