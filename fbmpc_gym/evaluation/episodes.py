@@ -29,6 +29,7 @@ try:
 except ImportError:  # pragma: no cover - Windows
     resource = None  # type: ignore[assignment]
 
+from fbmpc_gym.envs.task import Phase
 from fbmpc_gym.evaluation.metrics import EpisodeMetrics, MetricsConfig, compute_metrics
 
 __all__ = [
@@ -108,6 +109,14 @@ class EpisodeSeries:
     def n_steps(self) -> int:
         """Number of samples T."""
         return int(self.time.shape[0])
+
+    @property
+    def circle_start(self) -> float | None:
+        """Time of the first sample logged in the circle phase, s: the run's own task's
+        ``circle_start``, to within one step; None when no sample reached the circle (or the
+        env logged no phase)."""
+        circle = np.flatnonzero(self.phase == int(Phase.CIRCLE))
+        return float(self.time[circle[0]]) if circle.size else None
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The fields as a dict of arrays (what :meth:`save_npz` writes)."""

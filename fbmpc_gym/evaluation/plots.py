@@ -6,9 +6,11 @@ so the library never changes the user's backend and works headless.
 Per run (:func:`run_figure`, :func:`save_run_figures`): (a) normal force against its
 reference over time, like the paper's Fig. 6-9 a; (b) the tangential position error over
 time (both tangent components and the norm, mm); (c) the tool path on the table (x-y, mm)
-against the reference circle. Per study (:func:`save_study_figures`): bar charts of each
-metric by controller with and without PID (the paper's values as black marks), metrics
-against tilt, and the traces (a)-(c) of every controller overlaid over tilts.
+against the reference circle. Time plots mark the start of the circle phase where the run
+logged it (:attr:`~fbmpc_gym.evaluation.episodes.EpisodeSeries.circle_start`), so a task
+whose circle starts elsewhere is drawn as it ran. Per study (:func:`save_study_figures`): bar
+charts of each metric by controller with and without PID (the paper's values as black marks),
+metrics against tilt, and the traces (a)-(c) of every controller overlaid over tilts.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from fbmpc_gym.evaluation.paper_values import paper_value
 from fbmpc_gym.evaluation.store import iter_run_results
 
 __all__ = [
+    "mark_circle_start",
     "new_figure",
     "plot_force",
     "plot_position_error",
@@ -39,8 +42,6 @@ __all__ = [
     "save_study_figures",
 ]
 
-CIRCLE_START_S = 3.0
-"""Start of the circle phase marked on time plots, s."""
 _PID_COLORS = {False: "tab:orange", True: "tab:blue"}
 
 
@@ -55,14 +56,22 @@ def _series(x: EpisodeResult | EpisodeSeries) -> EpisodeSeries:
     return x.series if isinstance(x, EpisodeResult) else x
 
 
+def mark_circle_start(ax: Any, start_s: float | None) -> None:
+    """A dotted vertical line on a time plot at the start of the circle phase, ``start_s``
+    (s); nothing for None (a run that never reached the circle)."""
+    if start_s is not None:
+        ax.axvline(start_s, color="0.6", lw=0.6, ls=":")
+
+
 def plot_force(ax: Any, run: EpisodeResult | EpisodeSeries, label: str | None = None,
                color: Any = None, reference: bool = True) -> None:
-    """Normal force (N) against time (s) on ``ax``, with its reference dashed."""
+    """Normal force (N) against time (s) on ``ax``, with its reference dashed and the circle's
+    start dotted."""
     s = _series(run)
     ax.plot(s.time, s.force_normal, color=color, lw=0.8, label=label or "λ (ground truth)")
     if reference:
         ax.plot(s.time, s.force_reference, "k--", lw=1.0, label="λ̄ reference")
-    ax.axvline(CIRCLE_START_S, color="0.6", lw=0.6, ls=":")
+    mark_circle_start(ax, s.circle_start)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("normal force (N)")
 
@@ -76,7 +85,7 @@ def plot_position_error(ax: Any, run: EpisodeResult | EpisodeSeries, label: str 
         ax.plot(s.time, err[:, 0], lw=0.6, color="tab:green", label="e_t1")
         ax.plot(s.time, err[:, 1], lw=0.6, color="tab:purple", label="e_t2")
     ax.plot(s.time, np.linalg.norm(err, axis=1), lw=0.8, color=color or "k", label=label or "‖e_t‖")
-    ax.axvline(CIRCLE_START_S, color="0.6", lw=0.6, ls=":")
+    mark_circle_start(ax, s.circle_start)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("tangential error (mm)")
 
@@ -85,9 +94,9 @@ def plot_tool_path(ax: Any, run: EpisodeResult | EpisodeSeries, label: str | Non
                    color: Any = None, reference: bool = True) -> None:
     """Tool path on the table (world x-y, mm) over the circle phase, and the reference circle."""
     s = _series(run)
-    mask = s.time >= CIRCLE_START_S - 1e-9
-    if not np.any(mask):
-        mask = np.ones_like(s.time, dtype=bool)
+    start = s.circle_start
+    # a run that never reached the circle: its whole path
+    mask = np.ones_like(s.time, dtype=bool) if start is None else s.time >= start - 1e-9
     p = 1000.0 * s.tool_position[mask]
     ax.plot(p[:, 0], p[:, 1], lw=0.7, color=color, label=label or "tool")
     if reference:

@@ -21,7 +21,7 @@ import numpy as np
 
 from fbmpc_gym.evaluation.episodes import EpisodeResult, Policy, run_episode
 from fbmpc_gym.evaluation.metrics import MetricsConfig
-from fbmpc_gym.evaluation.plots import CIRCLE_START_S, new_figure
+from fbmpc_gym.evaluation.plots import mark_circle_start, new_figure
 
 __all__ = [
     "ForceTracePanel", "RecordVideoStream", "frame_stride", "record_video", "split_video_height",
@@ -37,11 +37,15 @@ class ForceTracePanel:
     :param duration_s: time axis length, s.
     :param reference: ``(times (s), force reference (N))`` drawn dashed in full.
     :param force_max_n: upper limit of the force axis, N.
+    :param title: panel title.
+    :param circle_start_s: start of the circle phase, s, marked dotted (the task's
+        ``circle_start``); None marks nothing.
     """
 
     def __init__(self, width_px: int, height_px: int, duration_s: float,
                  reference: tuple[np.ndarray, np.ndarray] | None = None,
-                 force_max_n: float = 120.0, title: str = "") -> None:
+                 force_max_n: float = 120.0, title: str = "",
+                 circle_start_s: float | None = None) -> None:
         dpi = 100
         self.fig = new_figure(width_px / dpi, height_px / dpi, dpi=dpi)
         self.ax = self.fig.add_subplot(1, 1, 1)
@@ -51,7 +55,7 @@ class ForceTracePanel:
         self.ax.set_ylabel("normal force (N)", fontsize=8)
         self.ax.tick_params(labelsize=7)
         self.ax.grid(alpha=0.3)
-        self.ax.axvline(CIRCLE_START_S, color="0.6", lw=0.6, ls=":")
+        mark_circle_start(self.ax, circle_start_s)
         if reference is not None:
             self.ax.plot(*reference, "k--", lw=1.0, label="λ̄ reference")
         (self.line,) = self.ax.plot([], [], color="tab:red", lw=1.0, label="λ (ground truth)")
@@ -145,9 +149,11 @@ class _VideoStream:
         self.fps = 1.0 / (stride * dt)  # exact real time, also when 1/fps is not a multiple of dt
         self.duration_s = duration_s
         self.reference = None
+        self.circle_start_s = None
         if task is not None:
             grid = np.linspace(0.0, duration_s, 400)
             self.reference = (grid, task.references(grid)[1])
+            self.circle_start_s = float(task.circle_start)
         self.trace_height_px = trace_height_px
         self.title = title
         self.force_trace = force_trace
@@ -175,7 +181,8 @@ class _VideoStream:
             if self.force_trace:
                 height = self.trace_height_px or trace_height(frame.shape[0])
                 self._panel = ForceTracePanel(frame.shape[1], height, self.duration_s,
-                                              self.reference, title=self.title)
+                                              self.reference, title=self.title,
+                                              circle_start_s=self.circle_start_s)
             extra = {"macro_block_size": 2} if self.path.suffix == ".mp4" else {}
             self._writer = self.imageio.get_writer(str(self.path), fps=self.fps, **extra)
         if self._panel is not None:

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from fakes import FakePolishingEnv
+from fbmpc_gym.envs.task import PolishingTask
 from fbmpc_gym.evaluation.video import (
     MIN_TRACE_HEIGHT_PX,
     RecordVideoStream,
@@ -69,6 +70,17 @@ def test_record_video_stream_fps_is_exact_real_time_when_500_is_not_a_multiple(t
     assert reader.get_meta_data()["fps"] == pytest.approx(1 / 0.034, abs=0.01)
     frames = [np.asarray(f) for f in reader]
     assert len(frames) == 1 + 68 // 17 and frames[0].shape == (96, 128, 3)
+
+
+def test_the_force_panel_marks_the_circle_start_of_the_envs_task(tmp_path) -> None:
+    fake = FakePolishingEnv(render_mode="rgb_array", max_steps=50)
+    fake.task = PolishingTask(reach_end=0.02, approach_end=0.04, force_ramp_end=0.05,
+                              circle_start=0.06, duration=0.1)
+    env = RecordVideoStream(fake, tmp_path, fps=25, episode_trigger=lambda i: True)
+    env.reset(seed=0)
+    lines = [line.get_xdata() for line in env._stream._panel.ax.get_lines()]
+    env.close()
+    assert [x[0] for x in lines if len(x) == 2 and x[0] == x[1]] == [0.06]
 
 
 @pytest.mark.parametrize("fps", [0, 501, 2.5, True])
