@@ -53,7 +53,7 @@ def has_display(environ: Mapping[str, str]) -> bool:
 
 def probe_egl() -> str | None:
     """None if EGL can initialise a display on some device (what MuJoCo's EGL context needs),
-    else why not. Costs about 25 ms with Mesa's software device."""
+    else why not (its cost with Mesa's software device: ``docs/solver.md``)."""
     try:
         lib = ctypes.CDLL("libEGL.so.1")
     except OSError as exc:

@@ -66,13 +66,11 @@ stationarity (absorbed by the initial-state multiplier lambda_0) is not counted.
   empty at every solve.
 
   Why: the multiple-shooting step closes the *linearised* gaps; on the robot OCPs a full
-  Gauss-Newton step from a cold start reopens gaps of second order (0.7 rad/s) while it
-  halves the cost. Their l1 penalty (c ~ ||lambda|| ~ 7) makes the merit reject it, and
-  every rejection costs an iteration and raises mu: 50 iterations did not converge where the
-  filter takes the full steps and converges in 5 (``benchmarks/solver_vs_oracle.py``).
-  The filter cannot cycle (the iterates left are dominated), and the bounds keep cost and
-  gaps within those of the start (a step trading a 3000x cost increase for closed gaps is
-  rejected).
+  Gauss-Newton step from a cold start reopens gaps of second order while it lowers the cost,
+  the merit's penalty on them rejects it, and every rejection costs an iteration and raises
+  mu (measured in ``docs/solver.md``). The filter cannot cycle (the iterates left are
+  dominated), and the bounds keep cost and gaps within those of the start (a step trading a
+  large cost increase for closed gaps is rejected).
 
 **Levenberg-Marquardt**: mu I is added to Lxx and Luu (a proximal term on the whole step).
 mu is divided by ``regularization_factor`` after an accepted step (down to the minimum) and
@@ -222,14 +220,11 @@ class SQPOptions:
     every case): "given": nothing; "predict_last": the last state becomes f(x_{N-1}, u_{N-1},
     p_{N-1}) (an MPC's shifted warm start repeats it, so the new last node's state disagrees
     with its control); "rollout": every state becomes the rollout of the control guess from
-    x0 (no gaps). Measured on recorded closed-loop solves (``benchmarks/convergence.py``,
-    8 iterations): torque-feedback MPC 92 % converged with "given", 99.9 % with "predict_last"
-    (contact phase 64 % -> 100 %); classical MPC 66 %, 66 %, 72 % with "rollout".
+    x0 (no gaps). Their convergence on closed-loop solves: ``docs/solver.md``.
     Legal: "given", "predict_last", "rollout"."""
     optimization_flag: str = "-O2"
-    """Compiler optimisation flag. Legal: "-O0", "-O1", "-O2", "-O3", "-Os", "-Ofast".
-    -O2 with :attr:`native_cpu`: one iteration 33 % (classical) and 31 % (torque-feedback)
-    faster than -O1 without it; -O2 or -O3 alone gain 1-3 % (``benchmarks/solver_flags.py``)."""
+    """Compiler optimisation flag (the flags' speed-ups: ``docs/solver.md``).
+    Legal: "-O0", "-O1", "-O2", "-O3", "-Os", "-Ofast"."""
     native_cpu: bool = True
     """Compile for this machine's CPU (``-march=native``: fused multiply-add and vector units).
     The library is cached per CPU (:func:`fbmpc_gym.agents.codegen.cpu_identity`), and built

@@ -108,8 +108,8 @@ cost - gamma theta), and a trial reduces the gaps if theta <= (1 - gamma) theta(
 _ACCEPT_NONE, _ACCEPT_MERIT, _ACCEPT_COST, _ACCEPT_GAP = (float(ACCEPT_TESTS.index(n)) for n in ACCEPT_TESTS)
 
 # Common-subexpression elimination: the dynamics and the residuals of a node share most of their
-# rigid-body terms (kinematics, ABA, contact force), which SX graphs otherwise evaluate again;
-# on the classical robot OCP it cut the node linearisation from 82k to 34k instructions.
+# rigid-body terms (kinematics, ABA, contact force), which SX graphs otherwise evaluate again
+# (the instructions it saves: docs/solver.md).
 _SX_OPTIONS = {"cse": True}
 
 

@@ -55,8 +55,8 @@ FORCE_PROFILES: tuple[str, ...] = ("constant", "ramp", "square", "sine")
 """The force reference profiles after the initial ramp (:attr:`PolishingTask.force_profile`)."""
 
 REFERENCE_BLOCK = 250
-"""Instants computed at once when :meth:`PolishingTask.reference_at` misses its cache (one
-scalar evaluation costs several µs, a vectorised block about 0.5 µs per instant)."""
+"""Instants computed at once when :meth:`PolishingTask.reference_at` misses its cache (a
+vectorised block costs far less per instant than scalar evaluations: ``docs/solver.md``)."""
 REFERENCE_CACHE_SIZE = 100_000
 """Most cached entries per task (200 s of 2 ms control steps); a full cache starts over."""
 
