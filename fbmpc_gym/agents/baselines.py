@@ -25,22 +25,9 @@ Kq         N·m/rad  weak joint-space posture stiffness towards the start postur
 It measures only q and dq, so it runs on every state variant. Without force feedback, its
 force error is whatever the unmodelled friction, actuation bias and tilt leave.
 
-Tuning (default gains, paper preset: 5 ms OCP delay, 0.5 ms sensing and actuation delays)
------------------------------------------------------------------------------------------
-The delays bound the loop gains on the light wrist: the first draft's rotational damping
-(4 N·m·s/rad) and stiffness (60 N·m/rad) made the wrist chatter and the tool bounce off the
-table (t_break 30-45 %, λ_max 200-265 N); with the OCP delay removed they were stable.
-Measured on the untilted table, seed 0, PID on (E_P mm / E_λ N / t_break %):
-
-* rotational damping 4 → 0.5 N·m·s/rad and stiffness 60 → 30 N·m/rad: 16.6 / 3.4 / 0;
-* translational damping above ~80 N·s/m destabilises again (120 N·s/m: t_break 0.5 %);
-* x-y stiffness 2000 → 6000 N/m lowers the friction lag: E_P 16.6 → 5.6 mm (8000 N/m gives
-  4.1 mm but is closer to the delay limit);
-* a rotational stiffness of 20-30 N·m/rad lets the friction moment tilt the tool and drift
-  the arm to a joint limit within 10 s on some bias draws; the posture term Kq = 10 N·m/rad
-  towards q0 stops the drift without measurable tracking cost.
-
-See ``tests/agents/test_baselines.py`` for the asserted bounds.
+The default gains (:class:`ImpedanceGains`) are tuned for the paper preset, whose delays bound
+the loop gains on the light wrist; the measurements behind them are in ``docs/tuning.md`` ("The
+impedance baseline's gains"), the asserted bounds in ``tests/agents/test_baselines.py``.
 """
 
 from __future__ import annotations
@@ -64,7 +51,7 @@ __all__ = ["ImpedanceGains", "ImpedanceController", "JointPDPolicy"]
 @dataclasses.dataclass(frozen=True)
 class ImpedanceGains:
     """Gains of the Cartesian impedance baseline (SI units); defaults tuned for the paper
-    preset on the iiwa (see the module docstring). On another arm the joint-space gains
+    preset on the iiwa (``docs/tuning.md``). On another arm the joint-space gains
     (``posture_stiffness``, ``joint_damping``) are multiplied per joint by the arm's torque
     scale (:func:`fbmpc_gym.robots.torque_scale`, 1 on the iiwa); the Cartesian ones are the
     task's and stay. A joint with less viscous damping than its iiwa reference joint gets the
@@ -135,9 +122,9 @@ class ImpedanceController(BatchedPolicy):
         """Kq per joint, N·m/rad: ``gains.posture_stiffness`` times the torque scale."""
         # The gains were tuned on the iiwa, whose joints have 0.5 N·m·s/rad of viscous damping;
         # an arm with less (the UR arms and the Panda have about none) gets the difference, so
-        # that the loop keeps the damping it was tuned with. Without it the UR3's tool pitch
-        # swings up to 0.35 rad at the circle's frequency until wrist 1 leaves its range (7.2 s,
-        # tilt 0°, seed 0, PID on). A physical damping, so not scaled by the torque scale.
+        # that the loop keeps the damping it was tuned with (docs/robots.md, "Per-joint
+        # numbers on any arm"). A
+        # physical damping, so not scaled by the torque scale.
         damping = np.asarray(self.model.damping, dtype=float)
         self.joint_damping = self.gains.joint_damping * scale + np.maximum(
             reference_damping(robot) - damping, 0.0)

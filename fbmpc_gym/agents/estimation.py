@@ -2,8 +2,8 @@
 
 A real MPC does not plan from raw encoder samples. In the paper preset each observation carries
 independent noise of σq = 1 mrad on every joint angle; with the position and orientation gains
-the polishing task needs, that noise alone makes the commanded torque change by 6-12 N·m every
-2 ms step (with σq = 0 the same controllers change it by 0.1-0.2 N·m). The paper's setup
+the polishing task needs, that noise alone makes the commanded torque chatter from one 2 ms step
+to the next (``docs/tuning.md``, "Where the chatter came from"). The paper's setup
 (Fig. 2) filters the sensing path before the controller; :class:`StateEstimator` is that stage,
 one object shared by the three MPC formulations:
 

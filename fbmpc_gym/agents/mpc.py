@@ -200,21 +200,16 @@ class ForceFeedbackWeights(MPCWeights):
     translation_circle: float = 6.01e4
     translation_circle_ramp: float = 0.1
     track_z_in_contact: bool = False
-    # UR3, 18 runs of the paper grid (tilts ±6/0°, seeds 0-2, PID off/on): with the velocity
-    # scale in contact too, 7 runs failed (force or joint limit at 3.3-6.9 s); per rad/s in
-    # contact, the 7 complete (E_λ 1.6-6.2 N). The rigid-contact MPCs need it the other way:
-    # the classical one per rad/s in contact hits the table at 224 N and leaves the joint
-    # range at 2.3 s (tilt 0°, seed 0, PID on); scaled, its 18 runs complete. Chosen on that
-    # grid, so checked out of it (tilts ±5/±3°, seeds 110-112, PID off/on): force-feedback 24
-    # of 24 complete per rad/s in contact, 6 of 24 scaled; classical 0 of 24 per rad/s, 16 of
-    # 24 scaled.
+    # In contact the joint-velocity term also damps the force loop: this formulation keeps it
+    # per rad/s there, the rigid-contact ones scaled (the UR3 grids: docs/tuning.md,
+    # "Joint-velocity weights in contact").
     velocity_scale_in_contact: bool = False
     velocity: float = 0.273
     extra: float = 3.75e-4
 
 
-# Node parameters are computed for blocks of consecutive control steps at once (about 0.5 ms
-# per block of 500, against some 50 us per step one solve time at a time); a 10 s episode at
+# Node parameters are computed for blocks of consecutive control steps at once (vectorised,
+# far cheaper per step than one solve time at a time: docs/solver.md); a 10 s episode at
 # 500 Hz is 10 blocks of about 0.8 MB. Past the cap (a 120 s run with one agent) the blocks
 # start over.
 _PARAMETER_BLOCK = 500
@@ -795,9 +790,8 @@ class _DelayPredictor:
     Only (q, dq) are taken from the prediction; the sensed τ̂ or λ̂ stays as estimated. The
     augmented state is what makes these MPCs torque- or force-*feedback*: replacing it by a
     model prediction would cut the feedback. For the force, the prediction would also be poor:
-    the MPC's contact model is deliberately softer than the plant (K = 1e3 against 1e4 N/m);
-    predicting λ too gave E_λ ≈ 70 N against ≈ 13 N with the measured λ̂ in our first
-    delay-compensated runs.
+    the MPC's contact model is deliberately softer than the plant (K = 1e3 against 1e4 N/m;
+    docs/tuning.md, "The delay predictor keeps the sensed force").
     """
 
     def __init__(self, agent: "MPCAgent", robot: SymbolicRobot, options: SQPOptions) -> None:
@@ -871,9 +865,8 @@ class TorqueFeedbackMPC(MPCAgent):
     weights_class = TorqueFeedbackWeights
     torque_in_state = True
     observation_keys = ("q", "dq", "tau", "time")
-    # With the PID on, the loop τ̂ → command → PID → τ̂ (through the 5 ms OCP delay) rang: the
-    # command changed by 8 N·m per step even without sensor noise on τ̂. A low-pass on τ̂ damps
-    # it (docs/tuning.md); the cutoff and noise levels are benchmarks/tune.py's.
+    # With the PID on, the loop τ̂ → command → PID → τ̂ rings through the OCP delay; a low-pass
+    # on τ̂ damps it (docs/tuning.md, "The estimator stage"); cutoff, noise: benchmarks/tune.py.
     default_estimator = EstimatorConfig(
         acceleration_std=122.0, position_noise_std=4.01e-4, extra_cutoff_hz=55.3,
         disturbance_cutoff_hz=1.0,

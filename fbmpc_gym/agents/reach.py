@@ -2,8 +2,8 @@
 
 The task's position reference is the contact target from t = 0 (a step), and the tool must
 also turn to point down. Handed to a 15 ms horizon, that step (about 10 cm and 15° here) makes
-the first plans saturate the wrist torques and drive A5/A6 to 5-7 times their velocity limits
-within 50 ms. With ``reach="minimum_jerk"`` the agents instead track a minimum-jerk path from
+the first plans saturate the wrist torques and drive the wrist joints past their velocity
+limits (``docs/tuning.md``, "The reach"). With ``reach="minimum_jerk"`` the agents instead track a minimum-jerk path from
 the pose they measure at the episode's first step to the target pose, over the reach phase
 [0, ``task.reach_end``): position along the straight line, orientation along the geodesic,
 both with the profile

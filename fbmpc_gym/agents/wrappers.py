@@ -23,24 +23,12 @@ name                  m   τd from the normalized action a
                           ``Δλ = force_scale · a2`` (N); a = 0 is the plain baseline
 ===================== === ==================================================================
 
-**Default: ``impedance_residual``**, chosen by measurement (10 s episodes, paper preset, PID
-on, 50 Hz policy; return = the env's reward summed over the 5000 steps, higher is better):
-
-=========================== ========================== ==================================
-policy                      ``impedance_residual``     ``torque`` (torque_scale 0.05)
-=========================== ========================== ==================================
-zero action, θ = 0, seed 0  −2.0e3 (E_P 4.4 mm,        −1.1e5 (gravity compensation: never
-                            E_λ 3.1 N, no break)       touches the table, E_P 208 mm)
-uniform random, θ = 0       −5.1e3 (E_λ 21 N, 5        terminated at t = 1.0 s (joint
-                            samples out of contact)    limit), −1.1e4
-SAC, 15k policy steps       −2.7e3, in contact on all  terminated at t = 2.3 s (joint
-(~3.5 min), θ ∈ {−4, 0, 4}  tilts (PPO, 15k: −1.2e3)   limit) on all three tilts, −3.8e4
-=========================== ========================== ==================================
-
-``torque`` must first learn to reach and push on the table from scratch, and its episodes
-that end early at a joint limit collect *less* negative reward than a full episode (every
-reward term is ≤ 0), so early termination is a local optimum it falls into. The residual
-starts from a policy that already keeps contact and only has to learn corrections.
+**Default: ``impedance_residual``** (the returns that chose it: ``docs/tuning.md``, "The
+learned baselines' action parametrization"). ``torque`` must first learn to reach and push on
+the table from scratch, and its episodes that end early at a joint limit collect *less*
+negative reward than a full episode (every reward term is ≤ 0), so early termination is a
+local optimum it falls into. The residual starts from a policy that already keeps contact and
+only has to learn corrections.
 
 The 500 Hz impedance loop stays inside the env step, so the residual policy only needs the
 slow corrections (friction lag, force bias) at 50 Hz, and a = 0 is already a safe policy.

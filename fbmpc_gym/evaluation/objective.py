@@ -10,9 +10,9 @@ The terms, per run: E_λ (N), E_P (mm), chatter (N·m/step), E_τ (N·m), the pe
 ratio above 1 (max(0, dq/dq_max − 1)) and the converged solves below 95 % (max(0, 95 − %)).
 :data:`MPC_WEIGHTS` is the MPC tuning's objective (``benchmarks/tune.py``); :data:`RL_WEIGHTS`
 (``fbmpc sweep``) keeps E_λ and E_P only: an RL agent has no solver to converge, and the
-impedance law under its residual peaks at ~10 × dq_max in the reach and chatters at
-~2.2 N·m/step (README, study tables), terms that would outweigh E_λ + E_P twenty-fold while
-no residual changes them.
+joint-speed peak and chatter of the impedance law under its residual, which no residual
+changes, would outweigh E_λ + E_P (``docs/tuning.md``, "The learned baselines' action
+parametrization").
 """
 
 from __future__ import annotations
