@@ -87,9 +87,9 @@ TORQUE_SENSOR_SCALE_LIMITS = (0.1, 3.0)
 MAX_FILTER_CUTOFF_HZ = 500.0
 """Largest F/T filter cutoff, Hz (a quarter of the 2 kHz cycle rate)."""
 RIPPLE_CYCLES_PER_RAD = 500.0
-"""Default ripple periods per rad: the iiwa's fastest joint on the 3 rad/s circle (A4, mean
-|dq| 0.45 rad/s, peak 0.75, measured with the impedance baseline) ripples at 500·0.45/(2π) =
-36 Hz, the paper's 30-40 Hz (VIII-C1)."""
+"""Default ripple periods per rad of joint travel: the iiwa's fastest joint on the 3 rad/s
+circle ripples at the paper's 30-40 Hz (VIII-C1) with it; the joint speeds it rests on:
+``docs/robots.md`` (The torque ripple's default)."""
 DEFAULT_TORQUE_NOISE_STD = (0.03, 0.03, 0.02, 0.02, 0.01, 0.01, 0.01)
 """Paper's actuation noise std per joint A1..A7 (A7 not given by the paper: 0.01), N·m."""
 

@@ -20,19 +20,12 @@ frame is exactly the one of the Pinocchio model; at zero deflection the tool's m
 mass and inertia are exactly those of the robot file.
 
 Why the compliant tip rather than an explicit penalty force in ``xfrc_applied``: both give
-the real contact-force dynamics the paper's plant has (in a prototype, closed-loop metrics
-equal within 0.1 N), but the compliant tip needs no Python per simulation step, while the penalty
-contact needs ``mj_step1``/``mj_step2`` around a sphere-plane force with a stateful friction
-anchor computed in Python at every 0.5 ms step. Measured on this machine (2 shared cores,
-mujoco 4.0.1): ``mj_step`` of this scene takes 6.1 µs; a lean Python penalty force (site
-velocity via ``mj_objectVelocity``, normal and anchor-spring friction force, torque about the
-tool's centre of mass, write to ``xfrc_applied``) took 8.4 µs per step on its own, i.e. it
-would more than double the cost of every physics step (4 per env step). Measured with this
-module (``tests/test_contact.py`` asserts them, within ±10 % and ±0.05): static stiffness
-9.50e3-9.62e3 N/m (0° and 6° tilt, 10-70 N, native time constant 8 ms), sliding friction
-coefficient 0.500, and 0.0 % / 0.7 % of a joint-torque step reaching the contact force in the
-first / second 0.5 ms step (native soft contact: 98.6 %). A
-native time constant of 8 ms gave no zero-force samples while sliding at 50 N (4 ms: 38).
+the real contact-force dynamics the paper's plant has, but the compliant tip needs no Python
+per simulation step, while the penalty contact needs ``mj_step1``/``mj_step2`` around a
+sphere-plane force with a stateful friction anchor computed in Python at every 0.5 ms step,
+which would cost more than the physics step itself. The timings, and the tip's stiffness,
+friction and force dynamics as measured (``tests/test_contact.py`` asserts them), are in
+``docs/contact.md`` ("The compliant tip's calibration, measured").
 
 ``"mujoco_soft"``: MuJoCo's native soft contact on the rigid ball, calibrated to the same
 static stiffness. A negative ``solref`` = (−k, −b) is a mass-normalised reference
@@ -87,9 +80,8 @@ class ContactParams:
     """Mass of the compliant ball (viscoelastic model only), kg, taken from the tool's mass."""
     native_timeconst: float = 0.008
     """``solref`` time constant of the stiff native ball-table contact (viscoelastic model), s.
-    Stiffer native contacts make the light ball chatter while sliding with μ = 0.5: with an
-    impedance controller dragging the tool at 50 N, 2 ms and 4 ms gave 137 and 38 zero-force
-    samples in 4.8 s of circle (normal-force std 16 and 13 N), 8 ms none (std 3.3 N)."""
+    Stiffer native contacts make the light ball chatter while sliding with μ = 0.5
+    (``docs/contact.md``)."""
     native_impedance: float | None = None
     """Constant impedance d of the native ball-table contact (viscoelastic model), in
     [0.2, 0.95); None: 0.95 with the time constant ``native_timeconst`` (the default plant).
@@ -98,9 +90,9 @@ class ContactParams:
     stiffness (about 1/(timeconst²·(1 − d)·invweight)) and so the foam spring and K as they
     are. MuJoCo's convex contact settles a ball sliding at v (m/s) higher by about
     2·timeconst·μ·v (m; a Coulomb contact does not move), and the ball leaves the table once
-    that reaches its static native penetration (2.8 mm at 50 N): from about 0.35 m/s with the
-    default (μ = 0.5), below the 0.42 m/s of the 6 rad/s circle, so the tip hops there.
-    d = 0.5 (2.53 ms) lifts 3.2× less per speed: it stays on up to about 1.1 m/s."""
+    that reaches its static native penetration: with the default (μ = 0.5) below the speed of
+    the 6 rad/s circle, so the tip hops there; d = 0.5 (2.53 ms) lifts less per speed and
+    stays on (``docs/contact.md``)."""
     soft_impedance: float = 0.9
     """Constant impedance d of the ``mujoco_soft`` contact (``solimp`` = (d, d, 0.001))."""
     stiffness_jump_depth: float | None = None
@@ -225,8 +217,8 @@ def set_table_tilt(scene: Scene, theta_rad: float) -> None:
 # Static stiffness of the native ball-table contact (N/m), in series with the slide spring:
 # k/((1 − d)·invweight) with k = 1/(d²·timeconst²) for solref = (timeconst, 1) and constant
 # d = 0.95 (solimp (0.95, 0.95, 0.001)). Used to raise the slide stiffness so that the series
-# stiffness is K; tests/test_contact.py checks the result (9.5e3-9.6e3 N/m: the native
-# contact's measured static stiffness is d² times this, 1/(timeconst²·(1 − d)·invweight)).
+# stiffness is K; tests/test_contact.py checks the result (the native contact's measured
+# static stiffness is d² times this, 1/(timeconst²·(1 − d)·invweight): docs/contact.md).
 # Always evaluated at native_timeconst and d = 0.95: native_impedance keeps that stiffness.
 def _native_ball_stiffness(params: ContactParams, ball_invweight: float) -> float:
     d = _NATIVE_IMPEDANCE
@@ -273,7 +265,7 @@ def set_foam_stiffness(model: mujoco.MjModel, params: ContactParams) -> float:
     native = _native_ball_stiffness(params, float(model.body_invweight0[ball_id, 0]))
     # The slide spring must be stiffer than K, by 1/(1/K − 1/K_native): it diverges as K
     # reaches K_native, and past ω·dt = 1 (ω² = K_s / tip mass) the explicit step rings
-    # (K = 2e4 N/m left the table at the 4th step, 3e4 read 3258 N before any contact).
+    # (what it did: docs/contact.md).
     stable_slide = params.tip_mass / model.opt.timestep**2
     limit = 1.0 / (1.0 / stable_slide + 1.0 / native)
     if params.stiffness >= limit:

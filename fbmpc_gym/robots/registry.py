@@ -36,13 +36,10 @@ class IiwaArm:
 
 _UR5_WRIST = "a solid cylinder of radius 0.06 m and length 0.12 m"
 ERD_ARMATURE_KGM2 = 0.3
-"""Reflected rotor inertia given to every joint of the example-robot-data arms, kg·m². The
-URDFs carry none, but a geared joint has it (MuJoCo Menagerie's UR5e uses 0.1, untuned).
-Without it the force-feedback MPC tuned on the iiwa oscillates on these light arms under the
-plant's delays; with too much of it the light arms run out of torque at the circle start.
-One value for both models, so the MPC's model stays exact: a property of the simulated arms,
-not a controller tuning. The measurements that chose 0.3 are in ``docs/robots.md``
-(No rotor inertia)."""
+"""Reflected rotor inertia given to every joint of the example-robot-data arms, kg·m² (their
+URDFs carry none; a geared joint has it). The same value in the plant and the MPC's model,
+which stays exact: a property of the simulated arms, not a controller tuning. Why 0.3:
+``docs/robots.md`` (No rotor inertia)."""
 _ARMATURE = {"armature": ERD_ARMATURE_KGM2}
 _UR3_ARM_SPEED = math.pi
 """UR3 datasheet: 180°/s on the base, shoulder and elbow joints, rad/s."""
