@@ -50,6 +50,7 @@ applies them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Literal, NamedTuple
 
@@ -120,12 +121,20 @@ def steady_state_kalman_gain(config: EstimatorConfig, dt: float) -> np.ndarray:
 
     :param config: noise levels σq (rad), σdq (rad/s) and σa (rad/s²).
     :param dt: update period, s.
-    :return: L, shape (2, 2).
+    :return: L, shape (2, 2) (a new array).
     """
+    return np.array(_kalman_gain(config.position_noise_std, config.velocity_noise_std,
+                                 config.acceleration_std, float(dt)))
+
+
+@functools.lru_cache(maxsize=64)
+def _kalman_gain(position_noise_std: float, velocity_noise_std: float, acceleration_std: float,
+                 dt: float) -> tuple[tuple[float, float], tuple[float, float]]:
+    # Thousands of 2x2 iterations: computed once per process for each set of noise levels.
     a = np.array([[1.0, dt], [0.0, 1.0]])
     g = np.array([[0.5 * dt * dt], [dt]])
-    q = config.acceleration_std**2 * (g @ g.T)
-    r = np.diag([config.position_noise_std**2, config.velocity_noise_std**2])
+    q = acceleration_std**2 * (g @ g.T)
+    r = np.diag([position_noise_std**2, velocity_noise_std**2])
     p = r.copy()
     for _ in range(100_000):
         predicted = a @ p @ a.T + q
@@ -134,7 +143,7 @@ def steady_state_kalman_gain(config: EstimatorConfig, dt: float) -> np.ndarray:
         if np.allclose(updated, p, rtol=1e-13, atol=0.0):
             break
         p = updated
-    return gain
+    return tuple(tuple(row) for row in gain.tolist())
 
 
 class _Gains(NamedTuple):
