@@ -109,6 +109,29 @@ def compile_function(
     :return: (the loaded external function, a :class:`CompiledLibrary` record).
     :raises CompilationError: if the compiler is missing or fails, or the library cannot load.
     """
+    memo_key = (id(fn), name, None if cache_dir is None else os.fspath(cache_dir), optimization_flag,
+                compiler, native_cpu, extra_source)
+    loaded = _LOADED.get(memo_key)
+    if loaded is not None and loaded[0] is fn:
+        return loaded[1], loaded[2]
+    external, record = _compile_function(fn, name=name, cache_dir=cache_dir,
+                                         optimization_flag=optimization_flag, compiler=compiler,
+                                         native_cpu=native_cpu, extra_source=extra_source)
+    _LOADED[memo_key] = (fn, external, record)  # fn kept alive, so its id stays its own
+    if len(_LOADED) > _LOADED_MAX:
+        del _LOADED[next(iter(_LOADED))]
+    return external, record
+
+
+_LOADED: dict[tuple, tuple[ca.Function, ca.Function, CompiledLibrary]] = {}
+"""This process's compiled functions, by the function object compiled: an agent model shared
+between agents (see ``fbmpc_gym.agents.mpc``) is generated, hashed and loaded once."""
+_LOADED_MAX = 64
+
+
+def _compile_function(fn: ca.Function, *, name: str, cache_dir: str | os.PathLike[str] | None,
+                      optimization_flag: str, compiler: str, native_cpu: bool,
+                      extra_source: str) -> tuple[ca.Function, CompiledLibrary]:
     global _COMPILATIONS
     compiler_path = find_compiler(compiler)
     flags: tuple[str, ...] = (optimization_flag, "-shared", "-fPIC")

@@ -43,7 +43,9 @@ actions.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
+import pickle
 from typing import Any, ClassVar, Mapping, NamedTuple
 
 import numpy as np
@@ -64,6 +66,7 @@ from fbmpc_gym.agents.policy import BatchedPolicy, single_env
 from fbmpc_gym.agents.presolve import PresolveStage, SentCommands
 from fbmpc_gym.agents.reach import REACH_PROFILES, ReachProfile, ReachReference
 from fbmpc_gym.agents.solver import GaussNewtonSQP, SolverStats, SQPOptions, shift_trajectory
+from fbmpc_gym.agents.sqp_iteration import build_iteration
 from fbmpc_gym.agents.symbolic import SymbolicRobot
 from fbmpc_gym.envs.task import Phase, PolishingTask
 from fbmpc_gym.robots.iiwa import Robot
@@ -362,11 +365,13 @@ class MPCAgent(BatchedPolicy):
                                  for key in self.observation_keys)
         limits = robot.torque_limits if torque_limits is None else np.asarray(torque_limits, float)
         self.torque_limits = limits
-        symbolic = SymbolicRobot(self.pin_model, "contact")
-        self.dynamics = self._make_dynamics(symbolic, self.node_dt)
-        self.stage_model = PolishingStageModel(self.dynamics)
-        self.problem = OptimalControlProblem(self.stage_model, horizon)
-        self.solver = GaussNewtonSQP(self.problem, solver_options or SQPOptions())
+        estimator_config = self.default_estimator if estimator is None else estimator
+        options = solver_options or SQPOptions()
+        model = _agent_model(self, options, estimator_config.disturbance_cutoff_hz is not None)
+        self.dynamics = model.dynamics
+        self.stage_model = model.stage_model
+        self.problem = model.problem
+        self.solver = GaussNewtonSQP(self.problem, options, iteration=model.iteration)
         # The per-joint weights on this arm; torque residuals in units of its torque scale,
         # joint velocities in units of its velocity scale (in contact only if the weights say
         # so: velocity_scale_in_contact).
@@ -382,10 +387,8 @@ class MPCAgent(BatchedPolicy):
         self._template_table = np.stack([self._templates[phase] for phase in sorted(Phase)])
         self._parameter_blocks: dict[int, np.ndarray] = {}
         self._parameter_cache: dict[float, np.ndarray] = {}
-        self.estimator = StateEstimator(
-            self.default_estimator if estimator is None else estimator, self.nq,
-            self.dynamics.nx, self.control_dt,
-        )
+        self.estimator = StateEstimator(estimator_config, self.nq, self.dynamics.nx,
+                                        self.control_dt)
         """The state estimator (its settings: ``estimator.config``)."""
         self.reach = reach
         """``"minimum_jerk"`` or ``"step"``: the reach reference the agent plans with."""
@@ -408,15 +411,17 @@ class MPCAgent(BatchedPolicy):
             delay_compensation=self.delay_compensation, estimator=self.estimator.config,
             reach=reach,
         )
-        options = solver_options or SQPOptions()
         self._predictor = (
-            _DelayPredictor(self, symbolic, options) if self.delay_compensation > 0 else None
+            _DelayPredictor(model.predictor, self.delay_compensation, options)
+            if self.delay_compensation > 0 else None
         )
         self.disturbance_observer: DisturbanceObserver | None = None
         """The input-disturbance observer, when ``estimator.disturbance_cutoff_hz`` is set."""
         residual = None
         if self.estimator.config.disturbance_cutoff_hz is not None:
-            residual = _model_residual(self, symbolic, options)
+            n, nx = self.nq, self.dynamics.nx
+            residual = _bind(model.residual, "fbmpc_residual", options,
+                             (np.zeros(nx), np.zeros(n), np.zeros(1), np.zeros(n)), np.zeros(n))
             self.disturbance_observer = DisturbanceObserver(
                 self.estimator.config, limits, self.control_dt)
         self._records_sent = self._predictor is not None or self.disturbance_observer is not None
@@ -438,6 +443,10 @@ class MPCAgent(BatchedPolicy):
     # ----------------------------------------------------------- formulation hooks
     def _make_dynamics(self, robot: SymbolicRobot, dt: float) -> ContactDynamicsModel:
         raise NotImplementedError
+
+    def _dynamics_parameters(self) -> tuple[float, ...]:
+        """The numbers :meth:`_make_dynamics` reads from the agent (part of its model's key)."""
+        return ()
 
     def _variant_description(self) -> str:
         return {"classical": "q, dq", "torque": "q, dq, tau", "force": "q, dq, force"}[
@@ -794,26 +803,14 @@ class _DelayPredictor:
     docs/tuning.md, "The delay predictor keeps the sensed force").
     """
 
-    def __init__(self, agent: "MPCAgent", robot: SymbolicRobot, options: SQPOptions) -> None:
-        import casadi as ca
-
-        delay = agent.delay_compensation
-        self.substeps = max(1, int(round(delay / 1e-3)))
+    def __init__(self, function: Any, delay: float, options: SQPOptions) -> None:
+        n_state = function.nnz_in(0)
+        self.substeps = function.size2_in(1)
         """Number of sub-steps over δ."""
         substep_dt = delay / self.substeps
-        dynamics = agent._make_dynamics(robot, substep_dt)
-        n, nx = agent.nq, dynamics.nx
-        x = ca.SX.sym("x", nx)
-        torques = ca.SX.sym("torques", n, self.substeps)
-        contact = ca.SX.sym("contact")
-        state = x
-        for j in range(self.substeps):
-            # the torque on the plant is the command in flight
-            state = dynamics.with_plant_torque(state, torques[:, j])
-            state = dynamics.step(state, torques[:, j], contact).x_next
-        function = ca.Function("delay_predictor", [x, torques, contact], [state], {"cse": True})
-        buffers = (np.zeros(nx), np.zeros((self.substeps, n)), np.zeros(1))  # torques: (n, substeps) column-major
-        self.bound = _bind(function, "fbmpc_delay", options, buffers, np.zeros(nx))
+        buffers = (np.zeros(n_state), np.zeros((self.substeps, function.size1_in(1))),
+                   np.zeros(1))  # torques: (n, substeps) column-major
+        self.bound = _bind(function, "fbmpc_delay", options, buffers, np.zeros(n_state))
         """The compiled model of (x, torques (n, substeps), contact) -> x(t + δ)."""
         # t_j + 1e-9 - t of each sub-step's middle t_j (the tolerance absorbs the rounding of
         # sent times)
@@ -821,11 +818,30 @@ class _DelayPredictor:
         """(substeps,) s."""
 
 
-def _model_residual(agent: "MPCAgent", robot: SymbolicRobot,
-                    options: SQPOptions) -> codegen.BoundFunction:
+def _delay_model(agent: "MPCAgent", robot: SymbolicRobot) -> Any:
+    """The formulation's model over the command delay, in sub-steps of at most 1 ms: a CasADi
+    function of (x, torques (n, substeps), contact) -> x(t + δ) (see :class:`_DelayPredictor`)."""
+    import casadi as ca
+
+    delay = agent.delay_compensation
+    substeps = max(1, int(round(delay / 1e-3)))
+    dynamics = agent._make_dynamics(robot, delay / substeps)
+    n, nx = agent.nq, dynamics.nx
+    x = ca.SX.sym("x", nx)
+    torques = ca.SX.sym("torques", n, substeps)
+    contact = ca.SX.sym("contact")
+    state = x
+    for j in range(substeps):
+        # the torque on the plant is the command in flight
+        state = dynamics.with_plant_torque(state, torques[:, j])
+        state = dynamics.step(state, torques[:, j], contact).x_next
+    return ca.Function("delay_predictor", [x, torques, contact], [state], {"cse": True})
+
+
+def _residual_model(agent: "MPCAgent", robot: SymbolicRobot) -> Any:
     """r = M(q)·(dq − dq_model)/dt (N·m): the formulation's one-period velocity mismatch as a
-    joint torque, the disturbance observer's model, compiled like the solver: a bound function
-    of (x_previous, torque, contact, dq) that the pre-solve stage calls."""
+    joint torque, the disturbance observer's model: a CasADi function of (x_previous, torque,
+    contact, dq) that the pre-solve stage calls, compiled."""
     import casadi as ca
 
     dt = agent.control_dt
@@ -838,9 +854,47 @@ def _model_residual(agent: "MPCAgent", robot: SymbolicRobot,
     state = dynamics.with_plant_torque(x, torque)
     predicted = dynamics.step(state, torque, contact).x_next[n : 2 * n]
     residual = ca.mtimes(robot.mass_matrix(x[:n]), dq - predicted) / dt
-    function = ca.Function("model_residual", [x, torque, contact, dq], [residual], {"cse": True})
-    buffers = (np.zeros(nx), np.zeros(n), np.zeros(1), np.zeros(n))
-    return _bind(function, "fbmpc_residual", options, buffers, np.zeros(n))
+    return ca.Function("model_residual", [x, torque, contact, dq], [residual], {"cse": True})
+
+
+class _AgentModel:
+    """What an agent builds from its structure alone, the symbolic and compiled part of its
+    construction: the dynamics, stage model and OCP, the SQP iteration, and the delay and
+    residual models. Agents of the same structure in one process share one (:func:`_agent_model`);
+    their buffers and memories stay their own."""
+
+    def __init__(self, agent: "MPCAgent", options: SQPOptions, with_residual: bool) -> None:
+        symbolic = SymbolicRobot(agent.pin_model, "contact")
+        self.dynamics = agent._make_dynamics(symbolic, agent.node_dt)
+        self.stage_model = PolishingStageModel(self.dynamics)
+        self.problem = OptimalControlProblem(self.stage_model, agent.horizon)
+        self.iteration = build_iteration(self.problem, options)
+        self.predictor = _delay_model(agent, symbolic) if agent.delay_compensation > 0 else None
+        self.residual = _residual_model(agent, symbolic) if with_residual else None
+
+
+_AGENT_MODELS: dict[tuple, _AgentModel] = {}
+_AGENT_MODELS_MAX = 8  # a tuning run may vary the model (K, B, N, Δt): keep the recent ones
+
+
+def _agent_model(agent: "MPCAgent", options: SQPOptions, with_residual: bool) -> _AgentModel:
+    """The :class:`_AgentModel` of ``agent``'s structure, built on first use in this process.
+
+    Its key is everything the model is built from: the formulation, the Pinocchio model (its
+    serialised bytes), N, Δt, the control period, the delay, whether the observer's residual is
+    needed, the dynamics' own numbers and the solver options.
+    """
+    key = (type(agent).__module__, type(agent).__qualname__,
+           hashlib.sha256(pickle.dumps(agent.pin_model)).hexdigest(), agent.horizon,
+           agent.node_dt, agent.control_dt, agent.delay_compensation, with_residual,
+           agent._dynamics_parameters(), options)
+    model = _AGENT_MODELS.pop(key, None)
+    if model is None:
+        model = _AgentModel(agent, options, with_residual)
+    _AGENT_MODELS[key] = model  # the most recent last
+    if len(_AGENT_MODELS) > _AGENT_MODELS_MAX:
+        del _AGENT_MODELS[next(iter(_AGENT_MODELS))]
+    return model
 
 
 class ClassicalMPC(MPCAgent):
@@ -921,6 +975,9 @@ class ForceFeedbackMPC(MPCAgent):
 
     def _make_dynamics(self, robot, dt):
         return DynamicsSoftContact(robot, dt, self.contact_stiffness, self.contact_damping)
+
+    def _dynamics_parameters(self):
+        return (self.contact_stiffness, self.contact_damping)
 
     def _state_from_observation(self, row):
         return np.concatenate((row["q"], row["dq"], row["force"][2:3]))

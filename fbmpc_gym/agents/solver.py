@@ -367,6 +367,8 @@ class GaussNewtonSQP:
 
     :param problem: the OCP (model and horizon N).
     :param options: solver options.
+    :param iteration: :func:`~fbmpc_gym.agents.sqp_iteration.build_iteration` of ``problem``
+        and ``options``, when the caller has it already (agents share it); None builds it.
     :raises CompilationError: if the C compiler ``options.compiler`` is missing or fails (the
         message names the compiler and the fix).
 
@@ -376,7 +378,8 @@ class GaussNewtonSQP:
     (the last :class:`SolverStats` or None).
     """
 
-    def __init__(self, problem: OptimalControlProblem, options: SQPOptions = SQPOptions()) -> None:
+    def __init__(self, problem: OptimalControlProblem, options: SQPOptions = SQPOptions(), *,
+                 iteration: ca.Function | None = None) -> None:
         if not isinstance(problem, OptimalControlProblem):
             raise TypeError(f"problem must be an OptimalControlProblem, got {type(problem).__name__}")
         if not isinstance(options, SQPOptions):
@@ -385,7 +388,7 @@ class GaussNewtonSQP:
         self.options = options
         n, nx, nu, npar = problem.horizon, problem.nx, problem.nu, problem.n_params
         self._n, self._nx, self._nu, self._np = n, nx, nu, npar
-        self.function_vm = build_iteration(problem, options)
+        self.function_vm = build_iteration(problem, options) if iteration is None else iteration
         if shutil.which(options.compiler) is None:
             raise codegen.CompilationError(
                 f"GaussNewtonSQP compiles its solver to C, but the compiler SQPOptions.compiler="
