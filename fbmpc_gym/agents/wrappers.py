@@ -57,6 +57,7 @@ __all__ = [
     "ActionRepeat",
     "EpisodeRewardTerms",
     "wrap_env",
+    "rl_wrappers",
 ]
 
 ActionParametrization = Literal["torque", "impedance_residual"]
@@ -277,3 +278,20 @@ def wrap_env(env: gym.Env, config: WrapperConfig = WrapperConfig(),
     if config.observation == "flat":
         wrapped = FlattenObservation(wrapped)
     return wrapped
+
+
+def rl_wrappers(env: gym.Env, **fields: Any) -> gym.Env:
+    """:func:`wrap_env` with the :class:`WrapperConfig` fields as keyword arguments: the
+    ``env_wrapper`` of the hyperparameter files, which rl-baselines3-zoo imports and calls as
+    ``rl_wrappers(env, **kwargs)``::
+
+        env_wrapper:
+          - fbmpc_gym.agents.wrappers.rl_wrappers: {action: impedance_residual, decimation: 10}
+
+    :raises ValueError: for an unknown or bad field, naming it.
+    """
+    known = {f.name for f in dataclasses.fields(WrapperConfig)}
+    unknown = set(fields) - known
+    if unknown:
+        raise ValueError(f"rl_wrappers has no arguments {sorted(unknown)}; allowed: {sorted(known)}")
+    return wrap_env(env, WrapperConfig(**fields))
