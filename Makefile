@@ -21,7 +21,7 @@ $(VENV)/.installed: $(VENV)/.created pyproject.toml setup.py fbmpc_gym/envs/_ste
 
 $(VENV)/.installed-test: $(VENV)/.installed
 	$(PIP) install --quiet $(TORCH)
-	$(PIP) install --quiet -e ".[test]"
+	$(PIP) install --quiet -e ".[test]" $(TORCH)  # rl_zoo3 and SB3 keep the CPU torch
 	touch $@
 
 venv: $(VENV)/.installed

@@ -60,14 +60,28 @@ __all__ = [
     "TrainResult",
     "check_training_requirements",
     "load_hyperparams",
+    "build_model",
     "make_training_env",
     "make_vec_env",
     "resolve_settings",
+    "ZOO_WRAPPER",
     "train",
 ]
 
-_HYPERPARAM_KEYS = {"n_timesteps", "policy", "normalize", "wrapper", "model", "search_space"}
-# search_space: read by `fbmpc sweep` (fbmpc_gym.training.sweeps), not by training
+_LEGACY_KEYS = {"n_timesteps", "policy", "normalize", "wrapper", "model", "search_space"}
+"""The keys of a section in the layout before the rl-baselines3-zoo one (``wrapper`` and
+``model`` sections; ``search_space`` inside the section). Still read, for old files."""
+ZOO_WRAPPER = "fbmpc_gym.agents.wrappers.rl_wrappers"
+"""The ``env_wrapper`` entry of a zoo-layout section: :func:`~fbmpc_gym.agents.wrappers.
+rl_wrappers`, its keyword arguments the :class:`WrapperConfig` fields."""
+_ZOO_KEYS = {"n_timesteps", "policy", "normalize", "env_wrapper", "n_envs", "noise_type", "noise_std"}
+"""Keys of a zoo section that are not keyword arguments of the SB3 algorithm."""
+_ZOO_UNSUPPORTED = {"frame_stack", "callback", "vec_env_wrapper", "monitor_kwargs", "env_kwargs"}
+_NOT_MODEL_KWARGS = {"self", "policy", "env", "tensorboard_log", "verbose", "seed", "device",
+                     "_init_setup_model"}
+_ACTIVATIONS = ("ReLU", "Tanh", "ELU", "LeakyReLU", "SiLU", "GELU", "Sigmoid", "Softplus")
+"""``torch.nn`` activations that ``policy_kwargs.activation_fn`` may name: ``nn.Tanh`` (the
+zoo's spelling) or ``tanh`` (lower case)."""
 
 
 _RL_REQUIREMENTS: tuple[tuple[str, str], ...] = (
@@ -93,22 +107,143 @@ def check_training_requirements(tensorboard: bool = False) -> None:
         raise MissingExtraError("--tensorboard needs the tensorboard package: pip install tensorboard")
 
 
+def _python_literal(text: str, where: str) -> Any:
+    """The value of the zoo's Python-expression strings (``"dict(net_arch=[64, 64],
+    activation_fn=nn.Tanh)"``) without ``eval``: literals, lists, tuples, dicts, ``dict(k=v)``
+    and ``nn.<activation>`` (returned as the string ``"nn.<activation>"``).
+
+    :raises ValueError: naming ``where`` for anything else.
+    """
+    import ast  # noqa: PLC0415
+
+    def value(node: ast.AST) -> Any:
+        if isinstance(node, ast.Constant):
+            return node.value
+        if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub):
+            return -value(node.operand)
+        if isinstance(node, (ast.List, ast.Tuple)):
+            items = [value(e) for e in node.elts]
+            return items if isinstance(node, ast.List) else tuple(items)
+        if isinstance(node, ast.Dict):
+            return {value(k): value(v) for k, v in zip(node.keys, node.values)}
+        if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "dict"
+                and not node.args and all(k.arg is not None for k in node.keywords)):
+            return {k.arg: value(k.value) for k in node.keywords}
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
+                and node.value.id in ("nn", "th.nn", "torch.nn") and node.attr in _ACTIVATIONS):
+            return f"nn.{node.attr}"
+        raise ValueError(f"{where}: {text!r} must be literals, dict(...) and nn.<activation> "
+                         f"(one of {', '.join(_ACTIVATIONS)}); {ast.unparse(node)!r} is none of them")
+
+    try:
+        tree = ast.parse(text, mode="eval")
+    except SyntaxError as exc:
+        raise ValueError(f"{where}: {text!r} is not a Python expression ({exc.msg})") from None
+    return value(tree.body)
+
+
+def _wrapper_entry(raw: Any, where: str) -> dict[str, Any]:
+    """The :class:`WrapperConfig` fields of a zoo ``env_wrapper`` value."""
+    entries = raw if isinstance(raw, list) else [raw]
+    if len(entries) != 1:
+        raise ValueError(f"{where}: env_wrapper must name one wrapper, {ZOO_WRAPPER}, got {raw!r}")
+    entry = entries[0]
+    name, kwargs = (next(iter(entry.items())) if isinstance(entry, Mapping) and len(entry) == 1
+                    else (entry, {}))
+    if name != ZOO_WRAPPER:
+        raise ValueError(f"{where}: env_wrapper must be {ZOO_WRAPPER} (with the WrapperConfig "
+                         f"fields as its arguments), got {raw!r}")
+    if kwargs is None:
+        kwargs = {}
+    if not isinstance(kwargs, Mapping):
+        raise ValueError(f"{where}: the arguments of {ZOO_WRAPPER} must be a mapping, got {kwargs!r}")
+    fields = {f.name for f in dataclasses.fields(WrapperConfig)}
+    unknown = set(kwargs) - fields
+    if unknown:
+        raise ValueError(f"{where}: {ZOO_WRAPPER} has unknown arguments {sorted(unknown)}; "
+                         f"allowed: {sorted(fields)}")
+    return dict(kwargs)
+
+
+def _from_zoo(section: Mapping[str, Any], algo: str, where: str) -> dict[str, Any]:
+    """A zoo-layout section as the sections :func:`load_hyperparams` returns."""
+    import inspect  # noqa: PLC0415
+
+    section = dict(section)
+    unsupported = set(section) & _ZOO_UNSUPPORTED
+    if unsupported:
+        raise ValueError(f"{where}: {sorted(unsupported)} of the zoo layout are not supported by "
+                         "fbmpc train")
+    if "search_space" in section:
+        raise ValueError(f"{where}: search_space goes in the file's top-level search_space "
+                         "section, by env id, not in the env's section (rl_zoo3 would pass it "
+                         "to the algorithm)")
+    accepted = set(inspect.signature(algo_class(algo).__init__).parameters) - _NOT_MODEL_KWARGS
+    unknown = set(section) - _ZOO_KEYS - accepted
+    if unknown:
+        raise ValueError(f"{where} has unknown keys {sorted(unknown)}: neither keyword arguments "
+                         f"of {algo.upper()} nor zoo keys {sorted(_ZOO_KEYS)}")
+    if "env_wrapper" not in section:
+        raise ValueError(f"{where}: env_wrapper ({ZOO_WRAPPER} and its WrapperConfig fields) is "
+                         "required: without it rl_zoo3 would train on the raw torque action")
+    out: dict[str, Any] = {"wrapper": _wrapper_entry(section.pop("env_wrapper"), where)}
+    for key in ("n_timesteps", "policy", "n_envs"):
+        if key in section:
+            out[key] = section.pop(key)
+    normalize = section.pop("normalize", False)
+    if isinstance(normalize, str):
+        normalize = _python_literal(normalize, f"{where}: normalize")
+    if normalize is True:
+        normalize = {}
+    if normalize is False or normalize is None:
+        out["normalize"] = None
+    elif isinstance(normalize, Mapping):
+        out["normalize"] = dict(normalize)
+        if "gamma" in section:  # the zoo gives VecNormalize the algorithm's discount
+            out["normalize"]["gamma"] = section["gamma"]
+    else:
+        raise ValueError(f"{where}: normalize must be true, false, a mapping of VecNormalize "
+                         f"arguments or a dict(...) string, got {normalize!r}")
+    noise_type, noise_std = section.pop("noise_type", None), section.pop("noise_std", None)
+    if noise_type is not None:
+        if str(noise_type).strip() != "normal" or noise_std is None:
+            raise ValueError(f"{where}: noise_type must be normal, with noise_std, got "
+                             f"{noise_type!r} and {noise_std!r}")
+        section["action_noise"] = {"type": "normal", "sigma": noise_std}
+    if isinstance(section.get("policy_kwargs"), str):
+        section["policy_kwargs"] = _python_literal(section["policy_kwargs"], f"{where}: policy_kwargs")
+    out["model"] = section
+    return out
+
+
 def load_hyperparams(algo: str, path: str | os.PathLike | None = None,
                      env_id: str = ENV_ID) -> dict[str, Any]:
-    """The hyperparameters of ``algo`` for ``env_id`` from a yaml file.
+    """The hyperparameters of ``algo`` for ``env_id`` from a yaml file in the
+    rl-baselines3-zoo layout, which ``python -m rl_zoo3.train -conf FILE`` reads as it is.
 
-    The file has one section per env id (rl-baselines3-zoo style) with the keys
-    ``n_timesteps`` (default budget), ``policy`` ("MlpPolicy" / "MultiInputPolicy"),
-    ``normalize`` (VecNormalize arguments), ``wrapper`` (:class:`WrapperConfig` fields) and
-    ``model`` (keyword arguments of the SB3 algorithm; ``policy_kwargs.activation_fn`` is a
-    name: "relu" or "tanh"; TD3's ``action_noise`` is ``{type: normal, sigma: s}``), and
-    optionally ``search_space`` (what ``fbmpc sweep`` varies; training ignores it).
+    The file has one section per env id. A section holds ``n_timesteps`` (default budget),
+    ``policy`` ("MlpPolicy" / "MultiInputPolicy"), ``normalize`` (true, or a mapping of
+    ``VecNormalize`` arguments; its ``gamma`` is the algorithm's, as in the zoo),
+    ``env_wrapper`` (one entry, :data:`ZOO_WRAPPER`, whose arguments are the
+    :class:`WrapperConfig` fields), ``noise_type: normal`` and ``noise_std`` (TD3's action
+    noise), optionally ``n_envs``, and the keyword arguments of the SB3 algorithm at the top
+    level (``policy_kwargs`` a mapping or the zoo's ``"dict(...)"`` string;
+    ``activation_fn`` ``nn.Tanh`` or ``tanh``; ``learning_rate`` a number or ``lin_<v>``).
+    The file's top-level ``search_space`` section holds, per env id, what ``fbmpc sweep``
+    varies (rl_zoo3 reads only the env's section).
+
+    A section in the layout before the zoo one (``wrapper`` and ``model`` sections, the
+    ``search_space`` inside) is still read.
 
     :param algo: "sac", "td3" or "ppo".
     :param path: a yaml file; default the package's ``training/hyperparams/<algo>.yaml``.
     :param env_id: the section to read.
-    :return: the section as a dict.
-    :raises ValueError: for an unknown algo, a missing section or unknown keys.
+    :return: the section as ``n_timesteps``, ``policy``, ``normalize`` (VecNormalize arguments,
+        or None for no normalization), ``wrapper`` (WrapperConfig fields), ``model`` (the
+        algorithm's keyword arguments as written), and ``search_space`` and ``n_envs`` when
+        given.
+    :raises ValueError: for an unknown algo, a file that is not yaml, a missing section or
+        unknown keys.
     """
     if algo not in ALGOS:
         raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
@@ -118,17 +253,30 @@ def load_hyperparams(algo: str, path: str | os.PathLike | None = None,
     else:
         text = Path(path).read_text()
         source = str(path)
-    data = _yaml().safe_load(text) or {}
-    if env_id not in data:
-        raise ValueError(f"hyperparams: {source} has no section {env_id!r} (sections: {sorted(data)})")
+    yaml = _yaml()
+    try:
+        data = yaml.safe_load(text) or {}
+    except yaml.YAMLError as exc:
+        raise ValueError(f"hyperparams: {source} is not valid yaml ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, Mapping):
+        raise ValueError(f"hyperparams: {source} must map env ids to sections, got {type(data).__name__}")
+    if env_id not in data or not isinstance(data[env_id], Mapping):
+        sections = sorted(k for k in data if k != "search_space")
+        raise ValueError(f"hyperparams: {source} has no section {env_id!r} (sections: {sections})")
     section = dict(data[env_id])
-    unknown = set(section) - _HYPERPARAM_KEYS
-    if unknown:
-        raise ValueError(
-            f"hyperparams: {source} section {env_id!r} has unknown keys {sorted(unknown)}; "
-            f"allowed: {sorted(_HYPERPARAM_KEYS)}"
-        )
-    return section
+    where = f"hyperparams: {source} section {env_id!r}"
+    if {"model", "wrapper"} & set(section):
+        unknown = set(section) - _LEGACY_KEYS
+        if unknown:
+            raise ValueError(f"{where} has unknown keys {sorted(unknown)}; allowed: {sorted(_LEGACY_KEYS)}")
+        # before the zoo layout, training always normalized
+        section["normalize"] = {"norm_obs": True, "norm_reward": True, **dict(section.get("normalize") or {})}
+        return section
+    out = _from_zoo(section, algo, where)
+    spaces = data.get("search_space")
+    if isinstance(spaces, Mapping) and env_id in spaces:
+        out["search_space"] = spaces[env_id]
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -243,10 +391,10 @@ def make_training_env(env_kwargs: Mapping[str, Any], wrapper: WrapperConfig,
     return Monitor(env, filename=monitor_file, info_keywords=EPISODE_REWARD_KEYS)
 
 
-def make_vec_env(config: TrainConfig, wrapper: WrapperConfig, normalize: Mapping[str, Any],
+def make_vec_env(config: TrainConfig, wrapper: WrapperConfig, normalize: Mapping[str, Any] | None,
                  monitor_dir: str | None = None) -> Any:
-    """``n_envs`` training envs in a Dummy/SubprocVecEnv under ``VecNormalize(**normalize)``,
-    seeded ``config.seed + k``."""
+    """``n_envs`` training envs in a Dummy/SubprocVecEnv under ``VecNormalize(**normalize)``
+    (none if ``normalize`` is None), seeded ``config.seed + k``."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize  # noqa: PLC0415
 
     fns = [
@@ -258,20 +406,49 @@ def make_vec_env(config: TrainConfig, wrapper: WrapperConfig, normalize: Mapping
     ]
     venv = SubprocVecEnv(fns, start_method="spawn") if config.n_envs > 1 else DummyVecEnv(fns)
     venv.seed(config.seed)
-    return VecNormalize(venv, **dict(normalize))
+    return venv if normalize is None else VecNormalize(venv, **dict(normalize))
+
+
+def _linear_schedule(initial: float) -> Any:
+    """The zoo's ``lin_<v>``: ``v`` times the remaining progress (1 at the start, 0 at the end)."""
+    def schedule(progress_remaining: float) -> float:
+        return progress_remaining * initial
+
+    return schedule
+
+
+def _activation(name: Any) -> Any:
+    import torch  # noqa: PLC0415
+
+    by_name = {a.lower(): a for a in _ACTIVATIONS}
+    text = str(name)
+    key = text[3:] if text.startswith("nn.") else by_name.get(text, "")
+    if key not in _ACTIVATIONS:
+        raise ValueError(f"policy_kwargs.activation_fn must be nn.<activation> or its lower-case "
+                         f"name, one of {', '.join(_ACTIVATIONS)}, got {name!r}")
+    return getattr(torch.nn, key)
 
 
 def _model_kwargs(algo: str, model: Mapping[str, Any], n_actions: int) -> dict[str, Any]:
+    """Keyword arguments of the SB3 algorithm from the ``model`` of :func:`load_hyperparams`
+    (the activation by name, ``lin_<v>`` schedules, the action noise)."""
     kwargs = {k: v for k, v in dict(model).items()}
+    for key in ("learning_rate", "clip_range", "clip_range_vf"):
+        value = kwargs.get(key)
+        if isinstance(value, str):
+            kind, _, number = value.partition("_")
+            try:
+                initial = float(number)
+            except ValueError:
+                initial = None
+            if kind != "lin" or initial is None:
+                raise ValueError(f"{key} must be a number or lin_<initial value>, got {value!r}")
+            kwargs[key] = _linear_schedule(initial)
+    if isinstance(kwargs.get("train_freq"), list):
+        kwargs["train_freq"] = tuple(kwargs["train_freq"])
     policy_kwargs = dict(kwargs.pop("policy_kwargs", None) or {})
     if "activation_fn" in policy_kwargs:
-        import torch  # noqa: PLC0415
-
-        names = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh, "elu": torch.nn.ELU}
-        name = policy_kwargs["activation_fn"]
-        if name not in names:
-            raise ValueError(f"policy_kwargs.activation_fn must be one of {sorted(names)}, got {name!r}")
-        policy_kwargs["activation_fn"] = names[name]
+        policy_kwargs["activation_fn"] = _activation(policy_kwargs["activation_fn"])
     if policy_kwargs:
         kwargs["policy_kwargs"] = policy_kwargs
     noise = kwargs.pop("action_noise", None)
@@ -302,6 +479,24 @@ def resolve_settings(config: TrainConfig) -> tuple[dict[str, Any], WrapperConfig
     return hp, wrapper, timesteps
 
 
+def build_model(config: TrainConfig) -> Any:
+    """The model :func:`train` would train, on its envs (no files written, nothing trained):
+    to inspect its hyperparameters, policy and wrappers. Close ``model.get_env()`` after.
+    """
+    check_training_requirements()
+    hp, wrapper, _ = resolve_settings(config)
+    normalize = None if hp.get("normalize") is None else dict(hp["normalize"])
+    venv = make_vec_env(config, wrapper, normalize)
+    policy = hp.get("policy", "MlpPolicy" if wrapper.observation == "flat" else "MultiInputPolicy")
+    try:
+        return algo_class(config.algo)(
+            policy, venv, seed=config.seed, verbose=config.verbose, device="cpu",
+            **_model_kwargs(config.algo, hp.get("model") or {}, int(np.prod(venv.action_space.shape))))
+    except BaseException:
+        venv.close()
+        raise
+
+
 def train(config: TrainConfig, callbacks: Sequence[Any] = ()) -> TrainResult:
     """Train one model and save it with its statistics and configuration (module docstring).
 
@@ -325,11 +520,12 @@ def train(config: TrainConfig, callbacks: Sequence[Any] = ()) -> TrainResult:
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tb_dir = str(out / "tensorboard") if config.tensorboard else None
-    normalize = {"norm_obs": True, "norm_reward": True, **dict(hp.get("normalize") or {})}
+    normalize = None if hp.get("normalize") is None else dict(hp["normalize"])
     venv = make_vec_env(config, wrapper, normalize, monitor_dir=str(out))
     n_actions = int(np.prod(venv.action_space.shape))
     policy = hp.get("policy", "MlpPolicy" if wrapper.observation == "flat" else "MultiInputPolicy")
     model_kwargs = _model_kwargs(config.algo, hp.get("model") or {}, n_actions)
+    # the zoo layout: VecNormalize(**normalize), or none
     record: dict[str, Any] = {
         "algo": config.algo,
         "env_id": ENV_ID,
@@ -375,7 +571,8 @@ def train(config: TrainConfig, callbacks: Sequence[Any] = ()) -> TrainResult:
         )
         wall = time.perf_counter() - start
         model.save(out / MODEL_FILE)
-        ObservationNormalizer.from_vecnormalize(venv).save(out / STATS_FILE)
+        if normalize is not None:
+            ObservationNormalizer.from_vecnormalize(venv).save(out / STATS_FILE)
     finally:
         venv.close()
     record.update({
