@@ -434,6 +434,10 @@ def _add_train_parser(sub: Any) -> None:
     train.add_argument("--eval-freq", type=int, default=10_000, help="policy steps between evaluations")
     train.add_argument("--eval-tilts", default="-4,0,4", help="evaluation tilts, deg (default %(default)s)")
     train.add_argument("--eval-seed", type=int, default=0, help="reset seed of the evaluation episodes")
+    train.add_argument("--checkpoint-freq", type=int, default=50_000,
+                       help="policy steps between checkpoints in OUT/checkpoints (and one at the "
+                            "end; 0 = none); the same command run again resumes from the last one "
+                            "(default %(default)s)")
     train.add_argument("--tensorboard", action="store_true", help="TensorBoard logs in OUT/tensorboard")
     train.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -446,9 +450,14 @@ def _train(args: argparse.Namespace) -> int:
         TrainConfig,
         check_training_requirements,
         resolve_settings,
+        run_state,
     )  # noqa: PLC0415
     from fbmpc_gym.evaluation.studies import StudyConfig  # noqa: PLC0415
-    from fbmpc_gym.training.seeds import EvalSettings, parse_seed_range  # noqa: PLC0415
+    from fbmpc_gym.training.seeds import (  # noqa: PLC0415
+        EvalSettings,
+        evaluation_callbacks,
+        parse_seed_range,
+    )
     from fbmpc_gym.validation import check_int  # noqa: PLC0415
 
     check_training_requirements(tensorboard=args.tensorboard)  # before anything is written
@@ -462,23 +471,31 @@ def _train(args: argparse.Namespace) -> int:
         check_int("--workers", args.workers, 1)
     elif args.backend != "pool" or args.address is not None:
         raise ValueError("--backend ray and --address train seeds in parallel: give --seeds (e.g. 0-4)")
+    check_int("--checkpoint-freq", args.checkpoint_freq, 0)
     config = TrainConfig(
         algo=args.algo, state_variant=args.state_variant, timesteps=args.timesteps,
         seed=args.seed or 0, n_envs=args.n_envs, out_dir=args.out, torque_pid=args.pid == "on",
         preset=args.preset, hyperparams_file=args.hyperparams, tensorboard=args.tensorboard,
         progress_bar=not args.no_progress, n_threads=args.threads,
+        checkpoint_freq=args.checkpoint_freq or None,
     )
     _, wrapper, _ = resolve_settings(config)
     changes = {k: v for k, v in (("action", args.action), ("decimation", args.decimation)) if v is not None}
     if changes:
         config = dataclasses.replace(config, wrapper=dataclasses.replace(wrapper, **changes))
     evaluation = EvalSettings(args.eval_freq, StudyConfig.parse_tilts(args.eval_tilts), args.eval_seed)
+    if seeds is None:  # another run in --out: refused before anything is written
+        state = run_state(config, evaluation_callbacks(evaluation))
     _output_dir(args.out, "--out")
     if seeds is not None:
         return _train_seeds(args, config, seeds, evaluation)
     from fbmpc_gym.training.seeds import run_training  # noqa: PLC0415
 
+    if state == "done":
+        print(f"{args.out} holds this run trained to the end: nothing to do")
     run = run_training(config, evaluation)
+    if run["resumed_from"] is not None and state == "resume":
+        print(f"resumed from the checkpoint at {run['resumed_from']} policy steps")
     last, base = run["last_eval"], run["baseline"] or {}
     out = Path(run["out_dir"])
     print(f"trained {run['timesteps']} policy steps ({run['env_steps']} env steps) in "

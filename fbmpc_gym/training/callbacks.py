@@ -22,6 +22,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import shutil
 import time
 from pathlib import Path
@@ -142,6 +143,7 @@ class StudyEvalCallback(_base_callback()):  # type: ignore[misc]
         self._next = 0
         self._env: Any = None
         self._start = 0.0
+        self._resumed = False
 
     # -- helpers
     def _make_env(self) -> Any:
@@ -187,11 +189,45 @@ class StudyEvalCallback(_base_callback()):  # type: ignore[misc]
         """The output directory."""
         return Path(self.out_dir or self.train_info.get("out_dir") or ".")
 
+    # -- resume (fbmpc_gym.training.checkpoints)
+    def run_identity(self) -> dict[str, Any]:
+        """What decides its ``evaluations.csv`` (a resumed run must have the same)."""
+        return {"eval_freq": self.eval_freq, "tilts": list(self.tilts), "seed": self.seed,
+                "state_variant": self.state_variant, "env_kwargs": self.env_kwargs,
+                "max_steps": self.max_steps}
+
+    def checkpoint_state(self) -> dict[str, Any]:
+        """The evaluation log and what the next evaluation needs, as JSON (NaN as null)."""
+        def plain(value: Any) -> Any:
+            return None if isinstance(value, float) and math.isnan(value) else value
+
+        return {"rows": [{k: plain(v) for k, v in r.items()} for r in self.rows],
+                "best_return": None if self.best_return == -math.inf else self.best_return,
+                "next": self._next, "elapsed_s": time.perf_counter() - self._start,
+                "baseline": None if self.baseline is None else
+                {k: v for k, v in self.baseline.items() if k != "per_tilt"}}
+
+    def restore_checkpoint(self, state: Mapping[str, Any]) -> None:
+        """Continue from :meth:`checkpoint_state`: no baseline or first evaluation at the
+        start of training, the log kept."""
+        def number(value: Any) -> Any:
+            return math.nan if value is None else value
+
+        self.rows = [{k: number(v) for k, v in r.items()} for r in state["rows"]]
+        self.best_return = -math.inf if state["best_return"] is None else float(state["best_return"])
+        self._next = int(state["next"])
+        self._elapsed_before = float(state["elapsed_s"])
+        self.baseline = state["baseline"]
+        self._resumed = True
+
     # -- SB3 hooks
     def _on_training_start(self) -> None:
         self._env = self._make_env()
-        self._start = time.perf_counter()
+        self._start = time.perf_counter() - getattr(self, "_elapsed_before", 0.0)
         self.directory.mkdir(parents=True, exist_ok=True)
+        if self._resumed:
+            self._write_rows()
+            return
         self.baseline = evaluate_policy_on_tilts(self._env, self._zero_policy(), self.tilts,
                                                  self.seed, self.max_steps)
         (self.directory / "baseline.json").write_text(json.dumps(
@@ -220,11 +256,7 @@ class StudyEvalCallback(_base_callback()):  # type: ignore[misc]
                "env_steps": int(self.num_timesteps) * self._wrapper().decimation,
                "wall_time_s": round(wall, 1), **{k: scores[k] for k in EVAL_FIELDS[3:]}}
         self.rows.append(row)
-        path = self.directory / "evaluations.csv"
-        with open(path, "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(EVAL_FIELDS))
-            writer.writeheader()
-            writer.writerows(self.rows)
+        self._write_rows()
         for key in EVAL_FIELDS[3:]:
             self.logger.record(f"eval/{key}", row[key])
         if self.verbose:
@@ -234,6 +266,15 @@ class StudyEvalCallback(_base_callback()):  # type: ignore[misc]
         if self.save_best and row["n_failed"] == 0 and row["return_mean"] > self.best_return:
             self.best_return = row["return_mean"]
             self._save_best(row)
+
+    def _write_rows(self) -> None:
+        path = self.directory / "evaluations.csv"
+        tmp = path.with_name(f".{path.name}.tmp")
+        with open(tmp, "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(EVAL_FIELDS))
+            writer.writeheader()
+            writer.writerows(self.rows)
+        os.replace(tmp, path)
 
     def _save_best(self, row: Mapping[str, Any]) -> None:
         from fbmpc_gym.agents.rl import CONFIG_FILE, MODEL_FILE, STATS_FILE, ObservationNormalizer

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import shutil
 import sys
@@ -109,9 +110,42 @@ def seed_dir(out_dir: str | os.PathLike, seed: int) -> Path:
     return Path(out_dir) / f"seed_{seed}"
 
 
+def evaluation_callbacks(evaluation: EvalSettings | None, verbose: int = 0) -> list[Any]:
+    """The callbacks of a run with the periodic study-metric evaluation (none for None)."""
+    if evaluation is None:
+        return []
+    from fbmpc_gym.training.callbacks import StudyEvalCallback  # noqa: PLC0415
+
+    return [StudyEvalCallback(eval_freq=evaluation.eval_freq, tilts=evaluation.tilts,
+                              seed=evaluation.seed, verbose=verbose)]
+
+
+def _read_rows(path: Path) -> list[dict[str, Any]]:
+    import csv  # noqa: PLC0415
+
+    if not path.is_file():
+        return []
+    with open(path, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    out = []
+    for row in rows:
+        parsed: dict[str, Any] = {}
+        for key, value in row.items():
+            try:
+                number = float(value)
+            except (TypeError, ValueError):
+                parsed[key] = value
+                continue
+            parsed[key] = int(number) if key in ("timesteps", "env_steps", "n_failed") else number
+        out.append(parsed)
+    return out
+
+
 def run_training(config: TrainConfig, evaluation: EvalSettings | None = EvalSettings(),
                  verbose: int = 1) -> dict[str, Any]:
-    """Train one run with the study-metric evaluation (what ``fbmpc train`` does).
+    """Train one run with the study-metric evaluation (what ``fbmpc train`` does); with
+    ``config.checkpoint_freq`` it resumes the same run from its last checkpoint, and leaves
+    one trained to the end as it is (:func:`fbmpc_gym.training.trainer.run_state`).
 
     :param config: the run (``config.out_dir`` is its directory).
     :param evaluation: the periodic evaluation; None = none (no ``evaluations.csv``,
@@ -119,41 +153,45 @@ def run_training(config: TrainConfig, evaluation: EvalSettings | None = EvalSett
     :param verbose: 1 prints a line per evaluation.
     :return: the run's summary: ``status`` "done", ``seed``, ``out_dir``, ``timesteps``,
         ``env_steps``, ``wall_time_s`` (s), ``torch_threads`` (torch's threads at the end),
+        ``resumed_from`` (policy steps of the checkpoint resumed from, or None),
         ``last_eval`` and ``baseline`` (the evaluation's rows, or None), ``best_return``,
         ``learning_curve`` (PNG path or None).
+    :raises ValueError: if ``config.out_dir`` holds another run.
     """
     import torch  # noqa: PLC0415 - an optional dependency, checked by train()
 
     from fbmpc_gym.training.trainer import train  # noqa: PLC0415
 
-    callback = None
-    if evaluation is not None:
-        from fbmpc_gym.training.callbacks import StudyEvalCallback  # noqa: PLC0415
-
-        callback = StudyEvalCallback(eval_freq=evaluation.eval_freq, tilts=evaluation.tilts,
-                                     seed=evaluation.seed, verbose=verbose)
-    result = train(config, callbacks=[callback] if callback is not None else [])
+    callbacks = evaluation_callbacks(evaluation, verbose)
+    result = train(config, callbacks=callbacks)
     out = Path(result.out_dir)
-    if (out / "best").is_dir():  # the best checkpoint gets the final config (budget, wall time)
+    trained = result.resumed_from != result.timesteps  # else: found trained to the end
+    if trained and (out / "best").is_dir():  # the best checkpoint gets the final config
         shutil.copyfile(out / CONFIG_FILE, out / "best" / CONFIG_FILE)
-    png = None
-    if callback is not None:
+    png, rows, baseline = None, [], None
+    if evaluation is not None:
         from fbmpc_gym.training.callbacks import plot_learning_curve  # noqa: PLC0415
 
-        png = str(plot_learning_curve(
-            out / "evaluations.csv", out / "learning_curve.png", out / "baseline.json",
-            title=f"{config.algo.upper()} {config.state_variant}, seed {config.seed}"))
-    baseline = None
-    if callback is not None and callback.baseline is not None:
-        baseline = {k: v for k, v in callback.baseline.items() if k != "per_tilt"}
+        png = str(out / "learning_curve.png")
+        if trained or not Path(png).is_file():
+            plot_learning_curve(
+                out / "evaluations.csv", png, out / "baseline.json",
+                title=f"{config.algo.upper()} {config.state_variant}, seed {config.seed}")
+        rows = _read_rows(out / "evaluations.csv")
+        try:
+            baseline = {k: v for k, v in json.loads((out / "baseline.json").read_text()).items()
+                        if k not in ("per_tilt", "policy", "wrapper", "tilts", "seed")}
+        except (OSError, ValueError):
+            baseline = None
+    ok = [r["return_mean"] for r in rows if r.get("n_failed") == 0]
     return {
         "status": "done", "seed": config.seed, "out_dir": str(out),
         "state_variant": config.state_variant, "timesteps": result.timesteps,
         "env_steps": result.env_steps, "wall_time_s": round(result.wall_time_s, 1),
-        "torch_threads": int(torch.get_num_threads()),
-        "last_eval": callback.rows[-1] if callback is not None and callback.rows else None,
+        "torch_threads": int(torch.get_num_threads()), "resumed_from": result.resumed_from,
+        "last_eval": rows[-1] if rows else None,
         "baseline": baseline,
-        "best_return": callback.best_return if callback is not None else None,
+        "best_return": max(ok) if ok else (None if evaluation is None else -math.inf),
         "learning_curve": png,
     }
 
@@ -265,6 +303,10 @@ def train_seeds(
             done[s] = finished
     n_skipped = len(done)
     pending = [configs[s] for s in seeds if s not in done]
+    from fbmpc_gym.training.trainer import run_state  # noqa: PLC0415
+
+    for c in pending:  # a seed directory of another run: refused before any seed trains
+        run_state(c, evaluation_callbacks(evaluation))
 
     bar = None
     if progress and pending:

@@ -26,6 +26,7 @@ import dataclasses
 import functools
 import os
 import platform
+import shutil
 import time
 from importlib import resources
 from pathlib import Path
@@ -64,6 +65,8 @@ __all__ = [
     "make_training_env",
     "make_vec_env",
     "resolve_settings",
+    "run_state",
+    "RUN_IDENTITY",
     "ZOO_WRAPPER",
     "train",
 ]
@@ -314,6 +317,9 @@ class TrainConfig:
     """torch threads (``torch.set_num_threads``); 1 suits a shared machine."""
     verbose: int = 0
     """SB3 verbosity (0, 1 or 2)."""
+    checkpoint_freq: int | None = None
+    """Policy steps between checkpoints (:mod:`fbmpc_gym.training.checkpoints`; one more at
+    the end); None = none, and a run with a checkpoint in ``out_dir`` is not resumed."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -328,6 +334,11 @@ class TrainConfig:
             isinstance(self.timesteps, bool) or not isinstance(self.timesteps, int) or self.timesteps < 1
         ):
             raise ValueError(f"timesteps must be an int >= 1 or None, got {self.timesteps!r}")
+        if self.checkpoint_freq is not None and (
+            isinstance(self.checkpoint_freq, bool) or not isinstance(self.checkpoint_freq, int)
+            or self.checkpoint_freq < 1
+        ):
+            raise ValueError(f"checkpoint_freq must be an int >= 1 or None, got {self.checkpoint_freq!r}")
         if self.wrapper is not None and not isinstance(self.wrapper, WrapperConfig):
             raise TypeError(f"wrapper must be a WrapperConfig or None, got {type(self.wrapper).__name__}")
         if not isinstance(self.torque_pid, bool):
@@ -358,7 +369,11 @@ class TrainResult:
     env_steps: int
     """Env steps simulated (timesteps × decimation), 2 ms each."""
     wall_time_s: float
-    """Training wall time, s (model construction to the end of ``learn``)."""
+    """Training wall time, s (model construction to the end of ``learn``; over every resumed
+    part with checkpoints)."""
+    resumed_from: int | None = None
+    """Policy steps of the checkpoint this call resumed from (the budget if the run was
+    already trained to the end), None for a run trained from the start."""
 
 
 def _progress_callback() -> Any:
@@ -382,17 +397,24 @@ def _progress_callback() -> Any:
 
 
 def make_training_env(env_kwargs: Mapping[str, Any], wrapper: WrapperConfig,
-                      monitor_file: str | None = None) -> gym.Env:
+                      monitor_file: str | None = None, append: bool = False) -> gym.Env:
     """One training env: ``gym.make`` → :func:`wrap_env` → ``Monitor`` logging the reward
-    terms. Module-level so that ``SubprocVecEnv`` can pickle it (via functools.partial)."""
+    terms → :class:`~fbmpc_gym.training.checkpoints.EpisodeLog` (what a resume replays).
+    Module-level so that ``SubprocVecEnv`` can pickle it (via functools.partial).
+
+    :param append: append to the monitor file (a resumed run) instead of starting it anew.
+    """
     from stable_baselines3.common.monitor import Monitor  # noqa: PLC0415
 
+    from fbmpc_gym.training.checkpoints import EpisodeLog  # noqa: PLC0415
+
     env = wrap_env(gym.make(ENV_ID, **dict(env_kwargs)), wrapper)
-    return Monitor(env, filename=monitor_file, info_keywords=EPISODE_REWARD_KEYS)
+    return EpisodeLog(Monitor(env, filename=monitor_file, info_keywords=EPISODE_REWARD_KEYS,
+                              override_existing=not append))
 
 
 def make_vec_env(config: TrainConfig, wrapper: WrapperConfig, normalize: Mapping[str, Any] | None,
-                 monitor_dir: str | None = None) -> Any:
+                 monitor_dir: str | None = None, append: bool = False) -> Any:
     """``n_envs`` training envs in a Dummy/SubprocVecEnv under ``VecNormalize(**normalize)``
     (none if ``normalize`` is None), seeded ``config.seed + k``."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize  # noqa: PLC0415
@@ -400,7 +422,7 @@ def make_vec_env(config: TrainConfig, wrapper: WrapperConfig, normalize: Mapping
     fns = [
         functools.partial(
             make_training_env, config.env_kwargs(), wrapper,
-            None if monitor_dir is None else os.path.join(monitor_dir, f"monitor_{k}"),
+            None if monitor_dir is None else os.path.join(monitor_dir, f"monitor_{k}"), append,
         )
         for k in range(config.n_envs)
     ]
@@ -479,54 +501,19 @@ def resolve_settings(config: TrainConfig) -> tuple[dict[str, Any], WrapperConfig
     return hp, wrapper, timesteps
 
 
-def build_model(config: TrainConfig) -> Any:
-    """The model :func:`train` would train, on its envs (no files written, nothing trained):
-    to inspect its hyperparameters, policy and wrappers. Close ``model.get_env()`` after.
-    """
-    check_training_requirements()
-    hp, wrapper, _ = resolve_settings(config)
-    normalize = None if hp.get("normalize") is None else dict(hp["normalize"])
-    venv = make_vec_env(config, wrapper, normalize)
+RUN_IDENTITY: tuple[str, ...] = (
+    "algo", "env_id", "env_kwargs", "seed", "n_envs", "timesteps", "wrapper", "policy",
+    "normalize", "model", "n_threads", "evaluation",
+)
+"""The keys of ``config.yaml`` that make a run: a run directory whose ``config.yaml`` has
+other values holds another run, which :func:`train` refuses to resume or overwrite."""
+
+
+def _record(config: TrainConfig, hp: Mapping[str, Any], wrapper: WrapperConfig, timesteps: int,
+            callbacks: Sequence[Any]) -> dict[str, Any]:
+    """The run's ``config.yaml`` (without the versions and the status)."""
     policy = hp.get("policy", "MlpPolicy" if wrapper.observation == "flat" else "MultiInputPolicy")
-    try:
-        return algo_class(config.algo)(
-            policy, venv, seed=config.seed, verbose=config.verbose, device="cpu",
-            **_model_kwargs(config.algo, hp.get("model") or {}, int(np.prod(venv.action_space.shape))))
-    except BaseException:
-        venv.close()
-        raise
-
-
-def train(config: TrainConfig, callbacks: Sequence[Any] = ()) -> TrainResult:
-    """Train one model and save it with its statistics and configuration (module docstring).
-
-    :param config: the run.
-    :param callbacks: extra SB3 callbacks (e.g. the study-metrics evaluation of
-        :mod:`fbmpc_gym.training.callbacks`); each may read ``train_info`` (a dict with
-        ``out_dir``, ``wrapper``, ``config``) set on it before training.
-    :return: paths, budget and wall time.
-    :raises ValueError: for bad hyperparameters.
-    :raises MissingExtraError: before anything is written, if a package training needs (or
-        tensorboard, for ``tensorboard=True``) is missing.
-    """
-    check_training_requirements(tensorboard=config.tensorboard)
-    import torch  # noqa: PLC0415
-    from stable_baselines3.common.callbacks import CallbackList  # noqa: PLC0415
-
-    import stable_baselines3  # noqa: PLC0415
-
-    torch.set_num_threads(config.n_threads)
-    hp, wrapper, timesteps = resolve_settings(config)
-    out = Path(config.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    tb_dir = str(out / "tensorboard") if config.tensorboard else None
-    normalize = None if hp.get("normalize") is None else dict(hp["normalize"])
-    venv = make_vec_env(config, wrapper, normalize, monitor_dir=str(out))
-    n_actions = int(np.prod(venv.action_space.shape))
-    policy = hp.get("policy", "MlpPolicy" if wrapper.observation == "flat" else "MultiInputPolicy")
-    model_kwargs = _model_kwargs(config.algo, hp.get("model") or {}, n_actions)
-    # the zoo layout: VecNormalize(**normalize), or none
-    record: dict[str, Any] = {
+    return {
         "algo": config.algo,
         "env_id": ENV_ID,
         "env_kwargs": {k: list(v) if isinstance(v, tuple) else v for k, v in config.env_kwargs().items()},
@@ -538,10 +525,113 @@ def train(config: TrainConfig, callbacks: Sequence[Any] = ()) -> TrainResult:
         "policy_rate_hz": 1.0 / (CONTROL_DT * wrapper.decimation),
         "wrapper": wrapper.as_dict(),
         "policy": policy,
-        "normalize": normalize,
+        "normalize": None if hp.get("normalize") is None else dict(hp["normalize"]),
         "model": dict(hp.get("model") or {}),
         "hyperparams_file": config.hyperparams_file or f"fbmpc_gym/training/hyperparams/{config.algo}.yaml",
         "n_threads": config.n_threads,
+        "evaluation": [cb.run_identity() for cb in callbacks if hasattr(cb, "run_identity")] or None,
+        "checkpoint_freq": config.checkpoint_freq,
+    }
+
+
+def run_state(config: TrainConfig, callbacks: Sequence[Any] = ()) -> str:
+    """What :func:`train` will do in ``config.out_dir``, decided before anything is written:
+    "fresh" (no run there, or the same run stopped before its first checkpoint), "resume"
+    (the same run, with a checkpoint) or "done" (the same run, trained to the end).
+
+    :raises ValueError: if ``out_dir`` holds another run (a :data:`RUN_IDENTITY` key
+        differs), naming the keys and both values.
+    """
+    from fbmpc_gym.training.checkpoints import latest_checkpoint  # noqa: PLC0415
+
+    out = Path(config.out_dir)
+    path = out / CONFIG_FILE
+    if not path.is_file():
+        return "fresh"
+    hp, wrapper, timesteps = resolve_settings(config)
+    yaml = _yaml()
+    mine = yaml.safe_load(yaml.safe_dump(_record(config, hp, wrapper, timesteps, callbacks)))
+    try:
+        theirs = yaml.safe_load(path.read_text())
+    except yaml.YAMLError:
+        theirs = None
+    if not isinstance(theirs, Mapping):
+        raise ValueError(f"--out: {out} has a {CONFIG_FILE} that is not a run's configuration; "
+                         "give another directory")
+    differ = [k for k in RUN_IDENTITY if mine.get(k) != theirs.get(k)]
+    if differ:
+        shown = "; ".join(f"{k}: {theirs.get(k)!r} there, {mine.get(k)!r} here" for k in differ[:3])
+        raise ValueError(
+            f"--out: {out} holds another training run ({shown}{'; ...' if len(differ) > 3 else ''}); "
+            "the same command resumes it, give another directory for this one")
+    if theirs.get("status") == "done" and (out / MODEL_FILE).is_file():
+        return "done"
+    if config.checkpoint_freq is not None and latest_checkpoint(out) is not None:
+        return "resume"
+    return "fresh"
+
+
+def _new_model(config: TrainConfig, record: Mapping[str, Any], venv: Any, tb_dir: str | None) -> Any:
+    n_actions = int(np.prod(venv.action_space.shape))
+    return algo_class(config.algo)(
+        record["policy"], venv, seed=config.seed, verbose=config.verbose, tensorboard_log=tb_dir,
+        device="cpu", **_model_kwargs(config.algo, record["model"], n_actions),
+    )
+
+
+def build_model(config: TrainConfig) -> Any:
+    """The model :func:`train` would train, on its envs (no files written, nothing trained):
+    to inspect its hyperparameters, policy and wrappers. Close ``model.get_env()`` after.
+    """
+    check_training_requirements()
+    hp, wrapper, timesteps = resolve_settings(config)
+    record = _record(config, hp, wrapper, timesteps, ())
+    venv = make_vec_env(config, wrapper, record["normalize"])
+    try:
+        return _new_model(config, record, venv, None)
+    except BaseException:
+        venv.close()
+        raise
+
+
+def train(config: TrainConfig, callbacks: Sequence[Any] = ()) -> TrainResult:
+    """Train one model and save it with its statistics and configuration (module docstring).
+
+    With ``config.checkpoint_freq``, checkpoints are written while training
+    (:mod:`fbmpc_gym.training.checkpoints`) and a run directory holding the same run
+    (:func:`run_state`) is resumed from its last checkpoint, or left as it is if it was
+    trained to the end.
+
+    :param config: the run.
+    :param callbacks: extra SB3 callbacks (e.g. the study-metrics evaluation of
+        :mod:`fbmpc_gym.training.callbacks`); each may read ``train_info`` (a dict with
+        ``out_dir``, ``wrapper``, ``config``) set on it before training. Those with
+        ``run_identity()`` are part of the run's identity; those with ``checkpoint_state()``
+        and ``restore_checkpoint(state)`` are saved in checkpoints and restored on resume.
+    :return: paths, budget and wall time (over all the resumed parts).
+    :raises ValueError: for bad hyperparameters, or an ``out_dir`` holding another run
+        (before anything is written).
+    :raises MissingExtraError: before anything is written, if a package training needs (or
+        tensorboard, for ``tensorboard=True``) is missing.
+    """
+    check_training_requirements(tensorboard=config.tensorboard)
+    import torch  # noqa: PLC0415
+    from stable_baselines3.common.callbacks import CallbackList  # noqa: PLC0415
+
+    import stable_baselines3  # noqa: PLC0415
+
+    from fbmpc_gym.training.checkpoints import (  # noqa: PLC0415
+        CHECKPOINTS_DIR,
+        CheckpointCallback,
+        latest_checkpoint,
+    )
+
+    torch.set_num_threads(config.n_threads)
+    hp, wrapper, timesteps = resolve_settings(config)
+    out = Path(config.out_dir)
+    state = run_state(config, callbacks)
+    record: dict[str, Any] = {
+        **_record(config, hp, wrapper, timesteps, callbacks),
         "versions": {
             "python": platform.python_version(),
             "stable_baselines3": str(stable_baselines3.__version__),
@@ -550,29 +640,60 @@ def train(config: TrainConfig, callbacks: Sequence[Any] = ()) -> TrainResult:
         },
         "status": "training",
     }
+    if state == "done":
+        done = _yaml().safe_load((out / CONFIG_FILE).read_text())
+        steps = int(done["trained_timesteps"])
+        return TrainResult(str(out), str(out / MODEL_FILE), str(out / STATS_FILE), steps,
+                           steps * wrapper.decimation, float(done["wall_time_s"]), resumed_from=steps)
+    checkpoint = latest_checkpoint(out) if state == "resume" else None
+    out.mkdir(parents=True, exist_ok=True)
+    if checkpoint is not None:
+        checkpoint.prepare_files(out)
+    elif (out / CHECKPOINTS_DIR).is_dir():  # of the same run, not resumed: trained anew
+        shutil.rmtree(out / CHECKPOINTS_DIR)
+    tb_dir = str(out / "tensorboard") if config.tensorboard else None
+    normalize = record["normalize"]
+    venv = make_vec_env(config, wrapper, normalize, monitor_dir=str(out), append=checkpoint is not None)
+    stateful = [cb for cb in callbacks if hasattr(cb, "checkpoint_state")]
     _write_yaml(out / CONFIG_FILE, record)
     for cb in callbacks:
         cb.train_info = {"out_dir": str(out), "wrapper": wrapper, "config": config}
     start = time.perf_counter()
+    wall_before = 0.0 if checkpoint is None else float(checkpoint.state["wall_time_s"])
     try:
-        model = algo_class(config.algo)(
-            policy, venv, seed=config.seed, verbose=config.verbose, tensorboard_log=tb_dir,
-            device="cpu", **model_kwargs,
-        )
+        if checkpoint is None:
+            model = _new_model(config, record, venv, tb_dir)
+        else:
+            checkpoint.restore_envs(venv)
+            model = algo_class(config.algo).load(
+                checkpoint.model_path, env=venv, device="cpu", force_reset=False,
+                tensorboard_log=tb_dir, verbose=config.verbose)
+            checkpoint.restore_model(model)
+            for cb, cb_state in zip(stateful, checkpoint.state["callbacks"]):
+                cb.restore_checkpoint(cb_state)
         if tb_dir is None:
             # SB3's default logger makes a /tmp/SB3-<date> folder per run; log into out_dir
             from stable_baselines3.common.logger import configure  # noqa: PLC0415
 
             model.set_logger(configure(str(out), ["csv"] + (["stdout"] if config.verbose else [])))
+            if checkpoint is not None:
+                checkpoint.restore_progress(model, out)
+        saver = CheckpointCallback(out, config.checkpoint_freq, venv, stateful, resumed=checkpoint,
+                                   wall_before=wall_before - (time.perf_counter() - start))
         everything = list(callbacks) + ([_progress_callback()] if config.progress_bar else [])
+        if config.checkpoint_freq is not None:
+            everything.append(saver)  # last: it sees the others' states after their hooks
         model.learn(
-            total_timesteps=timesteps, callback=CallbackList(everything) if everything else None,
-            tb_log_name=config.algo,
+            total_timesteps=timesteps - int(model.num_timesteps),
+            callback=CallbackList(everything) if everything else None,
+            tb_log_name=config.algo, reset_num_timesteps=checkpoint is None,
         )
-        wall = time.perf_counter() - start
+        wall = wall_before + time.perf_counter() - start
         model.save(out / MODEL_FILE)
         if normalize is not None:
             ObservationNormalizer.from_vecnormalize(venv).save(out / STATS_FILE)
+        elif (out / STATS_FILE).exists():
+            (out / STATS_FILE).unlink()
     finally:
         venv.close()
     record.update({
@@ -581,8 +702,9 @@ def train(config: TrainConfig, callbacks: Sequence[Any] = ()) -> TrainResult:
         "trained_timesteps": int(model.num_timesteps),
         "trained_env_steps": int(model.num_timesteps) * wrapper.decimation,
     })
+    if checkpoint is not None:
+        record["resumed_from"] = checkpoint.step
     _write_yaml(out / CONFIG_FILE, record)
     return TrainResult(str(out), str(out / MODEL_FILE), str(out / STATS_FILE),
-                       int(model.num_timesteps), int(model.num_timesteps) * wrapper.decimation, wall)
-
-
+                       int(model.num_timesteps), int(model.num_timesteps) * wrapper.decimation, wall,
+                       resumed_from=None if checkpoint is None else checkpoint.step)
