@@ -536,11 +536,13 @@ def _record(config: TrainConfig, hp: Mapping[str, Any], wrapper: WrapperConfig, 
 
 def run_state(config: TrainConfig, callbacks: Sequence[Any] = ()) -> str:
     """What :func:`train` will do in ``config.out_dir``, decided before anything is written:
-    "fresh" (no run there, or the same run stopped before its first checkpoint), "resume"
-    (the same run, with a checkpoint) or "done" (the same run, trained to the end).
+    "done" (this run, trained to the end: left as it is), "resume" (this run, stopped after a
+    checkpoint, and ``config.checkpoint_freq`` set) or "fresh" (train from the start: no run
+    there, or one stopped before its first checkpoint, which holds nothing to resume).
 
-    :raises ValueError: if ``out_dir`` holds another run (a :data:`RUN_IDENTITY` key
-        differs), naming the keys and both values.
+    :raises ValueError: if ``out_dir`` holds another run that finished or has a checkpoint
+        (a :data:`RUN_IDENTITY` key of its ``config.yaml`` differs), naming the keys and
+        both values.
     """
     from fbmpc_gym.training.checkpoints import latest_checkpoint  # noqa: PLC0415
 
@@ -548,9 +550,7 @@ def run_state(config: TrainConfig, callbacks: Sequence[Any] = ()) -> str:
     path = out / CONFIG_FILE
     if not path.is_file():
         return "fresh"
-    hp, wrapper, timesteps = resolve_settings(config)
     yaml = _yaml()
-    mine = yaml.safe_load(yaml.safe_dump(_record(config, hp, wrapper, timesteps, callbacks)))
     try:
         theirs = yaml.safe_load(path.read_text())
     except yaml.YAMLError:
@@ -558,17 +558,21 @@ def run_state(config: TrainConfig, callbacks: Sequence[Any] = ()) -> str:
     if not isinstance(theirs, Mapping):
         raise ValueError(f"--out: {out} has a {CONFIG_FILE} that is not a run's configuration; "
                          "give another directory")
+    done = theirs.get("status") == "done" and (out / MODEL_FILE).is_file()
+    checkpoint = latest_checkpoint(out) is not None
+    if not (done or checkpoint):
+        return "fresh"
+    hp, wrapper, timesteps = resolve_settings(config)
+    mine = yaml.safe_load(yaml.safe_dump(_record(config, hp, wrapper, timesteps, callbacks)))
     differ = [k for k in RUN_IDENTITY if mine.get(k) != theirs.get(k)]
     if differ:
         shown = "; ".join(f"{k}: {theirs.get(k)!r} there, {mine.get(k)!r} here" for k in differ[:3])
         raise ValueError(
             f"--out: {out} holds another training run ({shown}{'; ...' if len(differ) > 3 else ''}); "
             "the same command resumes it, give another directory for this one")
-    if theirs.get("status") == "done" and (out / MODEL_FILE).is_file():
+    if done:
         return "done"
-    if config.checkpoint_freq is not None and latest_checkpoint(out) is not None:
-        return "resume"
-    return "fresh"
+    return "resume" if config.checkpoint_freq is not None else "fresh"
 
 
 def _new_model(config: TrainConfig, record: Mapping[str, Any], venv: Any, tb_dir: str | None) -> Any:
