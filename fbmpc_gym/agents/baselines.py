@@ -134,6 +134,14 @@ class ImpedanceController(BatchedPolicy):
         self.torque_limits = (
             robot.torque_limits if torque_limits is None else np.asarray(torque_limits, float)
         )
+        g = self.gains
+        # constants of torque(), built once
+        self._stiffness = {
+            True: np.array([g.stiffness_xy, g.stiffness_xy, 0.0]),
+            False: np.array([g.stiffness_xy, g.stiffness_xy, g.stiffness_z_free]),
+        }
+        self._damping = np.array([g.damping_xy, g.damping_xy, g.damping_z])
+        self._wrench = np.zeros(6)
 
     def _act(self, obs: Mapping[str, np.ndarray], i: int) -> np.ndarray:
         q, dq = obs["q"][i], obs["dq"][i]
@@ -170,11 +178,9 @@ class ImpedanceController(BatchedPolicy):
         jacobian = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
         placement = data.oMf[self.frame_id]
         twist = jacobian @ dq
-        in_contact = self.task.in_contact_phase(t)
-        stiffness = np.array(
-            [g.stiffness_xy, g.stiffness_xy, 0.0 if in_contact else g.stiffness_z_free]
-        )
-        damping = np.array([g.damping_xy, g.damping_xy, g.damping_z])
+        in_contact = bool(self.task.in_contact_phase(t))
+        stiffness = self._stiffness[in_contact]
+        damping = self._damping
         target = self.task.position_reference(t)
         if position_offset is not None:
             target = target + np.asarray(position_offset, dtype=float)
@@ -187,9 +193,12 @@ class ImpedanceController(BatchedPolicy):
         error = ROTATION_REFERENCE.T @ rotation - rotation.T @ ROTATION_REFERENCE
         rotation_error = rotation @ (0.5 * np.array([error[2, 1], error[0, 2], error[1, 0]]))
         moment = -g.rotational_stiffness * rotation_error - g.rotational_damping * twist[3:]
+        wrench = self._wrench
+        wrench[:3] = force
+        wrench[3:] = moment
         tau = (
             pin.computeGeneralizedGravity(model, data, q)
-            + jacobian.T @ np.concatenate([force, moment])
+            + jacobian.T @ wrench
             + self.posture_gain * (self.q_posture - q)
             - self.joint_damping * dq
         )

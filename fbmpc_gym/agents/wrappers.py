@@ -37,6 +37,7 @@ slow corrections (friction lag, force bias) at 50 Hz, and a = 0 is already a saf
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Literal, Mapping
 
 import gymnasium as gym
@@ -152,18 +153,24 @@ class ActionMap:
                 f"action must have {self.dim} components for the {self.config.action!r} "
                 f"parametrization, got shape {np.shape(action)}"
             )
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be finite, got {a}")
-        a = np.clip(a, -1.0, 1.0)
         q = np.asarray(obs["q"], dtype=float).reshape(-1)
         dq = np.asarray(obs["dq"], dtype=float).reshape(-1)
-        t = float(np.asarray(obs["time"]).reshape(-1)[0])
         if self.config.action == "torque":
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"action must be finite, got {a}")
+            a = np.clip(a, -1.0, 1.0)
             tau = self.impedance.gravity(q) + self.config.torque_scale * self.torque_limits * a
             return np.clip(tau, -self.torque_limits, self.torque_limits)
-        offset = np.array([a[0], a[1], 0.0]) * self.config.position_scale
-        return self.impedance.torque(q, dq, t, position_offset=offset,
-                                     force_offset=self.config.force_scale * a[2])
+        # the 3 components as Python floats: the same doubles as np.clip and the products
+        # (one rounding each), without the small-array ufunc calls
+        a0, a1, a2 = a.tolist()
+        if not (math.isfinite(a0) and math.isfinite(a1) and math.isfinite(a2)):
+            raise ValueError(f"action must be finite, got {a}")
+        a0, a1, a2 = min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0), min(max(a2, -1.0), 1.0)
+        scale = self.config.position_scale
+        t = float(np.asarray(obs["time"]).reshape(-1)[0])
+        return self.impedance.torque(q, dq, t, position_offset=(a0 * scale, a1 * scale, 0.0),
+                                     force_offset=self.config.force_scale * a2)
 
 
 class ParametrizedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
