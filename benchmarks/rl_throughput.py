@@ -1,0 +1,173 @@
+"""Throughput of RL training on the polishing env, and where an env step's time goes.
+
+Run: ``.venv/bin/python benchmarks/rl_throughput.py [--steps 3000] [--train-steps 2000]
+[--repeat 3] [--n-envs 1,2] [--out results/rl_throughput.json]``.
+
+Part 1, one env step (2 ms of simulation) of the RL env, in microseconds (the fastest of
+the chunks of 100 calls, so that other processes disturb it less), the same zero action each
+step (``impedance_residual``: the plain impedance baseline), from one reset:
+
+* ``bare``: the raw env's ``step`` alone, fed the torques the wrapped run computed;
+* ``base_law``: :meth:`~fbmpc_gym.agents.baselines.ImpedanceController.torque` alone on the
+  same observations (the impedance base law of the residual);
+* ``action_map``: :meth:`~fbmpc_gym.agents.wrappers.ActionMap.torque` (the base law plus
+  the action's checks and offsets);
+* ``parametrized``: the env under ``ParametrizedAction``;
+* ``wrapped``: the whole RL env (``wrap_env``: ParametrizedAction, ActionRepeat,
+  EpisodeRewardTerms, FlattenObservation), per env step (a policy step / decimation);
+* ``training_env``: ``make_training_env`` (also Monitor and the checkpoints' EpisodeLog).
+
+and the shares of the wrapped step: the base law, the rest of the action map, the other
+wrappers (``wrapped − parametrized``), and the bare env.
+
+Part 2, ``fbmpc train``'s PPO (the shipped ``ppo.yaml``) for ``--train-steps`` policy steps
+with ``--n-envs`` 1 and 2 (SubprocVecEnv), no evaluation: policy steps per second over
+``learn`` (rollouts and updates), and the speed-up of 2 envs over 1.
+
+Every figure is printed with the load average (``os.getloadavg``) at its end: the machine
+may be shared, so read the ratios beside the load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import fbmpc_gym  # noqa: F401  (registers the env)
+from fbmpc_gym import ENV_ID
+
+
+def _load() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
+_CHUNK = 100
+
+
+def _per_step(times: list[float], steps_per_call: int = 1) -> float:
+    """Seconds per env step: the fastest chunk of :data:`_CHUNK` calls (the least disturbed
+    by other processes on a shared machine)."""
+    return min(times) / (_CHUNK * steps_per_call)
+
+
+def time_env_step(steps: int, variant: str) -> dict[str, float]:
+    """Part 1 (module docstring): microseconds per env step of each layer."""
+    from fbmpc_gym.agents.wrappers import ParametrizedAction, WrapperConfig, wrap_env
+    from fbmpc_gym.training.trainer import make_training_env
+
+    config = WrapperConfig(decimation=10)
+    zero = np.zeros(3, dtype=np.float32)
+    steps -= steps % (_CHUNK * config.decimation)
+
+    # the observations and torques of a zero-residual run, recorded to replay the parts alone
+    env = ParametrizedAction(gym.make(ENV_ID, state_variant=variant), config)
+    obs, _ = env.reset(seed=0)
+    observations, torques, chunks = [], [], []
+    for _ in range(steps // _CHUNK):
+        t0 = time.perf_counter()
+        for _ in range(_CHUNK):
+            observations.append(obs)
+            obs, _, terminated, truncated, info = env.step(zero)
+            torques.append(info["desired_torque"])
+            if terminated or truncated:
+                raise RuntimeError("the episode ended: use fewer --steps")
+        chunks.append(time.perf_counter() - t0)
+    parametrized = _per_step(chunks)
+
+    def replay(call, items) -> float:
+        chunks = []
+        for k in range(0, len(items), _CHUNK):
+            t0 = time.perf_counter()
+            for item in items[k:k + _CHUNK]:
+                call(item)
+            chunks.append(time.perf_counter() - t0)
+        return _per_step(chunks)
+
+    bare_env = gym.make(ENV_ID, state_variant=variant)
+    bare_env.reset(seed=0)
+    bare = replay(bare_env.step, torques)
+    impedance = env.action_map.impedance
+    base_law = replay(lambda o: impedance.torque(o["q"], o["dq"], float(o["time"][0]),
+                                                 position_offset=(0.0, 0.0, 0.0), force_offset=0.0),
+                      observations)
+    mapped = replay(lambda o: env.action_map.torque(o, zero), observations)
+
+    def per_env_step(make) -> float:
+        wrapped_env = make()
+        wrapped_env.reset(seed=0)
+        return replay(lambda _: wrapped_env.step(zero), list(range(steps // config.decimation))) / config.decimation
+
+    wrapped = per_env_step(lambda: wrap_env(gym.make(ENV_ID, state_variant=variant), config))
+    training = per_env_step(lambda: make_training_env({"state_variant": variant}, config))
+    us = 1e6
+    return {
+        "bare_us": bare * us, "base_law_us": base_law * us, "action_map_us": mapped * us,
+        "parametrized_us": parametrized * us, "wrapped_us": wrapped * us,
+        "training_env_us": training * us,
+        "share_base_law": base_law / wrapped, "share_action_checks": (mapped - base_law) / wrapped,
+        "share_other_wrappers": (wrapped - parametrized) / wrapped, "share_bare": bare / wrapped,
+        "load": _load(),
+    }
+
+
+def time_training(n_envs: int, train_steps: int) -> dict[str, float]:
+    """Part 2 (module docstring): PPO policy steps per second with ``n_envs`` envs."""
+    from fbmpc_gym.training.trainer import TrainConfig, train
+
+    with tempfile.TemporaryDirectory() as tmp:
+        config = TrainConfig(algo="ppo", state_variant="force", timesteps=train_steps,
+                             n_envs=n_envs, out_dir=tmp, progress_bar=False)
+        result = train(config)
+    return {"n_envs": n_envs, "policy_steps": result.timesteps, "wall_s": result.wall_time_s,
+            "policy_steps_per_s": result.timesteps / result.wall_time_s, "load": _load()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=3000, help="env steps of part 1 (< 5000)")
+    parser.add_argument("--train-steps", type=int, default=2000, help="PPO policy steps of part 2")
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--n-envs", default="1,2")
+    parser.add_argument("--variant", default="force")
+    parser.add_argument("--skip-training", action="store_true")
+    parser.add_argument("--out", default=None, help="write the figures as JSON")
+    args = parser.parse_args()
+    print(f"{platform.node()}, {os.cpu_count()} cores, load at start {_load()}")
+    steps_rows = []
+    for r in range(args.repeat):
+        row = time_env_step(args.steps, args.variant)
+        steps_rows.append(row)
+        print(f"[{r}] env step, us: bare {row['bare_us']:.1f}, base law {row['base_law_us']:.1f}, "
+              f"action map {row['action_map_us']:.1f}, parametrized {row['parametrized_us']:.1f}, "
+              f"wrapped {row['wrapped_us']:.1f}, training env {row['training_env_us']:.1f}; shares of "
+              f"the wrapped step: base law {row['share_base_law']:.0%}, action checks "
+              f"{row['share_action_checks']:.0%}, other wrappers {row['share_other_wrappers']:.0%}, "
+              f"bare env {row['share_bare']:.0%} (load {row['load']})")
+    train_rows = []
+    if not args.skip_training:
+        for r in range(args.repeat):
+            for n in (int(x) for x in args.n_envs.split(",")):
+                row = time_training(n, args.train_steps)
+                train_rows.append(row)
+                print(f"[{r}] PPO, {n} env(s): {row['policy_steps_per_s']:.0f} policy steps/s "
+                      f"({row['policy_steps']} in {row['wall_s']:.1f} s, load {row['load']})")
+        by_n: dict[int, list[float]] = {}
+        for row in train_rows:
+            by_n.setdefault(row["n_envs"], []).append(row["policy_steps_per_s"])
+        if 1 in by_n and 2 in by_n:
+            print(f"2 envs / 1 env: {max(by_n[2]) / max(by_n[1]):.2f}x (best of {args.repeat} each)")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps({"env_step": steps_rows, "training": train_rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
