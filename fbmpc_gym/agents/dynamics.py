@@ -7,19 +7,19 @@ predicted normal contact force, and the model's own extra cost residual.
 
 Symbols (n = number of joints):
 
-===========  ==========  =========  ===============================================================
-symbol       shape       unit       meaning
-===========  ==========  =========  ===============================================================
-q, dq        (n,)        rad, rad/s joint positions and velocities
-tau          (n,)        N·m        joint torque acting on the robot
-w            (n,)        N·m        unfiltered torque command (torque-feedback control)
-lam          ()          N          normal contact force on the tool along world +z
-x            (nx,)       mixed      state: (q, dq), (q, dq, tau) or (q, dq, lam)
-u            (n,)        N·m        control: tau, w or tau
-dt           ()          s          OCP node duration
-alpha        ()          -          low-pass discrete pole exp(-2π·f_c·dt)
-K, B         ()          N/m, N·s/m soft-contact stiffness and damping of the MPC's model
-===========  ==========  =========  ===============================================================
+===========  ==========  ==========  ===============================================================
+symbol       shape       unit        meaning
+===========  ==========  ==========  ===============================================================
+q, dq        (n,)        rad, rad/s  joint positions and velocities
+tau          (n,)        N·m         joint torque acting on the robot
+w            (n,)        N·m         unfiltered torque command (torque-feedback control)
+lam          ()          N           normal contact force on the tool along world +z
+x            (nx,)       mixed       state: (q, dq), (q, dq, tau) or (q, dq, lam)
+u            (n,)        N·m         control: tau, w or tau
+dt           ()          s           OCP node duration
+alpha        ()          -           low-pass discrete pole exp(-2π·f_c·dt)
+K, B         ()          N/m, N·s/m  soft-contact stiffness and damping of the MPC's model
+===========  ==========  ==========  ===============================================================
 
 Integration is semi-implicit Euler on (q, dq) (paper Eq. 8, 14, 24): dq⁺ = dq + dt·ddq,
 q⁺ = q + dt·dq⁺; the torque filter uses its exact zero-order-hold form (Eq. 13) and the force

@@ -4,13 +4,13 @@ All three are one :class:`MPCAgent` over one OCP and one solver (paper Fig. 1); 
 only in their dynamics model (state, control, dynamics, extra cost term, see
 :mod:`fbmpc_gym.agents.dynamics`), their weights and their command rule:
 
-=====================  ==============  =========  ============================================
-agent                  state           control    torque sent
-=====================  ==============  =========  ============================================
-:class:`ClassicalMPC`   (q, dq)        tau        u₀*
-:class:`TorqueFeedbackMPC` (q, dq, τ̂)  w          τ̂ + ε(τ₁* − τ̂), ε = control period / Δt
-:class:`ForceFeedbackMPC`  (q, dq, λ̂)  tau        u₀*
-=====================  ==============  =========  ============================================
+==========================  ==============  =========  ============================================
+agent                       state           control    torque sent
+==========================  ==============  =========  ============================================
+:class:`ClassicalMPC`       (q, dq)         tau        u₀*
+:class:`TorqueFeedbackMPC`  (q, dq, τ̂)      w          τ̂ + ε(τ₁* − τ̂), ε = control period / Δt
+:class:`ForceFeedbackMPC`   (q, dq, λ̂)      tau        u₀*
+==========================  ==============  =========  ============================================
 
 An agent satisfies stable-baselines3's ``PolicyPredictor`` protocol: ``predict(observation,
 state, episode_start, deterministic)`` takes one observation dict or a batch of them (arrays

@@ -12,18 +12,18 @@ force-feedback) differ only in the :class:`StageModel` they plug in; the solver
 
 Symbols (the solver module's table has the derivative symbols):
 
-=========  ==================  ==========================================================
-symbol     dimension           meaning
-=========  ==================  ==========================================================
-x          nx                  state (Euclidean: the tangent dimension ndx equals nx)
-u          nu                  control
-p          n_params            per-node parameters (references, weights, phase flags)
-f          nx                  discrete dynamics x_{k+1} = f(x_k, u_k, p_k)
-r_k        nr (any)            running residual; the stage cost is 1/2 ||r_k||^2
-r_N        nr_N (any, may be 0) terminal residual; the terminal cost is 1/2 ||r_N||^2
-N          --                  horizon: number of running nodes (nodes 0..N)
-P          (N + 1, n_params)   parameters of all nodes; row N feeds the terminal residual
-=========  ==================  ==========================================================
+=========  ====================  ==========================================================
+symbol     dimension             meaning
+=========  ====================  ==========================================================
+x          nx                    state (Euclidean: the tangent dimension ndx equals nx)
+u          nu                    control
+p          n_params              per-node parameters (references, weights, phase flags)
+f          nx                    discrete dynamics x_{k+1} = f(x_k, u_k, p_k)
+r_k        nr (any)              running residual; the stage cost is 1/2 ``||r_k||^2``
+r_N        nr_N (any, may be 0)  terminal residual; the terminal cost is 1/2 ``||r_N||^2``
+N          --                    horizon: number of running nodes (nodes 0..N)
+P          (N + 1, n_params)     parameters of all nodes; row N feeds the terminal residual
+=========  ====================  ==========================================================
 
 Weights and the time step Δt are inside the residuals (a running cost c·Δt·||w ⊙ e||^2 / 2 is
 the residual sqrt(c·Δt)·w ⊙ e).

@@ -4,12 +4,12 @@ back as a policy with the agents' ``predict`` API. Training lives in
 
 Files of a run directory (written by :func:`fbmpc_gym.training.train`):
 
-================== ==========================================================================
-``model.zip``      the SB3 model at the end of training
-``vecnormalize.json`` its VecNormalize statistics (observation and return mean/variance), plain
-                   JSON written and read by :class:`ObservationNormalizer` (no pickle)
-``config.yaml``    training configuration, hyperparameters, budget, seed, wall time, versions
-================== ==========================================================================
+=====================  ==========================================================================
+``model.zip``          the SB3 model at the end of training
+``vecnormalize.json``  its VecNormalize statistics (observation and return mean/variance), plain
+                       JSON written and read by :class:`ObservationNormalizer` (no pickle)
+``config.yaml``        training configuration, hyperparameters, budget, seed, wall time, versions
+=====================  ==========================================================================
 
 Loading (:func:`load_policy`, ``fbmpc study --controllers sac:DIR``): :class:`SB3Policy`
 reads the three files, rebuilds the same action map, decimation and observation transform

@@ -7,22 +7,22 @@ algorithms at random states.
 
 Symbols (n = number of joints, all revolute):
 
-=========  ===========  ========  ============================================================
-symbol     shape        unit      meaning
-=========  ===========  ========  ============================================================
-q          (n,)         rad       joint positions
-dq         (n,)         rad/s     joint velocities
-ddq        (n,)         rad/s²    joint accelerations
-tau        (n,)         N·m       joint torques
-M          (n, n)       kg·m²     joint-space inertia matrix
-h          (n,)         N·m       Coriolis, centrifugal and gravity torques, + damping·dq
-p          (3,)         m         frame position, world
-R          (3, 3)       -         frame orientation, world
-J          (6, n)       m, -      frame Jacobian, world-aligned, rows (linear; angular)
-v, w       (3,)         m/s,rad/s frame linear / angular velocity, world-aligned
-a          (3,)         m/s²      frame classical linear acceleration J·ddq + dJ·dq, world
-f          (3,)         N         force applied to the robot at the frame origin, world
-=========  ===========  ========  ============================================================
+=========  ===========  ==========  ============================================================
+symbol     shape        unit        meaning
+=========  ===========  ==========  ============================================================
+q          (n,)         rad         joint positions
+dq         (n,)         rad/s       joint velocities
+ddq        (n,)         rad/s²      joint accelerations
+tau        (n,)         N·m         joint torques
+M          (n, n)       kg·m²       joint-space inertia matrix
+h          (n,)         N·m         Coriolis, centrifugal and gravity torques, + damping·dq
+p          (3,)         m           frame position, world
+R          (3, 3)       -           frame orientation, world
+J          (6, n)       m, -        frame Jacobian, world-aligned, rows (linear; angular)
+v, w       (3,)         m/s, rad/s  frame linear / angular velocity, world-aligned
+a          (3,)         m/s²        frame classical linear acceleration J·ddq + dJ·dq, world
+f          (3,)         N           force applied to the robot at the frame origin, world
+=========  ===========  ==========  ============================================================
 
 Spatial vectors are (linear; angular), as in Pinocchio. Joint damping is part of the model
 here (h includes ``damping * dq``), unlike in Pinocchio's ABA/RNEA; the armature (reflected

@@ -12,16 +12,16 @@ The wrappers compose with Gymnasium's (``FlattenObservation``, ``TimeLimit``, SB
 
 Action parametrizations (:class:`ActionMap`)
 --------------------------------------------
-===================== === ==================================================================
-name                  m   τd from the normalized action a
-===================== === ==================================================================
-``torque``            nq  ``g(q̂) + torque_scale · τmax ⊙ a``: a scaled residual over gravity
-                          compensation (N·m); the policy is the whole controller
-``impedance_residual`` 3  the :class:`~fbmpc_gym.agents.baselines.ImpedanceController` with
-                          its position target offset by ``Δp = position_scale · (a0, a1, 0)``
-                          (m, world x-y) and its force feed-forward by
-                          ``Δλ = force_scale · a2`` (N); a = 0 is the plain baseline
-===================== === ==================================================================
+======================  ===  ==================================================================
+name                    m    τd from the normalized action a
+======================  ===  ==================================================================
+``torque``              nq   ``g(q̂) + torque_scale · τmax ⊙ a``: a scaled residual over gravity
+                             compensation (N·m); the policy is the whole controller
+``impedance_residual``  3    the :class:`~fbmpc_gym.agents.baselines.ImpedanceController` with
+                             its position target offset by ``Δp = position_scale · (a0, a1, 0)``
+                             (m, world x-y) and its force feed-forward by
+                             ``Δλ = force_scale · a2`` (N); a = 0 is the plain baseline
+======================  ===  ==================================================================
 
 **Default: ``impedance_residual``** (the returns that chose it: ``docs/tuning.md``, "The
 learned baselines' action parametrization"). ``torque`` must first learn to reach and push on
