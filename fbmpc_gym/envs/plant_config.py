@@ -9,7 +9,7 @@ Symbols (per joint unless stated; nq active joints; one *cycle* is one 0.5 ms si
 symbol     shape     unit           meaning
 =========  ========  =============  ============================================================
 q, dq      (nq,)     rad, rad/s     simulated joint positions and velocities
-q̂, dq̂     (nq,)     rad, rad/s     measured: q(t − δs) + νq, dq(t − δs) + νdq          (30)
+q̂, dq̂      (nq,)     rad, rad/s     measured: q(t − δs) + νq, dq(t − δs) + νdq          (30)
 τd         (nq,)     N·m            desired torque, the env's action, applied δo later
 τm         (nq,)     N·m            motor torque output by the low-level controller      (33)
 τ̂          (nq,)     N·m            joint torque actually applied, also the measured torque:
@@ -383,10 +383,12 @@ def plant_parameters() -> list[PlantParameter]:
 
 def parameter_table() -> str:
     """The plant parameters as a Markdown table (parameter, its value in each preset,
-    description): the README's table, generated."""
+    description): the environment page's table, generated. A ``|`` in a description is
+    escaped, so that it stays in its cell."""
     header = " | ".join(f'`"{key}"`' for key in PRESETS)
     lines = [f"| Parameter | {header} | Description |", "|---|" + "---|" * len(PRESETS) + "---|"]
     for parameter in plant_parameters():
         values = " | ".join(f"`{v!r}`" for v in parameter.preset_values.values())
-        lines.append(f"| `{parameter.name}` | {values} | {parameter.field.metadata['doc']} |")
+        doc = parameter.field.metadata["doc"].replace("|", "\\|")
+        lines.append(f"| `{parameter.name}` | {values} | {doc} |")
     return "\n".join(lines)
