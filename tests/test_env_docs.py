@@ -1,7 +1,7 @@
 """The plant parameters are documented from one source: the config dataclasses.
 
-The README's parameter table is :func:`parameter_table` (rewrite it with
-``python tests/test_env_docs.py --write``); the env's Arguments table, its signature and its
+The parameter table of the environment page (``docs/environment.md``) is
+:func:`parameter_table` (rewrite it with ``python tests/test_env_docs.py --write``); the env's Arguments table, its signature and its
 keyword arguments are generated from the same fields, and the C struct of the plant loop
 carries each parameter it reads under that same name.
 """
@@ -25,22 +25,22 @@ from fbmpc_gym.envs import (
 )
 from fbmpc_gym.envs.plant_config import PLANT_PARAMETERS, PRESETS, parameter_table
 
-README = pathlib.Path(__file__).parent.parent / "README.md"
+ENV_PAGE = pathlib.Path(__file__).parent.parent / "docs" / "environment.md"
 BEGIN, END = "<!-- plant-parameters: begin -->\n", "\n<!-- plant-parameters: end -->"
 
 
-def _readme_table() -> str:
-    text = README.read_text()
+def _page_table() -> str:
+    text = ENV_PAGE.read_text()
     return text[text.index(BEGIN) + len(BEGIN) : text.index(END)]
 
 
-def test_readme_table_is_the_generated_one() -> None:
-    assert _readme_table() == parameter_table(), (
-        "README plant table out of date: run python tests/test_env_docs.py --write")
+def test_docs_table_is_the_generated_one() -> None:
+    assert _page_table() == parameter_table(), (
+        "docs/environment.md plant table out of date: run python tests/test_env_docs.py --write")
 
 
-def test_readme_table_lists_every_field_with_both_presets() -> None:
-    rows = [line for line in _readme_table().splitlines()[2:]]
+def test_docs_table_lists_every_field_with_both_presets() -> None:
+    rows = [line for line in _page_table().splitlines()[2:]]
     names = [re.match(r"\| `(\w+)` \|", row).group(1) for row in rows]
     fields = [f.name for cls in (SensingConfig, ActuationConfig, TorqueControlConfig)
               for f in dataclasses.fields(cls)]
@@ -115,9 +115,9 @@ def test_configs_describe_their_fields() -> None:
 
 if __name__ == "__main__":
     if "--write" in sys.argv:
-        text = README.read_text()
+        text = ENV_PAGE.read_text()
         start, stop = text.index(BEGIN) + len(BEGIN), text.index(END)
-        README.write_text(text[:start] + parameter_table() + text[stop:])
-        print(f"rewrote the plant table of {README}")
+        ENV_PAGE.write_text(text[:start] + parameter_table() + text[stop:])
+        print(f"rewrote the plant table of {ENV_PAGE}")
     else:
         print(__doc__)
