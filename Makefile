@@ -1,4 +1,5 @@
-# Quick start: `make demo` and `make test`. Both create .venv on first use.
+# Quick start: `make demo` and `make test`. Both create .venv on first use; `make docs` builds
+# the documentation site.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -6,7 +7,7 @@ PIP := $(PY) -m pip
 # A CPU wheel of torch 2.13.0 is available here; a bare `torch` would pull a multi-GB CUDA build.
 TORCH := torch==2.13.0
 
-.PHONY: demo test bench venv clean distributed ray-two-nodes
+.PHONY: demo test docs bench venv clean distributed ray-two-nodes
 
 $(VENV)/.created:
 	$(PYTHON) -m venv $(VENV)
@@ -19,9 +20,10 @@ $(VENV)/.installed: $(VENV)/.created pyproject.toml setup.py fbmpc_gym/envs/_ste
 	$(PIP) install --quiet -e .
 	touch $@
 
+# The docs extra too: the suite builds the documentation site (tests/test_docs.py).
 $(VENV)/.installed-test: $(VENV)/.installed
 	$(PIP) install --quiet $(TORCH)
-	$(PIP) install --quiet -e ".[test]" $(TORCH)  # rl_zoo3 and SB3 keep the CPU torch
+	$(PIP) install --quiet -e ".[test,docs]" $(TORCH)  # rl_zoo3 and SB3 keep the CPU torch
 	touch $@
 
 venv: $(VENV)/.installed
@@ -45,6 +47,11 @@ demo: $(VENV)/.installed
 
 test: $(VENV)/.installed-test
 	$(PY) -m pytest -q
+
+# The documentation site (Sphinx, furo, MyST Markdown) into docs/_build/html, warnings as
+# errors. The API reference imports every module, so it needs the test install (SB3, Ray).
+docs: $(VENV)/.installed-test
+	$(PY) -m sphinx -b html -W --keep-going -q -j auto docs docs/_build/html
 
 # Benchmark oracle: Crocoddyl + mim_solvers in their own venv, never a runtime
 # dependency. crocoddyl 3.2.1 is built against pin 4.0.0 and breaks with the pin 4.1 of .venv.
@@ -76,4 +83,4 @@ bench: $(VENV)/.installed
 endif
 
 clean:
-	rm -rf $(VENV) build *.egg-info fbmpc_gym/envs/_step*.so fbmpc_gym/agents/_presolve*.so
+	rm -rf $(VENV) build *.egg-info docs/_build fbmpc_gym/envs/_step*.so fbmpc_gym/agents/_presolve*.so
