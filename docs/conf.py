@@ -28,10 +28,9 @@ source_suffix = {".md": "markdown"}
 root_doc = "index"
 exclude_patterns = ["_build", "_ext"]
 
-# MyST: `[text](page.md#a-heading)` links resolve to headings down to level 4, and
-# `$...$` stays plain text (the pages write their formulas in Unicode).
+# MyST: `[text](page.md#a-heading)` links resolve to headings down to level 4 (the pages
+# write their formulas in Unicode, so no math extension).
 myst_heading_anchors = 4
-myst_enable_extensions = ["colon_fence"]
 
 # The API reference: each object once, on the page of the module that defines it (the
 # packages re-export names; the re-exports are not documented twice).
