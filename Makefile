@@ -7,7 +7,7 @@ PIP := $(PY) -m pip
 # A CPU wheel of torch 2.13.0 is available here; a bare `torch` would pull a multi-GB CUDA build.
 TORCH := torch==2.13.0
 
-.PHONY: demo test docs bench venv clean distributed ray-two-nodes
+.PHONY: demo test test-all docs bench venv clean distributed ray-two-nodes
 
 $(VENV)/.created:
 	$(PYTHON) -m venv $(VENV)
@@ -47,6 +47,11 @@ demo: $(VENV)/.installed
 
 test: $(VENV)/.installed-test
 	$(PY) -m pytest -q
+
+# The default suite and the slow tier (@pytest.mark.slow: full grids, every Ray and Ctrl-C
+# variant, many-episode comparisons).
+test-all: $(VENV)/.installed-test
+	$(PY) -m pytest -q -m "slow or not slow"
 
 # The documentation site (Sphinx, furo, MyST Markdown) into docs/_build/html, warnings as
 # errors. The API reference imports every module, so it needs the test install (SB3, Ray).

@@ -208,6 +208,7 @@ _INTERRUPTED_STUDY = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_ctrl_c_cancels_the_tasks_keeps_the_store_and_a_rerun_resumes(tmp_path, ray_session):
     out, marker = tmp_path / "study", tmp_path / "marker"
     marker.mkdir()
@@ -263,6 +264,7 @@ def test_warm_up_lock_makes_builders_take_turns(tmp_path):
     assert acquired >= released
 
 
+@pytest.mark.slow
 def test_an_experiment_on_ray_equals_it_on_the_pool(tmp_path, ray_session, capsys):
     from fbmpc_gym.evaluation.experiments import Experiment, Grid, Variant, run_experiment
 

@@ -123,6 +123,7 @@ def test_ppo_resumed_from_a_checkpoint_equals_the_uninterrupted_run(tmp_path, ti
     assert len(progress) == len((a / "progress.csv").read_text().splitlines())
 
 
+@pytest.mark.slow
 def test_sac_resumed_with_its_replay_buffer_equals_the_uninterrupted_run(tmp_path):
     hyperparams = tmp_path / "sac.yaml"
     hyperparams.write_text(TINY_SAC)

@@ -89,6 +89,7 @@ def test_two_seeds_on_the_pool_record_a_failure_and_a_rerun_trains_only_it(tmp_p
     assert _policy_weights(seed_dir(out, 0)) != _policy_weights(seed_dir(out, 1))
 
 
+@pytest.mark.slow
 def test_two_seeds_on_a_local_ray_runtime(tmp_path, tiny_yaml, monkeypatch):
     ray = pytest.importorskip("ray")
     # a cluster named by RAY_ADDRESS must not be joined: the runtime is a new, local one
@@ -108,6 +109,7 @@ def test_two_seeds_on_a_local_ray_runtime(tmp_path, tiny_yaml, monkeypatch):
     assert (again.n_new, again.n_skipped) == (0, 2) and "cpus" not in again.backend_info
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_every_seed_keeps_the_finished_one_and_a_rerun_resumes(tmp_path, tiny_yaml,
                                                                             capsys, ctrl_c):
     out = tmp_path / "seeds"

@@ -131,6 +131,7 @@ def test_two_trial_sweep_on_the_pool_resumes_and_marks_a_cut_off_trial(pool_swee
     assert states[2] == ("FAIL", "interrupted: the sweep stopped before the trial ended")
 
 
+@pytest.mark.slow
 def test_a_sweep_on_a_local_ray_runtime_equals_it_on_the_pool(tmp_path, pool_sweep, monkeypatch):
     pytest.importorskip("ray")
     import ray  # noqa: PLC0415
@@ -174,6 +175,7 @@ def test_the_package_ppo_space_holds_the_shipped_values():
         assert d.contains(_get(section, d.path)), d.path
 
 
+@pytest.mark.slow
 def test_ctrl_c_leaves_the_journal_consistent_and_a_rerun_resumes(tmp_path, tiny_ppo_text, capsys,
                                                                   ctrl_c):
     from optuna.storages.journal import JournalFileBackend, JournalStorage  # noqa: PLC0415
