@@ -98,6 +98,7 @@ def test_rl_zoo3_and_fbmpc_train_build_the_same_model_from_the_shipped_file(algo
         theirs.get_env().close()
 
 
+@pytest.mark.slow  # a fresh interpreter imports torch and trains: the model test above stays
 def test_rl_zoo3_trains_on_the_shipped_ppo_file(tmp_path):
     """``python -m rl_zoo3.train`` on the file as it is; -n and two -params only keep it short
     (100-step rollouts, a few hundred steps)."""
