@@ -39,13 +39,14 @@ import argparse
 import dataclasses
 import json
 import time
+from typing import Sequence
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 
 import fbmpc_gym
-from fbmpc_gym.envs.scene import ContactParams, add_compliant_tip, set_foam_stiffness
+from fbmpc_gym.envs.scene import TIP_SLIDE_JOINT, ContactParams, add_compliant_tip, set_foam_stiffness
 from fbmpc_gym.evaluation.registry import resolve_controller
 from fbmpc_gym.robots.iiwa import TIP_RADIUS_M
 
@@ -53,7 +54,7 @@ PUSH_N = 50.0
 CARRIAGE_KG = 1.0
 TOOL_KG = 0.28
 SERVO_N_PER_M = 1e5
-SPEEDS = (0.3, 0.36, 0.42, 0.5, 0.6, 0.7, 0.8, 1.0, 1.2)
+SPEEDS = (0.3, 0.36, 0.42, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.4, 1.6)
 """Sliding speeds of the tip rig, m/s (0.42 m/s: the 6 rad/s circle of radius 0.07 m)."""
 
 
@@ -88,34 +89,78 @@ def tip_rig(params: ContactParams, *, timestep: float = 0.0005, integrator: str 
     return model
 
 
-def slide(model: mujoco.MjModel, speed: float) -> dict[str, float]:
-    """Slide the rig at ``speed`` (m/s; ramped up over 0.3 s from t = 0.3 s) for 1.8 s: the
-    normal force (N) and native penetration (mm) over the last 0.9 s."""
+def _contact_forces(model: mujoco.MjModel, data: mujoco.MjData, wrench: np.ndarray) -> tuple[float, float]:
+    """Normal and tangential contact force of the ball on the table, N (contact frame)."""
+    normal = tangential = 0.0
+    for c in range(data.ncon):
+        mujoco.mj_contactForce(model, data, c, wrench)
+        normal += wrench[0]
+        tangential += float(np.hypot(wrench[1], wrench[2]))
+    return normal, tangential
+
+
+def slide(model: mujoco.MjModel, speed: float, push: float = PUSH_N) -> dict[str, float]:
+    """Slide the rig at ``speed`` (m/s; ramped up over 0.3 s from t = 0.3 s) for 1.8 s under
+    ``push`` (N): over the last 0.9 s, the normal force (N), native penetration (mm), foam
+    compression (mm) and tangential over normal force."""
     data = mujoco.MjData(model)
     z = model.jnt_dofadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "z")]
+    foam = model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, TIP_SLIDE_JOINT)]
     weight = float(np.sum(model.body_mass)) * 9.81
     n = int(round(1.8 / model.opt.timestep))
     start = int(round(0.9 / model.opt.timestep))
-    forces, depths, wrench = [], [], np.zeros(6)
+    forces, tangential, depths, foams, wrench = [], [], [], [], np.zeros(6)
     for i in range(n):
         tau = max(0.0, i * model.opt.timestep - 0.3)
         data.ctrl[:] = [speed * (tau**2 / 0.6 if tau < 0.3 else tau - 0.15), 0.0]
-        data.qfrc_applied[z] = weight - PUSH_N
+        data.qfrc_applied[z] = weight - push
         mujoco.mj_step(model, data)
         if i >= start:
-            total = 0.0
-            for c in range(data.ncon):
-                mujoco.mj_contactForce(model, data, c, wrench)
-                total += wrench[0]
-            forces.append(total)
+            fn, ft = _contact_forces(model, data, wrench)
+            forces.append(fn)
+            tangential.append(ft)
             depths.append(max([-data.contact[c].dist for c in range(data.ncon)] or [0.0]))
+            foams.append(abs(data.qpos[foam]))  # the rig's slide axis points up: + is compression
     forces = np.array(forces)
     return {"force_std_n": float(np.std(forces)), "zero_force_pct": float(100 * np.mean(forces <= 1e-3)),
-            "native_penetration_mm": float(1000 * np.mean(depths))}
+            "min_force_n": float(np.min(forces)), "mean_force_n": float(np.mean(forces)),
+            "native_penetration_mm": float(1000 * np.mean(depths)),
+            "foam_compression_mm": float(1000 * np.mean(foams)),
+            "friction": float(np.sum(tangential) / max(np.sum(forces), 1e-12))}
+
+
+def static_stiffness(model: mujoco.MjModel) -> dict[str, float]:
+    """The tip's static stiffness, N/m: the push over the native penetration plus the foam's
+    compression at 50 N (``K``), and the slope between 20 and 50 N (``K_slope``)."""
+    low, high = slide(model, 0.0, 20.0), slide(model, 0.0, PUSH_N)
+    depth = {k: (r["native_penetration_mm"] + r["foam_compression_mm"]) / 1000 for k, r in (("low", low), ("high", high))}
+    return {"K": high["mean_force_n"] / depth["high"],
+            "K_slope": (high["mean_force_n"] - low["mean_force_n"]) / (depth["high"] - depth["low"])}
+
+
+def feedthrough(model: mujoco.MjModel, base: float = 30.0, step: float = 20.0) -> dict[str, float]:
+    """A ``step`` (N) more push on the carriage after 0.9 s at ``base`` (N): the share of the
+    normal force's change after 20 ms (40 steps) that has arrived after 1 and 2 steps, %."""
+    data = mujoco.MjData(model)
+    z = model.jnt_dofadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "z")]
+    weight = float(np.sum(model.body_mass)) * 9.81
+    wrench = np.zeros(6)
+    data.ctrl[:] = 0.0
+    data.qfrc_applied[z] = weight - base
+    for _ in range(int(round(0.9 / model.opt.timestep))):
+        mujoco.mj_step(model, data)
+    f0 = _contact_forces(model, data, wrench)[0]
+    data.qfrc_applied[z] = weight - base - step
+    changes = []
+    for _ in range(40):
+        mujoco.mj_step(model, data)
+        changes.append(_contact_forces(model, data, wrench)[0] - f0)
+    return {"first_step_pct": 100 * changes[0] / changes[-1], "second_step_pct": 100 * changes[1] / changes[-1],
+            "after_20ms_n": changes[-1]}
 
 
 TIP_VARIANTS = {
-    "default": ({}, {}),
+    "v0 (default)": ({}, {}),
     "native_impedance=0.5": ({"native_impedance": 0.5}, {}),
     "friction=0.3": ({"friction": 0.3}, {}),
     "friction=0.1": ({"friction": 0.1}, {}),
@@ -124,22 +169,38 @@ TIP_VARIANTS = {
     "impratio=1": ({}, {"impratio": 1.0}),
     "pyramidal": ({}, {"cone": "pyramidal"}),
     "noslip_iterations=10": ({}, {"noslip": 10}),
+    # v1's candidates: the stiffness formula corrected, then the native impedance d
+    **{f"exact, native_impedance={d}": ({"exact_native_stiffness": True, "native_impedance": d}, {})
+       for d in (0.95, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2)},
 }
 
 
-def run_tip() -> list[dict]:
+def run_tip(variants: Sequence[str] | None = None) -> list[dict]:
+    """The rig's rows: per variant the static stiffness, the native penetration at rest and
+    its lift at 0.1 m/s, the sliding friction at 0.05 m/s and 30 N, the feedthrough of a push
+    step, the normal-force std at each of :data:`SPEEDS` and the first speed that hops."""
     rows = []
-    for label, (contact, option) in TIP_VARIANTS.items():
+    for label in variants or TIP_VARIANTS:
+        contact, option = TIP_VARIANTS[label]
         params = ContactParams(**contact)
         model = tip_rig(params, **option)
         rest, slow = slide(model, 0.0), slide(model, 0.1)
-        stds = {v: round(slide(model, v)["force_std_n"], 2) for v in SPEEDS}
+        runs = {v: slide(model, v) for v in SPEEDS}
+        stds = {v: round(r["force_std_n"], 2) for v, r in runs.items()}
         hop = next((v for v, s in stds.items() if s > 5.0), None)
+        lost = next((v for v, r in runs.items() if r["zero_force_pct"] > 0.0), None)
         timeconst, _ = params.native_solref()
-        rows.append({"variant": label, "rest_mm": round(rest["native_penetration_mm"], 3),
+        stiffness = static_stiffness(model)
+        rows.append({"variant": label, "K_n_per_m": round(stiffness["K"]),
+                     "K_slope_n_per_m": round(stiffness["K_slope"]),
+                     "rest_mm": round(rest["native_penetration_mm"], 3),
                      "lift_at_0.1_mm": round(rest["native_penetration_mm"] - slow["native_penetration_mm"], 3),
                      "2_timeconst_mu_v_mm": round(2000 * timeconst * params.friction * 0.1, 3),
-                     "first_hop_m_per_s": hop, "force_std_n": stds})
+                     "friction": round(slide(model, 0.05, 30.0)["friction"], 3),
+                     **{k: round(v, 2) for k, v in feedthrough(model).items()},
+                     "first_hop_m_per_s": hop, "first_zero_force_m_per_s": lost,
+                     "min_force_n": {v: round(r["min_force_n"], 1) for v, r in runs.items()},
+                     "force_std_n": stds})
         print(json.dumps(rows[-1]), flush=True)
     return rows
 
@@ -243,10 +304,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("what", choices=("tip", "env", "observer", "stiffness", "experiments"))
     parser.add_argument("--out", default="results/contact_lift", help="experiments: output directory")
+    parser.add_argument("--variants", default=None,
+                        help="tip: semicolon-separated labels of TIP_VARIANTS (default all)")
     args = parser.parse_args()
     start = time.perf_counter()
     if args.what == "tip":
-        run_tip()
+        run_tip(None if args.variants is None else [v.strip() for v in args.variants.split(";")])
     elif args.what == "env":
         for controller, speed, impedance in ENV_GRID:
             print(json.dumps(run_env(controller, speed, impedance)), flush=True)

@@ -18,7 +18,6 @@ TESTS = REPO / "tests"
 os.environ["PYTHONPATH"] = os.pathsep.join([str(TESTS)] + [p for p in [os.environ.get("PYTHONPATH")] if p])
 
 TINY_PPO = """\
-fbmpc_gym/IiwaPolishing-v0:
   n_timesteps: 64
   policy: MlpPolicy
   normalize: {norm_obs: true, norm_reward: true, gamma: 0.98}
@@ -30,8 +29,11 @@ fbmpc_gym/IiwaPolishing-v0:
 
 @pytest.fixture(scope="session")
 def tiny_ppo_text():
-    """A PPO hyperparameter section that trains in seconds: 32-step rollouts, a 16x16 net."""
-    return TINY_PPO
+    """A PPO hyperparameter section that trains in seconds: 32-step rollouts, a 16x16 net
+    (the section of the default env id)."""
+    from fbmpc_gym import ENV_ID  # noqa: PLC0415
+
+    return f"{ENV_ID}:\n" + TINY_PPO
 
 
 @pytest.fixture()

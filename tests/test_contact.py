@@ -2,23 +2,32 @@
 
 from __future__ import annotations
 
+import pathlib
+import sys
+
 import mujoco
 import numpy as np
 import pytest
 
 from contact_probe import Probe
 from fbmpc_gym.envs.plant import tip_contact_force
-from fbmpc_gym.envs.scene import ContactParams, build_scene
+from fbmpc_gym.envs.scene import TIP_VERSIONS, ContactParams, build_scene
 from fbmpc_gym.robots.iiwa import load_iiwa
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+import contact_lift  # noqa: E402  (the tip rig)
 
 CONTACTS = ["viscoelastic", "mujoco_soft"]
 
 
-@pytest.mark.parametrize("contact", CONTACTS)
-@pytest.mark.parametrize("tilt_deg", [0.0, 6.0])
-def test_static_stiffness(contact: str, tilt_deg: float) -> None:
-    """Penetration under a known push: K within ±10 % of 1e4 N/m (absolute and slope)."""
-    probe = Probe(contact, tilt_deg)
+V1 = ContactParams(**TIP_VERSIONS[1])
+"""The env v1's compliant tip."""
+
+
+def _stiffness(contact: str, tilt_deg: float, params: ContactParams | None = None) -> tuple[float, float]:
+    """The static stiffness (N/m) at 50 N and its slope between 20 and 50 N (asserting that
+    the push is the normal force)."""
+    probe = Probe(contact, tilt_deg, params)
     forces, depths = [], []
     for push in (20.0, 50.0):
         probe.push = push
@@ -31,9 +40,26 @@ def test_static_stiffness(contact: str, tilt_deg: float) -> None:
         forces.append(np.mean(f))
         depths.append(np.mean(x))
         assert forces[-1] == pytest.approx(push, rel=0.02)  # the push is the normal force
-        assert forces[-1] / depths[-1] == pytest.approx(1e4, rel=0.10)
-    slope = (forces[1] - forces[0]) / (depths[1] - depths[0])
+    return forces[1] / depths[1], (forces[1] - forces[0]) / (depths[1] - depths[0])
+
+
+@pytest.mark.parametrize("contact", CONTACTS)
+@pytest.mark.parametrize("tilt_deg", [0.0, 6.0])
+def test_static_stiffness(contact: str, tilt_deg: float) -> None:
+    """Penetration under a known push: K within ±10 % of 1e4 N/m (absolute and slope)."""
+    absolute, slope = _stiffness(contact, tilt_deg)
+    assert absolute == pytest.approx(1e4, rel=0.10)
     assert slope == pytest.approx(1e4, rel=0.10)
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 6.0])
+def test_v1_tip_has_the_stated_stiffness_and_v0_the_d2_short_one(tilt_deg: float) -> None:
+    """v1 sizes the foam from the native contact's actual stiffness: K = 1e4 N/m within 2 %
+    (measured 1.0017e4 / 1.0066e4 at 0° / 6°); v0's formula, d² off, leaves 9.50e3-9.55e3."""
+    absolute, slope = _stiffness("viscoelastic", tilt_deg, V1)
+    assert absolute == pytest.approx(1e4, rel=0.02) and slope == pytest.approx(1e4, rel=0.02)
+    absolute, slope = _stiffness("viscoelastic", tilt_deg)
+    assert 9.4e3 < absolute < 9.6e3 and 9.4e3 < slope < 9.6e3
 
 
 def _drag(probe: Probe) -> tuple[np.ndarray, np.ndarray]:
@@ -90,7 +116,7 @@ def test_default_contact_has_force_dynamics() -> None:
 
 
 LOW_LIFT = ContactParams(native_impedance=0.5)
-"""The compliant tip with the native contact that lifts less while sliding."""
+"""The compliant tip with the native contact that lifts less while sliding (v0's stiffness)."""
 
 
 def _slide(params: ContactParams | None, speed: float) -> tuple[np.ndarray, np.ndarray]:
@@ -195,7 +221,7 @@ def test_compliant_tip_keeps_tool_inertia() -> None:
     "kwargs, word",
     [({"stiffness": -1.0}, "stiffness"), ({"friction": 3.0}, "friction"),
      ({"native_timeconst": 0.001}, "native_timeconst"), ({"soft_impedance": 1.0}, "soft_impedance"),
-     ({"native_impedance": 0.95}, r"native_impedance must be None or a number in \[0\.2, 0\.95\)"),
+     ({"native_impedance": 0.96}, r"native_impedance must be None or a number in \[0\.2, 0\.95\]"),
      ({"native_impedance": 0.1}, "native_impedance"),
      ({"native_impedance": 0.5, "native_timeconst": 0.004}, r"native time constant of 0\.001265 s")],
 )
@@ -233,3 +259,88 @@ def test_a_table_stiffer_than_the_tip_can_simulate_is_refused_by_name() -> None:
         _, _, terminated, _, info = env.step(np.zeros(env.action_space.shape))
         assert not terminated and info["contact_force_normal"] == 0.0
     env.close()
+
+
+def test_v1_tip_keeps_friction_and_force_dynamics_on_the_arm() -> None:
+    """v1: sliding friction 0.50 ± 0.01 (5 cm/s, 30 N), and of a torque step's 20 ms force
+    change under 1 % in the first and the second step (v0: 0.0 % and 0.7 %; v1 0.0 % and
+    1.0 %)."""
+    tangential, normal = _drag(Probe("viscoelastic", 0.0, V1))
+    assert np.sum(tangential) / np.sum(normal) == pytest.approx(0.5, abs=0.01)
+    for params in (None, V1):
+        first, second, after_20ms = _torque_step_response("viscoelastic", params)
+        assert after_20ms > 3.0
+        assert abs(first) < 0.01 * after_20ms and abs(second) < 0.01 * after_20ms
+
+
+def test_v1_tip_stays_on_at_the_fast_circles_speed_on_the_arm() -> None:
+    """On the arm at 0.42 m/s and 50 N, v1's ball stays on the table (lowest force 18.6 N,
+    measured); v0's hops (tested above)."""
+    forces, _ = _slide(V1, 0.42)
+    assert np.min(forces) > 5.0
+
+
+@pytest.fixture(scope="module")
+def rigs() -> dict[str, mujoco.MjModel]:
+    """The tip rig (benchmarks/contact_lift.py: no arm, a carriage pushed down with 50 N and
+    dragged at a set speed) with v0's and v1's tip."""
+    return {"v0": contact_lift.tip_rig(ContactParams()), "v1": contact_lift.tip_rig(V1)}
+
+
+def test_rig_lift_v1_lifts_five_times_less_than_v0(rigs) -> None:
+    """The rig at 0.1 m/s: v0's native contact settles 0.731 mm higher than at rest, v1's
+    0.145 mm (measured; about 2·timeconst·μ·v: 0.80 and 0.21 mm); both rest 2.749 mm deep."""
+    lifts = {}
+    for name, model in rigs.items():
+        rest = contact_lift.slide(model, 0.0)["native_penetration_mm"]
+        assert rest == pytest.approx(2.749, abs=0.01)
+        lifts[name] = rest - contact_lift.slide(model, 0.1)["native_penetration_mm"]
+    assert lifts["v0"] == pytest.approx(0.731, rel=0.05)
+    assert lifts["v1"] == pytest.approx(0.145, rel=0.10)
+
+
+@pytest.mark.parametrize("version, stays, hops", [("v0", 0.3, 0.36), ("v1", 1.3, 1.4)])
+def test_rig_hop_onset(rigs, version: str, stays: float, hops: float) -> None:
+    """The rig at 50 N: v0's ball slides on at 0.3 m/s and hops at 0.36 m/s (force std > 5 N,
+    zero-force samples); v1's slides on at 1.0 and 1.3 m/s (constant 50 N) and hops at 1.4."""
+    for speed in (stays, 1.0) if version == "v1" else (stays,):
+        run = contact_lift.slide(rigs[version], speed)
+        assert run["force_std_n"] < 0.5 and run["zero_force_pct"] == 0.0, speed
+    run = contact_lift.slide(rigs[version], hops)
+    assert run["force_std_n"] > 5.0 and run["zero_force_pct"] > 0.0
+
+
+def test_rig_static_stiffness_friction_and_feedthrough(rigs) -> None:
+    """The rig without the arm: K 9.51e3 (v0) and 1.002e4 N/m (v1) at 50 N; friction 0.500
+    at 5 cm/s and 30 N; a 20 N push step reaches the force by 0 % in the first step and by
+    1.0 % (v0) and 1.5 % (v1) in the second."""
+    stiffness = {k: contact_lift.static_stiffness(m)["K"] for k, m in rigs.items()}
+    assert stiffness["v0"] == pytest.approx(9.51e3, rel=0.005)
+    assert stiffness["v1"] == pytest.approx(1e4, rel=0.02)
+    for model in rigs.values():
+        assert contact_lift.slide(model, 0.05, 30.0)["friction"] == pytest.approx(0.5, abs=0.01)
+        step = contact_lift.feedthrough(model)
+        assert abs(step["first_step_pct"]) < 0.5 and step["second_step_pct"] < 2.0
+
+
+def test_the_env_versions_build_their_tips() -> None:
+    """-v1 builds v1's tip (native impedance 0.3, the exact foam sizing); -v0 the first one;
+    contact_native_impedance overrides the version's (0.95 gives v0's native contact) and
+    mujoco_soft takes none of it."""
+    import gymnasium as gym
+
+    import fbmpc_gym
+
+    def params(env_id: str, **kwargs) -> ContactParams:
+        env = gym.make(env_id, **kwargs)
+        out = env.unwrapped.scene.params
+        env.close()
+        return out
+
+    assert params(fbmpc_gym.ENV_ID) == V1 and params(fbmpc_gym.GENERIC_ENV_ID) == V1
+    assert params(fbmpc_gym.ENV_ID_V0) == ContactParams() == params(fbmpc_gym.GENERIC_ENV_ID_V0)
+    other = params(fbmpc_gym.ENV_ID, contact_native_impedance=0.95)
+    assert other.native_solref() == ContactParams().native_solref() and other.exact_native_stiffness
+    assert params(fbmpc_gym.ENV_ID, contact="mujoco_soft") == ContactParams()
+    with pytest.raises(ValueError, match=r"version must be one of \(0, 1\), got 2"):
+        gym.make(fbmpc_gym.ENV_ID_V0, version=2)

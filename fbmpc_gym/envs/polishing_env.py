@@ -31,6 +31,7 @@ from fbmpc_gym.envs.disturbances import ARM_BODIES, TOOL_BODIES, Push, push_tabl
 from fbmpc_gym.envs.rendering import HumanViewer, offscreen_renderer, viewer_unavailable_reason
 from fbmpc_gym.envs.scene import (
     CONTACT_MODELS,
+    TIP_VERSIONS,
     ContactParams,
     build_scene,
     set_table_tilt,
@@ -50,9 +51,12 @@ from fbmpc_gym.robots import (
 )
 from fbmpc_gym.validation import check_choice, check_int, check_pair, check_real, dataclass_from_fields
 
-__all__ = ["IiwaPolishingEnv", "PolishingEnv", "STATE_VARIANTS"]
+__all__ = ["ENV_VERSIONS", "IiwaPolishingEnv", "PolishingEnv", "STATE_VARIANTS"]
 
 STATE_VARIANTS: tuple[str, ...] = ("classical", "torque", "force")
+ENV_VERSIONS: tuple[int, ...] = tuple(TIP_VERSIONS)
+"""The env versions (``version=``; registered as ``fbmpc_gym/Polishing-v<N>`` and
+``fbmpc_gym/IiwaPolishing-v<N>``)."""
 MAX_TILT_DEG = 15.0
 """Largest table tilt magnitude, deg."""
 DEFAULT_TILT_RANGE = (-6.0, 6.0)
@@ -85,8 +89,9 @@ class GroundTruth(NamedTuple):
 class PolishingEnv(gym.Env):
     r"""
     ## Description
-    Registered as ``fbmpc_gym/Polishing-v0`` (any arm, ``robot=``) and ``fbmpc_gym/IiwaPolishing-v0``
-    (the same env; the iiwa by default). Below, the iiwa's numbers; another arm brings its own
+    Registered as ``fbmpc_gym/Polishing-v1`` (any arm, ``robot=``) and ``fbmpc_gym/IiwaPolishing-v1``
+    (the same env; the iiwa by default), and as ``-v0`` of both (``version=0``, see Version
+    History). Below, the iiwa's numbers; another arm brings its own
     joints, torque limits, start pose and table point (:mod:`fbmpc_gym.robots`).
 
     A KUKA LBR iiwa 14 R820 (MuJoCo, 6 torque-controlled joints by default, A7 locked at 0)
@@ -182,7 +187,8 @@ class PolishingEnv(gym.Env):
     | `contact_friction`       | float       | `0.5`            |       |           | sliding friction coefficient μ |
     | `contact_stiffness_jump_depth` | float, None | `None`     |       |           | foam compression past which the tip's stiffness jumps, m, in (0, 0.04); viscoelastic contact only (paper VII-A3: the foam bottoms out on the plastic mount); None: off |
     | `contact_stiffness_jump_factor` | float  | `10.0`           |       |           | factor of the foam stiffness past that depth, >= 1 |
-    | `contact_native_impedance` | float, None | `None`         |       |           | impedance d of the compliant tip's native ball-table contact, in [0.2, 0.95), its time constant scaled to keep the static stiffness; viscoelastic contact only. 0.5 stops the tip hopping on the 6 rad/s circle (a sliding MuJoCo contact lifts by about 2·timeconst·μ·v); None: d = 0.95, time constant 8 ms |
+    | `contact_native_impedance` | float, None | `None`         |       |           | impedance d of the compliant tip's native ball-table contact, in [0.2, 0.95], its time constant scaled to keep the static stiffness; viscoelastic contact only (a sliding MuJoCo contact lifts by about 2·timeconst·μ·v, and the ball hops once that reaches its static penetration); None: the version's, v1 0.3 (2.14 ms), v0 0.95 (8 ms) |
+    | `version`                | int         | `1`              |       |           | the env version, one of 0, 1 (the registered ids set it; see Version History) |
     | `robot`                  | str         | `"iiwa14"`       |       |           | the arm, a key of :data:`fbmpc_gym.robots.ROBOTS` (`"iiwa14"`, `"panda"`, `"ur3"`, `"ur5"`, `"ur10"`, `"xarm7"`, `"z1"` or a user's): torque limits, q0, table point, per-joint noise and offset range (scaled by :func:`~fbmpc_gym.robots.torque_scale`) come from it |
     | `robot_variant`          | str, None   | `None`           |       |           | iiwa only: inertial variant of :func:`~fbmpc_gym.robots.iiwa.load_iiwa` (`"drake"` or `"reference"`); None: `"drake"` |
     | `locked_joints`          | tuple, None | `None`           |       |           | iiwa only: joints locked at 0; None: `("A7",)`; `()` gives 7 joints |
@@ -221,6 +227,11 @@ PLANT_PARAMETER_ROWS
     before ``time``); positions are at ``time``.
 
     ## Version History
+    * v1: the compliant tip's foam spring is sized from the native contact's actual static
+      stiffness, so that K is 1e4 N/m (v0: 9.5e3), and its native contact has impedance 0.3
+      (time constant 2.14 ms): a sliding ball no longer hops off the table below 1.3 m/s at
+      50 N (v0: from 0.36 m/s, below the 6 rad/s circle's 0.42 m/s). Friction (0.50) and the
+      force dynamics are unchanged (:data:`~fbmpc_gym.envs.scene.TIP_VERSIONS`).
     * v0: initial version.
     """
 
@@ -255,6 +266,7 @@ PLANT_PARAMETER_ROWS
         width: int = 640,
         height: int = 480,
         camera_name: str = "side",
+        version: int = ENV_VERSIONS[-1],
         **plant_parameters: Any,
     ) -> None:
         check_choice("state_variant", state_variant, STATE_VARIANTS)
@@ -271,13 +283,19 @@ PLANT_PARAMETER_ROWS
         check_bool("terminate_on_velocity_limit", terminate_on_velocity_limit)
         check_int("width", width, 1)
         check_int("height", height, 1)
+        if isinstance(version, bool):
+            raise ValueError(f"version must be one of {ENV_VERSIONS}, got {version!r}")
+        check_choice("version", version, ENV_VERSIONS)
         self._tilt_range = _parse_tilt("tilt_deg", tilt_deg)
+        # The version's tip, then the arguments given (the native impedance when not None).
+        fields = dict(TIP_VERSIONS[version]) if contact == "viscoelastic" else {}
+        if contact_native_impedance is not None:
+            fields["native_impedance"] = contact_native_impedance
         try:
             params = ContactParams(
                 stiffness=contact_stiffness, damping=contact_damping, friction=contact_friction,
                 stiffness_jump_depth=contact_stiffness_jump_depth,
-                stiffness_jump_factor=contact_stiffness_jump_factor,
-                native_impedance=contact_native_impedance,
+                stiffness_jump_factor=contact_stiffness_jump_factor, **fields,
             )
         except (TypeError, ValueError) as err:
             # ContactParams messages start with the field name: prefix it as the argument name.
@@ -299,6 +317,8 @@ PLANT_PARAMETER_ROWS
         self.torque_limits = self.robot.torque_limits
         """Joint torque limits, N·m, shape (nq,)."""
         self.contact = contact
+        self.version = int(version)
+        """The env version (0 or 1, see Version History)."""
         self.sensing_config: SensingConfig = configs.sensing
         """The sensing model of the plant (Eq. 30, 32)."""
         self.actuation_config: ActuationConfig = configs.actuation

@@ -39,7 +39,7 @@ for robustness studies.
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Any, Literal
 
 import mujoco
 import numpy as np
@@ -51,6 +51,7 @@ __all__ = [
     "CONTACT_MODELS",
     "ContactParams",
     "Scene",
+    "TIP_VERSIONS",
     "build_scene",
     "set_table_tilt",
 ]
@@ -64,6 +65,15 @@ _NATIVE_IMPEDANCE = 0.95
 """Default constant impedance d of the native ball-table contact (viscoelastic model)."""
 TABLE_HALF_SIZE_M = (0.35, 0.35, 0.02)
 """Half sizes of the table box (m); its top face is the tilted table plane."""
+TIP_VERSIONS: dict[int, dict[str, Any]] = {
+    0: {},
+    1: {"native_impedance": 0.3, "exact_native_stiffness": True},
+}
+"""The viscoelastic tip of each env version (``PolishingEnv(version=...)``, the ``-v0`` and
+``-v1`` ids): the :class:`ContactParams` fields the version sets, the others at their
+defaults. v1: the foam spring sized from the native contact's actual stiffness, so that K is
+``stiffness``, and the native contact at impedance 0.3, which lifts less while the ball
+slides and keeps it on the table well past the task's speeds (``docs/contact.md``, v1)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,7 +94,8 @@ class ContactParams:
     (``docs/contact.md``)."""
     native_impedance: float | None = None
     """Constant impedance d of the native ball-table contact (viscoelastic model), in
-    [0.2, 0.95); None: 0.95 with the time constant ``native_timeconst`` (the default plant).
+    [0.2, 0.95]; None: 0.95 with the time constant ``native_timeconst`` (env v0's tip; 0.95
+    gives the same contact; :data:`TIP_VERSIONS` has v1's).
     A number d sets ``solimp`` = (d, d, 0.001) and the time constant
     ``native_timeconst·sqrt(0.05 / (1 − d))``, which keeps the native contact's static
     stiffness (about 1/(timeconst²·(1 − d)·invweight)) and so the foam spring and K as they
@@ -93,6 +104,11 @@ class ContactParams:
     that reaches its static native penetration: with the default (μ = 0.5) below the speed of
     the 6 rad/s circle, so the tip hops there; d = 0.5 (2.53 ms) lifts less per speed and
     stays on (``docs/contact.md``)."""
+    exact_native_stiffness: bool = False
+    """How the foam spring is sized (viscoelastic model): True takes the native contact's
+    static stiffness as it is, 1/(timeconst²·(1 − d)·invweight), so that foam and native
+    contact in series give ``stiffness``; False (env v0) takes d⁻² times that, which leaves
+    the series stiffness about 5 % below ``stiffness`` (``docs/contact.md``)."""
     soft_impedance: float = 0.9
     """Constant impedance d of the ``mujoco_soft`` contact (``solimp`` = (d, d, 0.001))."""
     stiffness_jump_depth: float | None = None
@@ -119,9 +135,11 @@ class ContactParams:
                              f"{self.stiffness_jump_factor!r}")
         if self.native_impedance is not None and not (
                 isinstance(self.native_impedance, (int, float, np.floating, np.integer))
-                and 0.2 <= self.native_impedance < 0.95):
-            raise ValueError("native_impedance must be None or a number in [0.2, 0.95), got "
+                and 0.2 <= self.native_impedance <= _NATIVE_IMPEDANCE):
+            raise ValueError("native_impedance must be None or a number in [0.2, 0.95], got "
                              f"{self.native_impedance!r}")
+        if not isinstance(self.exact_native_stiffness, (bool, np.bool_)):
+            raise TypeError(f"exact_native_stiffness must be a bool, got {self.exact_native_stiffness!r}")
         if not 0.0 < self.soft_impedance < 1.0:
             raise ValueError(f"soft_impedance must lie in (0, 1), got {self.soft_impedance!r}")
         if self.native_timeconst < 0.002:
@@ -138,7 +156,7 @@ class ContactParams:
 
     def native_solref(self) -> tuple[float, float]:
         """The native ball-table contact's (time constant s, impedance d) (viscoelastic model)."""
-        if self.native_impedance is None:
+        if self.native_impedance is None or self.native_impedance == _NATIVE_IMPEDANCE:
             return self.native_timeconst, _NATIVE_IMPEDANCE
         d = float(self.native_impedance)
         return self.native_timeconst * float(np.sqrt((1.0 - _NATIVE_IMPEDANCE) / (1.0 - d))), d
@@ -214,14 +232,17 @@ def set_table_tilt(scene: Scene, theta_rad: float) -> None:
     scene.model.body_quat[scene.table_body] = _tilt_quat(float(theta_rad))
 
 
-# Static stiffness of the native ball-table contact (N/m), in series with the slide spring:
-# k/((1 − d)·invweight) with k = 1/(d²·timeconst²) for solref = (timeconst, 1) and constant
-# d = 0.95 (solimp (0.95, 0.95, 0.001)). Used to raise the slide stiffness so that the series
-# stiffness is K; tests/test_contact.py checks the result (the native contact's measured
-# static stiffness is d² times this, 1/(timeconst²·(1 − d)·invweight): docs/contact.md).
+# Static stiffness of the native ball-table contact (N/m), in series with the slide spring.
+# For solref = (timeconst, 1) and a constant impedance d (solimp (d, d, 0.001)) MuJoCo's
+# reference acceleration is −k·d·r with k = 1/(d²·timeconst²), and the static force on the
+# ball is d·k·r/((1 − d)·invweight): the stiffness 1/(timeconst²·(1 − d)·invweight)
+# (exact_native_stiffness). Env v0 took k/((1 − d)·invweight), d⁻² times too stiff, so its
+# foam spring came out too soft (tests/test_contact.py checks both; docs/contact.md).
 # Always evaluated at native_timeconst and d = 0.95: native_impedance keeps that stiffness.
 def _native_ball_stiffness(params: ContactParams, ball_invweight: float) -> float:
     d = _NATIVE_IMPEDANCE
+    if params.exact_native_stiffness:
+        return 1.0 / (params.native_timeconst**2 * (1.0 - d) * ball_invweight)
     k = 1.0 / (d**2 * params.native_timeconst**2)
     return k / ((1.0 - d) * ball_invweight)
 

@@ -661,11 +661,11 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     Experiment(
         name="stiffness", paper_ref="Sec. V, VII-A3",
         description="The force-feedback MPC's model K ∈ {1e2, 3e2, 1e3, 3e3, 1e4} N/m against "
-                    "the plant's K ∈ {3e3, 1e4, 1.5e4} N/m (the stiffest the viscoelastic tip simulates: 1.59e4), on the simulation study's task.",
+                    "the plant's K ∈ {3e3, 1e4, 1.4e4} N/m (the stiffest the viscoelastic tip simulates: 1.46e4 on v1, 1.59e4 on v0), on the simulation study's task.",
         controllers=("force",), layout="heatmap",
         grid=Grid(seeds=(0, 1), variants=sweep({
             "agent.contact_stiffness": [1e2, 3e2, 1e3, 3e3, 1e4],
-            "plant.contact_stiffness": [3e3, 1e4, 1.5e4]})),
+            "plant.contact_stiffness": [3e3, 1e4, 1.4e4]})),
         metrics=("force_mae_n", "position_mae_mm", "stable_pct"),
         hardware_note="the paper reports no numbers, only that under-estimating K is safe",
         quick=Grid(seeds=(0,), max_steps=2000, variants=sweep({

@@ -45,7 +45,7 @@ def test_horizon_and_stiffness_grids_are_the_issues():
     stiffness = EXPERIMENTS["stiffness"].grid.variants
     assert len(stiffness) == 15
     assert {v.agent["contact_stiffness"] for v in stiffness} == {1e2, 3e2, 1e3, 3e3, 1e4}
-    assert {v.plant["contact_stiffness"] for v in stiffness} == {3e3, 1e4, 1.5e4}
+    assert {v.plant["contact_stiffness"] for v in stiffness} == {3e3, 1e4, 1.4e4}
 
 
 def test_sweep_is_the_cartesian_product_with_labels():

@@ -17,6 +17,7 @@ from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 
 from fbmpc_gym.agents.rl import algo_class  # noqa: E402
 from fbmpc_gym.agents.wrappers import WrapperConfig  # noqa: E402
+from fbmpc_gym import ENV_ID  # noqa: E402
 from fbmpc_gym.cli import main  # noqa: E402
 from fbmpc_gym.training.callbacks import StudyEvalCallback  # noqa: E402
 from fbmpc_gym.training.checkpoints import (  # noqa: E402
@@ -28,8 +29,7 @@ from fbmpc_gym.training.trainer import TrainConfig, run_state, train  # noqa: E4
 # stops in the middle of one
 SHORT_EPISODES = WrapperConfig(decimation=50)
 
-TINY_SAC = """\
-fbmpc_gym/IiwaPolishing-v0:
+TINY_SAC = f"{ENV_ID}:\n" + """\
   n_timesteps: 200
   policy: MlpPolicy
   normalize: {norm_obs: true, norm_reward: true}

@@ -1,9 +1,9 @@
 # SAC on the polishing env, in the rl-baselines3-zoo layout: one section per env id, read as it
 # is by `fbmpc train --algo sac` and by
-#   python -m rl_zoo3.train --algo sac --env fbmpc_gym/IiwaPolishing-v0 --gym-packages fbmpc_gym \
+#   python -m rl_zoo3.train --algo sac --env fbmpc_gym/IiwaPolishing-v1 --gym-packages fbmpc_gym \
 #       -conf fbmpc_gym/training/hyperparams/sac.yaml
 # One policy step = `decimation` env steps of 2 ms; 500 policy steps per 10 s episode at 50 Hz.
-fbmpc_gym/IiwaPolishing-v0:
+fbmpc_gym/IiwaPolishing-v1: &polishing
   n_timesteps: 60000
   policy: MlpPolicy
   normalize:            # VecNormalize arguments; its gamma is the algorithm's (the zoo's rule)
@@ -28,3 +28,8 @@ fbmpc_gym/IiwaPolishing-v0:
   ent_coef: auto
   policy_kwargs:
     net_arch: [64, 64]
+
+# The same section for the other ids of the env (any arm, and the first version).
+fbmpc_gym/Polishing-v1: *polishing
+fbmpc_gym/IiwaPolishing-v0: *polishing
+fbmpc_gym/Polishing-v0: *polishing
