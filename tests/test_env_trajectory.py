@@ -46,9 +46,9 @@ CASES: dict[str, tuple[dict, int, dict | None, int, int]] = {
 }
 
 
-def _rollout(name: str, actions: np.ndarray | None = None):
+def _rollout(name: str, actions: np.ndarray | None = None, env_id: str = ENV_ID):
     kwargs, seed, options, n1, n2 = CASES[name]
-    env = gym.make(ENV_ID, **kwargs).unwrapped  # unwrapped: the checker wrapper copies nothing
+    env = gym.make(env_id, **kwargs).unwrapped  # unwrapped: the checker wrapper copies nothing
     policy = DownPusher(env, seed)
     obs_list, info_list, rewards, flags, acts = [], [], [], [], []
     obs, info = env.reset(seed=seed, options=options)
