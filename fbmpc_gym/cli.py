@@ -34,6 +34,7 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
+from fbmpc_gym import ENV_ID, ENV_IDS
 from fbmpc_gym.envs import CONTACT_MODELS, PRESETS, STATE_VARIANTS
 from fbmpc_gym.envs.polishing_env import MAX_TILT_DEG
 from fbmpc_gym.validation import check_choice, check_tilt
@@ -46,6 +47,13 @@ def _csv(text: str) -> tuple[str, ...]:
 
 
 _PRESET_HELP = f"env preset: one of {', '.join(PRESETS)} (default %(default)s)"
+_ENV_ID_HELP = (f"the env's Gymnasium id, one of {', '.join(ENV_IDS)} (default %(default)s; "
+                "-v0: the first version, whose tip hops off the table above 0.36 m/s)")
+
+
+def _add_env_id(parser: argparse.ArgumentParser) -> None:
+    """--env-id: the env version the runs use."""
+    parser.add_argument("--env-id", default=ENV_ID, choices=ENV_IDS, help=_ENV_ID_HELP)
 
 
 def _controller_forms() -> str:
@@ -155,6 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     study.add_argument("--seeds", default="10",
                        help="a count N (seeds 0..N-1) or a comma-separated list like 0,3,7; default 10")
     study.add_argument("--preset", default="paper", help=_PRESET_HELP)
+    _add_env_id(study)
     study.add_argument("--contact", default=None, choices=CONTACT_MODELS,
                        help="the env's contact model (default: the env's, viscoelastic); no MPC "
                             "works on mujoco_soft (README, Contact model)")
@@ -182,6 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
     episode.add_argument("--seed", type=int, default=0, help="env.reset seed (default 0)")
     episode.add_argument("--pid", default="on", help="low-level torque PID: on (default) or off")
     episode.add_argument("--preset", default="paper", help=_PRESET_HELP)
+    _add_env_id(episode)
     episode.add_argument("--contact", default=None, choices=CONTACT_MODELS,
                          help="the env's contact model (default: the env's, viscoelastic)")
     episode.add_argument("--allow-pickle", action="store_true", help=_ALLOW_PICKLE_HELP)
@@ -206,6 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
                             help="output directory, resumable (default results/experiments/NAME[-quick])")
     experiment.add_argument("--workers", type=int, default=1,
                             help="processes (default 1 = in-process)")
+    _add_env_id(experiment)
     _add_backend_arguments(experiment)
     experiment.add_argument("--allow-pickle", action="store_true", help=_ALLOW_PICKLE_HELP)
     experiment.add_argument("--retry-failed", action="store_true", help="run again the runs saved as failed")
@@ -241,6 +252,7 @@ def _study(args: argparse.Namespace) -> int:
         seeds=StudyConfig.parse_seeds(args.seeds),
         preset=args.preset,
         contact=args.contact,
+        env_id=args.env_id,
         workers=args.workers,
         max_steps=args.max_steps,
         smoothing_window=args.smoothing,
@@ -257,7 +269,7 @@ def _study(args: argparse.Namespace) -> int:
         f"--{k} {v}" for k, v in (("robots", None if args.robots == "iiwa14" else args.robots),
                                   ("controllers", args.controllers), ("pid", args.pid),
                                   ("tilts", args.tilts), ("seeds", args.seeds), ("preset", args.preset),
-                                  ("contact", args.contact)) if v is not None
+                                  ("contact", args.contact), ("env-id", args.env_id)) if v is not None
     )
     outcome = run_study(config, progress=not args.no_progress, title=command)
     print(outcome.table.to_markdown())
@@ -313,7 +325,7 @@ def _episode(args: argparse.Namespace) -> int:
         import dataclasses  # noqa: PLC0415
 
         env = make_study_env(dataclasses.replace(spec, env_kwargs=tuple(extra.items())), pid,
-                             args.preset, render_mode="rgb_array", contact=args.contact)
+                             args.preset, args.env_id, render_mode="rgb_array", contact=args.contact)
         policy = spec.build(env)
         try:
             result = record_video(env, policy, args.video, seed=args.seed, options=options,
@@ -329,12 +341,12 @@ def _episode(args: argparse.Namespace) -> int:
                           "messages above)")
         written = [args.video]
     else:
-        env = make_study_env(spec, pid, args.preset, contact=args.contact)
+        env = make_study_env(spec, pid, args.preset, args.env_id, contact=args.contact)
         policy = spec.build(env)
         result = run_episode(env, policy, seed=args.seed, options=options, max_steps=args.max_steps,
                              metrics_config=metrics_config)
         out = Path(args.out)
-        written = [str(result.save(out, key.stem, extra=key.as_dict()))]
+        written = [str(result.save(out, key.stem, extra={**key.as_dict(), "env_id": args.env_id}))]
         written += [str(p) for p in save_run_figures(result, out, key.stem, key.label())]
     env.close()
     m = result.metrics
@@ -371,7 +383,7 @@ def _experiment(args: argparse.Namespace) -> int:
     outcome = run_experiment(experiment, out, quick=args.quick, workers=args.workers,
                              progress=not args.no_progress, retry_failed=args.retry_failed,
                              backend=args.backend, address=args.address,
-                             max_retries=args.max_retries)
+                             max_retries=args.max_retries, env_id=args.env_id)
     print(outcome.table.to_markdown())
     study = outcome.study
     print(f"new runs: {study.n_new}, skipped (already saved): {study.n_skipped}, failed: "
@@ -426,6 +438,7 @@ def _add_train_parser(sub: Any) -> None:
                             "--seeds the directory of the seed_<s>/ runs")
     train.add_argument("--pid", default="on", help="low-level torque PID: on (default) or off")
     train.add_argument("--preset", default="paper", help=_PRESET_HELP)
+    _add_env_id(train)
     train.add_argument("--hyperparams", default=None, help="yaml of hyperparameters (default: the package's)")
     train.add_argument("--action", default=None,
                        help="action parametrization: impedance_residual or torque (default: the yaml's)")
@@ -477,7 +490,7 @@ def _train(args: argparse.Namespace) -> int:
         seed=args.seed or 0, n_envs=args.n_envs, out_dir=args.out, torque_pid=args.pid == "on",
         preset=args.preset, hyperparams_file=args.hyperparams, tensorboard=args.tensorboard,
         progress_bar=not args.no_progress, n_threads=args.threads,
-        checkpoint_freq=args.checkpoint_freq or None,
+        checkpoint_freq=args.checkpoint_freq or None, env_id=args.env_id,
     )
     _, wrapper, _ = resolve_settings(config)
     changes = {k: v for k, v in (("action", args.action), ("decimation", args.decimation)) if v is not None}

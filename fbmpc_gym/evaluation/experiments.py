@@ -34,6 +34,7 @@ import os
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
+from fbmpc_gym import ENV_ID
 from fbmpc_gym.envs.polishing_env import CONTROL_DT, MAX_TILT_DEG, PolishingEnv
 from fbmpc_gym.envs.task import PolishingTask
 from fbmpc_gym.evaluation import experiment_tables
@@ -503,7 +504,7 @@ class ExperimentOutcome:
 def run_experiment(experiment: Experiment, out_dir: str | os.PathLike, *, quick: bool = False,
                    workers: int = 1, progress: bool = True, retry_failed: bool = False,
                    backend: str = "pool", address: str | None = None,
-                   max_retries: int = 2) -> ExperimentOutcome:
+                   max_retries: int = 2, env_id: str = ENV_ID) -> ExperimentOutcome:
     """Run (or resume) ``experiment`` in ``out_dir``, then write its table and figures.
 
     Files: the study's (``runs/``, ``runs.csv``, ``table.*`` in the simulation study's
@@ -513,7 +514,8 @@ def run_experiment(experiment: Experiment, out_dir: str | os.PathLike, *, quick:
 
     :param quick: run the reduced grid.
     :param workers: processes (1 = in this process), or the local Ray runtime's CPUs.
-    :param backend: ``"pool"`` or ``"ray"``; ``address`` and ``max_retries`` as in
+    :param backend: ``"pool"`` or ``"ray"``; ``address``, ``max_retries`` and ``env_id``
+        (the env the runs use, default the latest version's) as in
         :class:`~fbmpc_gym.evaluation.studies.StudyConfig`.
     :raises ValueError: if the env lacks what the experiment needs (naming it), a controller
         or option is unknown, or ``out_dir`` holds another definition of the experiment.
@@ -529,7 +531,7 @@ def run_experiment(experiment: Experiment, out_dir: str | os.PathLike, *, quick:
     config = StudyConfig(
         out_dir=str(out), controllers=tuple(specs), pid=grid.pid, tilts=grid.tilts, seeds=grid.seeds,
         workers=workers, max_steps=grid.max_steps, retry_failed=retry_failed,
-        backend=backend, address=address, max_retries=max_retries,
+        backend=backend, address=address, max_retries=max_retries, env_id=env_id,
     )
     definition = {"experiment": experiment.to_dict(), "quick": quick}
     saved = out / "experiment_definition.json"
@@ -540,7 +542,8 @@ def run_experiment(experiment: Experiment, out_dir: str | os.PathLike, *, quick:
                              f"{previous.get('experiment', {}).get('name')!r} (or of its other grid): "
                              "use another --out")
     write_json(saved, definition)
-    title = f"fbmpc experiment {experiment.name}{' --quick' if quick else ''} ({experiment.paper_ref})"
+    title = (f"fbmpc experiment {experiment.name}{' --quick' if quick else ''} "
+             f"({experiment.paper_ref}, {env_id})")
     study = run_study(config, specs={n: s for n, (s, _, _) in specs.items()}, progress=progress,
                       title=title)
     runs = {name: (controller, variant) for name, (_, controller, variant) in specs.items()}

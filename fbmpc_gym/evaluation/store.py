@@ -25,6 +25,7 @@ __all__ = [
     "RECORD_KEYS",
     "DEFAULT_ROBOT",
     "record_robot",
+    "record_env_id",
     "RunKey",
     "write_json",
     "read_records",
@@ -42,6 +43,14 @@ dimension: those studies ran the iiwa)."""
 def record_robot(record: Mapping[str, Any]) -> str:
     """The robot of a run record: its ``robot`` entry, :data:`DEFAULT_ROBOT` without one."""
     return str(record.get("robot") or DEFAULT_ROBOT)
+
+
+def record_env_id(record: Mapping[str, Any]) -> str | None:
+    """The Gymnasium id of the env a run record ran on: its ``env_id`` entry, else its
+    study's (the fingerprint has held it from the start), None for a record with neither
+    (e.g. an ``fbmpc episode`` run saved before the entry existed)."""
+    env_id = record.get("env_id") or (record.get("study") or {}).get("env_id")
+    return None if env_id is None else str(env_id)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -53,6 +53,7 @@ from fbmpc_gym.evaluation.store import (
     RECORD_KEYS,
     RUNS_DIR,
     RunKey,
+    record_env_id,
     record_robot,
     load_records,
     write_json,
@@ -110,7 +111,8 @@ class StudyConfig:
     smoothing_window: int = 1
     """Causal moving-average length of the metrics, samples (1 = none; see metrics)."""
     env_id: str = ENV_ID
-    """Gymnasium id of the env."""
+    """Gymnasium id of the env (default the latest version's; ``fbmpc_gym.ENV_ID_V0`` runs
+    v0). Part of the fingerprint: a study directory holds the runs of one env id."""
     run_figures: bool = False
     """Also save the three figures of every run (``DIR/figures/runs``); off by default:
     drawing them adds to the time of every run."""
@@ -309,14 +311,14 @@ def _failed_record(key: RunKey, config: StudyConfig, reason: str) -> dict[str, A
         "options": {"tilt_deg": key.tilt_deg}, "n_steps": 0, "final_time_s": 0.0,
         "wall_time_s": 0.0, "cpu_time_s": None, "involuntary_context_switches": None,
         "metrics": None, "policy_failure_count": None, "solver": None,
-        "study": config.fingerprint(),
+        "env_id": config.env_id, "study": config.fingerprint(),
     })
 
 
 def _execute(key: RunKey, spec: ControllerSpec, config: StudyConfig,
              env_factory: EnvFactory) -> dict[str, Any]:
     """Run and save one run; returns its record. Never raises for the run's failures."""
-    extra = {**key.as_dict(), "study": config.fingerprint()}
+    extra = {**key.as_dict(), "env_id": config.env_id, "study": config.fingerprint()}
     try:
         env, policy = _env_and_policy(spec, key.pid, config, env_factory)
     except Exception as exc:  # noqa: BLE001
@@ -419,9 +421,12 @@ def run_study(
             pending.append(key)
             continue
         if record.get("study") != config.fingerprint():
+            saved_env = (record.get("study") or {}).get("env_id")
+            hint = (f"; it ran on {saved_env}: pass --env-id {saved_env} (env_id) to resume it"
+                    if saved_env != config.env_id else "")
             raise ValueError(
                 f"out_dir {str(out)!r} holds run {key.stem} of another study "
-                f"({record.get('study')}, this one {config.fingerprint()}): use another --out"
+                f"({record.get('study')}, this one {config.fingerprint()}): use another --out{hint}"
             )
         done[key.stem] = record
     n_skipped = len(done)
@@ -566,7 +571,7 @@ def write_study_outputs(out_dir: str | os.PathLike, table: StudyTable,
     runs_csv = out / "runs.csv"
     with open(runs_csv, "w", newline="") as handle:
         metric_names = (*METRIC_NAMES, *BEHAVIOUR_METRIC_NAMES)
-        fields = [*RECORD_KEYS, "status", "reason", *metric_names,
+        fields = [*RECORD_KEYS, "env_id", "status", "reason", *metric_names,
                   "n_steps", "wall_time_s", "cpu_time_s", "involuntary_context_switches",
                   "policy_failure_count"]
         writer = csv.DictWriter(handle, fieldnames=fields)
@@ -574,6 +579,7 @@ def write_study_outputs(out_dir: str | os.PathLike, table: StudyTable,
         for r in sort_records(records, controllers, robots):
             row = {k: r.get(k) for k in fields}
             row["robot"] = record_robot(r)
+            row["env_id"] = record_env_id(r)
             row.update({k: (r.get("metrics") or {}).get(k) for k in metric_names})
             writer.writerow({k: ("" if v is None else v) for k, v in row.items()})
     files.append(str(runs_csv))

@@ -38,7 +38,7 @@ from fbmpc_gym.evaluation.metrics import (
     METRIC_UNITS,
 )
 from fbmpc_gym.evaluation.paper_values import PAPER_DELTAS, paper_value
-from fbmpc_gym.evaluation.store import DEFAULT_ROBOT, record_robot
+from fbmpc_gym.evaluation.store import DEFAULT_ROBOT, record_env_id, record_robot
 
 __all__ = [
     "MAX_METRICS",
@@ -130,6 +130,8 @@ class StudyTable:
     """Optional heading (e.g. the study command)."""
     skipped_files: tuple[str, ...] = ()
     """Run files found but not aggregated because they are not readable run records."""
+    env_id: str | None = None
+    """Gymnasium id of the env every run ran on (None: records that do not say)."""
 
     @property
     def controllers(self) -> list[str]:
@@ -189,6 +191,8 @@ class StudyTable:
         lines: list[str] = []
         if self.title:
             lines += [f"## {self.title}", ""]
+        if self.env_id is not None:
+            lines += [f"Env: `{self.env_id}`", ""]
         if self.robots and self.robots != [DEFAULT_ROBOT]:
             return self._summary_markdown(lines + self._robots_markdown())
         controllers = self.controllers
@@ -300,6 +304,7 @@ class StudyTable:
         """JSON-ready dict: groups (with every metric's mean/std/max/n), deltas, rows."""
         return json_safe({
             "title": self.title,
+            "env_id": self.env_id,
             "groups": [dataclasses.asdict(g) for g in self.groups],
             "deltas": [dataclasses.asdict(d) for d in self.deltas],
             "skipped_files": list(self.skipped_files),
@@ -330,8 +335,13 @@ def aggregate(records: Iterable[Mapping[str, Any]], title: str = "",
     :param title: heading of the markdown.
     :param skipped_files: run files that could not be read, counted and listed in the summary.
     :return: the aggregate; groups in order of first appearance, PID off before on.
+    :raises ValueError: if the records ran on several env ids (versions must not mix).
     """
     records = list(records)
+    env_ids = sorted({e for e in map(record_env_id, records) if e is not None})
+    if len(env_ids) > 1:
+        raise ValueError(f"the run records come from several envs {env_ids}: a table "
+                         "aggregates the runs of one env id (keep each in its own directory)")
     order: list[tuple[str, str, bool]] = []
     for r in records:
         key = (record_robot(r), str(r["controller"]), bool(r["pid"]))
@@ -384,7 +394,8 @@ def aggregate(records: Iterable[Mapping[str, Any]], title: str = "",
                 controller, name, mean, float(diffs.std()) if diffs.size else None, len(pairs),
                 robot,
             ))
-    return StudyTable(tuple(groups), tuple(deltas), title, tuple(str(f) for f in skipped_files))
+    return StudyTable(tuple(groups), tuple(deltas), title, tuple(str(f) for f in skipped_files),
+                      env_ids[0] if env_ids else None)
 
 
 def sort_records(records: Sequence[Mapping[str, Any]], controllers: Sequence[str],

@@ -156,7 +156,7 @@ class StudyEvalCallback(_base_callback()):  # type: ignore[misc]
             kwargs.update(self.env_kwargs)
         if self.state_variant is not None:
             kwargs["state_variant"] = self.state_variant
-        return gym.make(ENV_ID, **kwargs)
+        return gym.make(config.env_id if config is not None else ENV_ID, **kwargs)
 
     def _policy(self) -> Policy:
         from fbmpc_gym.agents.rl import SB3Policy  # noqa: PLC0415

@@ -320,6 +320,9 @@ class TrainConfig:
     checkpoint_freq: int | None = None
     """Policy steps between checkpoints (:mod:`fbmpc_gym.training.checkpoints`; one more at
     the end); None = none, and a run with a checkpoint in ``out_dir`` is not resumed."""
+    env_id: str = ENV_ID
+    """Gymnasium id of the training env (and of the yaml section read); default the latest
+    version's."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -397,10 +400,11 @@ def _progress_callback() -> Any:
 
 
 def make_training_env(env_kwargs: Mapping[str, Any], wrapper: WrapperConfig,
-                      monitor_file: str | None = None, append: bool = False) -> gym.Env:
-    """One training env: ``gym.make`` → :func:`wrap_env` → ``Monitor`` logging the reward
-    terms → :class:`~fbmpc_gym.training.checkpoints.EpisodeLog` (what a resume replays).
-    Module-level so that ``SubprocVecEnv`` can pickle it (via functools.partial).
+                      monitor_file: str | None = None, append: bool = False,
+                      env_id: str = ENV_ID) -> gym.Env:
+    """One training env: ``gym.make(env_id)`` → :func:`wrap_env` → ``Monitor`` logging the
+    reward terms → :class:`~fbmpc_gym.training.checkpoints.EpisodeLog` (what a resume
+    replays). Module-level so that ``SubprocVecEnv`` can pickle it (via functools.partial).
 
     :param append: append to the monitor file (a resumed run) instead of starting it anew.
     """
@@ -408,7 +412,7 @@ def make_training_env(env_kwargs: Mapping[str, Any], wrapper: WrapperConfig,
 
     from fbmpc_gym.training.checkpoints import EpisodeLog  # noqa: PLC0415
 
-    env = wrap_env(gym.make(ENV_ID, **dict(env_kwargs)), wrapper)
+    env = wrap_env(gym.make(env_id, **dict(env_kwargs)), wrapper)
     return EpisodeLog(Monitor(env, filename=monitor_file, info_keywords=EPISODE_REWARD_KEYS,
                               override_existing=not append))
 
@@ -423,6 +427,7 @@ def make_vec_env(config: TrainConfig, wrapper: WrapperConfig, normalize: Mapping
         functools.partial(
             make_training_env, config.env_kwargs(), wrapper,
             None if monitor_dir is None else os.path.join(monitor_dir, f"monitor_{k}"), append,
+            config.env_id,
         )
         for k in range(config.n_envs)
     ]
@@ -493,7 +498,7 @@ def _write_yaml(path: Path, data: Mapping[str, Any]) -> None:
 
 def resolve_settings(config: TrainConfig) -> tuple[dict[str, Any], WrapperConfig, int]:
     """The yaml section, the effective :class:`WrapperConfig` and the budget of ``config``."""
-    hp = load_hyperparams(config.algo, config.hyperparams_file)
+    hp = load_hyperparams(config.algo, config.hyperparams_file, env_id=config.env_id)
     wrapper = config.wrapper
     if wrapper is None:
         wrapper = WrapperConfig(**dict(hp.get("wrapper") or {}))
@@ -515,7 +520,7 @@ def _record(config: TrainConfig, hp: Mapping[str, Any], wrapper: WrapperConfig, 
     policy = hp.get("policy", "MlpPolicy" if wrapper.observation == "flat" else "MultiInputPolicy")
     return {
         "algo": config.algo,
-        "env_id": ENV_ID,
+        "env_id": config.env_id,
         "env_kwargs": {k: list(v) if isinstance(v, tuple) else v for k, v in config.env_kwargs().items()},
         "state_variant": config.state_variant,
         "seed": config.seed,
