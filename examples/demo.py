@@ -81,8 +81,8 @@ def main(argv: list[str] | None = None) -> int:
             path.unlink(missing_ok=True)
     title = (f"fbmpc study --controllers {','.join(controllers)} --pid on --tilts {TILT_DEG:g} "
              f"--seeds {SEED}, — {args.duration:g} s episodes")
-    print(f"demo: {', '.join(controllers)}, tilt {TILT_DEG:+g}°, seed {SEED}, PID on, "
-          f"{args.duration:g} s each, {config.workers} worker(s) -> {out}", flush=True)
+    print(f"demo: {', '.join(controllers)} on {config.env_id}, tilt {TILT_DEG:+g}°, seed {SEED}, "
+          f"PID on, {args.duration:g} s each, {config.workers} worker(s) -> {out}", flush=True)
     start = time.perf_counter()
     outcome = run_study(config, title=title, progress=sys.stderr.isatty())
     print(outcome.table.to_markdown())
@@ -95,7 +95,12 @@ def main(argv: list[str] | None = None) -> int:
                      f"E_τ {m['torque_mae_nm']:.2f} N·m; chatter {_fmt(m.get('chatter_nm'))} N·m/step, "
                      f"peak dq/dq_max {_fmt(m.get('velocity_ratio_max'))}, "
                      f"converged {_fmt(m.get('converged_pct'), 1)} %, "
-                     f"iterations {_fmt(m.get('mean_iterations'))}")
+                     f"iterations {_fmt(m.get('mean_iterations'))}\n"
+                     f"{'':>14}events: landing overshoot {_fmt(m.get('landing_overshoot_n'))} N, "
+                     f"lift-offs after first touch {m.get('liftoff_samples', '—')} samples "
+                     f"(longest {_fmt(m.get('liftoff_max_ms'), 0)} ms), circle-start error "
+                     f"{_fmt(m.get('circle_start_error_n'))} N, under 5 N after "
+                     f"{_fmt(m.get('circle_settle_s'))} s")
         else:
             line += f" ({record.get('reason')})"
         print(line + f"  [{record['wall_time_s']:.1f} s]")

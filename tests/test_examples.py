@@ -62,5 +62,11 @@ def test_demo_example_writes_table_and_figures(tmp_path):
     for r in ok:
         assert r["metrics"]["n_samples"] == 11  # t = 3.000 ... 3.020 s
         assert all(math.isfinite(r["metrics"][m]) for m in ("position_mae_mm", "force_mae_n"))
+        # the events: the landing, the lift-offs, the circle's start (its first 21 ms here)
+        for m in ("landing_overshoot_n", "liftoff_max_ms", "circle_start_error_n", "circle_settle_s"):
+            assert math.isfinite(r["metrics"][m]), m
+        assert r["metrics"]["liftoff_samples"] >= 0 and r["env_id"] == "fbmpc_gym/IiwaPolishing-v1"
+    assert "events: landing overshoot" in text and "on fbmpc_gym/IiwaPolishing-v1" in text
+    assert "landing overshoot (N), median / max" in text
     for r in records:
         assert r["status"] == "ok" or r["reason"], r

@@ -30,7 +30,7 @@ except ImportError:  # pragma: no cover - Windows
     resource = None  # type: ignore[assignment]
 
 from fbmpc_gym.envs.task import Phase
-from fbmpc_gym.evaluation.metrics import EpisodeMetrics, MetricsConfig, compute_metrics
+from fbmpc_gym.evaluation.metrics import EpisodeMetrics, EventWindows, MetricsConfig, compute_metrics
 
 __all__ = [
     "Policy",
@@ -534,12 +534,16 @@ def run_episode(
     metrics = None
     if status == "ok" and series.n_steps:
         stats = solver_stats or {}
+        # the pushes of this episode (a callable source draws them at reset)
+        events = None if task is None else EventWindows.of(
+            task, getattr(env.unwrapped, "disturbances", ()) or ())
         try:
             metrics = compute_metrics(
                 series.time, series.force_normal, series.force_reference,
                 series.tangential_error, series.desired_torque, series.applied_torque,
                 metrics_config, joint_velocity_ratio=series.joint_velocity_ratio,
                 solver_status=stats.get("status"), solver_iterations=stats.get("iterations"),
+                events=events,
             )
         except ValueError as exc:
             fail(f"metrics could not be computed: {exc}")

@@ -35,6 +35,31 @@ iterations          –         mean SQP iterations per solve over the episode
 The last two exist only for policies that report solver statistics (the MPCs): None
 otherwise, and for records written before these metrics existed.
 
+The *event* metrics look at what the paper's window leaves out: the landing, the start of
+the circle and the pushes. With e = λ_n − λ̄ (N) and the task's times (:class:`EventWindows`):
+
+========================  =======  ==============================================================
+metric                    unit     definition
+========================  =======  ==============================================================
+landing overshoot         N        ``max_k e[k]`` over the force ramp [approach_end, force_ramp_end)
+lift-off samples          –        samples with ``λ_n <= 1e-3 N`` after the first sample in contact
+                                   (the first touch), to the end of the episode
+longest lift-off          ms       the longest run of such consecutive samples, times the sample
+                                   period (0 without lift-off)
+circle-start error        N        ``max_k |e[k]|`` over the circle's first second
+                                   [circle_start, circle_start + 1)
+circle settle time        s        from circle_start to the first sample after which ``|e|`` stays
+                                   under 5 N (0: always under), up to the first push, if any; a
+                                   circle that never settles gives the time to its last sample
+                                   plus one sample period
+push error                N        per push, ``mean_k |e[k]|`` over its window [start, end)
+after-push error          N        per push, the same over the second after it [end, end + 1)
+========================  =======  ==============================================================
+
+They are taken on the signals themselves, never smoothed (a moving average hides a
+lift-off), and are None where their window holds no sample (the push errors are None for a
+run without pushes; a push's entry is None when the episode ended before its window).
+
 Across runs, the study reports mean ± std of E_P, E_λ and E_τ and the maximum of λ_max and
 t_break (the paper's "max over (a, b), θ"); see :mod:`fbmpc_gym.evaluation.tables`.
 
@@ -59,19 +84,23 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
 __all__ = [
     "METRIC_NAMES",
     "BEHAVIOUR_METRIC_NAMES",
+    "EVENT_METRIC_NAMES",
+    "PUSH_METRIC_NAMES",
+    "EventWindows",
     "METRIC_LABELS",
     "METRIC_UNITS",
     "MetricsConfig",
     "EpisodeMetrics",
     "causal_moving_average",
     "compute_metrics",
+    "event_metrics",
 ]
 
 METRIC_NAMES: tuple[str, ...] = (
@@ -92,6 +121,23 @@ BEHAVIOUR_METRIC_NAMES: tuple[str, ...] = (
 )
 """The controller-behaviour metrics (fields of :class:`EpisodeMetrics`, None when unknown)."""
 
+EVENT_METRIC_NAMES: tuple[str, ...] = (
+    "landing_overshoot_n",
+    "liftoff_samples",
+    "liftoff_max_ms",
+    "circle_start_error_n",
+    "circle_settle_s",
+    "push_force_mae_n",
+    "after_push_force_mae_n",
+)
+"""The event metrics (fields of :class:`EpisodeMetrics`, None when their window is empty)."""
+PUSH_METRIC_NAMES: tuple[str, ...] = ("push_force_mae_n", "after_push_force_mae_n")
+"""The event metrics with one value per push (a tuple, in the order of the pushes)."""
+SETTLE_BAND_N = 5.0
+"""The circle has settled once |λ_n − λ̄| stays under this, N."""
+EVENT_WINDOW_S = 1.0
+"""Length of the circle-start window and of the window after a push, s."""
+
 METRIC_LABELS: dict[str, str] = {
     "position_mae_mm": "E_P",
     "force_mae_n": "E_λ",
@@ -102,8 +148,15 @@ METRIC_LABELS: dict[str, str] = {
     "velocity_ratio_max": "peak dq/dq_max",
     "converged_pct": "converged",
     "mean_iterations": "iterations",
+    "landing_overshoot_n": "landing overshoot",
+    "liftoff_samples": "lift-off samples",
+    "liftoff_max_ms": "longest lift-off",
+    "circle_start_error_n": "circle-start error",
+    "circle_settle_s": "circle settle time",
+    "push_force_mae_n": "E_λ in push",
+    "after_push_force_mae_n": "E_λ 1 s after push",
 }
-"""The paper's symbol of each metric."""
+"""The paper's symbol of each metric (a short name for the others)."""
 
 METRIC_UNITS: dict[str, str] = {
     "position_mae_mm": "mm",
@@ -115,6 +168,13 @@ METRIC_UNITS: dict[str, str] = {
     "velocity_ratio_max": "–",
     "converged_pct": "%",
     "mean_iterations": "–",
+    "landing_overshoot_n": "N",
+    "liftoff_samples": "samples",
+    "liftoff_max_ms": "ms",
+    "circle_start_error_n": "N",
+    "circle_settle_s": "s",
+    "push_force_mae_n": "N",
+    "after_push_force_mae_n": "N",
 }
 """Unit of each metric."""
 
@@ -145,6 +205,26 @@ class MetricsConfig:
             )
 
 
+class EventWindows(NamedTuple):
+    """The task's times the event metrics need, s."""
+
+    ramp_start: float
+    """Start of the force ramp (``PolishingTask.approach_end``)."""
+    ramp_end: float
+    """End of the force ramp (``PolishingTask.force_ramp_end``)."""
+    circle_start: float
+    """Start of the circle (``PolishingTask.circle_start``)."""
+    pushes: tuple[tuple[float, float], ...] = ()
+    """[start, end) of each push, in order."""
+
+    @classmethod
+    def of(cls, task: Any, pushes: Any = ()) -> "EventWindows":
+        """The windows of a :class:`~fbmpc_gym.envs.task.PolishingTask` and its pushes
+        (objects with ``start`` and ``duration``, s: :class:`~fbmpc_gym.envs.disturbances.Push`)."""
+        return cls(float(task.approach_end), float(task.force_ramp_end), float(task.circle_start),
+                   tuple((float(p.start), float(p.start) + float(p.duration)) for p in pushes))
+
+
 @dataclasses.dataclass(frozen=True)
 class EpisodeMetrics:
     """The metrics of one episode over its circle phase (all finite)."""
@@ -170,9 +250,24 @@ class EpisodeMetrics:
     """Share of the episode's solves that converged, % (None without solver statistics)."""
     mean_iterations: float | None = None
     """Mean SQP iterations per solve over the episode (None without solver statistics)."""
+    landing_overshoot_n: float | None = None
+    """Largest λ_n − λ̄ over the force ramp, N."""
+    liftoff_samples: int | None = None
+    """Samples out of contact after the first touch (None: never in contact)."""
+    liftoff_max_ms: float | None = None
+    """Longest lift-off after the first touch, ms."""
+    circle_start_error_n: float | None = None
+    """Largest |λ_n − λ̄| over the circle's first second, N."""
+    circle_settle_s: float | None = None
+    """Time from the circle's start after which |λ_n − λ̄| stays under 5 N, s."""
+    push_force_mae_n: tuple[float | None, ...] | None = None
+    """E_λ over each push's window, N (None: no push)."""
+    after_push_force_mae_n: tuple[float | None, ...] | None = None
+    """E_λ over the second after each push, N (None: no push)."""
 
-    def as_dict(self) -> dict[str, float | int | None]:
-        """The metrics as a plain dict (JSON-ready)."""
+    def as_dict(self) -> dict[str, Any]:
+        """The metrics as a plain dict (JSON-ready but for the push tuples, which JSON writes
+        as lists)."""
         return dataclasses.asdict(self)
 
     @classmethod
@@ -183,10 +278,19 @@ class EpisodeMetrics:
             value = values.get(name)
             return None if value is None else float(value)
 
+        def per_push(name: str) -> tuple[float | None, ...] | None:
+            value = values.get(name)
+            return None if value is None else tuple(None if v is None else float(v) for v in value)
+
+        samples = values.get("liftoff_samples")
         return cls(
             **{name: float(values[name]) for name in METRIC_NAMES},
             n_samples=int(values["n_samples"]),
             **{name: optional(name) for name in BEHAVIOUR_METRIC_NAMES},
+            **{name: optional(name) for name in EVENT_METRIC_NAMES
+               if name not in PUSH_METRIC_NAMES and name != "liftoff_samples"},
+            liftoff_samples=None if samples is None else int(samples),
+            **{name: per_push(name) for name in PUSH_METRIC_NAMES},
         )
 
 
@@ -226,6 +330,65 @@ def _check(name: str, value: Any, shape_tail: tuple[int | None, ...], n: int | N
     return array
 
 
+def _longest_run(flags: np.ndarray) -> int:
+    """Length of the longest run of True in ``flags`` (0 if none)."""
+    if not flags.any():
+        return 0
+    padded = np.concatenate(([False], flags, [False])).astype(np.int8)
+    edges = np.flatnonzero(np.diff(padded))
+    return int(np.max(edges[1::2] - edges[::2]))
+
+
+def event_metrics(time: np.ndarray, force_normal: np.ndarray, force_reference: np.ndarray,
+                  windows: EventWindows, break_threshold: float = 1e-3) -> dict[str, Any]:
+    """The event metrics (module docstring) of one episode's unsmoothed series.
+
+    :param time: sample times, shape (T,), s, evenly spaced.
+    :param force_normal: ground-truth normal force, shape (T,), N.
+    :param force_reference: λ̄(t), shape (T,), N.
+    :param windows: the task's ramp, circle start and pushes.
+    :param break_threshold: out of contact at or below this force, N.
+    :return: :data:`EVENT_METRIC_NAMES` -> value (None where the window is empty).
+    """
+    t = np.asarray(time, dtype=float)
+    fn = np.asarray(force_normal, dtype=float)
+    e = fn - np.asarray(force_reference, dtype=float)
+    out: dict[str, Any] = dict.fromkeys(EVENT_METRIC_NAMES)
+    if t.size == 0:
+        return out
+    period = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    eps = 1e-9
+
+    def within(a: float, b: float) -> np.ndarray:
+        return (t >= a - eps) & (t < b - eps)
+
+    ramp = within(windows.ramp_start, windows.ramp_end)
+    if ramp.any():
+        out["landing_overshoot_n"] = float(np.max(e[ramp]))
+    touching = fn > break_threshold
+    if touching.any():
+        after = ~touching[int(np.argmax(touching)):]
+        out["liftoff_samples"] = int(np.count_nonzero(after))
+        out["liftoff_max_ms"] = 1000.0 * _longest_run(after) * period
+    start = windows.circle_start
+    first = within(start, start + EVENT_WINDOW_S)
+    if first.any():
+        out["circle_start_error_n"] = float(np.max(np.abs(e[first])))
+    cut = min([a for a, b in windows.pushes if b > start + eps], default=math.inf)
+    circle = within(start, cut)
+    if circle.any():
+        outside = np.flatnonzero(circle & (np.abs(e) >= SETTLE_BAND_N))
+        out["circle_settle_s"] = 0.0 if outside.size == 0 else float(t[outside[-1]] + period - start)
+    if windows.pushes:
+        def mae(mask: np.ndarray) -> float | None:
+            return float(np.mean(np.abs(e[mask]))) if mask.any() else None
+
+        out["push_force_mae_n"] = tuple(mae(within(a, b)) for a, b in windows.pushes)
+        out["after_push_force_mae_n"] = tuple(mae(within(b, b + EVENT_WINDOW_S))
+                                              for _, b in windows.pushes)
+    return out
+
+
 def compute_metrics(
     time: np.ndarray,
     force_normal: np.ndarray,
@@ -238,6 +401,7 @@ def compute_metrics(
     joint_velocity_ratio: np.ndarray | None = None,
     solver_status: np.ndarray | None = None,
     solver_iterations: np.ndarray | None = None,
+    events: EventWindows | None = None,
 ) -> EpisodeMetrics | None:
     """Compute E_P, E_λ, λ_max, t_break and E_τ over ``time >= config.t_start``, and the
     behaviour metrics (chatter over the same window, the rest over the whole episode).
@@ -255,6 +419,8 @@ def compute_metrics(
     :param solver_status: per-step solver status strings ("converged", "max_iterations",
         "failed", "" for a step without a solve), shape (T,); None without a solver.
     :param solver_iterations: per-step SQP iterations, shape (T,), NaN without a solve.
+    :param events: the task's windows of the event metrics (:func:`event_metrics`, on the
+        unsmoothed series); None leaves them None.
     :return: the metrics, or None when no sample lies in the window (e.g. a short episode).
     :raises ValueError: on inconsistent shapes or non-finite samples.
     """
@@ -265,6 +431,8 @@ def compute_metrics(
     et = _check("tangential_error", tangential_error, (2,), n)
     td = _check("desired_torque", desired_torque, (None,), n)
     ta = _check("applied_torque", applied_torque, (td.shape[1],), n)
+    events_values = ({} if events is None else
+                     event_metrics(t, fn, fr, events, config.break_threshold))
     window = config.smoothing_window
     if window > 1:
         fn, fr, et, td, ta = (causal_moving_average(s, window) for s in (fn, fr, et, td, ta))
@@ -311,4 +479,5 @@ def compute_metrics(
         velocity_ratio_max=velocity_ratio_max,
         converged_pct=converged_pct,
         mean_iterations=mean_iterations,
+        **events_values,
     )

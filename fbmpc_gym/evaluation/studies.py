@@ -41,7 +41,8 @@ from fbmpc_gym.agents import codegen
 from fbmpc_gym._compile import default_cache_dir
 from fbmpc_gym.evaluation import backends, plots, registry, store
 from fbmpc_gym.evaluation.episodes import json_safe, run_episode
-from fbmpc_gym.evaluation.metrics import BEHAVIOUR_METRIC_NAMES, METRIC_NAMES, MetricsConfig
+from fbmpc_gym.evaluation.metrics import (BEHAVIOUR_METRIC_NAMES, EVENT_METRIC_NAMES, METRIC_NAMES,
+                                          MetricsConfig)
 from fbmpc_gym.evaluation.registry import (
     MPC_CONTROLLERS,
     ControllerSpec,
@@ -562,6 +563,14 @@ def _run_ray(pending: list[RunKey], resolved: Mapping[str, ControllerSpec], conf
         return {"cpus": session.cpus(), "nodes": backends.summarise_nodes(nodes), "tasks": tasks}
 
 
+def _csv_value(value: Any) -> Any:
+    """A metric as a runs.csv cell: the per-push values joined by ";" (an empty entry for a
+    push whose window the episode did not reach), anything else as it is."""
+    if isinstance(value, (list, tuple)):
+        return ";".join("" if v is None else f"{v:.6g}" for v in value)
+    return value
+
+
 def write_study_outputs(out_dir: str | os.PathLike, table: StudyTable,
                         records: Sequence[Mapping[str, Any]], controllers: Sequence[str],
                         robots: Sequence[str] = (DEFAULT_ROBOT,)) -> list[str]:
@@ -570,7 +579,7 @@ def write_study_outputs(out_dir: str | os.PathLike, table: StudyTable,
     files = write_table_files(out, "table", table)
     runs_csv = out / "runs.csv"
     with open(runs_csv, "w", newline="") as handle:
-        metric_names = (*METRIC_NAMES, *BEHAVIOUR_METRIC_NAMES)
+        metric_names = (*METRIC_NAMES, *BEHAVIOUR_METRIC_NAMES, *EVENT_METRIC_NAMES)
         fields = [*RECORD_KEYS, "env_id", "status", "reason", *metric_names,
                   "n_steps", "wall_time_s", "cpu_time_s", "involuntary_context_switches",
                   "policy_failure_count"]
@@ -580,7 +589,7 @@ def write_study_outputs(out_dir: str | os.PathLike, table: StudyTable,
             row = {k: r.get(k) for k in fields}
             row["robot"] = record_robot(r)
             row["env_id"] = record_env_id(r)
-            row.update({k: (r.get("metrics") or {}).get(k) for k in metric_names})
+            row.update({k: _csv_value((r.get("metrics") or {}).get(k)) for k in metric_names})
             writer.writerow({k: ("" if v is None else v) for k, v in row.items()})
     files.append(str(runs_csv))
     robots_seen = list(dict.fromkeys(record_robot(r) for r in records))

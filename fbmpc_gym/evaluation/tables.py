@@ -9,7 +9,11 @@ it always gave, a study across arms one table by robot, controller and PID):
 * failed runs are counted and listed with their reasons, never aggregated;
 * below the paper's rows, the controller-behaviour metrics (chatter, peak joint-velocity ratio,
   converged solves, iterations; :data:`~fbmpc_gym.evaluation.metrics.BEHAVIOUR_METRIC_NAMES`),
-  over the runs that report them (the peak ratio by its maximum, the others mean ± std).
+  over the runs that report them (the peak ratio by its maximum, the others mean ± std);
+* then the event metrics (landing, lift-offs, circle start, pushes;
+  :data:`~fbmpc_gym.evaluation.metrics.EVENT_METRIC_NAMES`) by their median and maximum over
+  the runs (the push errors over every push of every run), the lift-offs with the number of
+  runs that had one.
 
 When a controller ran with and without PID, Table IV gives ΔE_λ and ΔE_τ = (mean without PID)
 − (mean with PID); their std is that of the paired differences over the (tilt, seed) pairs
@@ -33,9 +37,11 @@ import numpy as np
 from fbmpc_gym.evaluation.episodes import json_safe
 from fbmpc_gym.evaluation.metrics import (
     BEHAVIOUR_METRIC_NAMES,
+    EVENT_METRIC_NAMES,
     METRIC_LABELS,
     METRIC_NAMES,
     METRIC_UNITS,
+    PUSH_METRIC_NAMES,
 )
 from fbmpc_gym.evaluation.paper_values import PAPER_DELTAS, paper_value
 from fbmpc_gym.evaluation.store import DEFAULT_ROBOT, record_env_id, record_robot
@@ -67,7 +73,11 @@ class MetricSummary:
     max: float
     """Maximum over runs."""
     n: int
-    """Number of runs."""
+    """Number of runs (of pushes, for the push errors)."""
+    median: float | None = None
+    """Median over runs (event metrics only)."""
+    n_positive: int | None = None
+    """Runs with a value above 0 (event metrics only)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,6 +162,9 @@ class StudyTable:
         if group is None or metric not in group.metrics:
             return "—"
         s = group.metrics[metric]
+        if metric in EVENT_METRIC_NAMES:
+            runs = f" ({s.n_positive} of {s.n} runs)" if metric == "liftoff_samples" else ""
+            return f"{_fmt(s.median)} / {_fmt(s.max)}{runs}"
         if metric in MAX_METRICS:
             return _fmt(s.max)
         return f"{_fmt(s.mean)} ± {_fmt(s.std)}"
@@ -165,9 +178,9 @@ class StudyTable:
         return _fmt(mean) if std is None else f"{_fmt(mean)} ± {_fmt(std)}"
 
     def _behaviour_metrics(self, pid: bool) -> tuple[str, ...]:
-        """The behaviour metrics that some run of this PID setting reported."""
+        """The behaviour and event metrics that some run of this PID setting reported."""
         return tuple(
-            m for m in BEHAVIOUR_METRIC_NAMES
+            m for m in BEHAVIOUR_METRIC_NAMES + EVENT_METRIC_NAMES
             if any(m in g.metrics for g in self.groups if g.pid == pid)
         )
 
@@ -208,7 +221,8 @@ class StudyTable:
             lines.append("| " + " | ".join(header) + " |")
             lines.append("|" + "---|" * len(header))
             for metric in METRIC_NAMES + self._behaviour_metrics(pid):
-                how = "max" if metric in MAX_METRICS else "mean ± std"
+                how = ("median / max" if metric in EVENT_METRIC_NAMES else
+                       "max" if metric in MAX_METRICS else "mean ± std")
                 row = [f"{METRIC_LABELS[metric]} ({METRIC_UNITS[metric]}), {how}"]
                 for c in controllers:
                     row += [self._cell(self.group(c, pid), metric), self._paper_cell(c, pid, metric)]
@@ -280,6 +294,19 @@ class StudyTable:
                     "n_ok": g.n_ok,
                     "n_failed": g.n_failed,
                 })
+            for metric in EVENT_METRIC_NAMES:
+                s = g.metrics.get(metric)
+                if s is None:
+                    continue
+                for how, value in (("median", s.median), ("max", s.max)):
+                    out.append({
+                        "table": "III" if g.pid else "II", "robot": g.robot,
+                        "controller": g.controller, "pid": "on" if g.pid else "off",
+                        "metric": metric, "symbol": METRIC_LABELS[metric],
+                        "unit": METRIC_UNITS[metric], "aggregate": how, "value": value,
+                        "std": None, "paper_value": None, "paper_std": None,
+                        "n_ok": g.n_ok, "n_failed": g.n_failed,
+                    })
         for d in self.deltas:
             paper = PAPER_DELTAS.get(d.controller, {}).get(d.metric)
             out.append({
@@ -369,6 +396,17 @@ def aggregate(records: Iterable[Mapping[str, Any]], title: str = "",
                 metrics[name] = MetricSummary(
                     mean=float(values.mean()), std=float(values.std()),
                     max=float(values.max()), n=int(values.size),
+                )
+        for name in EVENT_METRIC_NAMES:
+            reported = [r["metrics"].get(name) for r in ok]
+            if name in PUSH_METRIC_NAMES:  # one value per push
+                reported = [v for push in reported if push is not None for v in push]
+            values = np.array([float(v) for v in reported if v is not None])
+            if values.size:
+                metrics[name] = MetricSummary(
+                    mean=float(values.mean()), std=float(values.std()), max=float(values.max()),
+                    n=int(values.size), median=float(np.median(values)),
+                    n_positive=int(np.count_nonzero(values > 0)),
                 )
         failures = tuple(
             f"{_run_label(r)}: {r.get('reason') or 'no metrics (episode ended before the circle phase)'}"

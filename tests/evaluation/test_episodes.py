@@ -31,6 +31,19 @@ def test_ok_episode_metrics_match_the_analytic_env():
     assert r.solver_stats is None
 
 
+def test_event_metrics_use_the_envs_task_and_pushes():
+    """The fake env's force is λ̄ + 3.5 N: the overshoot and the circle-start error are 3.5 N,
+    nothing lifts off, the circle is under 5 N at once; its pushes give the push windows."""
+    from fbmpc_gym.envs.disturbances import Push
+
+    env = FakePolishingEnv(force_offset=3.0)
+    env.disturbances = (Push("iiwa_link_4", 4.5, 0.5, (0.0, 40.0, 0.0)),)
+    m = run_episode(env, ZeroTorquePolicy(env), seed=0, options={"bias_b": 0.5}).metrics
+    assert m.landing_overshoot_n == pytest.approx(3.5) and m.circle_start_error_n == pytest.approx(3.5)
+    assert (m.liftoff_samples, m.liftoff_max_ms, m.circle_settle_s) == (0, 0.0, 0.0)
+    assert m.push_force_mae_n == pytest.approx((3.5,)) and m.after_push_force_mae_n == pytest.approx((3.5,))
+
+
 class RecordingPolicy(ZeroTorquePolicy):
     @dataclasses.dataclass(frozen=True)
     class Stats:

@@ -1,13 +1,17 @@
 """Metrics on synthetic signals with known answers."""
 
+import json
+
 import numpy as np
 import pytest
 
 from fbmpc_gym.evaluation.metrics import (
     EpisodeMetrics,
+    EventWindows,
     MetricsConfig,
     causal_moving_average,
     compute_metrics,
+    event_metrics,
 )
 
 DT = 0.01
@@ -169,3 +173,107 @@ def test_old_records_without_behaviour_metrics_load():
                                       break_pct=0.0, torque_mae_nm=4.0, n_samples=5))
     assert m.chatter_nm is None and m.converged_pct is None
     assert EpisodeMetrics.from_dict(m.as_dict()) == m
+
+
+# --------------------------------------------------------------------------- event metrics
+# On the 10 ms grid T: the ramp [1, 2) s is samples 100..199, the circle's first second
+# [3, 4) s samples 300..399.
+WINDOWS = EventWindows(ramp_start=1.0, ramp_end=2.0, circle_start=3.0)
+
+
+def events(force, reference=None, windows=WINDOWS, threshold=1e-3):
+    reference = np.full(T.size, 50.0) if reference is None else reference
+    return event_metrics(T, force, reference, windows, threshold)
+
+
+def test_landing_overshoot_is_the_largest_excess_over_the_ramp_only():
+    reference = np.where(T < 1.0, 0.0, np.minimum(5.0 + 45.0 * (T - 1.0), 50.0))
+    force = reference - 1.0
+    force[150] += 8.0  # t = 1.5 s: 7 N above the ramp
+    force[99] += 40.0  # t = 0.99 s, before the ramp: not counted
+    force[200] += 30.0  # t = 2.0 s, after it: not counted
+    assert events(force, reference)["landing_overshoot_n"] == pytest.approx(7.0)
+    # below the reference all along: the overshoot is negative
+    assert events(reference - 1.0, reference)["landing_overshoot_n"] == pytest.approx(-1.0)
+    short = event_metrics(T[:100], force[:100], reference[:100], WINDOWS)
+    assert short["landing_overshoot_n"] is None  # the episode never reached the ramp
+
+
+def test_liftoffs_count_the_samples_after_the_first_touch_and_the_longest_run():
+    force = np.full(T.size, 50.0)
+    force[:62] = 0.0  # in the air until the first touch at t = 0.62 s: not a lift-off
+    force[100:105] = 0.0  # 5 samples
+    force[300:312] = 0.0  # 12 samples: the longest, 120 ms
+    force[500] = 1e-3  # at the threshold: out of contact
+    force[999] = 0.0  # the last sample
+    m = events(force)
+    assert m["liftoff_samples"] == 5 + 12 + 1 + 1
+    assert m["liftoff_max_ms"] == pytest.approx(120.0)
+    assert events(np.full(T.size, 50.0))["liftoff_samples"] == 0
+    assert events(np.full(T.size, 50.0))["liftoff_max_ms"] == 0.0
+    never = events(np.zeros(T.size))
+    assert never["liftoff_samples"] is None and never["liftoff_max_ms"] is None
+
+
+def test_circle_start_error_and_the_time_it_takes_to_stay_under_5_n():
+    force = np.full(T.size, 50.0)
+    force[250] += 30.0  # before the circle: ignored by both
+    force[310] -= 13.0  # t = 3.10 s
+    force[350] += 9.0
+    force[399] += 6.0  # t = 3.99 s, the last sample of the first second
+    force[450] += 4.9  # under the band
+    m = events(force)
+    assert m["circle_start_error_n"] == pytest.approx(13.0)
+    assert m["circle_settle_s"] == pytest.approx(1.0)  # from the sample after 3.99 s
+    force[420] += 5.0  # exactly 5 N is not under it
+    assert events(force)["circle_settle_s"] == pytest.approx(1.21)
+    assert events(force)["circle_start_error_n"] == pytest.approx(13.0)  # 4.2 s: after the window
+    assert events(np.full(T.size, 50.0))["circle_settle_s"] == 0.0
+    late = np.full(T.size, 50.0)
+    late[999] += 6.0  # never settles: the time to the end plus one sample
+    assert events(late)["circle_settle_s"] == pytest.approx(7.0)
+    # a push cuts the settling window at its start: an error inside the push does not count
+    force[620] += 20.0
+    pushed = WINDOWS._replace(pushes=((6.0, 6.5),))
+    assert events(force, windows=pushed)["circle_settle_s"] == pytest.approx(1.21)
+    assert events(force)["circle_settle_s"] == pytest.approx(3.21)
+
+
+def test_push_errors_over_each_push_and_the_second_after_it():
+    force = np.full(T.size, 50.0)
+    force[400:450] += 2.0  # the first push [4.0, 4.5) s
+    force[450:550] += 1.0  # the second after it, [4.5, 5.5) s ...
+    force[460:470] -= 5.0  # ... of which 10 samples 4 N below: (90·1 + 10·4) / 100 = 1.3
+    force[980:] -= 3.0  # the second push [9.8, 10.3) s: its 20 samples before the end
+    windows = WINDOWS._replace(pushes=((4.0, 4.5), (9.8, 10.3)))
+    m = events(force, windows=windows)
+    assert m["push_force_mae_n"] == pytest.approx((2.0, 3.0))
+    assert m["after_push_force_mae_n"][0] == pytest.approx(1.3)
+    assert m["after_push_force_mae_n"][1] is None  # the episode ended before it
+    assert events(force)["push_force_mae_n"] is None  # no pushes: no push error
+
+
+def test_event_metrics_reach_the_episode_metrics_unsmoothed_and_round_trip():
+    force = np.full(T.size, 50.0)
+    force[150] += 7.0
+    force[500:510] = 0.0  # 10 samples: a 100 ms lift-off
+    windows = WINDOWS._replace(pushes=((6.0, 6.5),))
+    m = compute_metrics(**signals(force_normal=force), events=windows)
+    assert m.landing_overshoot_n == pytest.approx(7.0)
+    assert (m.liftoff_samples, m.liftoff_max_ms) == (10, pytest.approx(100.0))
+    assert m.circle_start_error_n == 0.0 and m.circle_settle_s == pytest.approx(2.1)
+    assert m.push_force_mae_n == (0.0,) and m.after_push_force_mae_n == (0.0,)
+    # the 21-sample filter would average the lift-off away: the events see the signal itself
+    smoothed = compute_metrics(**signals(force_normal=force), events=windows,
+                               config=MetricsConfig(smoothing_window=21))
+    assert smoothed.break_pct == 0.0 and smoothed.liftoff_samples == 10
+    assert EpisodeMetrics.from_dict(json.loads(json.dumps(m.as_dict()))) == m
+    assert compute_metrics(**signals(force_normal=force)).landing_overshoot_n is None  # no windows
+
+
+def test_event_windows_from_the_task_and_its_pushes():
+    from fbmpc_gym.envs.disturbances import Push
+    from fbmpc_gym.envs.task import PolishingTask
+
+    push = Push("iiwa_link_4", 4.5, 0.5, (0.0, 40.0, 0.0))
+    assert EventWindows.of(PolishingTask(), [push]) == EventWindows(1.0, 2.0, 3.0, ((4.5, 5.0),))

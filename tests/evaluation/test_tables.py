@@ -84,3 +84,26 @@ def test_behaviour_metrics_rows_for_runs_that_report_them():
     assert {"chatter_nm", "converged_pct"} <= {row["metric"] for row in table.rows()}
     # records without them (older studies) give the paper's rows only
     assert "chatter" not in aggregate(RECORDS).to_markdown()
+
+
+def test_event_metrics_rows_give_median_and_max_and_the_runs_that_lifted_off():
+    records = [dict(r, metrics=dict(r["metrics"])) for r in RECORDS if r["status"] == "ok"]
+    # the force MPC with the PID: two runs; the push errors are pooled over every push
+    records[2]["metrics"].update(landing_overshoot_n=10.0, liftoff_samples=0, liftoff_max_ms=0.0,
+                                 push_force_mae_n=[2.0, 4.0], after_push_force_mae_n=[1.0, None])
+    records[3]["metrics"].update(landing_overshoot_n=14.0, liftoff_samples=30, liftoff_max_ms=24.0,
+                                 push_force_mae_n=[9.0], after_push_force_mae_n=[3.0])
+    table = aggregate(records)
+    on = table.group("force", True)
+    assert on.metrics["landing_overshoot_n"].median == pytest.approx(12.0)
+    assert on.metrics["landing_overshoot_n"].max == pytest.approx(14.0)
+    assert on.metrics["liftoff_samples"].n_positive == 1 and on.metrics["liftoff_samples"].n == 2
+    assert on.metrics["push_force_mae_n"].median == pytest.approx(4.0)  # of 2, 4, 9
+    assert on.metrics["after_push_force_mae_n"].n == 2  # the push without a second after it: none
+    md = table.to_markdown()
+    assert "| landing overshoot (N), median / max | 12.00 / 14.00 |" in md
+    assert "| lift-off samples (samples), median / max | 15.00 / 30.00 (1 of 2 runs) |" in md
+    assert "| E_λ in push (N), median / max | 4.00 / 9.00 |" in md
+    rows = [r for r in table.rows() if r["metric"] == "landing_overshoot_n"]
+    assert [(r["aggregate"], r["value"]) for r in rows] == [("median", 12.0), ("max", 14.0)]
+    assert "landing overshoot" not in aggregate(RECORDS).to_markdown()  # older records: no rows
