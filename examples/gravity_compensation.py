@@ -14,14 +14,14 @@ import gymnasium as gym
 import numpy as np
 import pinocchio as pin
 
-import fbmpc_gym  # noqa: F401  (registers fbmpc_gym/IiwaPolishing-v0)
+import fbmpc_gym  # noqa: F401  (registers fbmpc_gym/IiwaPolishing-v1)
 
 parser = argparse.ArgumentParser(description="gravity compensation in the polishing env")
 parser.add_argument("--duration", type=float, default=float(os.environ.get("FBMPC_EXAMPLE_DURATION", 3.0)),
                     help="simulated seconds (default 3)")
 args = parser.parse_args()
 
-env = gym.make("fbmpc_gym/IiwaPolishing-v0", state_variant="force", torque_pid=True)
+env = gym.make("fbmpc_gym/IiwaPolishing-v1", state_variant="force", torque_pid=True)
 robot = env.unwrapped.robot
 model = robot.pinocchio_model()
 data = model.createData()

@@ -12,7 +12,7 @@ import os
 import gymnasium as gym
 import numpy as np
 
-import fbmpc_gym  # noqa: F401  (registers fbmpc_gym/IiwaPolishing-v0)
+import fbmpc_gym  # noqa: F401  (registers fbmpc_gym/IiwaPolishing-v1)
 from fbmpc_gym.agents import ForceFeedbackMPC
 
 parser = argparse.ArgumentParser(description="force-feedback MPC closed loop")
@@ -21,7 +21,7 @@ parser.add_argument("--duration", type=float, default=float(os.environ.get("FBMP
 args = parser.parse_args()
 
 # The env: the force-feedback state variant (the observation carries the measured force), torque PID on.
-env = gym.make("fbmpc_gym/IiwaPolishing-v0", state_variant="force", torque_pid=True)
+env = gym.make("fbmpc_gym/IiwaPolishing-v1", state_variant="force", torque_pid=True)
 # The MPC reads robot, task, control period and torque limits from the env.
 mpc = ForceFeedbackMPC(env)
 obs, info = env.reset(seed=0, options={"tilt_deg": 4.0})
