@@ -58,7 +58,8 @@ after-push error          N        per push, the same over the second after it [
 
 They are taken on the signals themselves, never smoothed (a moving average hides a
 lift-off), and are None where their window holds no sample (the push errors are None for a
-run without pushes; a push's entry is None when the episode ended before its window).
+run without pushes; a push's entry is None when the episode ended before its window, and is
+taken over the part it reached when the episode ended inside it).
 
 Across runs, the study reports mean ± std of E_P, E_λ and E_τ and the maximum of λ_max and
 t_break (the paper's "max over (a, b), θ"); see :mod:`fbmpc_gym.evaluation.tables`.
