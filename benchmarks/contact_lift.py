@@ -1,7 +1,10 @@
 """Why every controller's contact bounces on the 6 rad/s circle: the compliant tip's native
 ball-table contact lifts while it slides, and the ball leaves the table.
 
-Run: ``.venv/bin/python benchmarks/contact_lift.py tip|env|observer|stiffness|experiments [--out DIR]``.
+Run: ``.venv/bin/python benchmarks/contact_lift.py tip|env|observer|stiffness|experiments [--out DIR]
+[--env-id ID]``. ``env`` to ``experiments`` run the env ``--env-id``, by default v0
+(``fbmpc_gym/IiwaPolishing-v0``, whose tip they diagnosed: its default native contact and
+``contact_native_impedance=0.5``); on v1 a native impedance of None is v1's (0.3).
 
 ``tip``
     The compliant tip alone, no arm and no controller: the tool is a 1.3 kg carriage on
@@ -9,10 +12,12 @@ Run: ``.venv/bin/python benchmarks/contact_lift.py tip|env|observer|stiffness|ex
     along +x by a stiff position servo (1e5 N/m) that ramps up to a constant speed; below it
     the env's ball (0.02 kg) on the foam slide joint and the native contact, built by
     :func:`fbmpc_gym.envs.scene.add_compliant_tip` as in the env (K = 1e4 N/m in series, B = 1e2 N·s/m,
-    elliptic cone, impratio 10). Per variant (default, ``native_impedance`` 0.5, μ 0.3 and
+    elliptic cone, impratio 10). Per variant (v0's tip, ``native_impedance`` 0.5, μ 0.3 and
     0.1, implicitfast, a 0.25 ms step, impratio 1, pyramidal cone, ``noslip_iterations``
-    10): the static native penetration, the penetration while sliding at 0.1 m/s, and the
-    normal-force std at speeds 0.3-1.2 m/s (the hop: std > 5 N).
+    10; then v1's candidates: the exact foam sizing at native impedance 0.95 ... 0.2): the
+    static stiffness, the static native penetration, the penetration while sliding at 0.1
+    m/s, the friction at 0.05 m/s and 30 N, the share of a 20 N push step in the force after
+    1 and 2 steps, and the normal-force std at speeds 0.3-1.6 m/s (the hop: std > 5 N).
 ``env``
     The closed loop: each controller on the circle at several speeds, with the default tip
     and with ``contact_native_impedance=0.5`` (6 s episodes, 3 s of circle, seed 0, paper
@@ -27,6 +32,13 @@ Run: ``.venv/bin/python benchmarks/contact_lift.py tip|env|observer|stiffness|ex
     Full 10 s episodes of the force-feedback MPC with model K = 100, 300 and 1e3 N/m on the
     1e4 N/m plant with ``contact_native_impedance=0.5`` (seeds 0 and 1 for K = 300): the
     stiffness experiment's failing cells on the tip that does not lift.
+``margins``
+    v1's candidate tips in the rig: the first speed that hops (0.05 m/s steps from 1.0 m/s)
+    and the pushes (50 down to 35 N) that stay on the table at 1.0 m/s.
+``candidates``
+    v1's candidate tips in closed loop: the force-feedback and the classical MPC at 6 and
+    3 rad/s (+4°, seed 0, 6 s episodes as ``env``) on ``fbmpc_gym/IiwaPolishing-v1`` with
+    ``contact_native_impedance`` 0.5, 0.4, 0.3 and 0.2.
 ``experiments``
     ``fast-circle-tilt`` and ``fast-circle-pushes`` in full with
     ``contact_native_impedance=0.5`` (the built-in definitions with that one plant option),
@@ -206,10 +218,10 @@ def run_tip(variants: Sequence[str] | None = None) -> list[dict]:
 
 
 def run_env(controller: str, speed: float, native_impedance: float | None, tilt: float = 0.0,
-            seed: int = 0) -> dict:
+            seed: int = 0, env_id: str = fbmpc_gym.ENV_ID_V0) -> dict:
     """One 6 s episode of ``controller`` on the circle at ``speed`` rad/s (see the docstring)."""
     spec = resolve_controller(controller)
-    env = gym.make(fbmpc_gym.ENV_ID, state_variant=spec.state_variant, torque_pid=True,
+    env = gym.make(env_id, state_variant=spec.state_variant, torque_pid=True,
                    task={"circle_angular_speed": speed, "duration": 6.0}, max_episode_steps=3000,
                    contact_native_impedance=native_impedance)
     policy = spec.build(env)
@@ -238,18 +250,36 @@ def run_env(controller: str, speed: float, native_impedance: float | None, tilt:
             "peak_hz": round(float(peak), 1)}
 
 
+CANDIDATES = (0.5, 0.4, 0.3, 0.2)
+"""The native impedances of v1's tip that the rig keeps on the table at 1.0 m/s."""
+
+def run_margins() -> list[dict]:
+    """v1's candidates in the rig: the first speed that hops at 50 N (in steps of 0.05 m/s
+    from 1.0) and the push forces that stay on the table at 1.0 m/s."""
+    rows = []
+    for d in CANDIDATES:
+        model = tip_rig(ContactParams(native_impedance=d, exact_native_stiffness=True))
+        speeds = np.round(np.arange(1.0, 1.5001, 0.05), 2)
+        hop = next((float(v) for v in speeds if slide(model, float(v))["force_std_n"] > 5.0), None)
+        pushes = {push: slide(model, 1.0, push)["zero_force_pct"] == 0.0 for push in (50.0, 45.0, 40.0, 35.0)}
+        rows.append({"native_impedance": d, "first_hop_m_per_s": hop,
+                     "stays_on_at_1_m_per_s_with_push_n": [p for p, on in pushes.items() if on]})
+    return rows
+
+
 ENV_GRID = (
     *((c, w, None) for c in ("force", "impedance") for w in (3.0, 3.5, 3.75, 4.0, 4.5, 5.0, 6.0)),
     *((c, w, 0.5) for c in ("force", "impedance") for w in (3.0, 6.0, 8.0, 10.0, 12.0)),
 )
 
 
-def run_observer(stiffness: float, observer: bool, native_impedance: float | None) -> dict:
+def run_observer(stiffness: float, observer: bool, native_impedance: float | None,
+                 env_id: str = fbmpc_gym.ENV_ID_V0) -> dict:
     """One 4 s episode of the force-feedback MPC with model K ``stiffness`` (N/m), see the
     module docstring."""
     from fbmpc_gym.agents.mpc import ForceFeedbackMPC  # noqa: PLC0415
 
-    env = gym.make(fbmpc_gym.ENV_ID, state_variant="force", torque_pid=True,
+    env = gym.make(env_id, state_variant="force", torque_pid=True,
                    contact_native_impedance=native_impedance)
     estimator = ForceFeedbackMPC.default_estimator
     if not observer:
@@ -272,13 +302,13 @@ def run_observer(stiffness: float, observer: bool, native_impedance: float | Non
             "zero_force_pct": round(float(100 * np.mean(np.array(forces) <= 1e-3)), 2)}
 
 
-def run_stiffness(stiffness: float, seed: int) -> dict:
+def run_stiffness(stiffness: float, seed: int, env_id: str = fbmpc_gym.ENV_ID_V0) -> dict:
     """One full episode of the force-feedback MPC with model K ``stiffness`` (N/m) on the
     low-lift tip (see the module docstring)."""
     from fbmpc_gym.agents.mpc import ForceFeedbackMPC  # noqa: PLC0415
     from fbmpc_gym.evaluation import run_episode  # noqa: PLC0415
 
-    env = gym.make(fbmpc_gym.ENV_ID, state_variant="force", torque_pid=True, contact_native_impedance=0.5)
+    env = gym.make(env_id, state_variant="force", torque_pid=True, contact_native_impedance=0.5)
     result = run_episode(env, ForceFeedbackMPC(env, contact_stiffness=stiffness), seed=seed,
                          options={"tilt_deg": 0.0})
     env.close()
@@ -288,7 +318,7 @@ def run_stiffness(stiffness: float, seed: int) -> dict:
             "position_mae_mm": None if metrics is None else round(metrics.position_mae_mm, 2)}
 
 
-def run_experiments(out: str) -> None:
+def run_experiments(out: str, env_id: str = fbmpc_gym.ENV_ID_V0) -> None:
     from fbmpc_gym.evaluation.experiments import EXPERIMENTS, run_experiment  # noqa: PLC0415
 
     for name in ("fast-circle-tilt", "fast-circle-pushes"):
@@ -296,14 +326,18 @@ def run_experiments(out: str) -> None:
         experiment = dataclasses.replace(
             base, name=f"{name}-low-lift", plant={**base.plant, "contact_native_impedance": 0.5},
             description=base.description + " The tip's native contact at native_impedance 0.5.")
-        outcome = run_experiment(experiment, f"{out}/{experiment.name}", workers=1)
+        outcome = run_experiment(experiment, f"{out}/{experiment.name}", workers=1, env_id=env_id)
         print(f"{experiment.name}: {outcome.wall_time_s:.0f} s, {outcome.out_dir}/experiment.md", flush=True)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("what", choices=("tip", "env", "observer", "stiffness", "experiments"))
+    parser.add_argument("what", choices=("tip", "env", "observer", "stiffness", "experiments",
+                                         "margins", "candidates"))
     parser.add_argument("--out", default="results/contact_lift", help="experiments: output directory")
+    parser.add_argument("--env-id", default=fbmpc_gym.ENV_ID_V0, choices=fbmpc_gym.ENV_IDS,
+                        help="env, observer, stiffness, experiments: the env (default %(default)s, "
+                             "whose tip docs/contact.md's v0 sections diagnose)")
     parser.add_argument("--variants", default=None,
                         help="tip: semicolon-separated labels of TIP_VARIANTS (default all)")
     args = parser.parse_args()
@@ -312,20 +346,31 @@ def main() -> None:
         run_tip(None if args.variants is None else [v.strip() for v in args.variants.split(";")])
     elif args.what == "env":
         for controller, speed, impedance in ENV_GRID:
-            print(json.dumps(run_env(controller, speed, impedance)), flush=True)
+            print(json.dumps(run_env(controller, speed, impedance, env_id=args.env_id)), flush=True)
         for controller in ("classical", "torque", "force", "impedance"):
             for impedance in (None, 0.5):
-                print(json.dumps(run_env(controller, 6.0, impedance, tilt=4.0)), flush=True)
+                print(json.dumps(run_env(controller, 6.0, impedance, tilt=4.0, env_id=args.env_id)),
+                      flush=True)
     elif args.what == "observer":
         for impedance in (None, 0.5):
             for stiffness in (300.0, 1000.0):
                 for observer in (True, False):
-                    print(json.dumps(run_observer(stiffness, observer, impedance)), flush=True)
+                    print(json.dumps(run_observer(stiffness, observer, impedance, args.env_id)),
+                          flush=True)
     elif args.what == "stiffness":
         for stiffness, seed in ((100.0, 0), (300.0, 0), (300.0, 1), (1000.0, 0)):
-            print(json.dumps(run_stiffness(stiffness, seed)), flush=True)
+            print(json.dumps(run_stiffness(stiffness, seed, args.env_id)), flush=True)
+    elif args.what == "margins":
+        for row in run_margins():
+            print(json.dumps(row), flush=True)
+    elif args.what == "candidates":
+        for controller in ("force", "classical"):
+            for speed in (6.0, 3.0):
+                for impedance in CANDIDATES:
+                    print(json.dumps(run_env(controller, speed, impedance, tilt=4.0,
+                                             env_id=fbmpc_gym.ENV_ID)), flush=True)
     else:
-        run_experiments(args.out)
+        run_experiments(args.out, args.env_id)
     print(f"wall time {time.perf_counter() - start:.0f} s")
 
 
