@@ -9,7 +9,11 @@ it always gave, a study across arms one table by robot, controller and PID):
 * failed runs are counted and listed with their reasons, never aggregated;
 * below the paper's rows, the controller-behaviour metrics (chatter, peak joint-velocity ratio,
   converged solves, iterations; :data:`~fbmpc_gym.evaluation.metrics.BEHAVIOUR_METRIC_NAMES`),
-  over the runs that report them (the peak ratio by its maximum, the others mean ± std).
+  over the runs that report them (the peak ratio by its maximum, the others mean ± std);
+* then the event metrics (landing, lift-offs, circle start, pushes;
+  :data:`~fbmpc_gym.evaluation.metrics.EVENT_METRIC_NAMES`) by their median and maximum over
+  the runs (the push errors over every push of every run), the lift-offs with the number of
+  runs that had one.
 
 When a controller ran with and without PID, Table IV gives ΔE_λ and ΔE_τ = (mean without PID)
 − (mean with PID); their std is that of the paired differences over the (tilt, seed) pairs
@@ -33,12 +37,14 @@ import numpy as np
 from fbmpc_gym.evaluation.episodes import json_safe
 from fbmpc_gym.evaluation.metrics import (
     BEHAVIOUR_METRIC_NAMES,
+    EVENT_METRIC_NAMES,
     METRIC_LABELS,
     METRIC_NAMES,
     METRIC_UNITS,
+    PUSH_METRIC_NAMES,
 )
 from fbmpc_gym.evaluation.paper_values import PAPER_DELTAS, paper_value
-from fbmpc_gym.evaluation.store import DEFAULT_ROBOT, record_robot
+from fbmpc_gym.evaluation.store import DEFAULT_ROBOT, record_env_id, record_robot
 
 __all__ = [
     "MAX_METRICS",
@@ -67,7 +73,11 @@ class MetricSummary:
     max: float
     """Maximum over runs."""
     n: int
-    """Number of runs."""
+    """Number of runs (of pushes, for the push errors)."""
+    median: float | None = None
+    """Median over runs (event metrics only)."""
+    n_positive: int | None = None
+    """Runs with a value above 0 (event metrics only)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,6 +140,8 @@ class StudyTable:
     """Optional heading (e.g. the study command)."""
     skipped_files: tuple[str, ...] = ()
     """Run files found but not aggregated because they are not readable run records."""
+    env_id: str | None = None
+    """Gymnasium id of the env every run ran on (None: records that do not say)."""
 
     @property
     def controllers(self) -> list[str]:
@@ -150,6 +162,9 @@ class StudyTable:
         if group is None or metric not in group.metrics:
             return "—"
         s = group.metrics[metric]
+        if metric in EVENT_METRIC_NAMES:
+            runs = f" ({s.n_positive} of {s.n} runs)" if metric == "liftoff_samples" else ""
+            return f"{_fmt(s.median)} / {_fmt(s.max)}{runs}"
         if metric in MAX_METRICS:
             return _fmt(s.max)
         return f"{_fmt(s.mean)} ± {_fmt(s.std)}"
@@ -163,9 +178,9 @@ class StudyTable:
         return _fmt(mean) if std is None else f"{_fmt(mean)} ± {_fmt(std)}"
 
     def _behaviour_metrics(self, pid: bool) -> tuple[str, ...]:
-        """The behaviour metrics that some run of this PID setting reported."""
+        """The behaviour and event metrics that some run of this PID setting reported."""
         return tuple(
-            m for m in BEHAVIOUR_METRIC_NAMES
+            m for m in BEHAVIOUR_METRIC_NAMES + EVENT_METRIC_NAMES
             if any(m in g.metrics for g in self.groups if g.pid == pid)
         )
 
@@ -189,6 +204,8 @@ class StudyTable:
         lines: list[str] = []
         if self.title:
             lines += [f"## {self.title}", ""]
+        if self.env_id is not None:
+            lines += [f"Env: `{self.env_id}`", ""]
         if self.robots and self.robots != [DEFAULT_ROBOT]:
             return self._summary_markdown(lines + self._robots_markdown())
         controllers = self.controllers
@@ -204,7 +221,8 @@ class StudyTable:
             lines.append("| " + " | ".join(header) + " |")
             lines.append("|" + "---|" * len(header))
             for metric in METRIC_NAMES + self._behaviour_metrics(pid):
-                how = "max" if metric in MAX_METRICS else "mean ± std"
+                how = ("median / max" if metric in EVENT_METRIC_NAMES else
+                       "max" if metric in MAX_METRICS else "mean ± std")
                 row = [f"{METRIC_LABELS[metric]} ({METRIC_UNITS[metric]}), {how}"]
                 for c in controllers:
                     row += [self._cell(self.group(c, pid), metric), self._paper_cell(c, pid, metric)]
@@ -276,6 +294,19 @@ class StudyTable:
                     "n_ok": g.n_ok,
                     "n_failed": g.n_failed,
                 })
+            for metric in EVENT_METRIC_NAMES:
+                s = g.metrics.get(metric)
+                if s is None:
+                    continue
+                for how, value in (("median", s.median), ("max", s.max)):
+                    out.append({
+                        "table": "III" if g.pid else "II", "robot": g.robot,
+                        "controller": g.controller, "pid": "on" if g.pid else "off",
+                        "metric": metric, "symbol": METRIC_LABELS[metric],
+                        "unit": METRIC_UNITS[metric], "aggregate": how, "value": value,
+                        "std": None, "paper_value": None, "paper_std": None,
+                        "n_ok": g.n_ok, "n_failed": g.n_failed,
+                    })
         for d in self.deltas:
             paper = PAPER_DELTAS.get(d.controller, {}).get(d.metric)
             out.append({
@@ -300,6 +331,7 @@ class StudyTable:
         """JSON-ready dict: groups (with every metric's mean/std/max/n), deltas, rows."""
         return json_safe({
             "title": self.title,
+            "env_id": self.env_id,
             "groups": [dataclasses.asdict(g) for g in self.groups],
             "deltas": [dataclasses.asdict(d) for d in self.deltas],
             "skipped_files": list(self.skipped_files),
@@ -330,8 +362,13 @@ def aggregate(records: Iterable[Mapping[str, Any]], title: str = "",
     :param title: heading of the markdown.
     :param skipped_files: run files that could not be read, counted and listed in the summary.
     :return: the aggregate; groups in order of first appearance, PID off before on.
+    :raises ValueError: if the records ran on several env ids (versions must not mix).
     """
     records = list(records)
+    env_ids = sorted({e for e in map(record_env_id, records) if e is not None})
+    if len(env_ids) > 1:
+        raise ValueError(f"the run records come from several envs {env_ids}: a table "
+                         "aggregates the runs of one env id (keep each in its own directory)")
     order: list[tuple[str, str, bool]] = []
     for r in records:
         key = (record_robot(r), str(r["controller"]), bool(r["pid"]))
@@ -360,6 +397,17 @@ def aggregate(records: Iterable[Mapping[str, Any]], title: str = "",
                     mean=float(values.mean()), std=float(values.std()),
                     max=float(values.max()), n=int(values.size),
                 )
+        for name in EVENT_METRIC_NAMES:
+            reported = [r["metrics"].get(name) for r in ok]
+            if name in PUSH_METRIC_NAMES:  # one value per push
+                reported = [v for push in reported if push is not None for v in push]
+            values = np.array([float(v) for v in reported if v is not None])
+            if values.size:
+                metrics[name] = MetricSummary(
+                    mean=float(values.mean()), std=float(values.std()), max=float(values.max()),
+                    n=int(values.size), median=float(np.median(values)),
+                    n_positive=int(np.count_nonzero(values > 0)),
+                )
         failures = tuple(
             f"{_run_label(r)}: {r.get('reason') or 'no metrics (episode ended before the circle phase)'}"
             for r in members if not valid(r)
@@ -384,7 +432,8 @@ def aggregate(records: Iterable[Mapping[str, Any]], title: str = "",
                 controller, name, mean, float(diffs.std()) if diffs.size else None, len(pairs),
                 robot,
             ))
-    return StudyTable(tuple(groups), tuple(deltas), title, tuple(str(f) for f in skipped_files))
+    return StudyTable(tuple(groups), tuple(deltas), title, tuple(str(f) for f in skipped_files),
+                      env_ids[0] if env_ids else None)
 
 
 def sort_records(records: Sequence[Mapping[str, Any]], controllers: Sequence[str],
