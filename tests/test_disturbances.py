@@ -20,7 +20,9 @@ ARM_PUSH = (0.0, 40.0, -40.0)
 
 
 def _run(pushes=()) -> dict[str, np.ndarray]:
-    env = gym.make(fbmpc_gym.ENV_ID, disturbances=pushes, **HOLD).unwrapped
+    # v0: the tolerances below are the tool's inertia on v0's tip (v1's stiffer native contact
+    # rings faster: 0.21 N between the F/T reading and the contact force before the push)
+    env = gym.make(fbmpc_gym.ENV_ID_V0, disturbances=pushes, **HOLD).unwrapped
     policy = DownPusher(env, seed=3, depth=0.02, spike_every=10**9, noise=0.0)
     env.reset(seed=1)
     out: dict[str, list] = {"time": [], "ft": [], "contact": [], "wrench": [], "body": []}

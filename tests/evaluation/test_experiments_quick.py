@@ -149,11 +149,10 @@ def test_cli_list_and_errors(capsys, tmp_path):
     assert not (tmp_path / "h").exists()
 
 
-def test_the_low_lift_tip_stops_the_fast_circles_bounce():
+def test_the_v1_tip_stops_the_fast_circles_bounce():
     """The force-feedback MPC on 0.7 s of the 6 rad/s circle from t = 3.3 s (seed 0, 4°
-    tilt): the default tip hops (E_λ 26.1 N, 1.1 % out of contact, measured) and with
-    contact_native_impedance 0.5 it tracks (2.75 N): the bounce is the tip's, not the
-    controller's."""
+    tilt): v0's tip hops (E_λ 26.1 N, 1.1 % out of contact, measured) and v1's tracks: the
+    bounce is the tip's, not the controller's."""
     import gymnasium as gym
 
     import fbmpc_gym
@@ -162,12 +161,11 @@ def test_the_low_lift_tip_stops_the_fast_circles_bounce():
 
     spec = resolve_controller("force")
     errors = {}
-    for impedance in (None, 0.5):
-        env = gym.make(fbmpc_gym.ENV_ID, state_variant="force", task={"circle_angular_speed": 6.0},
-                       contact_native_impedance=impedance)
+    for env_id in (fbmpc_gym.ENV_ID_V0, fbmpc_gym.ENV_ID):
+        env = gym.make(env_id, state_variant="force", task={"circle_angular_speed": 6.0})
         result = run_episode(env, spec.build(env), seed=0, options={"tilt_deg": 4.0}, max_steps=2000,
                              metrics_config=MetricsConfig(t_start=3.3))
         env.close()
         assert result.status == "ok", result.reason
-        errors[impedance] = result.metrics.force_mae_n
-    assert errors[None] > 10.0 and errors[0.5] < 5.0, errors
+        errors[env_id] = result.metrics.force_mae_n
+    assert errors[fbmpc_gym.ENV_ID_V0] > 10.0 and errors[fbmpc_gym.ENV_ID] < 5.0, errors
