@@ -400,10 +400,11 @@ def test_reference_cache_stays_bounded_and_correct(monkeypatch: pytest.MonkeyPat
 @pytest.mark.parametrize("condim", [1, 3, 4, 6])
 def test_tip_force_is_mj_contact_force_bit_for_bit(cone: str, condim: int) -> None:
     # every condim gives the contact's dim (the tip has the priority), both cones the two
-    # branches of mj_contactForce; the C force must equal the Python twin on mj_contactForce
+    # branches of mj_contactForce; the C force must equal the Python twin on mj_contactForce.
+    # v0's tip: the 300 contact steps were counted on it (v1's, under a pyramidal cone, has 289)
     from fbmpc_gym.envs.plant import tip_contact_force
 
-    env = PolishingEnv(max_contact_force=5000.0)
+    env = PolishingEnv(version=0, max_contact_force=5000.0)
     m, d, tip = env.model, env.data, env.scene.tip_geom
     m.opt.cone = (mujoco.mjtCone.mjCONE_ELLIPTIC if cone == "elliptic"
                   else mujoco.mjtCone.mjCONE_PYRAMIDAL)
