@@ -56,11 +56,12 @@ def _replay(name: str, golden_path: pathlib.Path) -> None:
     assert sorted(got) == sorted(expected)
     for key, value in expected.items():
         np.testing.assert_array_equal(got[key], value, err_msg=key, strict=True)
+    return len(expected)
 
 
 @pytest.mark.parametrize("name", list(CASES))
 def test_v1_trajectory_matches_its_golden(name: str) -> None:
-    _replay(name, GOLDEN)
+    assert _replay(name, GOLDEN) > 0  # the arrays compared, each bit for bit
 
 
 def test_v1_differs_from_v0_on_the_tip_only() -> None:
