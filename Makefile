@@ -75,16 +75,20 @@ $(BENCH_VENV)/.installed: Makefile benchmarks/oracle_models.cpp
 	$(BENCH_PY) benchmarks/crocoddyl_reference.py --self-check
 	touch $@
 
-# `make bench ROBOT=ur5`: the solve times on another registered arm (no oracle: it models the
-# iiwa only, so the oracle venv is not built).
+# `make bench ROBOT=ur5`: the solve times on another registered arm (no Crocoddyl oracle: it
+# models the iiwa only, so its venv is not built).
+# --casadi: the CasADi oracles on every formulation's recorded solves (benchmarks/casadi_oracles.py:
+# FATROP, sqpmethod + HPIPM, from our OCP; casadi is a runtime dependency). Their compiled
+# libraries are cached beside our solver's; the first run compiles them (minutes: FATROP's
+# exact Hessians).
 ROBOT ?= iiwa14
 ifeq ($(ROBOT),iiwa14)
 bench: $(VENV)/.installed $(BENCH_VENV)/.installed
 	$(PY) benchmarks/env_speed.py
-	$(PY) benchmarks/mpc_solve.py
+	$(PY) benchmarks/mpc_solve.py --casadi
 else
 bench: $(VENV)/.installed
-	$(PY) benchmarks/mpc_solve.py --robot $(ROBOT) --no-crocoddyl
+	$(PY) benchmarks/mpc_solve.py --robot $(ROBOT) --no-crocoddyl --casadi
 endif
 
 clean:

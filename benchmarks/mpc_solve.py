@@ -28,6 +28,11 @@ orientation, torque and velocity residuals compiled from ``oracle_models.cpp``).
 Only the solve is timed on both sides (building the node parameters / setting the references
 is not).
 
+With ``--casadi`` (``make bench`` passes it) every formulation's recorded solves also go to the
+CasADi oracles of ``casadi_oracles.py`` (FATROP; sqpmethod with HPIPM), built from our OCP, on the
+same equal-problem terms: agreement of costs and first controls at ``AGREEMENT_TOLERANCE``,
+time ratio on the solves both converged at ``REPLAY_TOLERANCE``.
+
 Usage::
 
     .venv/bin/python benchmarks/mpc_solve.py                       # all three, 10 s episodes
@@ -435,6 +440,13 @@ def main(argv=None) -> int:
     parser.add_argument("--no-crocoddyl", action="store_true", help="skip the Crocoddyl reference")
     parser.add_argument("--native", action="store_true",
                         help="the oracle with Crocoddyl's native models only (not our OCP)")
+    import casadi_oracles
+
+    parser.add_argument("--casadi", action="store_true",
+                        help="also the CasADi oracles (casadi_oracles.py: FATROP, sqpmethod + HPIPM) on "
+                             "every formulation's recorded solves")
+    parser.add_argument("--casadi-oracles", nargs="+", default=list(casadi_oracles.DEFAULT_ORACLES),
+                        choices=list(casadi_oracles.ORACLES), help="which CasADi oracles (with --casadi)")
     args = parser.parse_args(argv)
     if not args.duration > 0:
         parser.error(f"--duration must be > 0 s, got {args.duration}")
@@ -448,6 +460,7 @@ def main(argv=None) -> int:
 
     results = []
     classical = None
+    casadi_results = {}
     for formulation in args.formulations:
         print(f"running {formulation} ({args.duration:g} s episode) ...", flush=True)
         run = run_episode(formulation, args.duration, args.seed, args.tilt, args.robot)
@@ -463,7 +476,14 @@ def main(argv=None) -> int:
                   f"{_ms(p['median_s']).strip()} ms, p95 {_ms(p['p95_s']).strip()} ms, max "
                   f"{_ms(p['max_s']).strip()} ms, mean iterations {p['mean_iterations']:.2f}",
                   flush=True)
+        if args.casadi:
+            print(f"  the same {r['n_solves']} problems with ours and the CasADi oracles "
+                  f"{', '.join(args.casadi_oracles)} ...", flush=True)
+            casadi_results[formulation] = casadi_oracles.run_comparison(
+                run["agent"], run["solves"], args.casadi_oracles)
     print_table(results)
+    if casadi_results:
+        casadi_oracles.print_report(casadi_results)
 
     report = {
         "duration_s": args.duration,
@@ -474,6 +494,8 @@ def main(argv=None) -> int:
         "goal_median_s": results[0]["goal_median_s"] if results else MEDIAN_GOAL_S,
         "formulations": {r["formulation"]: {k: v for k, v in r.items()} for r in results},
     }
+    if casadi_results:
+        report["casadi_oracles"] = casadi_results
     if classical is not None and not args.no_crocoddyl and args.robot != "iiwa14":
         print("\nthe Crocoddyl oracle models the iiwa only: skipped for --robot "
               f"{args.robot}")
@@ -526,7 +548,7 @@ def main(argv=None) -> int:
                 report["equal_problems"] = compare_equal_problems(agent, solves, ours, ours_agreement, theirs)
                 _print_equal_problems(report["equal_problems"])
     out = args.out_dir / "mpc_solve.json"
-    out.write_text(json.dumps(report))
+    out.write_text(json.dumps(report, default=casadi_oracles.json_default))
     print(f"\nwrote {os.path.relpath(out, REPO)}")
     return 0
 
