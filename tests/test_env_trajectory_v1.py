@@ -44,7 +44,7 @@ def record() -> None:
     print(f"wrote {GOLDEN} ({GOLDEN.stat().st_size} bytes)")
 
 
-def _replay(name: str, golden_path: pathlib.Path) -> None:
+def _replay(name: str, golden_path: pathlib.Path) -> int:
     golden = np.load(golden_path)
     recorded = golden["versions"].tolist()
     if recorded[0] != _versions()[0]:
