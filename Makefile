@@ -79,8 +79,8 @@ $(BENCH_VENV)/.installed: Makefile benchmarks/oracle_models.cpp
 # models the iiwa only, so its venv is not built).
 # --casadi: the CasADi oracles on every formulation's recorded solves (benchmarks/casadi_oracles.py:
 # FATROP, sqpmethod + HPIPM, from our OCP; casadi is a runtime dependency). Their compiled
-# libraries are cached beside our solver's; the first run compiles them (minutes: FATROP's
-# exact Hessians).
+# libraries are cached beside our solver's; the first run compiles them (about a minute per
+# formulation).
 ROBOT ?= iiwa14
 ifeq ($(ROBOT),iiwa14)
 bench: $(VENV)/.installed $(BENCH_VENV)/.installed
