@@ -140,3 +140,31 @@ def test_env_observes_the_task_references_and_truncates_at_its_duration() -> Non
     t = np.arange(1, 51) * DT
     np.testing.assert_array_equal(refs, task.references(t)[1])
     assert max(refs) == 60.0 and min(refs[30:]) == 40.0
+
+
+# --------------------------------------------------------------------------- non-finite fields
+_NUMBER_FIELDS = ("reach_end", "approach_end", "circle_start", "duration", "force_ramp_end",
+                  "force_initial", "force_target", "circle_radius", "circle_angular_speed",
+                  "tip_radius", "force_amplitude", "force_period")
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf")])
+@pytest.mark.parametrize("field", _NUMBER_FIELDS)
+def test_task_rejects_a_non_finite_field_by_name(field, value) -> None:
+    """A NaN passes every ordering check (nan < x is False): each field is checked finite."""
+    with pytest.raises(ValueError, match=rf"^{field} must be a finite number"):
+        PolishingTask(**{field: value})
+
+
+@pytest.mark.parametrize("field", ["circle_radius", "circle_angular_speed", "force_target",
+                                   "force_initial", "duration"])
+def test_env_task_dict_with_nan_names_the_field(field) -> None:
+    with pytest.raises(ValueError, match=rf"{field} must be a finite number"):
+        gym.make(fbmpc_gym.ENV_ID, task={field: float("nan")})
+
+
+def test_task_table_point_must_be_three_finite_numbers() -> None:
+    with pytest.raises(ValueError, match=r"^table_point\[2\] must be a finite number"):
+        PolishingTask(table_point=(0.0, 0.0, float("nan")))
+    with pytest.raises(TypeError, match="^table_point must be 3 numbers"):
+        PolishingTask(table_point=(0.0, 0.0))

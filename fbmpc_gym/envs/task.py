@@ -150,6 +150,17 @@ class PolishingTask:
     """No circle: p̄ stays at the contact target after ``circle_start`` too."""
 
     def __post_init__(self) -> None:
+        # every number finite first: a NaN passes every comparison below (nan < x is False)
+        point = self.table_point
+        if not (isinstance(point, (tuple, list, np.ndarray)) and len(point) == 3):
+            raise TypeError(f"table_point must be 3 numbers (x, y, z), m, got {point!r}")
+        for i, value in enumerate(point):
+            check_real(f"table_point[{i}]", value)
+        for name in ("reach_end", "approach_end", "circle_start", "duration", "force_ramp_end"):
+            check_real(name, getattr(self, name), 0.0)
+        for name in ("tip_radius", "circle_radius", "force_initial", "force_target"):
+            check_real(name, getattr(self, name), 0.0)
+        check_real("circle_angular_speed", self.circle_angular_speed)
         times = (0.0, self.reach_end, self.approach_end, self.circle_start, self.duration)
         if any(b < a for a, b in zip(times, times[1:])):
             raise ValueError(
@@ -161,9 +172,6 @@ class PolishingTask:
                 "force_ramp_end must lie in [approach_end, circle_start] = "
                 f"[{self.approach_end}, {self.circle_start}], got {self.force_ramp_end}"
             )
-        for name in ("tip_radius", "circle_radius", "force_initial", "force_target"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         check_choice("force_profile", self.force_profile, FORCE_PROFILES)
         check_real("force_amplitude", self.force_amplitude)
         check_real("force_period", self.force_period, 0.0, strict_low=True)
