@@ -63,7 +63,8 @@ from fbmpc_gym.evaluation.tables import StudyTable, aggregate, sort_records, wri
 from fbmpc_gym.robots import robot_choices
 from fbmpc_gym.validation import check_choice, check_int, check_tilt
 
-__all__ = ["StudyConfig", "StudyOutcome", "run_study", "write_study_outputs"]
+__all__ = ["StudyConfig", "StudyOutcome", "check_same_study", "run_study",
+           "write_study_outputs"]
 
 
 def __getattr__(name: str) -> Any:
@@ -254,6 +255,64 @@ class StudyConfig:
         return seeds
 
 
+STUDY_FILE = "study.json"
+"""The study's configuration and title in its directory (``fbmpc table`` reads the title)."""
+
+
+def _plant_of(fingerprint: Any) -> dict[str, Any] | None:
+    """A fingerprint (:meth:`StudyConfig.fingerprint`) with the contact model filled in (no
+    ``contact`` = the env's default, ``"viscoelastic"``), None if it is not one."""
+    if not isinstance(fingerprint, Mapping):
+        return None
+    return {**dict(fingerprint), "contact": fingerprint.get("contact") or CONTACT_MODELS[0]}
+
+
+def check_same_study(out_dir: str | os.PathLike, config: StudyConfig,
+                     records: Sequence[Mapping[str, Any]] | None = None) -> None:
+    """Refuse a study whose directory holds runs (or a ``study.json``) of another one.
+
+    One study directory holds one plant (contact model), preset, episode length, smoothing
+    and env id: every saved run, whether its key is in ``config``'s grid or not, and the
+    saved ``study.json`` must have ``config``'s :meth:`~StudyConfig.fingerprint`.
+
+    :param records: the directory's run records (default: read them).
+    :raises ValueError: naming the directory, a run (or ``study.json``) and both fingerprints.
+    """
+    out = Path(out_dir)
+    ours = config.fingerprint()
+    expected = _plant_of(ours)
+    for record in (load_records(out) if records is None else records):
+        theirs = record.get("study")
+        if _plant_of(theirs) != expected:
+            saved_env = (theirs or {}).get("env_id")
+            hint = (f"; it ran on {saved_env}: pass --env-id {saved_env} (env_id) to resume it"
+                    if saved_env is not None and saved_env != config.env_id else "")
+            raise ValueError(
+                f"out_dir {str(out)!r} holds run {RunKey.from_record(record).stem} of another study "
+                f"({theirs}, this one {ours}): one study directory holds one contact model, "
+                f"preset, env, episode length and smoothing; use another --out{hint}")
+    try:
+        saved = json.loads((out / STUDY_FILE).read_text())
+    except (OSError, ValueError):
+        return  # none yet (or unreadable: the runs decide)
+    if not isinstance(saved, dict):
+        return
+    try:
+        theirs = StudyConfig(**{f.name: saved[f.name] for f in dataclasses.fields(StudyConfig)
+                                if f.name in saved and f.name in _FINGERPRINT_FIELDS
+                                } | {"out_dir": str(out)}).fingerprint()
+    except (TypeError, ValueError):
+        return
+    if _plant_of(theirs) != expected:
+        raise ValueError(
+            f"out_dir {str(out)!r} holds {STUDY_FILE} of another study ({theirs}, this one "
+            f"{ours}): one study directory holds one contact model, preset, env, episode length "
+            "and smoothing; use another --out")
+
+
+_FINGERPRINT_FIELDS = ("preset", "contact", "max_steps", "smoothing_window", "env_id")
+
+
 # --------------------------------------------------------------------------- execution
 EnvFactory = Callable[[ControllerSpec, bool, StudyConfig], Any]
 
@@ -409,10 +468,13 @@ def run_study(
             resolved[name] = dataclasses.replace(spec, name=name)
     env_factory = env_factory or _default_env_factory
     out = Path(config.out_dir)
+    saved_records = load_records(out)
+    # Checked before anything is written: a refused study leaves the directory as it was.
+    check_same_study(out, config, saved_records)
     (out / RUNS_DIR).mkdir(parents=True, exist_ok=True)
-    write_json(out / "study.json", {**dataclasses.asdict(config), "title": title})
+    write_json(out / STUDY_FILE, {**dataclasses.asdict(config), "title": title})
 
-    saved = {RunKey.from_record(r).stem: r for r in load_records(out)}
+    saved = {RunKey.from_record(r).stem: r for r in saved_records}
     keys = config.keys()
     done: dict[str, dict[str, Any]] = {}
     pending: list[RunKey] = []
@@ -421,14 +483,6 @@ def run_study(
         if record is None or (config.retry_failed and record.get("status") != "ok"):
             pending.append(key)
             continue
-        if record.get("study") != config.fingerprint():
-            saved_env = (record.get("study") or {}).get("env_id")
-            hint = (f"; it ran on {saved_env}: pass --env-id {saved_env} (env_id) to resume it"
-                    if saved_env != config.env_id else "")
-            raise ValueError(
-                f"out_dir {str(out)!r} holds run {key.stem} of another study "
-                f"({record.get('study')}, this one {config.fingerprint()}): use another --out{hint}"
-            )
         done[key.stem] = record
     n_skipped = len(done)
 

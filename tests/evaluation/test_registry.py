@@ -71,7 +71,8 @@ def test_spec_rejects_bad_fields():
 def test_the_registry_and_store_names_read_from_the_runner_are_deprecated():
     from fbmpc_gym.evaluation import store
 
-    assert set(studies.__all__) == {"StudyConfig", "StudyOutcome", "run_study", "write_study_outputs"}
+    assert set(studies.__all__) == {"StudyConfig", "StudyOutcome", "check_same_study", "run_study",
+                                    "write_study_outputs"}
     moved = [(name, module) for module in (registry, store) for name in module.__all__
              if name not in vars(studies)]  # the others are imported for the runner's own use
     assert {"register_controller", "read_records", "iter_run_results"} <= {n for n, _ in moved}

@@ -179,3 +179,65 @@ def test_ctrl_c_stops_a_pool_study_keeps_complete_runs_and_a_rerun_resumes(tmp_p
     # a write cut off by the Ctrl-C left at most a hidden temporary file, which the re-run's
     # save of that run replaced
     assert not list(out.glob("runs/.*.tmp"))
+
+
+# --------------------------------------------------------------------------- one study per directory
+@pytest.fixture()
+def no_figures(monkeypatch):
+    """The study figures off (they take most of a tiny study's time)."""
+    from fbmpc_gym.evaluation import plots
+
+    monkeypatch.setattr(plots, "save_study_figures", lambda *args, **kwargs: [])
+
+
+def _zero_study(out, **changes):
+    from fakes import ZeroTorquePolicy
+
+    fields = dict(out_dir=str(out), controllers=("zero",), pid=(True,), tilts=(0.0,), seeds=(0,),
+                  max_steps=5)
+    config = StudyConfig(**{**fields, **changes})
+    return run_study(config, specs={"zero": ControllerSpec("zero", "classical", ZeroTorquePolicy)},
+                     env_factory=lambda spec, pid, cfg: FakePolishingEnv(state_variant=spec.state_variant),
+                     progress=False, title=f"preset {config.preset}")
+
+
+def _snapshot(directory):
+    return {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+_OTHER_STUDIES = ({"preset": "reference"}, {"contact": "mujoco_soft"}, {"max_steps": 6})
+
+
+def test_refused_study_leaves_its_directory_untouched(tmp_path, no_figures):
+    """The refusal comes before study.json is written: `fbmpc table` keeps the right title."""
+    _zero_study(tmp_path)
+    before = _snapshot(tmp_path)
+    for change in _OTHER_STUDIES:
+        with pytest.raises(ValueError, match="of another study"):
+            _zero_study(tmp_path, **change)
+        assert _snapshot(tmp_path) == before, change
+    assert json.loads((tmp_path / "study.json").read_text())["preset"] == "paper"
+
+
+def test_study_with_a_disjoint_grid_and_another_plant_is_refused(tmp_path, no_figures):
+    """Other tilts (no saved run in the new grid) and another plant, preset or episode
+    length: refused, not mixed into the aggregate under the last title."""
+    _zero_study(tmp_path)
+    for change in _OTHER_STUDIES:
+        with pytest.raises(ValueError, match=r"holds run zero_pid-on_tilt\+0\.0_seed000 of another study"):
+            _zero_study(tmp_path, tilts=(2.0,), **change)
+    assert sorted(p.name for p in (tmp_path / "runs").glob("*.json")) == ["zero_pid-on_tilt+0.0_seed000.json"]
+
+
+def test_study_json_of_another_study_is_refused_without_runs(tmp_path, no_figures):
+    _zero_study(tmp_path)
+    for path in (tmp_path / "runs").iterdir():
+        path.unlink()
+    with pytest.raises(ValueError, match="holds study.json of another study"):
+        _zero_study(tmp_path, preset="reference")
+
+
+def test_explicit_default_contact_resumes_a_study_without_one(tmp_path, no_figures):
+    _zero_study(tmp_path)
+    again = _zero_study(tmp_path, contact="viscoelastic")
+    assert again.n_new == 0 and again.n_skipped == 1
