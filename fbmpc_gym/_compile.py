@@ -11,7 +11,8 @@ concurrent processes building the same library at worst compile it twice.
 
 Loading a library runs its code, and a library is found by its file name alone, so the cache
 directory must be one nobody else can write to: :func:`cache_directory` creates it user-only
-(0700) and refuses a directory owned by another user or writable by group or others.
+(0700) and refuses a directory owned by another user or writable by group or others, and
+:func:`check_library_file` refuses such a library file.
 
 No CasADi or agents import here: it stays a leaf of the package.
 """
@@ -38,6 +39,7 @@ __all__ = [
     "build_library",
     "cache_directory",
     "cache_key",
+    "check_library_file",
     "compile_shared_library",
     "compiler_identity",
     "cpu_identity",
@@ -117,6 +119,32 @@ def cache_directory(cache_dir: str | os.PathLike[str] | None = None) -> Path:
             f"(chmod 700 {directory}) or pass another cache_dir"
         )
     return directory
+
+
+def check_library_file(path: Path) -> None:
+    """Check that the cached library ``path`` is safe to load: owned by the current user and
+    writable by nobody else (the directory's check does not cover a file planted in it, or
+    one whose mode was changed after it was built).
+
+    :raises CompilationError: naming the file, its owner or mode, and the fix.
+    """
+    getuid = getattr(os, "getuid", None)
+    if getuid is None:  # Windows: POSIX ownership and modes do not apply
+        return
+    try:
+        info = path.stat()
+    except OSError as exc:
+        raise CompilationError(f"cache_dir: cannot read the cached library {path}: {exc}") from exc
+    if info.st_uid != getuid():
+        raise CompilationError(
+            f"cache_dir: refusing to load the compiled library {path}: it is owned by uid "
+            f"{info.st_uid}, not by the current user (uid {getuid()}); delete it (rm {path}) "
+            "and it is built again")
+    if info.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        raise CompilationError(
+            f"cache_dir: refusing to load the compiled library {path}: it is writable by its "
+            f"group or by others (mode {stat.S_IMODE(info.st_mode):03o}); delete it (rm {path}) "
+            "and it is built again")
 
 
 @functools.lru_cache(maxsize=8)
@@ -256,6 +284,7 @@ def compile_shared_library(
     directory = cache_directory(cache_dir)
     path = directory / f"{name}_{key[:16]}.so"
     if path.is_file():
+        check_library_file(path)
         try:
             return SharedLibrary(path, _load(path), key, True, 0.0)
         except OSError:

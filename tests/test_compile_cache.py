@@ -77,3 +77,58 @@ def test_casadi_cache_uses_the_same_check(tmp_path):
     tmp_path.chmod(0o777)
     with pytest.raises(_compile.CompilationError, match="writable by its group or by others"):
         codegen.compile_function(ca.Function("f", [x], [2 * x]), name="probe", cache_dir=tmp_path)
+
+
+@needs_gcc
+@posix_only
+@pytest.mark.parametrize("mode", [0o666, 0o664, 0o646])
+def test_library_file_others_can_write_is_not_loaded(tmp_path, mode):
+    """The user's own 0700 directory, but a library in it that others can write."""
+    cache = tmp_path / "cache"
+    built = _compile.compile_shared_library(_SOURCE, name="probe", flags=("-O0",), cache_dir=cache)
+    _compile._LOADED.pop(str(built.path), None)
+    built.path.chmod(mode)
+    with pytest.raises(_compile.CompilationError,
+                       match=rf"refusing to load the compiled library {built.path}: it is writable "
+                             rf"by its group or by others \(mode {mode:03o}\); delete it"):
+        _compile.compile_shared_library(_SOURCE, name="probe", flags=("-O0",), cache_dir=cache)
+    assert str(built.path) not in _compile._LOADED
+
+
+@needs_gcc
+@posix_only
+def test_library_file_of_another_user_is_not_loaded(tmp_path, monkeypatch):
+    cache = tmp_path / "cache"
+    built = _compile.compile_shared_library(_SOURCE, name="probe", flags=("-O0",), cache_dir=cache)
+    _compile._LOADED.pop(str(built.path), None)
+    owner = cache.stat().st_uid
+    real_stat = type(built.path).stat
+
+    def stat(path, *args, **kwargs):  # the library (not its directory) owned by someone else
+        info = real_stat(path, *args, **kwargs)
+        if path == built.path:
+            return os.stat_result((info.st_mode, info.st_ino, info.st_dev, info.st_nlink,
+                                   owner + 1, *tuple(info)[5:]))
+        return info
+
+    monkeypatch.setattr(type(built.path), "stat", stat)
+    with pytest.raises(_compile.CompilationError,
+                       match=rf"refusing to load the compiled library {built.path}: it is owned by "
+                             rf"uid {owner + 1}, not by the current user"):
+        _compile.compile_shared_library(_SOURCE, name="probe", flags=("-O0",), cache_dir=cache)
+
+
+@posix_only
+def test_casadi_cache_checks_each_library_file(tmp_path):
+    ca = pytest.importorskip("casadi")
+    from fbmpc_gym.agents import codegen
+
+    x = ca.SX.sym("x")
+    _, library = codegen.compile_function(ca.Function("f", [x], [2 * x]), name="probe",
+                                          cache_dir=tmp_path, optimization_flag="-O0")
+    library.path.chmod(0o666)
+    # the same function built again (a new object, so not this process's memo): from the disk
+    with pytest.raises(_compile.CompilationError, match="refusing to load the compiled library"):
+        codegen.compile_function(ca.Function("f", [x], [2 * x]), name="probe", cache_dir=tmp_path,
+                                 optimization_flag="-O0")
+

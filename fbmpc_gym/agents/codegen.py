@@ -28,6 +28,7 @@ from fbmpc_gym._compile import (
     build_library,
     cache_directory,
     cache_key,
+    check_library_file,
     compiler_identity,
     cpu_identity,
     default_cache_dir,
@@ -145,6 +146,7 @@ def _compile_function(fn: ca.Function, *, name: str, cache_dir: str | os.PathLik
     directory = cache_directory(cache_dir)
     library = directory / f"{symbol}.so"
     if library.is_file():
+        check_library_file(library)
         try:
             return ca.external(symbol, str(library)), CompiledLibrary(library, symbol, key, True, 0.0)
         except RuntimeError:
