@@ -239,7 +239,7 @@ def _allow_pickle(args: argparse.Namespace) -> None:
 
 
 def _study(args: argparse.Namespace) -> int:
-    from fbmpc_gym.evaluation.registry import resolve_controller  # noqa: PLC0415
+    from fbmpc_gym.evaluation.registry import check_compile_cache, resolve_controller  # noqa: PLC0415
     from fbmpc_gym.evaluation.studies import StudyConfig, run_study  # noqa: PLC0415
 
     _allow_pickle(args)
@@ -262,8 +262,8 @@ def _study(args: argparse.Namespace) -> int:
         address=args.address,
         max_retries=args.max_retries,
     )
-    for name in config.controllers:  # an unknown or unloadable controller: before --out is made
-        resolve_controller(name)
+    # an unknown or unloadable controller, an unsafe compile cache: before --out is made
+    check_compile_cache([resolve_controller(name) for name in config.controllers])
     _output_dir(args.out, "--out")
     command = "fbmpc study " + " ".join(
         f"--{k} {v}" for k, v in (("robots", None if args.robots == "iiwa14" else args.robots),
@@ -292,7 +292,9 @@ def _episode(args: argparse.Namespace) -> int:
     from fbmpc_gym.evaluation.episodes import run_episode  # noqa: PLC0415
     from fbmpc_gym.evaluation.metrics import MetricsConfig  # noqa: PLC0415
     from fbmpc_gym.evaluation.plots import save_run_figures  # noqa: PLC0415
-    from fbmpc_gym.evaluation.registry import make_study_env, resolve_controller  # noqa: PLC0415
+    from fbmpc_gym.evaluation.registry import (  # noqa: PLC0415
+        check_compile_cache, make_study_env, resolve_controller,
+    )
     from fbmpc_gym.evaluation.store import RunKey  # noqa: PLC0415
 
     if args.pid not in ("on", "off"):
@@ -309,6 +311,7 @@ def _episode(args: argparse.Namespace) -> int:
         import dataclasses  # noqa: PLC0415
 
         spec = dataclasses.replace(spec, env_kwargs=(*spec.env_kwargs, ("robot", args.robot)))
+    check_compile_cache([spec])
     if args.video:
         _output_file(args.video, "--video")
     else:
@@ -361,7 +364,9 @@ def _episode(args: argparse.Namespace) -> int:
 def _experiment(args: argparse.Namespace) -> int:
     from fbmpc_gym.evaluation.experiments import (  # noqa: PLC0415
         EXPERIMENTS, missing_features, require_features, resolve_experiment, run_experiment,
+        study_specs,
     )
+    from fbmpc_gym.evaluation.registry import check_compile_cache  # noqa: PLC0415
     from fbmpc_gym.validation import check_int  # noqa: PLC0415
 
     if args.list:
@@ -377,8 +382,9 @@ def _experiment(args: argparse.Namespace) -> int:
     experiment = resolve_experiment(args.name)
     _allow_pickle(args)
     out = args.out or f"results/experiments/{experiment.name}{'-quick' if args.quick else ''}"
-    experiment.grid_for(args.quick)  # no quick grid, or an env without its features: before --out
+    grid = experiment.grid_for(args.quick)  # no quick grid, or an env without its features: before --out
     require_features(experiment, args.quick)
+    check_compile_cache(spec for spec, _, _ in study_specs(experiment, grid).values())
     _output_dir(out, "--out")
     outcome = run_experiment(experiment, out, quick=args.quick, workers=args.workers,
                              progress=not args.no_progress, retry_failed=args.retry_failed,

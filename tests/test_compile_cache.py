@@ -132,3 +132,25 @@ def test_casadi_cache_checks_each_library_file(tmp_path):
         codegen.compile_function(ca.Function("f", [x], [2 * x]), name="probe", cache_dir=tmp_path,
                                  optimization_flag="-O0")
 
+
+@posix_only
+@pytest.mark.parametrize("command", [
+    ["episode", "--controller", "force", "--max-steps", "50"],
+    ["study", "--controllers", "hold,force", "--pid", "on", "--tilts", "0", "--seeds", "1",
+     "--max-steps", "50", "--workers", "1", "--no-progress"],
+])
+def test_cli_refuses_an_unsafe_compile_cache_before_any_run(tmp_path, monkeypatch, capsys, command):
+    """No uncompiled solver exists to fall back to: one error naming the directory and the
+    fix, exit 2, before --out is made (not a traceback per run, nor a study of failed runs)."""
+    from fbmpc_gym import cli
+
+    cache = tmp_path / "xdg" / "fbmpc_gym"
+    cache.mkdir(parents=True)
+    cache.chmod(0o777)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    out = tmp_path / "out"
+    assert cli.main([*command, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"fbmpc {command[0]}: error: compile cache: the MPC controllers ['force'] ")
+    assert f"writable by its group or by others (mode 777); make it user-only (chmod 700 {cache})" in err
+    assert len(err.splitlines()) == 1 and not out.exists()

@@ -39,7 +39,9 @@ from fbmpc_gym.envs.polishing_env import CONTROL_DT, MAX_TILT_DEG, PolishingEnv
 from fbmpc_gym.envs.task import PolishingTask
 from fbmpc_gym.evaluation import experiment_tables
 from fbmpc_gym.evaluation.experiment_tables import EXPERIMENT_METRICS
-from fbmpc_gym.evaluation.registry import MPC_CONTROLLERS, ControllerSpec, resolve_controller
+from fbmpc_gym.evaluation.registry import (
+    MPC_CONTROLLERS, ControllerSpec, check_compile_cache, resolve_controller,
+)
 from fbmpc_gym.evaluation.episodes import EpisodeResult
 from fbmpc_gym.evaluation.store import RunKey, write_json
 from fbmpc_gym.evaluation.studies import StudyConfig, run_study
@@ -526,6 +528,7 @@ def run_experiment(experiment: Experiment, out_dir: str | os.PathLike, *, quick:
     require_features(experiment, quick)
     grid = experiment.grid_for(quick)
     specs = study_specs(experiment, grid)
+    check_compile_cache(spec for spec, _, _ in specs.values())
     out = Path(out_dir)
     # checked before anything is written in out_dir
     config = StudyConfig(

@@ -23,7 +23,7 @@ import dataclasses
 import functools
 import inspect
 import re
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 import gymnasium as gym
 
@@ -45,6 +45,7 @@ __all__ = [
     "resolve_controller",
     "controller_names",
     "make_study_env",
+    "check_compile_cache",
 ]
 
 PolicyFactory = Callable[[Any], Policy]
@@ -255,6 +256,34 @@ def resolve_controller(name: str) -> ControllerSpec:
         spec = _PREFIXES[prefix](argument)
         return dataclasses.replace(spec, name=name) if spec.name != name else spec
     raise ValueError(f"controllers: unknown controller {name!r}; registered: {controller_names()}")
+
+
+def _compiles(factory: Any) -> bool:
+    """Whether ``factory`` builds an MPC agent (which loads compiled solvers from the cache)."""
+    while isinstance(factory, ConfiguredFactory):
+        factory = factory.factory
+    return isinstance(factory, type) and issubclass(factory, mpc.MPCAgent)
+
+
+def check_compile_cache(specs: Iterable[ControllerSpec]) -> None:
+    """Check, before any run starts, that the compile cache is safe to load from when one of
+    ``specs`` is an MPC agent (its solvers are compiled C loaded from the cache).
+
+    There is no uncompiled solver to fall back to: without this check every MPC run of a
+    study would fail, one by one, with the same error.
+
+    :raises ValueError: naming the cache directory, why it is refused and the fix.
+    """
+    names = [spec.name for spec in specs if _compiles(spec.factory)]
+    if not names:
+        return
+    from fbmpc_gym._compile import CompilationError, cache_directory  # noqa: PLC0415
+
+    try:
+        cache_directory()
+    except CompilationError as exc:
+        raise ValueError(f"compile cache: the MPC controllers {names} load their compiled "
+                         f"solvers from the cache, and {exc}") from None
 
 
 def make_study_env(spec: ControllerSpec, pid: bool, preset: str, env_id: str = ENV_ID,

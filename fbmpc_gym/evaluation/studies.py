@@ -46,6 +46,7 @@ from fbmpc_gym.evaluation.metrics import (BEHAVIOUR_METRIC_NAMES, EVENT_METRIC_N
 from fbmpc_gym.evaluation.registry import (
     MPC_CONTROLLERS,
     ControllerSpec,
+    check_compile_cache,
     make_study_env,
     resolve_controller,
 )
@@ -471,6 +472,7 @@ def run_study(
     saved_records = load_records(out)
     # Checked before anything is written: a refused study leaves the directory as it was.
     check_same_study(out, config, saved_records)
+    check_compile_cache(resolved.values())
     (out / RUNS_DIR).mkdir(parents=True, exist_ok=True)
     write_json(out / STUDY_FILE, {**dataclasses.asdict(config), "title": title})
 
