@@ -65,14 +65,16 @@ def _controller_forms() -> str:
     return (
         f"{', '.join(MPC_CONTROLLERS)} (the MPCs), {', '.join(others)}, or a trained "
         f"stable-baselines3 agent as {', '.join(f'{a}:PATH' for a in ALGOS)} (PATH: an `fbmpc "
-        "train` run directory, its model.zip, or `pretrained` for the shipped PPO agent). SB3 "
-        "unpickles parts of model.zip on load, which can run code from the file: load only "
-        "models from people you trust"
+        "train` run directory, its model.zip, or `pretrained` for the shipped PPO agent). The "
+        "entries SB3 pickles into model.zip are rebuilt from config.yaml and the env, not "
+        "unpickled; a model.zip with other pickled entries needs --allow-pickle (unpickling "
+        "runs code from the file: only for models you trust)"
     )
 
 _ALLOW_PICKLE_HELP = (
-    "let sac:/td3:/ppo: runs written before vecnormalize.json read their pickled "
-    "vecnormalize.pkl (unpickling runs code from the file: only for files you trust)"
+    "let sac:/td3:/ppo: runs unpickle what SB3 pickled into model.zip and, for runs written "
+    "before vecnormalize.json, their vecnormalize.pkl (unpickling runs code from the file: only "
+    "for files you trust)"
 )
 
 

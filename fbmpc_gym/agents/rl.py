@@ -17,10 +17,15 @@ from ``config.yaml``, and maps the *raw* env's Dict observation to the raw desir
 (N·m), so it is scored by the study harness like any other agent.
 
 Trust: SB3's ``model.zip`` stores the objects it cannot write as JSON (spaces, schedules,
-the policy class) as cloudpickle, and unpickles them on load: loading a model runs code from
-the file, so load only models from people you trust. Our statistics file is plain JSON; run
-directories written before it have a pickled ``vecnormalize.pkl``, which is read only with
-``allow_pickle=True`` (``fbmpc study --allow-pickle``, or ``FBMPC_ALLOW_PICKLE=1``).
+the policy class, buffers) as cloudpickle, and SB3 unpickles them on load, which runs code
+from the file. :func:`load_policy` unpickles nothing by default: it passes SB3 a replacement
+for every pickled entry (``custom_objects``): the policy class and its keyword arguments from
+``config.yaml``, the spaces of the env wrapped as in training (checked against the shapes SB3
+writes beside them), neutral values for the training state. A ``model.zip`` with a pickled
+entry it does not know is refused (:func:`check_model_zip`). The weights are read by
+``torch.load(weights_only=True)``. Our statistics file is plain JSON; run directories written
+before it have a pickled ``vecnormalize.pkl``. ``allow_pickle=True`` (``fbmpc study
+--allow-pickle``, or ``FBMPC_ALLOW_PICKLE=1``) loads both as SB3 does: for files you trust.
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ from fbmpc_gym.agents.wrappers import ActionMap, WrapperConfig
 __all__ = [
     "ALGOS",
     "ALLOW_PICKLE_ENV",
+    "ACTIVATIONS",
     "CONFIG_FILE",
     "LEGACY_STATS_FILE",
     "MODEL_FILE",
@@ -51,8 +57,12 @@ __all__ = [
     "RunningStats",
     "SB3Policy",
     "SB3PolicyLoader",
+    "activation_class",
     "algo_class",
+    "check_model_zip",
     "load_policy",
+    "model_data",
+    "pickled_entries",
     "pretrained_dir",
     "read_run_config",
 ]
@@ -332,6 +342,132 @@ def _stats_path(run: Path, allow_pickle: bool) -> Path | None:
     return run / LEGACY_STATS_FILE
 
 
+# --------------------------------------------------------------------------- model.zip
+_MODEL_MEMBERS = ("data", "policy.pth")
+"""The members of an SB3 ``model.zip`` that loading needs."""
+_REBUILT_ENTRIES = ("policy_class", "policy_kwargs", "observation_space", "action_space")
+"""Pickled ``data`` entries that inference needs, rebuilt from ``config.yaml`` and the env."""
+_TRAINING_ENTRIES = ("lr_schedule", "learning_rate", "clip_range", "clip_range_vf", "_last_obs",
+                     "_last_episode_starts", "_last_original_obs", "ep_info_buffer",
+                     "ep_success_buffer", "rollout_buffer_class", "replay_buffer_class",
+                     "action_noise", "train_freq")
+"""Pickled ``data`` entries of training state, replaced by neutral values at inference."""
+ACTIVATIONS: tuple[str, ...] = ("ReLU", "Tanh", "ELU", "LeakyReLU", "SiLU", "GELU", "Sigmoid", "Softplus")
+"""``torch.nn`` activations that ``policy_kwargs.activation_fn`` of a hyperparameter yaml (and
+so of a run's ``config.yaml``) may name: ``nn.Tanh`` (the zoo's spelling) or ``tanh``."""
+
+
+def activation_class(name: Any, where: str = "policy_kwargs.activation_fn") -> Any:
+    """The ``torch.nn`` class that ``name`` (``nn.Tanh`` or ``tanh``) names.
+
+    :raises ValueError: naming ``where`` and the activations for another value.
+    """
+    import torch  # noqa: PLC0415
+
+    by_name = {a.lower(): a for a in ACTIVATIONS}
+    text = str(name)
+    key = text[3:] if text.startswith("nn.") else by_name.get(text, "")
+    if key not in ACTIVATIONS:
+        raise ValueError(f"{where} must be nn.<activation> or its lower-case name, one of "
+                         f"{', '.join(ACTIVATIONS)}, got {name!r}")
+    return getattr(torch.nn, key)
+
+
+def model_data(path: str | os.PathLike) -> dict[str, Any]:
+    """The ``data`` entries of an SB3 ``model.zip`` (JSON; pickled entries stay base64 text),
+    after checking that the archive is whole.
+
+    :raises ValueError: naming the file if it is not a zip archive, is truncated or corrupt,
+        or lacks the members SB3 loads.
+    """
+    import zipfile  # noqa: PLC0415
+
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = set(archive.namelist())
+            missing = [m for m in _MODEL_MEMBERS if m not in names]
+            bad = None if missing else archive.testzip()  # each member's CRC
+            data = None if missing or bad else json.loads(archive.read("data"))
+    except (zipfile.BadZipFile, EOFError, OSError, UnicodeDecodeError, ValueError) as exc:
+        why = str(exc)
+    else:
+        why = (f"no {' and no '.join(missing)} in it" if missing
+               else f"member {bad!r} fails its CRC check" if bad else "")
+    if why:
+        raise ValueError(f"path: {path} is not a readable SB3 model.zip (truncated or corrupt: "
+                         f"{why})")
+    if not isinstance(data, dict):
+        raise ValueError(f"path: {path} is not a readable SB3 model.zip (its data is not a JSON "
+                         "object)")
+    return data
+
+
+def pickled_entries(data: Mapping[str, Any]) -> list[str]:
+    """The ``data`` entries of a ``model.zip`` that SB3 would unpickle (cloudpickle)."""
+    return [k for k, v in data.items() if isinstance(v, Mapping) and ":serialized:" in v]
+
+
+def check_model_zip(path: str | os.PathLike, allow_pickle: bool) -> dict[str, Any]:
+    """:func:`model_data`, and without ``allow_pickle`` a refusal of pickled entries that are
+    neither rebuilt nor training state (:func:`load_policy` loads the rest without pickle).
+
+    :raises ValueError: naming the file and the entries.
+    """
+    data = model_data(path)
+    unknown = [k for k in pickled_entries(data) if k not in (*_REBUILT_ENTRIES, *_TRAINING_ENTRIES)]
+    if unknown and not allow_pickle:
+        raise ValueError(
+            f"path: {path} stores the entries {unknown} as pickles, which SB3 would unpickle, "
+            f"running code from the file; pass allow_pickle=True (fbmpc --allow-pickle, or "
+            f"{ALLOW_PICKLE_ENV}=1) only for a model you trust")
+    return data
+
+
+def _shape_and_dtype(entry: Any) -> tuple[tuple[int, ...], str] | None:
+    """The ``_shape`` and ``dtype`` SB3 writes beside a pickled Box space, if any."""
+    if isinstance(entry, Mapping) and isinstance(entry.get("_shape"), list) and "dtype" in entry:
+        return tuple(entry["_shape"]), str(entry["dtype"])
+    return None
+
+
+def _inference_objects(data: Mapping[str, Any], path: Path, algo: str, config: Mapping[str, Any],
+                       wrapper: WrapperConfig, env: Any) -> dict[str, Any]:
+    """SB3 ``custom_objects`` that replace every pickled entry of ``data``: the spaces of the
+    env wrapped as in training, the policy class and keyword arguments of ``config.yaml``, and
+    neutral values for the training state (schedules, buffers, last observations)."""
+    raw = env.unwrapped.observation_space
+    # the training wrappers (wrap_env) keep the observation space, then flatten it or not
+    observation_space = gym.spaces.flatten_space(raw) if wrapper.observation == "flat" else raw
+    cls = algo_class(algo)
+    policy = config.get("policy") or ("MlpPolicy" if wrapper.observation == "flat" else "MultiInputPolicy")
+    if policy not in cls.policy_aliases:
+        raise ValueError(f"path: {path.parent / CONFIG_FILE} names the policy {policy!r}; "
+                         f"{algo} has {sorted(cls.policy_aliases)}")
+    policy_kwargs = dict((config.get("model") or {}).get("policy_kwargs") or {})
+    if "activation_fn" in policy_kwargs:
+        policy_kwargs["activation_fn"] = activation_class(
+            policy_kwargs["activation_fn"], f"{path.parent / CONFIG_FILE}: policy_kwargs.activation_fn")
+    objects: dict[str, Any] = {
+        "policy_class": cls.policy_aliases[policy], "policy_kwargs": policy_kwargs,
+        "observation_space": observation_space,
+        "action_space": ActionMap(env, wrapper).action_space,
+    }
+    for name in ("observation_space", "action_space"):
+        saved = _shape_and_dtype(data.get(name))
+        space = objects[name]
+        ours = (tuple(space.shape), str(space.dtype)) if isinstance(space, gym.spaces.Box) else None
+        if saved is not None and ours is not None and saved != ours:
+            raise ValueError(f"path: {path} was trained with the {name} of shape {saved[0]} and "
+                             f"dtype {saved[1]}; this env wrapped as in {CONFIG_FILE} gives {ours}")
+    neutral = {"clip_range": float((config.get("model") or {}).get("clip_range", 0.2)),
+               "lr_schedule": 0.0, "learning_rate": 0.0, "train_freq": 1}
+    for name in pickled_entries(data):
+        if name not in objects:
+            objects[name] = neutral.get(name)
+    return {k: v for k, v in objects.items() if k in data}
+
+
 def read_run_config(path: str | os.PathLike) -> dict[str, Any]:
     """The ``config.yaml`` of a run directory (or of the directory of a ``model.zip``)."""
     return dict(_yaml().safe_load((_run_dir(path) / CONFIG_FILE).read_text()))
@@ -405,16 +541,18 @@ def load_policy(path: str | os.PathLike, env: Any, algo: str | None = None, *,
     """Load a training run (``model.zip`` + ``vecnormalize.json`` + ``config.yaml``) as an
     :class:`SB3Policy` for the raw ``env``.
 
-    SB3 unpickles parts of ``model.zip`` (module docstring): load only runs you trust.
+    Nothing is unpickled without ``allow_pickle`` (module docstring, Trust).
 
     :param path: the run directory or its ``model.zip``.
     :param env: the raw polishing env (its ``state_variant`` must match the training one).
     :param algo: "sac", "td3" or "ppo"; None = the one in ``config.yaml``.
-    :param allow_pickle: read a run's legacy pickled ``vecnormalize.pkl`` when it has no
-        ``vecnormalize.json`` (unpickling runs code from the file).
-    :raises ValueError: if the files are missing, ``algo`` disagrees with the run, the env's
-        state variant differs from the training one, or the run has only pickled statistics
-        and ``allow_pickle`` is False.
+    :param allow_pickle: let SB3 unpickle the pickled entries of ``model.zip``, and read a
+        run's legacy pickled ``vecnormalize.pkl`` when it has no ``vecnormalize.json``
+        (unpickling runs code from the file).
+    :raises ValueError: if the files are missing, ``model.zip`` is truncated or corrupt,
+        ``algo`` disagrees with the run, the env's state variant or spaces differ from the
+        training ones, or, without ``allow_pickle``, the run has only pickled statistics or
+        ``model.zip`` pickled entries that are not rebuilt.
     """
     import torch  # noqa: PLC0415
 
@@ -440,7 +578,11 @@ def load_policy(path: str | os.PathLike, env: Any, algo: str | None = None, *,
                 f"path: the statistics in {stats} are for observations of shape "
                 f"{normalizer.obs_rms.mean.shape}, the env's flattened observation has ({size},)"
             )
-    model = algo_class(trained).load(str(run / MODEL_FILE), device="cpu")
+    data = check_model_zip(run / MODEL_FILE, allow_pickle)
+    # Without allow_pickle every pickled entry is replaced (custom_objects are not unpickled).
+    custom = None if allow_pickle else _inference_objects(data, run / MODEL_FILE, trained, config,
+                                                          wrapper, env)
+    model = algo_class(trained).load(str(run / MODEL_FILE), device="cpu", custom_objects=custom)
     return SB3Policy(model, normalizer, wrapper, env, algo=trained)
 
 
@@ -466,8 +608,10 @@ class SB3PolicyLoader:
         """Resolve ``argument`` (a path, ``pretrained`` or ``pretrained/NAME``).
 
         :param allow_pickle: None = whether :data:`ALLOW_PICKLE_ENV` is ``1``.
-        :raises ValueError: if the run has only pickled statistics and pickle is not allowed
-            (here, before a study starts, rather than in every run).
+        :raises ValueError: if the run has only pickled statistics, or its ``model.zip``
+            pickled entries it cannot load without pickle, and pickle is not allowed, or the
+            ``model.zip`` is truncated or corrupt (here, before a study starts, rather than in
+            every run).
         """
         if allow_pickle is None:
             allow_pickle = _allow_pickle_from_env()
@@ -476,6 +620,7 @@ class SB3PolicyLoader:
         else:
             run = _run_dir(argument)
         _stats_path(run, allow_pickle)
+        check_model_zip(run / MODEL_FILE, allow_pickle)
         return cls(algo, str(run), allow_pickle)
 
     @property

@@ -44,7 +44,9 @@ from fbmpc_gym.agents.rl import (
     Algo,
     MissingExtraError,
     ObservationNormalizer,
+    ACTIVATIONS,
     _yaml,
+    activation_class,
     algo_class,
 )
 from fbmpc_gym.agents.wrappers import (
@@ -82,9 +84,6 @@ _ZOO_KEYS = {"n_timesteps", "policy", "normalize", "env_wrapper", "n_envs", "noi
 _ZOO_UNSUPPORTED = {"frame_stack", "callback", "vec_env_wrapper", "monitor_kwargs", "env_kwargs"}
 _NOT_MODEL_KWARGS = {"self", "policy", "env", "tensorboard_log", "verbose", "seed", "device",
                      "_init_setup_model"}
-_ACTIVATIONS = ("ReLU", "Tanh", "ELU", "LeakyReLU", "SiLU", "GELU", "Sigmoid", "Softplus")
-"""``torch.nn`` activations that ``policy_kwargs.activation_fn`` may name: ``nn.Tanh`` (the
-zoo's spelling) or ``tanh`` (lower case)."""
 
 
 _RL_REQUIREMENTS: tuple[tuple[str, str], ...] = (
@@ -133,10 +132,10 @@ def _python_literal(text: str, where: str) -> Any:
                 and not node.args and all(k.arg is not None for k in node.keywords)):
             return {k.arg: value(k.value) for k in node.keywords}
         if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
-                and node.value.id in ("nn", "th.nn", "torch.nn") and node.attr in _ACTIVATIONS):
+                and node.value.id in ("nn", "th.nn", "torch.nn") and node.attr in ACTIVATIONS):
             return f"nn.{node.attr}"
         raise ValueError(f"{where}: {text!r} must be literals, dict(...) and nn.<activation> "
-                         f"(one of {', '.join(_ACTIVATIONS)}); {ast.unparse(node)!r} is none of them")
+                         f"(one of {', '.join(ACTIVATIONS)}); {ast.unparse(node)!r} is none of them")
 
     try:
         tree = ast.parse(text, mode="eval")
@@ -444,18 +443,6 @@ def _linear_schedule(initial: float) -> Any:
     return schedule
 
 
-def _activation(name: Any) -> Any:
-    import torch  # noqa: PLC0415
-
-    by_name = {a.lower(): a for a in _ACTIVATIONS}
-    text = str(name)
-    key = text[3:] if text.startswith("nn.") else by_name.get(text, "")
-    if key not in _ACTIVATIONS:
-        raise ValueError(f"policy_kwargs.activation_fn must be nn.<activation> or its lower-case "
-                         f"name, one of {', '.join(_ACTIVATIONS)}, got {name!r}")
-    return getattr(torch.nn, key)
-
-
 def _model_kwargs(algo: str, model: Mapping[str, Any], n_actions: int) -> dict[str, Any]:
     """Keyword arguments of the SB3 algorithm from the ``model`` of :func:`load_hyperparams`
     (the activation by name, ``lin_<v>`` schedules, the action noise)."""
@@ -475,7 +462,7 @@ def _model_kwargs(algo: str, model: Mapping[str, Any], n_actions: int) -> dict[s
         kwargs["train_freq"] = tuple(kwargs["train_freq"])
     policy_kwargs = dict(kwargs.pop("policy_kwargs", None) or {})
     if "activation_fn" in policy_kwargs:
-        policy_kwargs["activation_fn"] = _activation(policy_kwargs["activation_fn"])
+        policy_kwargs["activation_fn"] = activation_class(policy_kwargs["activation_fn"])
     if policy_kwargs:
         kwargs["policy_kwargs"] = policy_kwargs
     noise = kwargs.pop("action_noise", None)

@@ -160,7 +160,7 @@ def test_study_help_lists_the_sb3_forms_the_pickle_warning_and_contact(capsys):
     text = " ".join(capsys.readouterr().out.split())
     for algo in ALGOS:
         assert f"{algo}:PATH" in text
-    assert "SB3 unpickles parts of model.zip on load" in text and "people you trust" in text
+    assert "rebuilt from config.yaml and the env, not unpickled" in text and "models you trust" in text
     assert f"--contact {{{','.join(CONTACT_MODELS)}}}" in text and "--allow-pickle" in text
 
 
