@@ -40,7 +40,7 @@ import pinocchio as pin
 
 from fbmpc_gym.agents._config import check_nonnegative_fields
 from fbmpc_gym.agents.costs import ROTATION_REFERENCE
-from fbmpc_gym.agents.policy import BatchedPolicy
+from fbmpc_gym.agents.policy import BatchedPolicy, single_env, vector_env_size
 from fbmpc_gym.envs.task import PolishingTask
 from fbmpc_gym.robots.iiwa import Robot
 from fbmpc_gym.robots import reference_damping, torque_scale
@@ -103,7 +103,8 @@ class ImpedanceController(BatchedPolicy):
         gains: ImpedanceGains | None = None,
     ) -> None:
         if env is not None:
-            base = env.unwrapped
+            base = single_env(env)  # a TypeError naming what env must be
+            self.n_envs = vector_env_size(env)
             robot, task, torque_limits = base.robot, base.task, base.torque_limits
         if robot is None or task is None:
             raise ValueError("pass an env, or both robot and task")

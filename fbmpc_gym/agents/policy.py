@@ -13,7 +13,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["BatchedPolicy", "single_env"]
+__all__ = ["BatchedPolicy", "single_env", "vector_env_size"]
 
 
 class _RemoteEnvAttributes:
@@ -53,8 +53,18 @@ def single_env(env: Any) -> Any:
         return _RemoteEnvAttributes(env)
     raise TypeError(
         "env must be a polishing env (gym.make('fbmpc_gym/IiwaPolishing-v0')), a Gymnasium "
-        f"vector env or an SB3 VecEnv of them; got {type(env).__name__} without a 'robot'"
+        f"vector env or an SB3 VecEnv of them; got {type(getattr(env, 'unwrapped', env)).__name__} "
+        "without a 'robot'"
     )
+
+
+def vector_env_size(env: Any) -> int | None:
+    """The number of sub-envs of a Gymnasium vector env or an SB3 ``VecEnv``; None for a
+    single env (wrapped or not)."""
+    if hasattr(env, "unwrapped") and hasattr(env.unwrapped, "robot"):
+        return None
+    size = getattr(env, "num_envs", None)
+    return int(size) if isinstance(size, (int, np.integer)) and not isinstance(size, bool) else None
 
 
 class BatchedPolicy:
@@ -67,6 +77,9 @@ class BatchedPolicy:
     nq: int
     observation_keys: tuple[str, ...] = ("q", "dq", "time")
     """The observation entries the agent reads (checked by :meth:`predict`)."""
+    n_envs: int | None = None
+    """The sub-envs of the vector env the agent was built on (:meth:`predict` then takes
+    only batches of that size); None: built on a single env, any batch size."""
 
     def _act(self, obs: Mapping[str, np.ndarray], i: int) -> np.ndarray:
         raise NotImplementedError
@@ -89,14 +102,22 @@ class BatchedPolicy:
 
         :param observation: the env's Dict observation, one (values of shape (dim,)) or a
             batch (values of shape (n_envs, dim)).
-        :param state: unused (memory is internal); returned unchanged.
-        :param episode_start: (n_envs,) booleans; True clears that env's memory first.
+        :param state: None (memory is internal; SB3's ``evaluate_policy`` passes back what
+            ``predict`` returned, None); returned unchanged.
+        :param episode_start: (n_envs,) booleans (or 0/1 integers); True clears that env's
+            memory first.
         :param deterministic: unused: these agents are deterministic.
         :return: ``(action, state)``, action of shape (nq,) or (n_envs, nq), N·m.
         :raises ValueError: if the observation is not the env's Dict, lacks a key the agent
-            reads, has the wrong joints or inconsistent batch sizes, or ``episode_start`` does
-            not have one entry per env.
+            reads, has the wrong joints, inconsistent batch sizes, another batch size than the
+            vector env the agent was built on, or a non-finite ``time``, or ``episode_start``
+            does not have one entry per env.
+        :raises TypeError: if ``state`` is not None or ``episode_start`` is not booleans.
         """
+        if state is not None:
+            raise TypeError(
+                f"state must be None: {type(self).__name__} keeps its memory per env inside "
+                f"itself (use episode_start or reset()), got {type(state).__name__} {state!r:.60}")
         if not isinstance(observation, Mapping) or "q" not in observation:
             raise ValueError(
                 "observation must be the env's Dict observation with keys 'q', 'dq', 'time', ...; "
@@ -120,8 +141,22 @@ class BatchedPolicy:
             raise ValueError(
                 f"observation entries must share one batch size; got {sizes} (n_envs rows each)"
             )
+        if self.n_envs is not None and not (batched and n_envs == self.n_envs):
+            given = f"a batch of {n_envs}" if batched else "one unbatched observation"
+            raise ValueError(
+                f"observation must be a batch of the {self.n_envs} envs of the vector env "
+                f"{type(self).__name__} was built on (values of shape ({self.n_envs}, dim)), "
+                f"got {given}")
+        if "time" in obs and not np.all(np.isfinite(obs["time"])):
+            times = obs["time"].ravel().tolist()
+            raise ValueError(f"observation['time'] must be a finite time, s, got "
+                             f"{times if batched else times[0]}")
         if episode_start is not None:
             starts = np.atleast_1d(np.asarray(episode_start))
+            if starts.dtype != bool and not np.issubdtype(starts.dtype, np.integer):
+                raise TypeError(
+                    f"episode_start must be booleans, one per env (np.array([True, False])), "
+                    f"got {type(episode_start).__name__} {episode_start!r:.60}")
             if starts.shape != (n_envs,):
                 raise ValueError(
                     f"episode_start must have one entry per env, shape ({n_envs},); got shape "

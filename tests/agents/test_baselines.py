@@ -33,6 +33,33 @@ def test_controller_needs_env_or_robot_and_task():
         ImpedanceController()
 
 
+def test_controller_on_a_non_polishing_env_is_a_type_error():
+    with pytest.raises(TypeError, match=r"^env must be a polishing env .* got CartPoleEnv without a 'robot'"):
+        ImpedanceController(gym.make("CartPole-v1"))
+
+
+def test_agent_on_a_vector_env_checks_batch_size_episode_start_and_state():
+    """Built on two envs: a batch of 1 or 3, or one unbatched observation, is another env's
+    observation; episode_start must be booleans and state None (SB3's contract)."""
+    vector = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="sync", state_variant="classical")
+    agent = ImpedanceController(vector)
+    assert agent.n_envs == 2
+    obs, _ = vector.reset(seed=0)
+    actions, state = agent.predict(obs, episode_start=np.array([True, False]))
+    assert actions.shape == (2, agent.nq) and state is None
+    for rows in (1, 3):
+        batch = {k: np.repeat(v[:1], rows, axis=0) for k, v in obs.items()}
+        with pytest.raises(ValueError, match=rf"^observation must be a batch of the 2 envs .* got a batch of {rows}$"):
+            agent.predict(batch)
+    with pytest.raises(ValueError, match="got one unbatched observation$"):
+        agent.predict({k: v[0] for k, v in obs.items()})
+    with pytest.raises(TypeError, match="^episode_start must be booleans, one per env"):
+        agent.predict(obs, episode_start="yes")
+    with pytest.raises(TypeError, match="^state must be None: ImpedanceController keeps its memory"):
+        agent.predict(obs, state="junk")
+    vector.close()
+
+
 def test_predict_single_and_batched_and_offsets():
     env = gym.make(ENV_ID, state_variant="classical")
     agent = ImpedanceController(env)
