@@ -62,7 +62,7 @@ from fbmpc_gym.agents.dynamics import (
 )
 from fbmpc_gym.agents.estimation import DisturbanceObserver, EstimatorConfig, StateEstimator
 from fbmpc_gym.agents.ocp import OptimalControlProblem
-from fbmpc_gym.agents.policy import BatchedPolicy, single_env
+from fbmpc_gym.agents.policy import BatchedPolicy, single_env, vector_env_size
 from fbmpc_gym.agents.presolve import PresolveStage, SentCommands
 from fbmpc_gym.agents.reach import REACH_PROFILES, ReachProfile, ReachReference
 from fbmpc_gym.agents.solver import GaussNewtonSQP, SolverStats, SQPOptions, shift_trajectory
@@ -71,6 +71,7 @@ from fbmpc_gym.agents.symbolic import SymbolicRobot
 from fbmpc_gym.envs.task import Phase, PolishingTask
 from fbmpc_gym.robots.iiwa import Robot
 from fbmpc_gym.robots import per_joint, torque_scale, velocity_scale
+from fbmpc_gym.validation import check_int, check_real
 
 __all__ = [
     "MPCWeights",
@@ -314,6 +315,7 @@ class MPCAgent(BatchedPolicy):
     ) -> None:
         if env is not None:
             base = single_env(env)
+            self.n_envs = vector_env_size(env)
             robot, task = base.robot, base.task
             control_dt, torque_limits = base.dt, base.torque_limits
             state_variant = base.state_variant
@@ -337,17 +339,12 @@ class MPCAgent(BatchedPolicy):
                 f"{self._variant_description()}), but the env has state_variant={state_variant!r}: "
                 f"make the env with state_variant={self.formulation!r}"
             )
-        if not isinstance(horizon, int) or horizon < 1:
-            raise ValueError(f"horizon must be an int >= 1, got {horizon!r}")
-        if not node_dt > 0:
-            raise ValueError(f"node_dt must be > 0 s, got {node_dt}")
+        horizon = check_int("horizon", horizon, 1)  # numpy integers too
+        node_dt = check_real("node_dt", node_dt, 0.0, strict_low=True)  # s; finite
         if reach not in REACH_PROFILES:
             raise ValueError(f"reach must be one of {REACH_PROFILES}, got {reach!r}")
-        delay_compensation = 0.0 if delay_compensation is None else float(delay_compensation)
-        if not 0.0 <= delay_compensation <= 0.05:
-            raise ValueError(
-                f"delay_compensation must be in [0, 0.05] s, got {delay_compensation}"
-            )
+        delay_compensation = (0.0 if delay_compensation is None
+                              else check_real("delay_compensation", delay_compensation, 0.0, 0.05))
         self.delay_compensation = delay_compensation
         """Command delay (s) the agent predicts its measured state over before solving."""
         self.robot = robot
@@ -459,7 +456,7 @@ class MPCAgent(BatchedPolicy):
 
     # ----------------------------------------------------------- pickling
     def __reduce__(self):
-        names = self._PER_ENV_MEMORY + ("solver_stats", "failure_count", "solve_count")
+        names = self._PER_ENV_MEMORY + ("solver_stats", "failure_count", "solve_count", "n_envs")
         memory = {name: getattr(self, name) for name in names}
         return (_rebuild_agent, (type(self), dict(self._init_args), memory))
 
@@ -665,7 +662,7 @@ class MPCAgent(BatchedPolicy):
         """:meth:`BatchedPolicy.predict`; one env's observation as the env returns it (a dict
         of float64 arrays of the documented shapes, no ``episode_start``) goes straight to the
         controller, without the batch's conversions."""
-        if episode_start is None and type(observation) is dict:
+        if episode_start is None and state is None and self.n_envs is None and type(observation) is dict:
             for key, shape in self._row_shapes:
                 value = observation.get(key)
                 # ``is`` on the dtype: the common array's; any other float64 takes the batch path
@@ -684,6 +681,8 @@ class MPCAgent(BatchedPolicy):
         """The command (nq,) N·m, a new array, for env ``i`` from its observation entries
         ``row`` (1-D)."""
         t = row["time"].item(0)
+        if not t - t == 0.0:  # NaN or ±inf (arithmetic: no call on the per-step path)
+            raise ValueError(f"observation['time'] must be a finite time, s, got {t!r}")
         measured = self._state_from_observation(row)
         last = self._last_time.get(i)
         repeated = False

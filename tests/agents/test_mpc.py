@@ -48,6 +48,35 @@ def test_bad_arguments_raise(force_env):
         ForceFeedbackWeights(force=-1.0)
 
 
+def test_constructor_numbers_are_checked_finite_and_typed(force_env):
+    """All raised before the solver is built."""
+    with pytest.raises(ValueError, match=r"^node_dt must be a finite number > 0.0, got inf$"):
+        ForceFeedbackMPC(force_env, node_dt=float("inf"))
+    with pytest.raises(TypeError, match=r"^node_dt must be a real number > 0.0, got str '0.003'$"):
+        ForceFeedbackMPC(force_env, node_dt="0.003")
+    with pytest.raises(TypeError, match=r"^delay_compensation must be a real number in \[0.0, 0.05\]"):
+        ForceFeedbackMPC(force_env, delay_compensation="0.005")
+    with pytest.raises(TypeError, match=r"^horizon must be an int >= 1, got float 5.0$"):
+        ForceFeedbackMPC(force_env, horizon=5.0)
+    # numpy integers and floats pass their checks (the next argument's error shows it)
+    with pytest.raises(ValueError, match="^reach must be one of"):
+        ForceFeedbackMPC(force_env, horizon=np.int64(5), node_dt=np.float64(0.003), reach="linear")
+
+
+def test_non_finite_time_is_refused_by_name_and_changes_nothing(force_env, force_agent):
+    obs, _ = force_env.reset(seed=4)
+    force_agent.reset()
+    clean, _ = force_agent.predict(obs)
+    for episode_start in (None, np.array([False])):
+        force_agent.reset()
+        for bad in (float("nan"), float("inf")):
+            with pytest.raises(ValueError, match=r"^observation\['time'\] must be a finite time"):
+                force_agent.predict(dict(obs, time=np.array([bad])), episode_start=episode_start)
+        assert force_agent._last_time == {} and force_agent._reach_paths == {}
+        after, _ = force_agent.predict(obs)  # not "dt must be > 0 s, got nan" from now on
+        np.testing.assert_array_equal(after, clean)
+
+
 def test_reads_the_task_and_delay_from_the_env(force_env, force_agent):
     base = force_env.unwrapped
     assert force_agent.task is base.task

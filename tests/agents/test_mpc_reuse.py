@@ -84,6 +84,18 @@ def test_agent_accepts_vector_envs():
     obs, _ = vector.reset(seed=0)
     actions, _ = agent.predict(obs, episode_start=np.array([True, True]))
     assert actions.shape == (2, 6) and np.all(np.isfinite(actions))
+    # built on two envs: other batch sizes, an unbatched observation, a non-boolean
+    # episode_start and a state are refused by name
+    assert agent.n_envs == 2
+    with pytest.raises(ValueError, match="^observation must be a batch of the 2 envs .* got a batch of 3$"):
+        agent.predict({k: np.concatenate([v, v[:1]]) for k, v in obs.items()})
+    with pytest.raises(ValueError, match="got one unbatched observation$"):
+        agent.predict({k: v[0] for k, v in obs.items()})
+    with pytest.raises(TypeError, match="^episode_start must be booleans"):
+        agent.predict(obs, episode_start="yes")
+    with pytest.raises(TypeError, match="^state must be None"):
+        agent.predict(obs, state="junk")
+    assert pickle.loads(pickle.dumps(agent)).n_envs == 2
     vector.close()
 
 
