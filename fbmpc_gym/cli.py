@@ -34,7 +34,7 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from fbmpc_gym import ENV_ID, ENV_IDS
+from fbmpc_gym import ENV_ID, ENV_IDS, option_lists
 from fbmpc_gym.envs import CONTACT_MODELS, PRESETS, STATE_VARIANTS
 from fbmpc_gym.envs.polishing_env import MAX_TILT_DEG
 from fbmpc_gym.validation import check_choice, check_tilt
@@ -42,11 +42,10 @@ from fbmpc_gym.validation import check_choice, check_tilt
 __all__ = ["main", "build_parser"]
 
 
-def _csv(text: str) -> tuple[str, ...]:
-    return tuple(s.strip() for s in text.split(",") if s.strip())
-
-
 _PRESET_HELP = f"env preset: one of {', '.join(PRESETS)} (default %(default)s)"
+_LISTS = "comma-separated, no empty item, no repeat"
+_SEEDS_HELP = ("seeds: a count N (0..N-1), or a list of seeds and inclusive ranges like 0,3,7 or "
+               "0-4,9 (one seed S alone: S-S)")
 _ENV_ID_HELP = (f"the env's Gymnasium id, one of {', '.join(ENV_IDS)} (default %(default)s; "
                 "-v0: the first version, whose tip hops off the table above 0.36 m/s)")
 
@@ -153,17 +152,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     study = sub.add_parser("study", help="run (or resume) a batch study and print Tables II-IV")
     study.add_argument("--controllers", default=",".join(MPC_CONTROLLERS),
-                       help="comma-separated controllers: " + forms + "; default %(default)s")
+                       help="a list (" + _LISTS + ") of controllers: " + forms + "; default %(default)s")
     study.add_argument("--robots", default="iiwa14",
-                       help="comma-separated robots, a grid dimension (fbmpc_gym.robots.ROBOTS: "
+                       help="a list of robots, a grid dimension (fbmpc_gym.robots.ROBOTS: "
                             "iiwa14, panda, ur3, ur5, ur10, xarm7, z1 or a registered one); "
                             "default %(default)s")
     study.add_argument("--pid", default="both", help="low-level torque PID: on, off or both (default)")
     study.add_argument("--tilts", default="6,4,2,0,-2,-4,-6",
-                       help=f"comma-separated table tilts in deg, each in [-{MAX_TILT_DEG:g}, "
+                       help=f"a list of table tilts in deg, each in [-{MAX_TILT_DEG:g}, "
                             f"{MAX_TILT_DEG:g}]; default %(default)s")
-    study.add_argument("--seeds", default="10",
-                       help="a count N (seeds 0..N-1) or a comma-separated list like 0,3,7; default 10")
+    study.add_argument("--seeds", default="10", help=_SEEDS_HELP + "; default 10")
     study.add_argument("--preset", default="paper", help=_PRESET_HELP)
     _add_env_id(study)
     study.add_argument("--contact", default=None, choices=CONTACT_MODELS,
@@ -247,7 +245,7 @@ def _study(args: argparse.Namespace) -> int:
     _allow_pickle(args)
     config = StudyConfig(
         out_dir=args.out,
-        controllers=_csv(args.controllers),
+        controllers=option_lists.parse_names("--controllers", args.controllers),
         robots=StudyConfig.parse_robots(args.robots),
         pid=StudyConfig.parse_pid(args.pid),
         tilts=StudyConfig.parse_tilts(args.tilts),
@@ -434,8 +432,8 @@ def _add_train_parser(sub: Any) -> None:
                        help="policy steps (50 Hz by default); default the yaml's n_timesteps")
     train.add_argument("--seed", type=int, default=None, help="model and env seed (default 0)")
     train.add_argument("--seeds", default=None,
-                       help="train one run per seed in parallel, into OUT/seed_<s>/: a range 0-4, "
-                            "a list 0,2,5 or both (0-2,7); a re-run skips the seeds already trained")
+                       help="train one run per seed in parallel, into OUT/seed_<s>/: " + _SEEDS_HELP
+                            + "; a re-run skips the seeds already trained")
     train.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                        help="with --seeds: runs at a time (processes, or the CPUs of a local Ray "
                             "runtime; default the number of cores, here %(default)s)")
@@ -453,7 +451,8 @@ def _add_train_parser(sub: Any) -> None:
     train.add_argument("--decimation", type=int, default=None,
                        help="env steps per policy step (default: the yaml's, 10 = 50 Hz)")
     train.add_argument("--eval-freq", type=int, default=10_000, help="policy steps between evaluations")
-    train.add_argument("--eval-tilts", default="-4,0,4", help="evaluation tilts, deg (default %(default)s)")
+    train.add_argument("--eval-tilts", default="-4,0,4",
+                       help="a list of evaluation tilts, deg (default %(default)s)")
     train.add_argument("--eval-seed", type=int, default=0, help="reset seed of the evaluation episodes")
     train.add_argument("--checkpoint-freq", type=int, default=50_000,
                        help="policy steps between checkpoints in OUT/checkpoints (and one at the "
@@ -487,7 +486,7 @@ def _train(args: argparse.Namespace) -> int:
     seeds = None
     if args.seeds is not None:
         if args.seed is not None:
-            raise ValueError("--seed and --seeds exclude each other: give one seed or a range")
+            raise ValueError("--seed and --seeds exclude each other: give one seed or a list")
         seeds = parse_seed_range(args.seeds)
         check_int("--workers", args.workers, 1)
     elif args.backend != "pool" or args.address is not None:
@@ -504,7 +503,8 @@ def _train(args: argparse.Namespace) -> int:
     changes = {k: v for k, v in (("action", args.action), ("decimation", args.decimation)) if v is not None}
     if changes:
         config = dataclasses.replace(config, wrapper=dataclasses.replace(wrapper, **changes))
-    evaluation = EvalSettings(args.eval_freq, StudyConfig.parse_tilts(args.eval_tilts), args.eval_seed)
+    evaluation = EvalSettings(args.eval_freq, StudyConfig.parse_tilts(args.eval_tilts, "--eval-tilts"),
+                              args.eval_seed)
     if seeds is None:  # another run in --out: refused before anything is written
         state = run_state(config, evaluation_callbacks(evaluation))
     _output_dir(args.out, "--out")

@@ -34,7 +34,7 @@ import warnings
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from fbmpc_gym import ENV_ID
+from fbmpc_gym import ENV_ID, option_lists
 from fbmpc_gym.envs import CONTACT_MODELS, PRESETS
 from fbmpc_gym.envs.polishing_env import MAX_TILT_DEG
 from fbmpc_gym.agents import codegen
@@ -198,18 +198,14 @@ class StudyConfig:
         ]
 
     @staticmethod
-    def parse_robots(text: str) -> tuple[str, ...]:
-        """``"panda,ur5"`` -> ("panda", "ur5"), each a registered robot.
+    def parse_robots(text: str, option: str = "--robots") -> tuple[str, ...]:
+        """``"panda,ur5"`` -> ("panda", "ur5"), each a registered robot
+        (:func:`fbmpc_gym.option_lists.parse_names`).
 
-        :raises ValueError: for an empty list or an unknown name (listing the robots).
+        :raises ValueError: for an empty list or item, a repeat or an unknown name (listing
+            the robots).
         """
-        robots = tuple(r.strip() for r in text.split(",") if r.strip())
-        if not robots:
-            raise ValueError(f"--robots must be comma-separated robot names like panda,ur5 "
-                             f"(robots: {robot_choices()}), got {text!r}")
-        for robot in robots:
-            check_choice("--robots", robot, robot_choices())
-        return robots
+        return option_lists.parse_names(option, text, robot_choices())
 
     @staticmethod
     def parse_pid(text: str) -> tuple[bool, ...]:
@@ -223,37 +219,25 @@ class StudyConfig:
         return choices[text]
 
     @staticmethod
-    def parse_tilts(text: str) -> tuple[float, ...]:
-        """``"6,4,-2"`` -> (6.0, 4.0, -2.0), deg; each must lie within ±``MAX_TILT_DEG``.
+    def parse_tilts(text: str, option: str = "--tilts") -> tuple[float, ...]:
+        """``"6,4,-2"`` -> (6.0, 4.0, -2.0), deg, each within ±``MAX_TILT_DEG``
+        (:func:`fbmpc_gym.option_lists.parse_numbers`).
 
-        :raises ValueError: on a non-number or an angle out of range.
+        :raises ValueError: for an empty list or item, a non-number, a repeat or an angle out
+            of range.
         """
-        try:
-            tilts = tuple(float(t) for t in text.split(",") if t.strip())
-        except ValueError:
-            tilts = ()
-        if not tilts:
-            raise ValueError(f"--tilts must be comma-separated angles in deg like 6,4,-2, got {text!r}")
-        return tuple(check_tilt("--tilts", t, MAX_TILT_DEG) for t in tilts)
+        return option_lists.parse_numbers(
+            option, text, lambda name, value: check_tilt(name, value, MAX_TILT_DEG))
 
     @staticmethod
-    def parse_seeds(text: str) -> tuple[int, ...]:
-        """``"10"`` -> seeds 0..9; ``"0,3,7"`` (any comma) -> those seeds; ``"5,"`` -> (5,).
+    def parse_seeds(text: str, option: str = "--seeds") -> tuple[int, ...]:
+        """``"10"`` -> seeds 0..9; ``"0,3,7"``; ``"0-4,9"``; ``"3-3"`` -> (3,)
+        (:func:`fbmpc_gym.option_lists.parse_seeds`).
 
-        :raises ValueError: on non-integers or negative values.
+        :raises ValueError: for an empty list or item, a count < 1, a negative or non-integer
+            seed, an empty range or a repeat.
         """
-        try:
-            if "," in text:
-                seeds = tuple(int(s) for s in text.split(",") if s.strip())
-            else:
-                seeds = tuple(range(int(text)))
-        except ValueError:
-            raise ValueError(
-                f"--seeds must be a count like 10 or a list like 0,3,7, got {text!r}"
-            ) from None
-        if not seeds or any(s < 0 for s in seeds):
-            raise ValueError(f"--seeds must give at least one seed, all >= 0, got {text!r}")
-        return seeds
+        return option_lists.parse_seeds(option, text)
 
 
 STUDY_FILE = "study.json"

@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+from fbmpc_gym import option_lists
 from fbmpc_gym.agents.rl import CONFIG_FILE, MODEL_FILE
 from fbmpc_gym.training.trainer import TrainConfig
 from fbmpc_gym.envs.polishing_env import MAX_TILT_DEG
@@ -59,30 +60,13 @@ _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def parse_seed_range(text: str, option: str = "--seeds") -> tuple[int, ...]:
-    """Seeds from ``"0-4"`` (inclusive), ``"3"``, ``"0,2,5"`` or ``"0-2,7"``.
+    """Seeds from ``"5"`` (a count: 0..4), ``"0-4"`` (inclusive), ``"3-3"``, ``"0,2,5"`` or
+    ``"0-2,7"``: :func:`fbmpc_gym.option_lists.parse_seeds`, the parser of every seed option.
 
-    :raises ValueError: naming ``option`` for a non-integer, a negative seed, an empty
-        range (end before start) or a repeated seed.
+    :raises ValueError: naming ``option`` for an empty list or item, a non-integer, a negative
+        seed, an empty range (end before start) or a repeated seed.
     """
-    seeds: list[int] = []
-    parts = [p.strip() for p in str(text).split(",")]
-    if not any(parts):
-        raise ValueError(f"{option} must be seeds like 0-4, 3 or 0,2,5 (ints >= 0), got {text!r}")
-    for part in parts:
-        if not part:
-            continue
-        low, sep, high = part.partition("-")
-        if not low.strip().isdigit() or (sep and not high.strip().isdigit()):
-            raise ValueError(
-                f"{option} must be seeds like 0-4, 3 or 0,2,5 (ints >= 0), got {text!r}")
-        start, end = int(low), int(high) if sep else int(low)
-        if end < start:
-            raise ValueError(f"{option}: the range {part!r} is empty: its end must be >= its "
-                             f"start, got {text!r}")
-        seeds.extend(range(start, end + 1))
-    if len(set(seeds)) != len(seeds):
-        raise ValueError(f"{option} must not repeat a seed, got {text!r}")
-    return tuple(seeds)
+    return option_lists.parse_seeds(option, text)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -35,7 +35,7 @@ def test_config_validation_names_parameter_and_allowed_values():
     assert StudyConfig.parse_tilts("6,4,-2") == (6.0, 4.0, -2.0)
     assert StudyConfig.parse_seeds("3") == (0, 1, 2)
     assert StudyConfig.parse_seeds("0,3,7") == (0, 3, 7)
-    assert StudyConfig.parse_seeds("5,") == (5,)
+    assert StudyConfig.parse_seeds("5-5") == (5,)
     with pytest.raises(ValueError, match="--seeds"):
         StudyConfig.parse_seeds("-1,2")
     with pytest.raises(ValueError, match="preset must be one of"):

@@ -16,28 +16,10 @@ from fbmpc_gym.agents.rl import CONFIG_FILE
 from fbmpc_gym.training.trainer import TrainConfig  # noqa: E402
 from fbmpc_gym.cli import main  # noqa: E402
 from fbmpc_gym.training.seeds import (  # noqa: E402
-    RUN_FILE, SEEDS_FILE, parse_seed_range, seed_dir, train_seeds,
+    RUN_FILE, SEEDS_FILE, seed_dir, train_seeds,
 )
 
-@pytest.mark.parametrize("text, seeds", [
-    ("0-4", (0, 1, 2, 3, 4)), ("3", (3,)), ("0,2,5", (0, 2, 5)), ("0-2,7", (0, 1, 2, 7)),
-    (" 1 - 2 ", (1, 2)),
-])
-def test_seed_ranges(text, seeds):
-    assert parse_seed_range(text) == seeds
-
-
-@pytest.mark.parametrize("text, message", [
-    ("4-0", r"^--seeds: the range '4-0' is empty: its end must be >= its start, got '4-0'$"),
-    ("-1", r"^--seeds must be seeds like 0-4, 3 or 0,2,5 \(ints >= 0\), got '-1'$"),
-    ("a-b", r"^--seeds must be seeds like 0-4, 3 or 0,2,5 \(ints >= 0\), got 'a-b'$"),
-    ("0-", r"got '0-'$"),
-    ("", r"got ''$"),
-    ("0-2,1", r"^--seeds must not repeat a seed, got '0-2,1'$"),
-])
-def test_bad_seed_ranges_are_named(text, message):
-    with pytest.raises(ValueError, match=message):
-        parse_seed_range(text)
+# The forms of --seeds (counts, lists, ranges): tests/test_option_lists.py.
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -115,7 +97,7 @@ def test_ctrl_c_stops_every_seed_keeps_the_finished_one_and_a_rerun_resumes(tmp_
     out = tmp_path / "seeds"
     argv = ["train", "--algo", "ppo", "--hyperparams", str(tiny_yaml), "--workers", "2",
             "--eval-freq", "100000", "--eval-tilts", "0", "--no-progress", "--out", str(out)]
-    assert main([*argv, "--seeds", "0"]) == 0
+    assert main([*argv, "--seeds", "0-0"]) == 0
     capsys.readouterr()
     finished = (seed_dir(out, 0) / "model.zip").stat().st_mtime_ns
     # seeds 1 and 2 train for far longer than the test waits; seed 3 waits for a worker
