@@ -37,7 +37,7 @@ from typing import Any, Sequence
 from fbmpc_gym import ENV_ID, ENV_IDS, option_lists
 from fbmpc_gym.envs import CONTACT_MODELS, PRESETS, STATE_VARIANTS
 from fbmpc_gym.envs.polishing_env import MAX_TILT_DEG
-from fbmpc_gym.validation import check_choice, check_tilt
+from fbmpc_gym.validation import check_choice, check_int, check_tilt
 
 __all__ = ["main", "build_parser"]
 
@@ -94,6 +94,8 @@ def _output_dir(path: str, option: str) -> Path:
     """
     import tempfile  # noqa: PLC0415
 
+    if not path:  # Path("") is the current directory
+        raise ValueError(f"{option} must name a directory, got ''")
     out = Path(path)
     if out.exists() and not out.is_dir():
         raise ValueError(f"{option}: cannot write to {str(out)!r}: it is a file, not a directory")
@@ -111,6 +113,8 @@ def _output_file(path: str, option: str) -> Path:
 
     :raises ValueError: naming ``option`` if it is a directory or cannot be written.
     """
+    if not path:
+        raise ValueError(f"{option} must name a file, got ''")
     out = Path(path)
     if out.is_dir():
         raise ValueError(f"{option}: {str(out)!r} is a directory, not a file")
@@ -300,6 +304,7 @@ def _episode(args: argparse.Namespace) -> int:
     if args.pid not in ("on", "off"):
         raise ValueError(f"--pid must be on or off for an episode, got {args.pid!r}")
     check_tilt("--tilt", args.tilt, MAX_TILT_DEG)
+    check_int("--seed", args.seed, 0)
     check_choice("--preset", args.preset, PRESETS)
     pid = args.pid == "on"
     _allow_pickle(args)
@@ -312,7 +317,10 @@ def _episode(args: argparse.Namespace) -> int:
 
         spec = dataclasses.replace(spec, env_kwargs=(*spec.env_kwargs, ("robot", args.robot)))
     check_compile_cache([spec])
-    if args.video:
+    if args.video is not None:
+        from fbmpc_gym.evaluation.video import check_video_path  # noqa: PLC0415
+
+        check_video_path("--video", args.video)
         _output_file(args.video, "--video")
     else:
         _output_dir(args.out, "--out")
@@ -367,7 +375,6 @@ def _experiment(args: argparse.Namespace) -> int:
         study_specs,
     )
     from fbmpc_gym.evaluation.registry import check_compile_cache  # noqa: PLC0415
-    from fbmpc_gym.validation import check_int  # noqa: PLC0415
 
     if args.list:
         for e in EXPERIMENTS.values():
@@ -381,7 +388,8 @@ def _experiment(args: argparse.Namespace) -> int:
     check_int("--workers", args.workers, 1)
     experiment = resolve_experiment(args.name)
     _allow_pickle(args)
-    out = args.out or f"results/experiments/{experiment.name}{'-quick' if args.quick else ''}"
+    out = (args.out if args.out is not None
+           else f"results/experiments/{experiment.name}{'-quick' if args.quick else ''}")
     grid = experiment.grid_for(args.quick)  # no quick grid, or an env without its features: before --out
     require_features(experiment, args.quick)
     check_compile_cache(spec for spec, _, _ in study_specs(experiment, grid).values())
@@ -406,6 +414,8 @@ def _table(args: argparse.Namespace) -> int:
     from fbmpc_gym.evaluation.studies import write_study_outputs  # noqa: PLC0415
     from fbmpc_gym.evaluation.tables import aggregate, sort_records  # noqa: PLC0415
 
+    if not args.out:
+        raise ValueError("out must name a study directory, got ''")
     out = Path(args.out)
     records, skipped = read_records(out)
     for path, reason in skipped:
@@ -478,7 +488,6 @@ def _train(args: argparse.Namespace) -> int:
         evaluation_callbacks,
         parse_seed_range,
     )
-    from fbmpc_gym.validation import check_int  # noqa: PLC0415
 
     check_training_requirements(tensorboard=args.tensorboard)  # before anything is written
     if args.pid not in ("on", "off"):

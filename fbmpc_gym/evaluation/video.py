@@ -24,9 +24,25 @@ from fbmpc_gym.evaluation.metrics import MetricsConfig
 from fbmpc_gym.evaluation.plots import mark_circle_start, new_figure
 
 __all__ = [
-    "ForceTracePanel", "RecordVideoStream", "frame_stride", "record_video", "split_video_height",
-    "trace_height",
+    "VIDEO_FORMATS", "ForceTracePanel", "RecordVideoStream", "check_video_path", "frame_stride",
+    "record_video", "split_video_height", "trace_height",
 ]
+
+VIDEO_FORMATS: tuple[str, ...] = (".mp4", ".gif")
+"""The file extensions a video is written in: ``.mp4`` (H.264 through ffmpeg) and ``.gif``."""
+
+
+def check_video_path(name: str, path: str | os.PathLike) -> Path:
+    """``path`` as a Path after checking its extension is one of :data:`VIDEO_FORMATS` (the
+    extension chooses the encoder; without one imageio fails after the episode has run).
+
+    :raises ValueError: naming ``name``, the formats and what was given.
+    """
+    video = Path(path)
+    if video.suffix.lower() not in VIDEO_FORMATS:
+        raise ValueError(f"{name} must be a file ending in {' or '.join(VIDEO_FORMATS)} (the format "
+                         f"is chosen by the extension), got {str(path)!r}")
+    return video
 
 
 class ForceTracePanel:
@@ -142,8 +158,8 @@ class _VideoStream:
     def __init__(self, path: str | os.PathLike, stride: int, dt: float, task: Any,
                  duration_s: float, trace_height_px: int | None, title: str,
                  force_trace: bool = True) -> None:
+        self.path = check_video_path("path", path)
         self.imageio = _import_imageio()
-        self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.stride = stride
         self.fps = 1.0 / (stride * dt)  # exact real time, also when 1/fps is not a multiple of dt
@@ -328,7 +344,8 @@ def record_video(
     :param title: title of the force panel.
     :param metrics_config: passed to :func:`run_episode`.
     :return: the episode's result (the video holds the frames up to its end or failure).
-    :raises ValueError: if ``fps`` is out of range or the env does not render RGB arrays.
+    :raises ValueError: if ``fps`` is out of range, ``path`` does not end in one of
+        :data:`VIDEO_FORMATS`, or the env does not render RGB arrays.
     :raises ImportError: without imageio and imageio-ffmpeg (the ``video`` extra).
     """
     dt = float(env.unwrapped.dt)

@@ -218,3 +218,38 @@ def test_mujoco_soft_contact_limit_documented_in_the_readme(tmp_path, capsys, co
     else:
         assert "status failed" in text
         assert "contact_force_limit" in text or "joint_limit" in text
+
+
+# --------------------------------------------------------------------------- refused before running
+@pytest.mark.parametrize("video", ["out", "x.txt", "clip.mp4.bak"])
+def test_video_without_a_video_extension_is_refused_before_the_episode(tmp_path, capsys, video):
+    path = tmp_path / video
+    assert cli.main(["episode", "--controller", "hold", "--max-steps", "2", "--video", str(path)]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"fbmpc episode: error: --video must be a file ending in .mp4 or .gif (the format is "
+        f"chosen by the extension), got {str(path)!r}")
+    assert not path.exists()
+
+
+def test_episode_negative_seed_is_refused_as_in_study(tmp_path, capsys):
+    out = tmp_path / "episode"
+    assert cli.main(["episode", "--controller", "hold", "--seed", "-1", "--max-steps", "2",
+                     "--out", str(out)]) == 2
+    assert capsys.readouterr().err.strip() == "fbmpc episode: error: --seed must be an int >= 0, got -1"
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("argv", [
+    [*STUDY, "--out", ""],
+    ["episode", "--controller", "hold", "--max-steps", "2", "--out", ""],
+    ["episode", "--controller", "hold", "--max-steps", "2", "--video", ""],
+    ["experiment", "force-tracking", "--quick", "--out", ""],
+    ["table", ""],
+])
+def test_empty_out_is_refused_not_the_current_directory(tmp_path, monkeypatch, capsys, argv):
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith(("must name a directory, got ''", "must name a study directory, got ''",
+                         "(the format is chosen by the extension), got ''")), err
+    assert list(tmp_path.iterdir()) == []
