@@ -23,13 +23,16 @@ imported.
 
 Exit codes: 0 success; 130 interrupted (Ctrl-C; a study resumes); 1 a failed episode, a write that failed while running, or a missing
 optional package; 2 an invalid argument (an ``--out`` or ``--video`` that cannot be written
-included, checked before anything runs). Errors are one line on stderr naming the option.
+included, checked before anything runs); 141 (128 + SIGPIPE, without a message) when the
+reader of stdout went away, as in ``fbmpc table D | head -1``. Errors are one line on stderr
+naming the option.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 from pathlib import Path
 from typing import Any, Sequence
@@ -629,7 +632,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     handlers = {"study": _study, "episode": _episode, "experiment": _experiment, "table": _table,
                 "train": _train, "sweep": _sweep}
     try:
-        return handlers[args.command](args)
+        code = handlers[args.command](args)
+        sys.stdout.flush()  # a reader gone away is seen here, not at the interpreter's exit
+        return code
+    except BrokenPipeError:
+        # The reader of stdout went away (`| head -1`); the harness catches the pipes of its
+        # workers and video encoders itself. Quiet, as a Unix tool killed by SIGPIPE; stdout
+        # to /dev/null so that the interpreter's last flush does not raise again.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return 128 + signal.SIGPIPE
     except ValueError as exc:
         print(f"fbmpc {args.command}: error: {exc}", file=sys.stderr)
         return 2

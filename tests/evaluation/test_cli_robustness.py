@@ -253,3 +253,16 @@ def test_empty_out_is_refused_not_the_current_directory(tmp_path, monkeypatch, c
     assert err.endswith(("must name a directory, got ''", "must name a study directory, got ''",
                          "(the format is chosen by the extension), got ''")), err
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("argv", [["experiment", "--list"], ["table", "STUDY"]])
+def test_stdout_reader_gone_is_a_quiet_exit(tmp_path, argv):
+    """`fbmpc table D | head -1`: the reader closes the pipe; no "Broken pipe" error."""
+    _fake_study(tmp_path / "study")
+    argv = [str(tmp_path / "study") if a == "STUDY" else a for a in argv]
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    proc = subprocess.Popen([sys.executable, "-m", "fbmpc_gym.cli", *argv], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # before the first write: every write meets a closed pipe
+    stderr = proc.stderr.read().decode()
+    assert proc.wait(timeout=300) == 141 and stderr == ""
