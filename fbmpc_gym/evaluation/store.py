@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import re
 import warnings
@@ -127,7 +128,8 @@ def read_records(out_dir: str | os.PathLike) -> tuple[list[dict[str, Any]], list
     """The run records saved in ``out_dir/runs``, and the files that are not run records.
 
     :return: (records, skipped): ``skipped`` holds (path, reason) for each file that cannot be
-        read, is not JSON, or lacks a run's keys (controller, pid, tilt_deg, seed).
+        read, is not JSON, lacks a run's keys (controller, pid, tilt_deg, seed), or has one of
+        them, or a metric, of the wrong type (a tilt "zero", a metric "abc").
     """
     records: list[dict[str, Any]] = []
     skipped: list[tuple[Path, str]] = []
@@ -145,8 +147,41 @@ def read_records(out_dir: str | os.PathLike) -> tuple[list[dict[str, Any]], list
         if missing:
             skipped.append((path, f"not a run record (no {', '.join(missing)})"))
             continue
+        wrong = _wrong_entry(record)
+        if wrong:
+            skipped.append((path, f"not a run record ({wrong})"))
+            continue
         records.append(record)
     return records, skipped
+
+
+def _is_number(value: Any) -> bool:
+    return (isinstance(value, (int, float)) and not isinstance(value, bool)
+            and math.isfinite(value))
+
+
+def _wrong_entry(record: Mapping[str, Any]) -> str | None:
+    """What is wrong with the entries of a run record that the tables read, or None: the key's
+    types (controller a str, pid a bool, tilt_deg a finite number, seed an int >= 0, robot a
+    str) and each metric (a finite number, or null)."""
+    checks = (("controller", lambda v: isinstance(v, str) and bool(v), "a name"),
+              ("pid", lambda v: isinstance(v, bool), "true or false"),
+              ("tilt_deg", _is_number, "a finite number"),
+              ("seed", lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,
+               "an int >= 0"),
+              ("robot", lambda v: v is None or (isinstance(v, str) and bool(v)), "a name"))
+    for key, ok, expected in checks:
+        if key in record and not ok(record[key]):
+            return f"{key} must be {expected}, got {record[key]!r:.40}"
+    metrics = record.get("metrics")
+    if metrics is None:
+        return None
+    if not isinstance(metrics, Mapping):
+        return f"metrics must be an object or null, got {metrics!r:.40}"
+    for name, value in metrics.items():
+        if value is not None and not _is_number(value):
+            return f"metrics[{name!r}] must be a finite number or null, got {value!r:.40}"
+    return None
 
 
 def load_records(out_dir: str | os.PathLike) -> list[dict[str, Any]]:

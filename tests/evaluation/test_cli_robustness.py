@@ -130,6 +130,28 @@ def test_table_names_and_counts_a_corrupt_run_file(tmp_path, capsys):
     assert json.loads((out / "table.json").read_text())["skipped_files"] == [str(runs[1])]
 
 
+def test_table_skips_and_names_a_run_file_with_a_wrong_type(tmp_path, capsys, monkeypatch):
+    """A tilt "zero" or a metric "abc" is skipped with a warning naming the file, as corrupt
+    JSON is, not an exit 2 "could not convert string to float" without a file."""
+    from fbmpc_gym.evaluation import plots
+
+    monkeypatch.setattr(plots, "save_study_figures", lambda *args, **kwargs: [])
+    out = tmp_path / "study"
+    _fake_study(out)
+    runs = sorted((out / "runs").glob("*.json"))
+    bad_tilt, bad_metric = runs[0], runs[2]
+    bad_tilt.write_text(json.dumps({**json.loads(bad_tilt.read_text()), "tilt_deg": "zero"}))
+    record = json.loads(bad_metric.read_text())
+    bad_metric.write_text(json.dumps({**record, "metrics": {**record["metrics"], "force_mae_n": "abc"}}))
+    assert cli.main(["table", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert (f"fbmpc table: warning: skipped {bad_tilt}: not a run record (tilt_deg must be a "
+            "finite number, got 'zero')") in captured.err
+    assert (f"fbmpc table: warning: skipped {bad_metric}: not a run record (metrics['force_mae_n'] "
+            "must be a finite number or null, got 'abc')") in captured.err
+    assert "Runs aggregated: 2; failed (left out): 0; unreadable run files skipped: 2." in captured.out
+
+
 def test_read_records_reasons_and_load_records_warns(tmp_path):
     runs = tmp_path / "runs"
     runs.mkdir()
