@@ -278,6 +278,7 @@ def _study(args: argparse.Namespace) -> int:
                                   ("tilts", args.tilts), ("seeds", args.seeds), ("preset", args.preset),
                                   ("contact", args.contact), ("env-id", args.env_id)) if v is not None
     )
+    _warn_short_episodes("study", config.max_steps)
     outcome = run_study(config, progress=not args.no_progress, title=command)
     print(outcome.table.to_markdown())
     info = outcome.backend_info
@@ -289,10 +290,31 @@ def _study(args: argparse.Namespace) -> int:
         where = f"{config.workers} worker(s)"
     print(
         f"new runs: {outcome.n_new}, skipped (already saved): {outcome.n_skipped}, "
-        f"failed: {outcome.n_failed}, wall time {outcome.wall_time_s:.1f} s with "
-        f"{where}; files in {config.out_dir}"
+        f"failed: {outcome.n_failed}{_without_metrics(outcome)}, wall time "
+        f"{outcome.wall_time_s:.1f} s with {where}; files in {config.out_dir}"
     )
     return 0
+
+
+def _without_metrics(outcome: Any) -> str:
+    """The part of a study's summary line on its ok runs without metrics (counted as failed,
+    as the table counts them)."""
+    n = outcome.n_without_metrics
+    return (f" ({n} of them ok but without metrics: the episode ended before the circle "
+            "phase)" if n else "")
+
+
+def _warn_short_episodes(command: str, max_steps: int | None) -> None:
+    """A warning on stderr when ``--max-steps`` ends every episode before the metrics start."""
+    from fbmpc_gym.envs.polishing_env import CONTROL_DT  # noqa: PLC0415
+    from fbmpc_gym.evaluation.metrics import MetricsConfig  # noqa: PLC0415
+
+    start = MetricsConfig().t_start
+    if max_steps is not None and max_steps * CONTROL_DT < start:
+        print(f"fbmpc {command}: warning: --max-steps {max_steps} ends each episode at "
+              f"{max_steps * CONTROL_DT:g} s, before the metrics' window (t >= {start:g} s, "
+              f"--max-steps >= {round(start / CONTROL_DT)}): no run will have metrics",
+              file=sys.stderr)
 
 
 def _episode(args: argparse.Namespace) -> int:
@@ -328,6 +350,7 @@ def _episode(args: argparse.Namespace) -> int:
     else:
         _output_dir(args.out, "--out")
     metrics_config = MetricsConfig(smoothing_window=args.smoothing)
+    _warn_short_episodes("episode", args.max_steps)
     key = RunKey(args.controller, pid, float(args.tilt), args.seed, args.robot)
     options = {"tilt_deg": float(args.tilt)}
     if args.video:
@@ -404,7 +427,7 @@ def _experiment(args: argparse.Namespace) -> int:
     print(outcome.table.to_markdown())
     study = outcome.study
     print(f"new runs: {study.n_new}, skipped (already saved): {study.n_skipped}, failed: "
-          f"{study.n_failed}, wall time {outcome.wall_time_s:.1f} s with {args.workers} "
+          f"{study.n_failed}{_without_metrics(study)}, wall time {outcome.wall_time_s:.1f} s with {args.workers} "
           f"{'Ray CPU(s)' if args.backend == 'ray' else 'worker(s)'}; "
           f"wrote {', '.join(outcome.files)}")
     return 0

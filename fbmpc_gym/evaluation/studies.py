@@ -60,7 +60,9 @@ from fbmpc_gym.evaluation.store import (
     load_records,
     write_json,
 )
-from fbmpc_gym.evaluation.tables import StudyTable, aggregate, sort_records, write_table_files
+from fbmpc_gym.evaluation.tables import (
+    NO_METRICS_REASON, StudyTable, aggregate, has_metrics, sort_records, write_table_files,
+)
 from fbmpc_gym.robots import robot_choices
 from fbmpc_gym.validation import check_choice, check_int, check_tilt
 
@@ -408,7 +410,8 @@ class StudyOutcome:
     n_skipped: int
     """Runs found saved and skipped."""
     n_failed: int
-    """Runs of the grid with status failed."""
+    """Runs of the grid left out of the aggregate, as the tables count them: status failed,
+    or ok without metrics (:attr:`n_without_metrics` of them)."""
     wall_time_s: float
     """Wall-clock time of this call, s."""
     files: tuple[str, ...]
@@ -417,6 +420,9 @@ class StudyOutcome:
     """How the runs were executed: ``backend``; for Ray also ``cpus``, ``nodes`` (per node:
     ``address``, ``seconds`` of its warm-up, ``value`` with the ``compilations`` it ran) and
     ``tasks`` (``tasks``, ``lost``, ``wall_time_s`` of the runs)."""
+    n_without_metrics: int = 0
+    """Runs with status ok but no metrics (the episode ended before the circle phase, e.g. a
+    short ``max_steps``), counted in :attr:`n_failed`."""
 
 
 def run_study(
@@ -504,14 +510,16 @@ def run_study(
     records = tuple(done[k.stem] for k in keys if k.stem in done)
     table = aggregate(sort_records(records, config.controllers, config.robots), title=title)
     wall = _time.perf_counter() - start
-    n_failed = sum(1 for r in records if r.get("status") != "ok")
+    n_failed = sum(1 for r in records if not has_metrics(r))
+    n_without_metrics = sum(1 for r in records if r.get("status") == "ok" and not has_metrics(r))
     files = write_study_outputs(out, table, records, config.controllers, config.robots)
     write_json(out / "last_invocation.json", {
         "new_runs": len(pending), "skipped_runs": n_skipped, "failed_runs": n_failed,
+        "without_metrics_runs": n_without_metrics,
         "wall_time_s": wall, "workers": config.workers, **backend_info,
     })
     return StudyOutcome(table, records, len(pending), n_skipped, n_failed, wall, tuple(files),
-                        backend_info)
+                        backend_info, n_without_metrics)
 
 
 def _worker_init() -> None:
@@ -627,6 +635,8 @@ def write_study_outputs(out_dir: str | os.PathLike, table: StudyTable,
         writer.writeheader()
         for r in sort_records(records, controllers, robots):
             row = {k: r.get(k) for k in fields}
+            if r.get("status") == "ok" and not has_metrics(r):
+                row["reason"] = NO_METRICS_REASON
             row["robot"] = record_robot(r)
             row["env_id"] = record_env_id(r)
             row.update({k: _csv_value((r.get("metrics") or {}).get(k)) for k in metric_names})

@@ -53,7 +53,9 @@ __all__ = [
     "GroupSummary",
     "DeltaSummary",
     "StudyTable",
+    "NO_METRICS_REASON",
     "aggregate",
+    "has_metrics",
 ]
 
 MAX_METRICS: tuple[str, ...] = ("force_max_n", "break_pct", "velocity_ratio_max")
@@ -352,6 +354,16 @@ def _run_label(record: Mapping[str, Any]) -> str:
     )
 
 
+def has_metrics(record: Mapping[str, Any]) -> bool:
+    """Whether a run record is aggregated: status ok and metrics (an ok episode that ended
+    before the circle phase has none)."""
+    return record.get("status") == "ok" and bool(record.get("metrics"))
+
+
+NO_METRICS_REASON = "no metrics (episode ended before the circle phase)"
+"""What the tables and ``runs.csv`` say of an ok run without metrics."""
+
+
 def aggregate(records: Iterable[Mapping[str, Any]], title: str = "",
               skipped_files: Sequence[str] = ()) -> StudyTable:
     """Aggregate run records into a :class:`StudyTable`.
@@ -378,8 +390,7 @@ def aggregate(records: Iterable[Mapping[str, Any]], title: str = "",
     order = [(robot, c, p) for robot, c in pairs_seen for p in (False, True)
              if (robot, c, p) in order]
 
-    def valid(r: Mapping[str, Any]) -> bool:
-        return r.get("status") == "ok" and bool(r.get("metrics"))
+    valid = has_metrics
 
     groups: list[GroupSummary] = []
     for robot, controller, pid in order:
@@ -409,7 +420,7 @@ def aggregate(records: Iterable[Mapping[str, Any]], title: str = "",
                     n_positive=int(np.count_nonzero(values > 0)),
                 )
         failures = tuple(
-            f"{_run_label(r)}: {r.get('reason') or 'no metrics (episode ended before the circle phase)'}"
+            f"{_run_label(r)}: {r.get('reason') or NO_METRICS_REASON}"
             for r in members if not valid(r)
         )
         groups.append(GroupSummary(controller, pid, len(ok), len(members) - len(ok), metrics,

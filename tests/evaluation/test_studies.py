@@ -241,3 +241,20 @@ def test_explicit_default_contact_resumes_a_study_without_one(tmp_path, no_figur
     _zero_study(tmp_path)
     again = _zero_study(tmp_path, contact="viscoelastic")
     assert again.n_new == 0 and again.n_skipped == 1
+
+
+def test_short_episodes_are_counted_as_the_table_counts_them(tmp_path, capsys, no_figures):
+    """--max-steps 50 (0.1 s) leaves every run ok but without metrics: the summary line,
+    runs.csv and the table agree that none is aggregated, and a warning says why up front."""
+    out = tmp_path / "short"
+    assert cli.main(["study", "--controllers", "hold", "--pid", "on", "--tilts", "0", "--seeds", "1",
+                     "--max-steps", "50", "--workers", "1", "--no-progress", "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert ("fbmpc study: warning: --max-steps 50 ends each episode at 0.1 s, before the metrics' "
+            "window (t >= 3 s, --max-steps >= 1500): no run will have metrics") in captured.err
+    assert ("new runs: 1, skipped (already saved): 0, failed: 1 (1 of them ok but without "
+            "metrics: the episode ended before the circle phase)") in captured.out
+    assert "Runs aggregated: 0; failed (left out): 1." in captured.out
+    rows = (out / "runs.csv").read_text().splitlines()
+    assert ",ok,no metrics (episode ended before the circle phase)," in rows[1]
+    assert json.loads((out / "last_invocation.json").read_text())["failed_runs"] == 1
