@@ -502,12 +502,14 @@ def _add_train_parser(sub: Any) -> None:
 def _train(args: argparse.Namespace) -> int:
     import dataclasses  # noqa: PLC0415
 
-    from fbmpc_gym.training.trainer import (
+    from fbmpc_gym.agents.rl import ALGOS  # noqa: PLC0415
+    from fbmpc_gym.training.trainer import (  # noqa: PLC0415
         TrainConfig,
         check_training_requirements,
+        load_hyperparams,
         resolve_settings,
         run_state,
-    )  # noqa: PLC0415
+    )
     from fbmpc_gym.evaluation.studies import StudyConfig  # noqa: PLC0415
     from fbmpc_gym.training.seeds import (  # noqa: PLC0415
         EvalSettings,
@@ -518,6 +520,8 @@ def _train(args: argparse.Namespace) -> int:
     check_training_requirements(tensorboard=args.tensorboard)  # before anything is written
     if args.pid not in ("on", "off"):
         raise ValueError(f"--pid must be on or off, got {args.pid!r}")
+    if args.algo in ALGOS:  # malformed YAML, an unknown key: named, before --out is made
+        load_hyperparams(args.algo, args.hyperparams, env_id=args.env_id, option="--hyperparams")
     seeds = None
     if args.seeds is not None:
         if args.seed is not None:
@@ -616,6 +620,7 @@ def _add_sweep_parser(sub: Any) -> None:
 
 
 def _sweep(args: argparse.Namespace) -> int:
+    from fbmpc_gym.agents.rl import ALGOS  # noqa: PLC0415
     from fbmpc_gym.training.trainer import check_training_requirements  # noqa: PLC0415
     from fbmpc_gym.training.sweeps import SweepConfig, run_sweep  # noqa: PLC0415
 
@@ -629,7 +634,9 @@ def _sweep(args: argparse.Namespace) -> int:
         backend=args.backend, workers=args.workers, address=args.address,
         max_retries=args.max_retries,
     )
-    config.space()  # a missing or malformed search space: before --out is made
+    if args.algo in ALGOS:
+        config.section(option="--hyperparams")  # malformed YAML, an unknown key: named
+    config.space()  # a missing or malformed search space, an unknown key: before --out is made
     _output_dir(args.out, "--out")
     title = (f"fbmpc sweep --algo {args.algo} --state-variant {args.state_variant} --trials "
              f"{args.trials} --timesteps {args.timesteps} --pid {args.pid}")

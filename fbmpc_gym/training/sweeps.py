@@ -51,7 +51,7 @@ from typing import Any, Callable, Mapping
 
 from fbmpc_gym import ENV_ID
 from fbmpc_gym.agents.rl import ALGOS
-from fbmpc_gym.training.trainer import TrainConfig, load_hyperparams
+from fbmpc_gym.training.trainer import TrainConfig, check_hyperparameter_path, load_hyperparams
 from fbmpc_gym.envs import PRESETS, STATE_VARIANTS
 from fbmpc_gym.evaluation import backends
 from fbmpc_gym.evaluation.objective import RL_WEIGHTS, objective_value, score_run
@@ -242,9 +242,10 @@ class SweepConfig:
             raise ValueError(f"address (--address) needs backend 'ray' (--backend ray), got backend "
                              f"{self.backend!r}")
 
-    def section(self) -> dict[str, Any]:
-        """The yaml section (with its ``search_space``)."""
-        return load_hyperparams(self.algo, self.hyperparams_file)
+    def section(self, option: str = "hyperparams") -> dict[str, Any]:
+        """The yaml section (with its ``search_space``); ``option`` names the file in the
+        messages."""
+        return load_hyperparams(self.algo, self.hyperparams_file, option=option)
 
     def space(self) -> tuple[SearchDimension, ...]:
         """The search space of the yaml.
@@ -255,7 +256,11 @@ class SweepConfig:
         section = self.section()
         if "search_space" not in section:
             raise ValueError(f"hyperparams: {source} has no search_space in its {ENV_ID!r} section")
-        return parse_search_space(section["search_space"], source)
+        dims = parse_search_space(section["search_space"], source)
+        for dim in dims:  # a key training does not know: before the first trial, not in each
+            check_hyperparameter_path(self.algo, dim.path, f"{source}: search_space[{dim.path!r}]",
+                                      policy=section.get("policy"))
+        return dims
 
 
 # --------------------------------------------------------------------------- a trial

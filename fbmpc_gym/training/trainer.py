@@ -61,6 +61,7 @@ from fbmpc_gym.validation import check_choice
 __all__ = [
     "TrainConfig",
     "TrainResult",
+    "check_hyperparameter_path",
     "check_training_requirements",
     "load_hyperparams",
     "build_model",
@@ -219,7 +220,7 @@ def _from_zoo(section: Mapping[str, Any], algo: str, where: str) -> dict[str, An
 
 
 def load_hyperparams(algo: str, path: str | os.PathLike | None = None,
-                     env_id: str = ENV_ID) -> dict[str, Any]:
+                     env_id: str = ENV_ID, *, option: str = "hyperparams") -> dict[str, Any]:
     """The hyperparameters of ``algo`` for ``env_id`` from a yaml file in the
     rl-baselines3-zoo layout, which ``python -m rl_zoo3.train -conf FILE`` reads as it is.
 
@@ -240,12 +241,16 @@ def load_hyperparams(algo: str, path: str | os.PathLike | None = None,
     :param algo: "sac", "td3" or "ppo".
     :param path: a yaml file; default the package's ``training/hyperparams/<algo>.yaml``.
     :param env_id: the section to read.
+    :param option: the name of ``path`` in the messages (``--hyperparams`` for the CLI).
     :return: the section as ``n_timesteps``, ``policy``, ``normalize`` (VecNormalize arguments,
         or None for no normalization), ``wrapper`` (WrapperConfig fields), ``model`` (the
         algorithm's keyword arguments as written), and ``search_space`` and ``n_envs`` when
         given.
-    :raises ValueError: for an unknown algo, a file that is not yaml, a missing section or
-        unknown keys.
+    :raises ValueError: for an unknown algo, an unreadable file, a file that is not yaml, a
+        missing section, or a key that training does not know (in the section, in ``model``
+        (the SB3 algorithm's arguments), ``model.policy_kwargs`` (its policy's), ``normalize``
+        or ``wrapper``), naming ``option``, the file and the key: checked before anything is
+        written.
     """
     if algo not in ALGOS:
         raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
@@ -253,32 +258,101 @@ def load_hyperparams(algo: str, path: str | os.PathLike | None = None,
         text = resources.files("fbmpc_gym.training").joinpath("hyperparams", f"{algo}.yaml").read_text()
         source = f"fbmpc_gym/training/hyperparams/{algo}.yaml"
     else:
-        text = Path(path).read_text()
+        try:
+            text = Path(path).read_text()
+        except OSError as exc:
+            raise ValueError(f"{option}: cannot read {str(path)!r}: {exc.strerror or exc}") from None
         source = str(path)
     yaml = _yaml()
     try:
         data = yaml.safe_load(text) or {}
     except yaml.YAMLError as exc:
-        raise ValueError(f"hyperparams: {source} is not valid yaml ({str(exc).splitlines()[0]})") from None
+        mark = getattr(exc, "problem_mark", None)
+        line = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ValueError(f"{option}: {source} is not valid yaml{line} ({str(exc).splitlines()[0]})") from None
     if not isinstance(data, Mapping):
-        raise ValueError(f"hyperparams: {source} must map env ids to sections, got {type(data).__name__}")
+        raise ValueError(f"{option}: {source} must map env ids to sections, got {type(data).__name__}")
     if env_id not in data or not isinstance(data[env_id], Mapping):
         sections = sorted(k for k in data if k != "search_space")
-        raise ValueError(f"hyperparams: {source} has no section {env_id!r} (sections: {sections})")
+        raise ValueError(f"{option}: {source} has no section {env_id!r} (sections: {sections})")
     section = dict(data[env_id])
-    where = f"hyperparams: {source} section {env_id!r}"
+    where = f"{option}: {source} section {env_id!r}"
     if {"model", "wrapper"} & set(section):
         unknown = set(section) - _LEGACY_KEYS
         if unknown:
             raise ValueError(f"{where} has unknown keys {sorted(unknown)}; allowed: {sorted(_LEGACY_KEYS)}")
         # before the zoo layout, training always normalized
         section["normalize"] = {"norm_obs": True, "norm_reward": True, **dict(section.get("normalize") or {})}
-        return section
-    out = _from_zoo(section, algo, where)
-    spaces = data.get("search_space")
-    if isinstance(spaces, Mapping) and env_id in spaces:
-        out["search_space"] = spaces[env_id]
+        out = section
+    else:
+        out = _from_zoo(section, algo, where)
+        spaces = data.get("search_space")
+        if isinstance(spaces, Mapping) and env_id in spaces:
+            out["search_space"] = spaces[env_id]
+    _check_known_keys(algo, out, f"{option}: {source}")
     return out
+
+
+def _check_known_keys(algo: str, section: Mapping[str, Any], where: str) -> None:
+    """Every key of ``model`` (and its ``policy_kwargs``), ``normalize`` and ``wrapper`` of a
+    section of :func:`load_hyperparams` is one training reads (:func:`check_hyperparameter_path`),
+    and the activation is one it knows.
+
+    :raises ValueError: naming ``where``, the key and the allowed keys.
+    """
+    for name in ("normalize", "wrapper", "model"):
+        value = section.get(name)
+        if value is not None and not isinstance(value, Mapping):
+            raise ValueError(f"{where}: {name} must be a mapping, got {value!r:.60}")
+        for key in value or {}:
+            check_hyperparameter_path(algo, f"{name}.{key}", f"{where}: {name}")
+    policy_kwargs = (section.get("model") or {}).get("policy_kwargs")
+    if policy_kwargs is None:
+        return
+    if not isinstance(policy_kwargs, Mapping):
+        raise ValueError(f"{where}: model.policy_kwargs must be a mapping, got {policy_kwargs!r:.60}")
+    for key in policy_kwargs:
+        check_hyperparameter_path(algo, f"model.policy_kwargs.{key}", f"{where}: model.policy_kwargs",
+                                  policy=section.get("policy"))
+    if "activation_fn" in policy_kwargs:
+        activation_class(policy_kwargs["activation_fn"], f"{where}: model.policy_kwargs.activation_fn")
+
+
+def _parameters(callable_: Any, *skip: str) -> list[str]:
+    import inspect  # noqa: PLC0415
+
+    return [n for n in inspect.signature(callable_).parameters if n not in ("self", *skip)]
+
+
+def check_hyperparameter_path(algo: str, path: str, where: str, policy: str | None = None) -> None:
+    """Check that the dotted ``path`` of a yaml section names a hyperparameter training uses:
+    ``model.KEY`` an argument of the SB3 algorithm (``model.policy_kwargs.KEY`` one of its
+    policy), ``normalize.KEY`` one of ``VecNormalize``, ``wrapper.KEY`` a
+    :class:`WrapperConfig` field.
+
+    :param where: the prefix of the message (the option and the file).
+    :param policy: the yaml's ``policy`` (for ``policy_kwargs``; default ``MlpPolicy``).
+    :raises ValueError: naming ``where``, the key and the allowed keys.
+    """
+    head, _, rest = path.partition(".")
+    key, _, deeper = rest.partition(".")
+    if head == "wrapper":
+        allowed = [f.name for f in dataclasses.fields(WrapperConfig)]
+    elif head == "normalize":
+        from stable_baselines3.common.vec_env import VecNormalize  # noqa: PLC0415
+
+        allowed = _parameters(VecNormalize.__init__, "venv", "training")
+    elif head == "model" and key == "policy_kwargs" and deeper:
+        aliases = algo_class(algo).policy_aliases
+        policy_class = aliases.get(policy or "MlpPolicy", aliases["MlpPolicy"])
+        allowed = _parameters(policy_class.__init__, "observation_space", "action_space", "lr_schedule")
+        key = deeper.partition(".")[0]
+    elif head == "model":
+        allowed = _parameters(algo_class(algo).__init__, *_NOT_MODEL_KWARGS)
+    else:
+        return  # the section names are checked by the callers
+    if key not in allowed:
+        raise ValueError(f"{where} has the unknown key {key!r} ({path}); allowed: {sorted(allowed)}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -165,6 +165,23 @@ def test_cli_sweep_errors_are_named_before_writing(tmp_path, capsys, tiny_yaml):
     assert not out.exists()
 
 
+def test_sweep_search_space_key_unknown_to_training_is_refused_before_the_first_trial(
+        tmp_path, capsys, tiny_ppo_text):
+    space = tmp_path / "typo.yaml"
+    space.write_text(tiny_ppo_text + SPACE.replace("model.learning_rate", "model.learning_rat")
+                     + "    model.policy_kwargs.log_std_inti: {uniform: [-2.0, -1.0]}\n")
+    out = tmp_path / "out"
+    assert main(["sweep", "--hyperparams", str(space), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"fbmpc sweep: error: {space}: search_space['model.learning_rat'] has the "
+                          "unknown key 'learning_rat' (model.learning_rat); allowed: [")
+    assert not out.exists()
+    space.write_text(tiny_ppo_text + SPACE + "    model.policy_kwargs.log_std_inti: {uniform: [-2.0, -1.0]}\n")
+    with pytest.raises(ValueError, match=r"search_space\['model.policy_kwargs.log_std_inti'\] has the "
+                                         r"unknown key 'log_std_inti'"):
+        SweepConfig(out_dir=str(out), hyperparams_file=str(space)).space()
+
+
 def test_the_package_ppo_space_holds_the_shipped_values():
     from fbmpc_gym.training.sweeps import _get  # noqa: PLC0415
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -124,6 +125,33 @@ def test_configuration_errors():
         StudyEvalCallback(tilts=(0.0, 20))
     with pytest.raises(ValueError, match=r"^eval_freq must be an int >= 1, got 0$"):
         StudyEvalCallback(eval_freq=0)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("SECTION:\n  model: {learning_rate: [}\n",
+     r"^fbmpc train: error: --hyperparams: .*bad\.yaml is not valid yaml at line 2 "),
+    ("SECTION:\n  learning_rat: 0.001\n",  # the zoo layout: keyword arguments at the top
+     r"^fbmpc train: error: --hyperparams: .*bad\.yaml section .* has unknown keys \['learning_rat'\]"),
+    ("SECTION:\n  model: {learning_rat: 0.001}\n  wrapper: {}\n",  # the layout before it
+     r"^fbmpc train: error: --hyperparams: .*bad\.yaml: model has the unknown key 'learning_rat' "
+     r"\(model\.learning_rat\); allowed: \[.*'learning_rate'"),
+    ("SECTION:\n  model: {policy_kwargs: {net_arc: [8]}}\n",
+     r"model\.policy_kwargs has the unknown key 'net_arc'"),
+    ("SECTION:\n  model: {policy_kwargs: {activation_fn: swish}}\n",
+     r"model\.policy_kwargs\.activation_fn must be nn\.<activation> or its lower-case name, .*got 'swish'"),
+    ("SECTION:\n  model: {}\n  normalize: {norm_ob: true}\n", r"normalize has the unknown key 'norm_ob'"),
+    ("SECTION:\n  wrapper: {decimate: 5}\n", r"wrapper has the unknown key 'decimate'"),
+    ("SECTION:\n  model: {seed: 3}\n", r"model has the unknown key 'seed'"),
+    ("- a list\n", r"must map env ids to sections, got list"),
+])
+def test_bad_hyperparams_file_is_one_line_before_anything_is_written(tmp_path, capsys, text, message):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(text.replace("SECTION", fbmpc_gym.ENV_ID))
+    out = tmp_path / "out"
+    assert main(["train", "--algo", "ppo", "--hyperparams", str(bad), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert re.search(message, err) and len(err.splitlines()) == 1, err
+    assert not out.exists()
 
 
 # --------------------------------------------------------------------------- train, load, study
