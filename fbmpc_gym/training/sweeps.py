@@ -27,8 +27,10 @@ trials as there are workers, runs them as one batch (pool processes or Ray tasks
 one torch thread each) and tells Optuna each result. The study lives in the journal file
 ``OUT/optuna.journal`` (Optuna's ``JournalStorage``, append-only, file-locked): a sweep
 started again on the same ``OUT`` resumes; a trial that was running when the driver stopped is
-marked failed as interrupted and not counted, a trial whose training or scoring raised (or
-whose worker died ``max_retries + 1`` times) is failed with its reason and counted.
+marked failed as interrupted and not counted, and runs again first, with its own parameters
+and seed, as a new trial (so trial 0's yaml values are scored even when its first run was
+cut off); a trial whose training or scoring raised (or whose worker died ``max_retries + 1``
+times) is failed with its reason and counted.
 
 Results: ``OUT/sweep.md|csv|json`` (one row per trial: state, objective, E_λ, E_P, failed
 runs, wall time, parameters; the best first in the markdown) and ``OUT/sweep.png``
@@ -93,6 +95,8 @@ TRIAL_FILE = "trial.json"
 """Per trial directory: the trial's outcome (objective and metrics, or the failure)."""
 STUDY_NAME = "fbmpc-sweep"
 _INTERRUPTED = "interrupted: the sweep stopped before the trial ended"
+_RERUN_OF = "rerun_of"
+"""User attribute of a trial that runs an interrupted one again: that trial's number."""
 
 
 # --------------------------------------------------------------------------- search space
@@ -499,9 +503,15 @@ def run_sweep(config: SweepConfig, *, progress: bool = True, title: str = "") ->
     out = Path(config.out_dir).resolve()
     (out / TRIALS_DIR).mkdir(parents=True, exist_ok=True)
     study = _open_study(optuna, out / JOURNAL_FILE, config.sampler_seed)
-    # a trial still running was cut off with the last driver: failed without a reason
+    # A trial still running was cut off with the last driver: failed without a reason (not
+    # counted), and run again with its own parameters and seed (trial 0, the yaml's values,
+    # included), before any new sample.
+    paths = {d.path for d in space}
     for trial in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
         study.tell(trial.number, state=optuna.trial.TrialState.FAIL)
+        if set(trial.params) == paths:
+            study.enqueue_trial(dict(trial.params), user_attrs={
+                _RERUN_OF: int(trial.user_attrs.get(_RERUN_OF, trial.number))})
     defaults = {d.path: _get(section, d.path) for d in space}
     if not study.trials and all(d.contains(defaults[d.path]) for d in space):
         study.enqueue_trial(defaults)
@@ -536,7 +546,8 @@ def run_sweep(config: SweepConfig, *, progress: bool = True, title: str = "") ->
                 hp_file = directory / "hyperparams.yaml"
                 hp_file.write_text(yaml.safe_dump({ENV_ID: hyperparams_with(section, params)},
                                                    sort_keys=False))
-                batch.append((trial, dataclasses.replace(base, seed=config.sampler_seed + trial.number,
+                first = int(trial.user_attrs.get(_RERUN_OF, trial.number))  # a re-run: its seed
+                batch.append((trial, dataclasses.replace(base, seed=config.sampler_seed + first,
                                                          out_dir=str(directory),
                                                          hyperparams_file=str(hp_file))))
             run_batch(batch)
@@ -607,7 +618,9 @@ def run_sweep(config: SweepConfig, *, progress: bool = True, title: str = "") ->
     finally:
         if bar is not None:
             bar.close()
-    table = SweepTable(tuple(_row(t, out) for t in study.get_trials(deepcopy=False)), title=title)
+    ran = study.get_trials(deepcopy=False, states=tuple(
+        state for state in optuna.trial.TrialState if state != optuna.trial.TrialState.WAITING))
+    table = SweepTable(tuple(_row(t, out) for t in ran), title=title)
     files = write_table_files(out, "sweep", table)
     files.append(str(plot_sweep(table, out / "sweep.png", title=title)))
     return SweepOutcome(table, n_new, time.perf_counter() - start, tuple(files), backend_info)

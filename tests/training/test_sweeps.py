@@ -153,6 +153,41 @@ def test_a_sweep_on_a_local_ray_runtime_equals_it_on_the_pool(tmp_path, pool_swe
     assert (tmp_path / "ray" / "trials" / "trial_0" / "model.zip").is_file()
 
 
+def test_an_interrupted_trial_runs_again_with_its_own_parameters(tmp_path, tiny_ppo_text, monkeypatch):
+    """The yaml's values (trial 0) cut off by a Ctrl-C are scored on the re-run, with trial
+    0's seed, instead of being replaced by a new sample."""
+    from fbmpc_gym.training import sweeps  # noqa: PLC0415
+
+    space = tmp_path / "tiny_space.yaml"
+    space.write_text(tiny_ppo_text + SPACE)
+    config = SweepConfig(out_dir=str(tmp_path / "sweep"), hyperparams_file=str(space), trials=2,
+                         timesteps=64, sampler_seed=7)
+    started = []
+
+    def interrupted(train_config, score_max_steps):
+        started.append(train_config)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweeps, "_trial_task", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(config, progress=False)
+    ran = []
+
+    def scored(train_config, score_max_steps):
+        hp = yaml.safe_load(Path(train_config.hyperparams_file).read_text())[ENV_ID]
+        ran.append((train_config.seed, hp["model"]["learning_rate"], hp["model"]["n_epochs"]))
+        return {"status": "done", "objective": 1.0 + len(ran), "force_mae_n": 1.0,
+                "position_mae_mm": 1.0, "failed_runs": 0}
+
+    monkeypatch.setattr(sweeps, "_trial_task", scored)
+    outcome = run_sweep(config, progress=False)
+    assert started[0].seed == 7 and ran[0] == (7, 0.0003, 1)  # trial 0 again: yaml values, seed
+    assert len(ran) == 2 and ran[1][0] == 7 + 2  # then a new sample, trial 2
+    assert [(r["trial"], r["state"]) for r in outcome.table.rows] == [
+        (0, "FAIL"), (1, "COMPLETE"), (2, "COMPLETE")]
+    assert outcome.table.rows[1]["model.learning_rate"] == 0.0003
+
+
 def test_cli_sweep_errors_are_named_before_writing(tmp_path, capsys, tiny_yaml):
     out = tmp_path / "out"
     no_space = tiny_yaml
@@ -221,3 +256,6 @@ def test_ctrl_c_leaves_the_journal_consistent_and_a_rerun_resumes(tmp_path, tiny
     assert [(r["trial"], r["state"]) for r in rows] == [
         (0, "COMPLETE"), (1, "FAIL"), (2, "FAIL"), (3, "COMPLETE"), (4, "COMPLETE")]
     assert {rows[1]["reason"], rows[2]["reason"]} == {"interrupted: the sweep stopped before the trial ended"}
+    # trials 3 and 4 run the cut-off trials 1 and 2 again, with their own parameters
+    params = [{k: v for k, v in r.items() if k.startswith("model.")} for r in rows]
+    assert params[3:] == params[1:3]
