@@ -397,8 +397,8 @@ def _episode(args: argparse.Namespace) -> int:
 
 def _experiment(args: argparse.Namespace) -> int:
     from fbmpc_gym.evaluation.experiments import (  # noqa: PLC0415
-        EXPERIMENTS, missing_features, require_features, resolve_experiment, run_experiment,
-        study_specs,
+        EXPERIMENTS, check_variants, missing_features, require_features, resolve_experiment,
+        run_experiment, study_specs,
     )
     from fbmpc_gym.evaluation.registry import check_compile_cache  # noqa: PLC0415
 
@@ -418,6 +418,7 @@ def _experiment(args: argparse.Namespace) -> int:
            else f"results/experiments/{experiment.name}{'-quick' if args.quick else ''}")
     grid = experiment.grid_for(args.quick)  # no quick grid, or an env without its features: before --out
     require_features(experiment, args.quick)
+    check_variants(experiment, grid)  # a bad plant or task value: before any run
     check_compile_cache(spec for spec, _, _ in study_specs(experiment, grid).values())
     _output_dir(out, "--out")
     outcome = run_experiment(experiment, out, quick=args.quick, workers=args.workers,

@@ -53,6 +53,7 @@ __all__ = [
     "Experiment",
     "EXPERIMENTS",
     "ExperimentOutcome",
+    "check_variants",
     "experiment_from_dict",
     "load_experiment",
     "missing_features",
@@ -483,6 +484,25 @@ def study_specs(experiment: Experiment, grid: Grid) -> dict[str, tuple[Controlle
     return out
 
 
+def check_variants(experiment: Experiment, grid: Grid) -> None:
+    """Build, and close, the env of every variant of ``grid`` once, so that a bad plant or task
+    value (``plant.contact_stiffness: -5``, ``"abc"``, ``task.circle_radius: .nan``) is one
+    error before any run, not a study of failed runs.
+
+    :raises ValueError: naming the experiment, the variant and the env's message.
+    """
+    import gymnasium as gym  # noqa: PLC0415
+
+    from fbmpc_gym import ENV_ID  # noqa: PLC0415
+
+    for variant in grid.variants:
+        try:
+            gym.make(ENV_ID, **experiment.env_kwargs(variant, grid)).close()
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"experiment {experiment.name!r}, variant "
+                             f"{variant.label or '(nominal)'!r}: {exc}") from None
+
+
 @dataclasses.dataclass(frozen=True)
 class ExperimentOutcome:
     """What :func:`run_experiment` did and wrote."""
@@ -520,13 +540,15 @@ def run_experiment(experiment: Experiment, out_dir: str | os.PathLike, *, quick:
         (the env the runs use, default the latest version's) as in
         :class:`~fbmpc_gym.evaluation.studies.StudyConfig`.
     :raises ValueError: if the env lacks what the experiment needs (naming it), a controller
-        or option is unknown, or ``out_dir`` holds another definition of the experiment.
+        or option is unknown, a variant's plant or task value is refused by the env
+        (:func:`check_variants`), or ``out_dir`` holds another definition of the experiment.
     """
     import time  # noqa: PLC0415
 
     start = time.perf_counter()
     require_features(experiment, quick)
     grid = experiment.grid_for(quick)
+    check_variants(experiment, grid)
     specs = study_specs(experiment, grid)
     check_compile_cache(spec for spec, _, _ in specs.values())
     out = Path(out_dir)

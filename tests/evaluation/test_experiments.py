@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -197,3 +198,43 @@ def test_stability_needs_contact_and_bounded_force():
     assert steady["stable"] is True and steady["values"]["force_mae_n"] == [0.0]
     failed = run_values(_result(t, ref, ref, 0 * t, "failed"), {"status": "failed"}, "controllers", 1.0, 1.0)
     assert failed == {"ok": False, "stable": False, "values": {}}
+
+
+_BAD_AXIS = """\
+name: bad-axis
+paper_ref: "user example"
+description: a plant axis with a value the env refuses
+controllers: [hold]
+layout: sweep
+metrics: [force_mae_n]
+grid:
+  pid: [true]
+  tilts: [0.0]
+  seeds: [0]
+  max_steps: 10
+  sweep:
+    AXIS: VALUES
+"""
+
+
+@pytest.mark.parametrize("axis, values, message", [
+    ("plant.contact_stiffness", "[-5.0, 10000.0]",
+     r"variant 'contact_stiffness=-5': contact_stiffness must be a finite number > 0.0, got -5.0"),
+    ("plant.contact_stiffness", "[abc, 10000.0]",
+     r"variant 'contact_stiffness=abc': contact_stiffness must be a real number > 0.0, got str 'abc'"),
+    ("plant.contact_stiffness", "[.nan]", r"contact_stiffness must be a finite number > 0.0, got nan"),
+    ("task.circle_radius", "[.nan, 0.07]", r"variant 'circle_radius=nan': circle_radius must be a finite"),
+])
+def test_experiment_axis_values_are_checked_before_any_run(tmp_path, capsys, axis, values, message):
+    pytest.importorskip("yaml")
+    from fbmpc_gym.cli import main
+
+    path = tmp_path / "bad.yaml"
+    path.write_text(_BAD_AXIS.replace("AXIS", axis).replace("VALUES", values))
+    out = tmp_path / "out"
+    assert main(["experiment", str(path), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("fbmpc experiment: error: experiment 'bad-axis', variant ") and \
+        len(err.splitlines()) == 1, err
+    assert re.search(message, err), err
+    assert not out.exists()
