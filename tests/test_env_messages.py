@@ -66,3 +66,32 @@ def test_tilt_is_a_read_only_attribute_of_the_episode():
     with pytest.raises(AttributeError):
         env.unwrapped.tilt_deg = 1.0
     assert "deg" in type(env.unwrapped).tilt_deg.__doc__
+
+
+@pytest.mark.parametrize("kwargs, error, message", [
+    ({"contact_stiffness": "1e4"}, TypeError,
+     r"^contact_stiffness must be a real number > 0.0, got str '1e4'$"),
+    ({"contact_damping": [1, 2]}, TypeError,
+     r"^contact_damping must be a real number > 0.0, got list \[1, 2\]$"),
+    ({"contact_friction": "x"}, TypeError, r"^contact_friction must be a real number in \[0.0, 2.0\]"),
+    ({"contact_damping": float("nan")}, ValueError, r"^contact_damping must be a finite number > 0.0, got nan$"),
+])
+def test_contact_arguments_of_the_wrong_type_are_named(kwargs, error, message):
+    """Not "contact_ufunc 'isfinite' not supported" or "contact_The truth value ..."."""
+    with pytest.raises(error, match=message):
+        PolishingEnv(**kwargs)
+
+
+@pytest.mark.parametrize("options", [[1], "tilt_deg", 4.0])
+def test_reset_options_that_are_not_a_dict_are_a_type_error(options):
+    env = PolishingEnv()
+    with pytest.raises(TypeError, match=r"^options must be a dict with keys among 'tilt_deg', "
+                                        rf"'bias_a', 'bias_b', 'noise_seed', or None; got {type(options).__name__}"):
+        env.reset(options=options)
+
+
+def test_step_before_reset_says_to_call_reset():
+    env = PolishingEnv()
+    with pytest.raises(RuntimeError, match=r"^step\(\) was called before reset\(\): call env.reset\(\) "
+                                           r"first"):
+        env.step(np.zeros(env.action_space.shape))

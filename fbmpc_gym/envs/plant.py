@@ -457,7 +457,8 @@ class PerturbedPlant:
         ``"tau"`` (nq), ``"force"`` (3). Drawn in this order, NOISE_CHUNK rows at a time.
         """
         if self._rng is None:
-            raise RuntimeError("PerturbedPlant.reset must be called before the first step")
+            raise RuntimeError("step() was called before reset(): call env.reset() first (the "
+                               "episode's state and noise are drawn there)")
         while self._noise_end <= upto:
             rng, n, nq = self._rng, NOISE_CHUNK, self.nq
             s = self.sensing

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import inspect
 import math
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import gymnasium as gym
 import mujoco
@@ -432,6 +432,10 @@ PLANT_PARAMETER_ROWS
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Start an episode; see the class docstring (Starting State) for ``options``."""
         super().reset(seed=seed)
+        if options is not None and not isinstance(options, Mapping):
+            raise TypeError(
+                "options must be a dict with keys among 'tilt_deg', 'bias_a', 'bias_b', "
+                f"'noise_seed', or None; got {type(options).__name__} {options!r:.60}")
         options = {} if options is None else dict(options)
         unknown = set(options) - {"tilt_deg", "bias_a", "bias_b", "noise_seed"}
         if unknown:

@@ -46,6 +46,7 @@ import numpy as np
 
 from fbmpc_gym.robots.iiwa import (CONTACT_FRAME, FT_SENSOR_SITE, TIP_GEOM, TIP_RADIUS_M, TOOL_BODY, Robot,
                              remove_rigid_part)
+from fbmpc_gym.validation import check_real
 
 __all__ = [
     "CONTACT_MODELS",
@@ -119,20 +120,17 @@ class ContactParams:
     """Factor of the foam stiffness past ``stiffness_jump_depth``, >= 1."""
 
     def __post_init__(self) -> None:
+        # a number first (check_real: a TypeError naming the field for '1e4' or [1, 2])
         for name in ("stiffness", "damping", "tip_mass", "native_timeconst"):
-            value = getattr(self, name)
-            if not np.isfinite(value) or value <= 0:
-                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-        if not 0.0 <= self.friction <= 2.0:
-            raise ValueError(f"friction must lie in [0, 2], got {self.friction!r}")
+            check_real(name, getattr(self, name), 0.0, strict_low=True)
+        check_real("friction", self.friction, 0.0, 2.0)
+        check_real("stiffness_jump_factor", self.stiffness_jump_factor, 1.0)
+        check_real("soft_impedance", self.soft_impedance, 0.0, 1.0, strict_low=True)
         if self.stiffness_jump_depth is not None and not (
                 isinstance(self.stiffness_jump_depth, (int, float, np.floating, np.integer))
                 and 0.0 < self.stiffness_jump_depth < 0.04):
             raise ValueError("stiffness_jump_depth must be None or a number in (0, 0.04) m, got "
                              f"{self.stiffness_jump_depth!r}")
-        if not (np.isfinite(self.stiffness_jump_factor) and self.stiffness_jump_factor >= 1.0):
-            raise ValueError(f"stiffness_jump_factor must be a finite number >= 1, got "
-                             f"{self.stiffness_jump_factor!r}")
         if self.native_impedance is not None and not (
                 isinstance(self.native_impedance, (int, float, np.floating, np.integer))
                 and 0.2 <= self.native_impedance <= _NATIVE_IMPEDANCE):
@@ -140,7 +138,7 @@ class ContactParams:
                              f"{self.native_impedance!r}")
         if not isinstance(self.exact_native_stiffness, (bool, np.bool_)):
             raise TypeError(f"exact_native_stiffness must be a bool, got {self.exact_native_stiffness!r}")
-        if not 0.0 < self.soft_impedance < 1.0:
+        if self.soft_impedance >= 1.0:
             raise ValueError(f"soft_impedance must lie in (0, 1), got {self.soft_impedance!r}")
         if self.native_timeconst < 0.002:
             raise ValueError(

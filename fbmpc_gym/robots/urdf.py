@@ -311,11 +311,15 @@ def prepare_urdf(entry: UrdfArm) -> str:
     Pinocchio and MuJoCo are built from.
 
     :raises RobotDataError: when the file cannot be found.
-    :raises ValueError: for a name of the entry that the file does not have, a joint type other
-        than revolute/continuous/fixed, or a joint without an effort limit.
+    :raises ValueError: for a file that is not valid XML, a name of the entry that the file does
+        not have, a joint type other than revolute/continuous/fixed, or a joint without an
+        effort limit.
     """
     path = _resolve_urdf_path(entry)
-    root = ET.parse(path).getroot()
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as exc:
+        raise ValueError(f"urdf: {path} is not valid XML ({exc})") from None
     erd_dir = None if os.path.isabs(entry.urdf) else erd_robots_dir()
     # Only links, joints and materials are kinematics or dynamics; transmissions, gazebo and
     # ros2_control blocks (which repeat joint names) are dropped.

@@ -342,3 +342,13 @@ def test_bad_entries_are_explained(tmp_path, change, exc, words) -> None:
             load_robot("bad")
     finally:
         ROBOTS.pop("bad", None)
+
+
+def test_malformed_urdf_is_a_value_error_naming_the_file(tmp_path):
+    from fbmpc_gym.robots.urdf import UrdfArm, prepare_urdf
+
+    broken = tmp_path / "arm.urdf"
+    broken.write_text('<robot name="arm"><link name="base"></robot>')
+    entry = UrdfArm(urdf=str(broken), flange="base", table_point=(0.5, 0.0, 0.0), ik_seed=(0.0,))
+    with pytest.raises(ValueError, match=rf"^urdf: {broken} is not valid XML \(mismatched tag: line 1"):
+        prepare_urdf(entry)
