@@ -120,10 +120,6 @@ class DeltaSummary:
     """Robot name."""
 
 
-def _pid_label(pid: bool) -> str:
-    return "with PID" if pid else "without PID"
-
-
 def _fmt(value: float | None, digits: int = 2) -> str:
     if value is None or not math.isfinite(value):
         return "—"

@@ -1,6 +1,7 @@
 """Metrics on synthetic signals with known answers."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -277,3 +278,168 @@ def test_event_windows_from_the_task_and_its_pushes():
 
     push = Push("iiwa_link_4", 4.5, 0.5, (0.0, 40.0, 0.0))
     assert EventWindows.of(PolishingTask(), [push]) == EventWindows(1.0, 2.0, 3.0, ((4.5, 5.0),))
+
+
+# --------------------------------------------------------------------------- hand-computed series
+# Six samples at 2 ms, the window (t >= 3 s) holds the last three; every value by hand.
+HAND_T = np.array([2.994, 2.996, 2.998, 3.000, 3.002, 3.004])
+
+
+def hand(**overrides):
+    base = dict(time=HAND_T, force_normal=np.full(6, 50.0), force_reference=np.full(6, 50.0),
+                tangential_error=np.zeros((6, 2)), desired_torque=np.zeros((6, 2)),
+                applied_torque=np.zeros((6, 2)))
+    base.update(overrides)
+    config = base.pop("config", MetricsConfig())
+    return compute_metrics(**base, config=config)
+
+
+def test_chatter_window_starts_with_the_change_into_its_first_sample():
+    """Changes |Δτd| per sample (mean over 2 joints): 0, 0, 6 (into 3.000 s), 0, 2. The window's
+    three samples carry 6, 0 and 2: median 2. Shifted by one sample it would be 0, 2 (or
+    0, 6, 0): medians 1 or 0."""
+    td = np.array([[0, 0], [0, 0], [0, 0], [12, 0], [12, 0], [12, 4]], dtype=float)
+    assert hand(desired_torque=td, applied_torque=td).chatter_nm == 2.0
+
+
+def test_force_max_is_the_largest_magnitude_in_the_window():
+    """λ_max = max |λ_n|: a pull of −30 N outweighs 10 N of push; 99 N before 3 s is out."""
+    m = hand(force_normal=np.array([99.0, 0.0, 0.0, 10.0, -30.0, 5.0]))
+    assert m.force_max_n == 30.0
+    assert m.force_mae_n == pytest.approx((40.0 + 80.0 + 45.0) / 3)
+    assert m.break_pct == pytest.approx(100.0 / 3)  # the −30 N sample is out of contact
+
+
+def test_hand_series_every_paper_metric():
+    e = np.array([[9, 9], [9, 9], [9, 9], [0.003, 0.004], [0.0, 0.0], [-0.006, 0.008]])
+    td = np.array([[1, 1], [1, 1], [1, 1], [2.0, -2.0], [1.0, 0.0], [0.0, 4.0]])
+    ta = np.array([[0, 0], [0, 0], [0, 0], [1.0, -1.0], [1.0, 1.0], [0.0, 0.0]])
+    force = np.array([7.0, 7.0, 7.0, 49.0, 0.0005, 53.0])
+    reference = np.array([0.0, 0.0, 0.0, 50.0, 50.0, 50.0])
+    m = hand(tangential_error=e, desired_torque=td, applied_torque=ta, force_normal=force,
+             force_reference=reference)
+    assert m.n_samples == 3
+    assert m.position_mae_mm == pytest.approx(1000.0 * (0.005 + 0.0 + 0.010) / 3)
+    assert m.force_mae_n == pytest.approx((1.0 + 49.9995 + 3.0) / 3)
+    assert m.force_max_n == 53.0
+    assert m.break_pct == pytest.approx(100.0 / 3)  # 0.5 mN <= the 1 mN threshold
+    assert m.torque_mae_nm == pytest.approx((1 + 1 + 0 + 1 + 0 + 4) / 6)
+    # the window's lower edge: a sample logged 1e-10 s before 3 s counts, one 1e-8 s before not
+    assert hand(time=HAND_T - np.array([0, 0, 1e-8, 1e-10, 0, 0])).n_samples == 3
+    assert hand(time=HAND_T - np.array([0, 0, 0, 1e-8, 0, 0])).n_samples == 2
+
+
+def test_break_threshold_and_window_start_come_from_the_config():
+    force = np.array([0.0, 0.0, 0.0, 0.2, 0.4, 60.0])
+    assert hand(force_normal=force, config=MetricsConfig(break_threshold=0.3)).break_pct == \
+        pytest.approx(100.0 / 3)
+    assert hand(force_normal=force, config=MetricsConfig(break_threshold=0.4)).break_pct == \
+        pytest.approx(200.0 / 3)
+    assert hand(config=MetricsConfig(t_start=3.003)).n_samples == 1
+    assert hand(config=MetricsConfig(t_start=3.01)) is None
+
+
+def test_smoothing_runs_over_the_whole_episode_before_the_window():
+    """A causal 2-sample average: the window's first sample averages 0 N (before 3 s) and
+    10 N; E_λ against a 0 N reference is then (5 + 10 + 10) / 3."""
+    force = np.array([0.0, 0.0, 0.0, 10.0, 10.0, 10.0])
+    m = hand(force_normal=force, force_reference=np.zeros(6),
+             config=MetricsConfig(smoothing_window=2))
+    assert m.force_mae_n == pytest.approx(25.0 / 3)
+    assert m.force_max_n == pytest.approx(10.0)
+    # chatter is computed on the raw command, never smoothed
+    td = np.array([[0, 0], [0, 0], [0, 0], [12, 0], [12, 0], [12, 4]], dtype=float)
+    assert hand(desired_torque=td, applied_torque=td,
+                config=MetricsConfig(smoothing_window=2)).chatter_nm == 2.0
+
+
+def test_window_edge_is_the_start_minus_one_nanosecond_inclusive():
+    edge = 3.0 - 1e-9  # the same double as the mask's bound
+    assert hand(time=np.array([2.9, 2.95, 2.99, edge, 3.5, 3.6])).n_samples == 3
+    assert hand(time=np.array([2.9, 2.95, 2.99, np.nextafter(edge, 0.0), 3.5, 3.6])).n_samples == 2
+
+
+def test_no_joints_and_one_sample_windows():
+    """Zero joints: no command change (chatter 0), E_τ 0. A window of one sample: no change in
+    the window, chatter None."""
+    empty = np.zeros((6, 0))
+    m = hand(desired_torque=empty, applied_torque=empty)
+    assert (m.chatter_nm, m.torque_mae_nm) == (0.0, 0.0)
+    one = compute_metrics(time=np.array([3.0]), force_normal=np.array([50.0]),
+                          force_reference=np.array([50.0]), tangential_error=np.zeros((1, 2)),
+                          desired_torque=np.ones((1, 2)), applied_torque=np.ones((1, 2)))
+    assert one.n_samples == 1 and one.chatter_nm is None
+
+
+@pytest.mark.parametrize("name", ["force_normal", "force_reference", "tangential_error",
+                                  "desired_torque", "applied_torque"])
+def test_every_series_needs_as_many_samples_as_time(name):
+    base = dict(time=HAND_T, force_normal=np.full(6, 50.0), force_reference=np.full(6, 50.0),
+                tangential_error=np.zeros((6, 2)), desired_torque=np.zeros((6, 2)),
+                applied_torque=np.zeros((6, 2)))
+    base[name] = base[name][:5]
+    with pytest.raises(ValueError, match=rf"^{name} must have as many samples as time \(6\), got 5$"):
+        compute_metrics(**base)
+
+
+@pytest.mark.parametrize("name, value, shape", [
+    ("time", np.zeros((6, 1)), r"\(T\)"),
+    ("force_normal", np.zeros((6, 1)), r"\(T\)"),
+    ("force_reference", np.zeros(()), r"\(T\)"),
+    ("tangential_error", np.zeros((6, 3)), r"\(T, 2\)"),
+    ("desired_torque", np.zeros(6), r"\(T, n\)"),
+    ("applied_torque", np.zeros((6, 3)), r"\(T, 2\)"),
+])
+def test_shape_errors_name_the_series_and_its_shape(name, value, shape):
+    base = dict(time=HAND_T, force_normal=np.full(6, 50.0), force_reference=np.full(6, 50.0),
+                tangential_error=np.zeros((6, 2)), desired_torque=np.zeros((6, 2)),
+                applied_torque=np.zeros((6, 2)))
+    base[name] = value
+    with pytest.raises(ValueError, match=rf"^{name} must have shape {shape}, got {re.escape(str(value.shape))}$"):
+        compute_metrics(**base)
+
+
+@pytest.mark.parametrize("name", ["time", "force_normal", "tangential_error", "applied_torque"])
+def test_non_finite_samples_name_the_series(name):
+    base = dict(time=HAND_T.copy(), force_normal=np.full(6, 50.0), force_reference=np.full(6, 50.0),
+                tangential_error=np.zeros((6, 2)), desired_torque=np.zeros((6, 2)),
+                applied_torque=np.zeros((6, 2)))
+    base[name] = base[name].copy()
+    base[name][0] = np.nan
+    with pytest.raises(ValueError, match=rf"^{name} contains non-finite values: metrics need a finite signal$"):
+        compute_metrics(**base)
+
+
+def test_config_checks_and_their_messages():
+    assert MetricsConfig(t_start=0.0).t_start == 0.0 and MetricsConfig(t_start=0.5).t_start == 0.5
+    assert MetricsConfig(break_threshold=0.0).break_threshold == 0.0
+    for bad in (float("nan"), float("inf"), -1.0):
+        with pytest.raises(ValueError, match=rf"^t_start must be a finite time >= 0 s, got {bad!r}$"):
+            MetricsConfig(t_start=bad)
+        with pytest.raises(ValueError, match=rf"^break_threshold must be a finite force >= 0 N, got {bad!r}$"):
+            MetricsConfig(break_threshold=bad)
+    for bad in (0, 2.0):
+        with pytest.raises(ValueError, match=r"^smoothing_window must be an int >= 1 \(1 = no smoothing, "
+                                             r"21 = the reference scripts' moving average\), got "):
+            MetricsConfig(smoothing_window=bad)
+
+
+def test_float32_series_are_computed_in_float64():
+    """A policy's float32 commands (or float32 logs) give the metrics of the same values in
+    float64, not float32 arithmetic."""
+    rng = np.random.default_rng(3)
+    series = dict(time=T.astype(np.float32), force_normal=rng.uniform(40, 60, T.size).astype(np.float32),
+                  force_reference=np.full(T.size, 50.0, dtype=np.float32),
+                  tangential_error=rng.normal(0, 1e-3, (T.size, 2)).astype(np.float32),
+                  desired_torque=rng.normal(0, 3, (T.size, NQ)).astype(np.float32),
+                  applied_torque=rng.normal(0, 3, (T.size, NQ)).astype(np.float32))
+    extra32 = dict(solver_iterations=rng.integers(1, 9, T.size).astype(np.float32) / 3,
+                   solver_status=np.full(T.size, "converged"))
+    as64 = {k: v.astype(np.float64) for k, v in series.items()}
+    extra64 = dict(extra32, solver_iterations=extra32["solver_iterations"].astype(np.float64))
+    for config in (MetricsConfig(), MetricsConfig(smoothing_window=21)):
+        assert compute_metrics(**series, **extra32, config=config) == \
+            compute_metrics(**as64, **extra64, config=config)
+    smoothed = causal_moving_average(series["force_normal"], 5)
+    assert smoothed.dtype == np.float64
+    np.testing.assert_array_equal(smoothed, causal_moving_average(as64["force_normal"], 5))
