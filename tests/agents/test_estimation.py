@@ -216,3 +216,83 @@ def test_disturbance_observer_is_clipped_and_skips_other_intervals():
     np.testing.assert_array_equal(nan, d)
     with pytest.raises(ValueError, match="disturbance_cutoff_hz"):
         DisturbanceObserver(EstimatorConfig(), np.ones(2), DT)
+
+
+# --------------------------------------------------------------------------- checks and gains by hand
+@pytest.mark.parametrize("name", ["position_noise_std", "velocity_noise_std", "acceleration_std",
+                                  "lowpass_cutoff_hz"])
+def test_noise_levels_and_cutoffs_must_be_finite_and_positive(name):
+    with pytest.raises(ValueError, match=rf"^{name} must be finite and > 0, got 0.0$"):
+        EstimatorConfig(**{name: 0.0})
+    with pytest.raises(ValueError, match=rf"^{name} must be finite and >= 0, got inf$"):
+        EstimatorConfig(**{name: float("inf")})
+    for name in ("extra_cutoff_hz", "disturbance_cutoff_hz"):
+        with pytest.raises(ValueError, match=rf"^{name} must be None or finite and > 0 Hz, got inf$"):
+            EstimatorConfig(**{name: float("inf")})
+
+
+def test_estimator_arguments_are_checked_by_name():
+    with pytest.raises(TypeError, match=r"^estimator must be an EstimatorConfig, got dict$"):
+        StateEstimator({"kind": "none"}, NQ, 2 * NQ, DT)
+    with pytest.raises(ValueError, match=r"^dt must be > 0 s, got 0.0$"):
+        StateEstimator(EstimatorConfig(), NQ, 2 * NQ, 0.0)
+    with pytest.raises(ValueError, match=r"^nx must be >= 2·nq = 6, got 5$"):
+        StateEstimator(EstimatorConfig(), 3, 5, DT)
+    StateEstimator(EstimatorConfig(), 3, 6, DT)
+
+
+def test_gains_of_the_period_and_of_other_intervals_by_hand():
+    config = EstimatorConfig(kind="kalman", extra_cutoff_hz=20.0)
+    est = StateEstimator(config, 2, 5, DT)
+    np.testing.assert_array_equal(est.gain, steady_state_kalman_gain(config, DT))
+    assert est.lowpass_gain == 1.0 - np.exp(-2.0 * np.pi * 50.0 * DT)
+    assert est.extra_gain == 1.0 - np.exp(-2.0 * np.pi * 20.0 * DT)
+    period = est.gains(None)
+    assert est.gains(DT) is period and est.gains(DT + 5e-10) is period  # within 1 ns: the period
+    other = est.gains(0.004)
+    assert other is not period and est.gains(0.004) is other  # computed once, then reused
+    np.testing.assert_array_equal(other.kalman, steady_state_kalman_gain(config, 0.004))
+    assert other.lowpass == 1.0 - np.exp(-2.0 * np.pi * 50.0 * 0.004)
+    assert est.gains(0.0040000004) is other and 0.0040000004 not in est._gains  # rounded to 1e-9 s
+    assert est.gains(0.5).lowpass == pytest.approx(1.0 - np.exp(-2.0 * np.pi * 50.0 * 0.5))
+    # A and B on joint j's (q, dq) = entries j, n + j, and the extra channel
+    a, b = other.A, other.B
+    a2 = (np.eye(2) - other.kalman) @ np.array([[1.0, 0.004], [0.0, 1.0]])
+    assert a[0, 0] == a2[0, 0] and a[0, 2] == a2[0, 1] and a[3, 3] == a2[1, 1] and a[0, 1] == 0.0
+    assert a[3, 1] == a2[1, 0]
+    assert b[1, 3] == other.kalman[0, 1] and b[4, 4] == other.extra and a[4, 4] == 1.0 - other.extra
+    for bad in (0.0, -0.001):
+        with pytest.raises(ValueError, match=rf"^dt must be > 0 s, got {bad!r}$"):
+            est.gains(bad)
+
+
+def test_at_most_64_intervals_are_kept():
+    est = StateEstimator(EstimatorConfig(kind="lowpass"), 1, 2, DT)
+    for k in range(70):
+        est.gains(0.003 + k * 1e-4)
+    # the period's and the first 63 others
+    assert len(est._gains) == 64 and est._gains[round(0.003 + 62 * 1e-4, 9)] is not None
+    assert round(0.003 + 63 * 1e-4, 9) not in est._gains
+
+
+@pytest.mark.parametrize("kind", ["lowpass", "none"])
+def test_lowpass_and_none_kinds_as_matrices(kind):
+    config = EstimatorConfig(kind=kind, extra_cutoff_hz=None if kind == "none" else 10.0)
+    est = StateEstimator(config, 2, 5, DT)
+    gains = est.gains(None)
+    beta = est.lowpass_gain
+    expected_a = (1.0 - beta) * np.eye(4) if kind == "lowpass" else np.zeros((4, 4))
+    np.testing.assert_array_equal(gains.A[:4, :4], expected_a)
+    np.testing.assert_array_equal(gains.B[:4, :4], beta * np.eye(4) if kind == "lowpass" else np.eye(4))
+    assert gains.kalman is None and est.gain is None
+    assert est.passthrough == (kind == "none")
+
+
+def test_disturbance_observer_holds_its_gain_and_bound():
+    config = EstimatorConfig(disturbance_cutoff_hz=2.0)
+    observer = DisturbanceObserver(config, [100, 200], DT)
+    assert observer.config is config and observer.dt == DT
+    assert observer.limit.tolist() == [20.0, 40.0] and observer.limit.flags.c_contiguous
+    assert observer.gain == 1.0 - np.exp(-2.0 * np.pi * 2.0 * DT)
+    with pytest.raises(ValueError, match=r"^DisturbanceObserver needs EstimatorConfig\.disturbance_cutoff_hz$"):
+        DisturbanceObserver(EstimatorConfig(), [1.0, 1.0], DT)
