@@ -7,7 +7,7 @@ PIP := $(PY) -m pip
 # A CPU wheel of torch 2.13.0 is available here; a bare `torch` would pull a multi-GB CUDA build.
 TORCH := torch==2.13.0
 
-.PHONY: demo test test-all docs bench venv clean distributed ray-two-nodes
+.PHONY: demo test test-all docs bench venv clean distributed ray-two-nodes mutation
 
 $(VENV)/.created:
 	$(PYTHON) -m venv $(VENV)
@@ -57,6 +57,19 @@ test-all: $(VENV)/.installed-test
 # errors. The API reference imports every module, so it needs the test install (SB3, Ray).
 docs: $(VENV)/.installed-test
 	$(PY) -m sphinx -b html -W --keep-going -q -j auto docs docs/_build/html
+
+# Mutation testing (mutmut 3, in the test extra; [tool.mutmut] in pyproject.toml), never part of
+# `make test`. One module at a time on one core (2 to 8 min each on the shared 2-core
+# machine); a repeated run reuses mutants/. `make mutation MODULES=metrics` runs one;
+# docs/mutation.md gives the scores and why each surviving mutant is equivalent.
+MODULES ?= metrics tables task estimation reach mpc
+mutation: $(VENV)/.installed-test
+	set -e; for m in $(MODULES); do \
+	    echo "mutmut: $$m"; \
+	    $(VENV)/bin/mutmut run --max-children 1 $$($(PY) tests/mutation_scores.py --patterns $$m) \
+	        > mutants-$$m.log 2>&1 || { tail -20 mutants-$$m.log; exit 1; }; \
+	done
+	$(PY) tests/mutation_scores.py $(MODULES)
 
 # Benchmark oracle: Crocoddyl + mim_solvers in their own venv, never a runtime
 # dependency. crocoddyl 3.2.1 is built against pin 4.0.0 and breaks with the pin 4.1 of .venv.

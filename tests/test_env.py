@@ -633,3 +633,23 @@ def test_mujoco_error_ends_the_episode_without_raising(monkeypatch, loop: str) -
     obs, info = env.reset(seed=1)
     obs, _, terminated, _, info = env.step(policy(obs))
     assert not terminated and info["termination_reason"] is None
+
+
+@pytest.mark.parametrize("tilt", [4.0, -6.0])
+def test_contact_normal_and_tangents_are_the_tilted_tables_axes(tilt):
+    """A +θ tilt about world x turns the table's normal towards −y: n = (0, −sin θ, cos θ), the
+    z axis of the table geom MuJoCo simulates; the tangents are its x and y axes."""
+    from fbmpc_gym.envs.scene import table_normal, table_tangents
+
+    env = PolishingEnv()
+    env.reset(seed=0, options={"tilt_deg": tilt})
+    theta = math.radians(tilt)
+    frame = env.data.geom_xmat[env.scene.table_geom].reshape(3, 3)  # columns: the geom's axes
+    np.testing.assert_allclose(frame[:, 2], [0.0, -math.sin(theta), math.cos(theta)], atol=1e-12)
+    np.testing.assert_allclose(table_normal(theta), frame[:, 2], atol=1e-12)
+    np.testing.assert_allclose(table_tangents(theta), frame[:, :2].T, atol=1e-12)
+    assert env.unwrapped.tilt_deg == tilt
+    # the force the table exerts on the tool along that normal: a push into the table, read
+    # by the env the same way
+    force = 30.0 * frame[:, 2] + 4.0 * frame[:, 0]
+    assert float(table_normal(theta) @ force) == pytest.approx(30.0)
