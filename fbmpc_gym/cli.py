@@ -23,30 +23,32 @@ imported.
 
 Exit codes: 0 success; 130 interrupted (Ctrl-C; a study resumes); 1 a failed episode, a write that failed while running, or a missing
 optional package; 2 an invalid argument (an ``--out`` or ``--video`` that cannot be written
-included, checked before anything runs). Errors are one line on stderr naming the option.
+included, checked before anything runs); 141 (128 + SIGPIPE, without a message) when the
+reader of stdout went away, as in ``fbmpc table D | head -1``. Errors are one line on stderr
+naming the option.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from fbmpc_gym import ENV_ID, ENV_IDS
+from fbmpc_gym import ENV_ID, ENV_IDS, option_lists
 from fbmpc_gym.envs import CONTACT_MODELS, PRESETS, STATE_VARIANTS
 from fbmpc_gym.envs.polishing_env import MAX_TILT_DEG
-from fbmpc_gym.validation import check_choice, check_tilt
+from fbmpc_gym.validation import check_choice, check_int, check_tilt
 
 __all__ = ["main", "build_parser"]
 
 
-def _csv(text: str) -> tuple[str, ...]:
-    return tuple(s.strip() for s in text.split(",") if s.strip())
-
-
 _PRESET_HELP = f"env preset: one of {', '.join(PRESETS)} (default %(default)s)"
+_LISTS = "comma-separated, no empty item, no repeat"
+_SEEDS_HELP = ("seeds: a count N (0..N-1), or a list of seeds and inclusive ranges like 0,3,7 or "
+               "0-4,9 (one seed S alone: S-S)")
 _ENV_ID_HELP = (f"the env's Gymnasium id, one of {', '.join(ENV_IDS)} (default %(default)s; "
                 "-v0: the first version, whose tip hops off the table above 0.36 m/s)")
 
@@ -65,14 +67,16 @@ def _controller_forms() -> str:
     return (
         f"{', '.join(MPC_CONTROLLERS)} (the MPCs), {', '.join(others)}, or a trained "
         f"stable-baselines3 agent as {', '.join(f'{a}:PATH' for a in ALGOS)} (PATH: an `fbmpc "
-        "train` run directory, its model.zip, or `pretrained` for the shipped PPO agent). SB3 "
-        "unpickles parts of model.zip on load, which can run code from the file: load only "
-        "models from people you trust"
+        "train` run directory, its model.zip, or `pretrained` for the shipped PPO agent). The "
+        "entries SB3 pickles into model.zip are rebuilt from config.yaml and the env, not "
+        "unpickled; a model.zip with other pickled entries needs --allow-pickle (unpickling "
+        "runs code from the file: only for models you trust)"
     )
 
 _ALLOW_PICKLE_HELP = (
-    "let sac:/td3:/ppo: runs written before vecnormalize.json read their pickled "
-    "vecnormalize.pkl (unpickling runs code from the file: only for files you trust)"
+    "let sac:/td3:/ppo: runs unpickle what SB3 pickled into model.zip and, for runs written "
+    "before vecnormalize.json, their vecnormalize.pkl (unpickling runs code from the file: only "
+    "for files you trust)"
 )
 
 
@@ -93,6 +97,8 @@ def _output_dir(path: str, option: str) -> Path:
     """
     import tempfile  # noqa: PLC0415
 
+    if not path:  # Path("") is the current directory
+        raise ValueError(f"{option} must name a directory, got ''")
     out = Path(path)
     if out.exists() and not out.is_dir():
         raise ValueError(f"{option}: cannot write to {str(out)!r}: it is a file, not a directory")
@@ -110,6 +116,8 @@ def _output_file(path: str, option: str) -> Path:
 
     :raises ValueError: naming ``option`` if it is a directory or cannot be written.
     """
+    if not path:
+        raise ValueError(f"{option} must name a file, got ''")
     out = Path(path)
     if out.is_dir():
         raise ValueError(f"{option}: {str(out)!r} is a directory, not a file")
@@ -151,17 +159,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     study = sub.add_parser("study", help="run (or resume) a batch study and print Tables II-IV")
     study.add_argument("--controllers", default=",".join(MPC_CONTROLLERS),
-                       help="comma-separated controllers: " + forms + "; default %(default)s")
+                       help="a list (" + _LISTS + ") of controllers: " + forms + "; default %(default)s")
     study.add_argument("--robots", default="iiwa14",
-                       help="comma-separated robots, a grid dimension (fbmpc_gym.robots.ROBOTS: "
+                       help="a list of robots, a grid dimension (fbmpc_gym.robots.ROBOTS: "
                             "iiwa14, panda, ur3, ur5, ur10, xarm7, z1 or a registered one); "
                             "default %(default)s")
     study.add_argument("--pid", default="both", help="low-level torque PID: on, off or both (default)")
     study.add_argument("--tilts", default="6,4,2,0,-2,-4,-6",
-                       help=f"comma-separated table tilts in deg, each in [-{MAX_TILT_DEG:g}, "
+                       help=f"a list of table tilts in deg, each in [-{MAX_TILT_DEG:g}, "
                             f"{MAX_TILT_DEG:g}]; default %(default)s")
-    study.add_argument("--seeds", default="10",
-                       help="a count N (seeds 0..N-1) or a comma-separated list like 0,3,7; default 10")
+    study.add_argument("--seeds", default="10", help=_SEEDS_HELP + "; default 10")
     study.add_argument("--preset", default="paper", help=_PRESET_HELP)
     _add_env_id(study)
     study.add_argument("--contact", default=None, choices=CONTACT_MODELS,
@@ -239,13 +246,13 @@ def _allow_pickle(args: argparse.Namespace) -> None:
 
 
 def _study(args: argparse.Namespace) -> int:
-    from fbmpc_gym.evaluation.registry import resolve_controller  # noqa: PLC0415
+    from fbmpc_gym.evaluation.registry import check_compile_cache, resolve_controller  # noqa: PLC0415
     from fbmpc_gym.evaluation.studies import StudyConfig, run_study  # noqa: PLC0415
 
     _allow_pickle(args)
     config = StudyConfig(
         out_dir=args.out,
-        controllers=_csv(args.controllers),
+        controllers=option_lists.parse_names("--controllers", args.controllers),
         robots=StudyConfig.parse_robots(args.robots),
         pid=StudyConfig.parse_pid(args.pid),
         tilts=StudyConfig.parse_tilts(args.tilts),
@@ -262,8 +269,8 @@ def _study(args: argparse.Namespace) -> int:
         address=args.address,
         max_retries=args.max_retries,
     )
-    for name in config.controllers:  # an unknown or unloadable controller: before --out is made
-        resolve_controller(name)
+    # an unknown or unloadable controller, an unsafe compile cache: before --out is made
+    check_compile_cache([resolve_controller(name) for name in config.controllers])
     _output_dir(args.out, "--out")
     command = "fbmpc study " + " ".join(
         f"--{k} {v}" for k, v in (("robots", None if args.robots == "iiwa14" else args.robots),
@@ -271,6 +278,7 @@ def _study(args: argparse.Namespace) -> int:
                                   ("tilts", args.tilts), ("seeds", args.seeds), ("preset", args.preset),
                                   ("contact", args.contact), ("env-id", args.env_id)) if v is not None
     )
+    _warn_short_episodes("study", config.max_steps)
     outcome = run_study(config, progress=not args.no_progress, title=command)
     print(outcome.table.to_markdown())
     info = outcome.backend_info
@@ -282,22 +290,46 @@ def _study(args: argparse.Namespace) -> int:
         where = f"{config.workers} worker(s)"
     print(
         f"new runs: {outcome.n_new}, skipped (already saved): {outcome.n_skipped}, "
-        f"failed: {outcome.n_failed}, wall time {outcome.wall_time_s:.1f} s with "
-        f"{where}; files in {config.out_dir}"
+        f"failed: {outcome.n_failed}{_without_metrics(outcome)}, wall time "
+        f"{outcome.wall_time_s:.1f} s with {where}; files in {config.out_dir}"
     )
     return 0
+
+
+def _without_metrics(outcome: Any) -> str:
+    """The part of a study's summary line on its ok runs without metrics (counted as failed,
+    as the table counts them)."""
+    n = outcome.n_without_metrics
+    return (f" ({n} of them ok but without metrics: the episode ended before the circle "
+            "phase)" if n else "")
+
+
+def _warn_short_episodes(command: str, max_steps: int | None) -> None:
+    """A warning on stderr when ``--max-steps`` ends every episode before the metrics start."""
+    from fbmpc_gym.envs.polishing_env import CONTROL_DT  # noqa: PLC0415
+    from fbmpc_gym.evaluation.metrics import MetricsConfig  # noqa: PLC0415
+
+    start = MetricsConfig().t_start
+    if max_steps is not None and max_steps * CONTROL_DT < start:
+        print(f"fbmpc {command}: warning: --max-steps {max_steps} ends each episode at "
+              f"{max_steps * CONTROL_DT:g} s, before the metrics' window (t >= {start:g} s, "
+              f"--max-steps >= {round(start / CONTROL_DT)}): no run will have metrics",
+              file=sys.stderr)
 
 
 def _episode(args: argparse.Namespace) -> int:
     from fbmpc_gym.evaluation.episodes import run_episode  # noqa: PLC0415
     from fbmpc_gym.evaluation.metrics import MetricsConfig  # noqa: PLC0415
     from fbmpc_gym.evaluation.plots import save_run_figures  # noqa: PLC0415
-    from fbmpc_gym.evaluation.registry import make_study_env, resolve_controller  # noqa: PLC0415
+    from fbmpc_gym.evaluation.registry import (  # noqa: PLC0415
+        check_compile_cache, make_study_env, resolve_controller,
+    )
     from fbmpc_gym.evaluation.store import RunKey  # noqa: PLC0415
 
     if args.pid not in ("on", "off"):
         raise ValueError(f"--pid must be on or off for an episode, got {args.pid!r}")
     check_tilt("--tilt", args.tilt, MAX_TILT_DEG)
+    check_int("--seed", args.seed, 0)
     check_choice("--preset", args.preset, PRESETS)
     pid = args.pid == "on"
     _allow_pickle(args)
@@ -309,11 +341,16 @@ def _episode(args: argparse.Namespace) -> int:
         import dataclasses  # noqa: PLC0415
 
         spec = dataclasses.replace(spec, env_kwargs=(*spec.env_kwargs, ("robot", args.robot)))
-    if args.video:
+    check_compile_cache([spec])
+    if args.video is not None:
+        from fbmpc_gym.evaluation.video import check_video_path  # noqa: PLC0415
+
+        check_video_path("--video", args.video)
         _output_file(args.video, "--video")
     else:
         _output_dir(args.out, "--out")
     metrics_config = MetricsConfig(smoothing_window=args.smoothing)
+    _warn_short_episodes("episode", args.max_steps)
     key = RunKey(args.controller, pid, float(args.tilt), args.seed, args.robot)
     options = {"tilt_deg": float(args.tilt)}
     if args.video:
@@ -360,9 +397,10 @@ def _episode(args: argparse.Namespace) -> int:
 
 def _experiment(args: argparse.Namespace) -> int:
     from fbmpc_gym.evaluation.experiments import (  # noqa: PLC0415
-        EXPERIMENTS, missing_features, require_features, resolve_experiment, run_experiment,
+        EXPERIMENTS, check_variants, missing_features, require_features, resolve_experiment,
+        run_experiment, study_specs,
     )
-    from fbmpc_gym.validation import check_int  # noqa: PLC0415
+    from fbmpc_gym.evaluation.registry import check_compile_cache  # noqa: PLC0415
 
     if args.list:
         for e in EXPERIMENTS.values():
@@ -376,9 +414,12 @@ def _experiment(args: argparse.Namespace) -> int:
     check_int("--workers", args.workers, 1)
     experiment = resolve_experiment(args.name)
     _allow_pickle(args)
-    out = args.out or f"results/experiments/{experiment.name}{'-quick' if args.quick else ''}"
-    experiment.grid_for(args.quick)  # no quick grid, or an env without its features: before --out
+    out = (args.out if args.out is not None
+           else f"results/experiments/{experiment.name}{'-quick' if args.quick else ''}")
+    grid = experiment.grid_for(args.quick)  # no quick grid, or an env without its features: before --out
     require_features(experiment, args.quick)
+    check_variants(experiment, grid)  # a bad plant or task value: before any run
+    check_compile_cache(spec for spec, _, _ in study_specs(experiment, grid).values())
     _output_dir(out, "--out")
     outcome = run_experiment(experiment, out, quick=args.quick, workers=args.workers,
                              progress=not args.no_progress, retry_failed=args.retry_failed,
@@ -387,7 +428,7 @@ def _experiment(args: argparse.Namespace) -> int:
     print(outcome.table.to_markdown())
     study = outcome.study
     print(f"new runs: {study.n_new}, skipped (already saved): {study.n_skipped}, failed: "
-          f"{study.n_failed}, wall time {outcome.wall_time_s:.1f} s with {args.workers} "
+          f"{study.n_failed}{_without_metrics(study)}, wall time {outcome.wall_time_s:.1f} s with {args.workers} "
           f"{'Ray CPU(s)' if args.backend == 'ray' else 'worker(s)'}; "
           f"wrote {', '.join(outcome.files)}")
     return 0
@@ -400,6 +441,8 @@ def _table(args: argparse.Namespace) -> int:
     from fbmpc_gym.evaluation.studies import write_study_outputs  # noqa: PLC0415
     from fbmpc_gym.evaluation.tables import aggregate, sort_records  # noqa: PLC0415
 
+    if not args.out:
+        raise ValueError("out must name a study directory, got ''")
     out = Path(args.out)
     records, skipped = read_records(out)
     for path, reason in skipped:
@@ -426,8 +469,8 @@ def _add_train_parser(sub: Any) -> None:
                        help="policy steps (50 Hz by default); default the yaml's n_timesteps")
     train.add_argument("--seed", type=int, default=None, help="model and env seed (default 0)")
     train.add_argument("--seeds", default=None,
-                       help="train one run per seed in parallel, into OUT/seed_<s>/: a range 0-4, "
-                            "a list 0,2,5 or both (0-2,7); a re-run skips the seeds already trained")
+                       help="train one run per seed in parallel, into OUT/seed_<s>/: " + _SEEDS_HELP
+                            + "; a re-run skips the seeds already trained")
     train.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                        help="with --seeds: runs at a time (processes, or the CPUs of a local Ray "
                             "runtime; default the number of cores, here %(default)s)")
@@ -445,7 +488,8 @@ def _add_train_parser(sub: Any) -> None:
     train.add_argument("--decimation", type=int, default=None,
                        help="env steps per policy step (default: the yaml's, 10 = 50 Hz)")
     train.add_argument("--eval-freq", type=int, default=10_000, help="policy steps between evaluations")
-    train.add_argument("--eval-tilts", default="-4,0,4", help="evaluation tilts, deg (default %(default)s)")
+    train.add_argument("--eval-tilts", default="-4,0,4",
+                       help="a list of evaluation tilts, deg (default %(default)s)")
     train.add_argument("--eval-seed", type=int, default=0, help="reset seed of the evaluation episodes")
     train.add_argument("--checkpoint-freq", type=int, default=50_000,
                        help="policy steps between checkpoints in OUT/checkpoints (and one at the "
@@ -459,27 +503,30 @@ def _add_train_parser(sub: Any) -> None:
 def _train(args: argparse.Namespace) -> int:
     import dataclasses  # noqa: PLC0415
 
-    from fbmpc_gym.training.trainer import (
+    from fbmpc_gym.agents.rl import ALGOS  # noqa: PLC0415
+    from fbmpc_gym.training.trainer import (  # noqa: PLC0415
         TrainConfig,
         check_training_requirements,
+        load_hyperparams,
         resolve_settings,
         run_state,
-    )  # noqa: PLC0415
+    )
     from fbmpc_gym.evaluation.studies import StudyConfig  # noqa: PLC0415
     from fbmpc_gym.training.seeds import (  # noqa: PLC0415
         EvalSettings,
         evaluation_callbacks,
         parse_seed_range,
     )
-    from fbmpc_gym.validation import check_int  # noqa: PLC0415
 
     check_training_requirements(tensorboard=args.tensorboard)  # before anything is written
     if args.pid not in ("on", "off"):
         raise ValueError(f"--pid must be on or off, got {args.pid!r}")
+    if args.algo in ALGOS:  # malformed YAML, an unknown key: named, before --out is made
+        load_hyperparams(args.algo, args.hyperparams, env_id=args.env_id, option="--hyperparams")
     seeds = None
     if args.seeds is not None:
         if args.seed is not None:
-            raise ValueError("--seed and --seeds exclude each other: give one seed or a range")
+            raise ValueError("--seed and --seeds exclude each other: give one seed or a list")
         seeds = parse_seed_range(args.seeds)
         check_int("--workers", args.workers, 1)
     elif args.backend != "pool" or args.address is not None:
@@ -496,7 +543,8 @@ def _train(args: argparse.Namespace) -> int:
     changes = {k: v for k, v in (("action", args.action), ("decimation", args.decimation)) if v is not None}
     if changes:
         config = dataclasses.replace(config, wrapper=dataclasses.replace(wrapper, **changes))
-    evaluation = EvalSettings(args.eval_freq, StudyConfig.parse_tilts(args.eval_tilts), args.eval_seed)
+    evaluation = EvalSettings(args.eval_freq, StudyConfig.parse_tilts(args.eval_tilts, "--eval-tilts"),
+                              args.eval_seed)
     if seeds is None:  # another run in --out: refused before anything is written
         state = run_state(config, evaluation_callbacks(evaluation))
     _output_dir(args.out, "--out")
@@ -573,6 +621,7 @@ def _add_sweep_parser(sub: Any) -> None:
 
 
 def _sweep(args: argparse.Namespace) -> int:
+    from fbmpc_gym.agents.rl import ALGOS  # noqa: PLC0415
     from fbmpc_gym.training.trainer import check_training_requirements  # noqa: PLC0415
     from fbmpc_gym.training.sweeps import SweepConfig, run_sweep  # noqa: PLC0415
 
@@ -586,7 +635,9 @@ def _sweep(args: argparse.Namespace) -> int:
         backend=args.backend, workers=args.workers, address=args.address,
         max_retries=args.max_retries,
     )
-    config.space()  # a missing or malformed search space: before --out is made
+    if args.algo in ALGOS:
+        config.section(option="--hyperparams")  # malformed YAML, an unknown key: named
+    config.space()  # a missing or malformed search space, an unknown key: before --out is made
     _output_dir(args.out, "--out")
     title = (f"fbmpc sweep --algo {args.algo} --state-variant {args.state_variant} --trials "
              f"{args.trials} --timesteps {args.timesteps} --pid {args.pid}")
@@ -612,7 +663,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     handlers = {"study": _study, "episode": _episode, "experiment": _experiment, "table": _table,
                 "train": _train, "sweep": _sweep}
     try:
-        return handlers[args.command](args)
+        code = handlers[args.command](args)
+        sys.stdout.flush()  # a reader gone away is seen here, not at the interpreter's exit
+        return code
+    except BrokenPipeError:
+        # The reader of stdout went away (`| head -1`); the harness catches the pipes of its
+        # workers and video encoders itself. Quiet, as a Unix tool killed by SIGPIPE; stdout
+        # to /dev/null so that the interpreter's last flush does not raise again.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return 128 + signal.SIGPIPE
     except ValueError as exc:
         print(f"fbmpc {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -77,3 +77,80 @@ def test_casadi_cache_uses_the_same_check(tmp_path):
     tmp_path.chmod(0o777)
     with pytest.raises(_compile.CompilationError, match="writable by its group or by others"):
         codegen.compile_function(ca.Function("f", [x], [2 * x]), name="probe", cache_dir=tmp_path)
+
+
+@needs_gcc
+@posix_only
+@pytest.mark.parametrize("mode", [0o666, 0o664, 0o646])
+def test_library_file_others_can_write_is_not_loaded(tmp_path, mode):
+    """The user's own 0700 directory, but a library in it that others can write."""
+    cache = tmp_path / "cache"
+    built = _compile.compile_shared_library(_SOURCE, name="probe", flags=("-O0",), cache_dir=cache)
+    _compile._LOADED.pop(str(built.path), None)
+    built.path.chmod(mode)
+    with pytest.raises(_compile.CompilationError,
+                       match=rf"refusing to load the compiled library {built.path}: it is writable "
+                             rf"by its group or by others \(mode {mode:03o}\); delete it"):
+        _compile.compile_shared_library(_SOURCE, name="probe", flags=("-O0",), cache_dir=cache)
+    assert str(built.path) not in _compile._LOADED
+
+
+@needs_gcc
+@posix_only
+def test_library_file_of_another_user_is_not_loaded(tmp_path, monkeypatch):
+    cache = tmp_path / "cache"
+    built = _compile.compile_shared_library(_SOURCE, name="probe", flags=("-O0",), cache_dir=cache)
+    _compile._LOADED.pop(str(built.path), None)
+    owner = cache.stat().st_uid
+    real_stat = type(built.path).stat
+
+    def stat(path, *args, **kwargs):  # the library (not its directory) owned by someone else
+        info = real_stat(path, *args, **kwargs)
+        if path == built.path:
+            return os.stat_result((info.st_mode, info.st_ino, info.st_dev, info.st_nlink,
+                                   owner + 1, *tuple(info)[5:]))
+        return info
+
+    monkeypatch.setattr(type(built.path), "stat", stat)
+    with pytest.raises(_compile.CompilationError,
+                       match=rf"refusing to load the compiled library {built.path}: it is owned by "
+                             rf"uid {owner + 1}, not by the current user"):
+        _compile.compile_shared_library(_SOURCE, name="probe", flags=("-O0",), cache_dir=cache)
+
+
+@posix_only
+def test_casadi_cache_checks_each_library_file(tmp_path):
+    ca = pytest.importorskip("casadi")
+    from fbmpc_gym.agents import codegen
+
+    x = ca.SX.sym("x")
+    _, library = codegen.compile_function(ca.Function("f", [x], [2 * x]), name="probe",
+                                          cache_dir=tmp_path, optimization_flag="-O0")
+    library.path.chmod(0o666)
+    # the same function built again (a new object, so not this process's memo): from the disk
+    with pytest.raises(_compile.CompilationError, match="refusing to load the compiled library"):
+        codegen.compile_function(ca.Function("f", [x], [2 * x]), name="probe", cache_dir=tmp_path,
+                                 optimization_flag="-O0")
+
+
+@posix_only
+@pytest.mark.parametrize("command", [
+    ["episode", "--controller", "force", "--max-steps", "50"],
+    ["study", "--controllers", "hold,force", "--pid", "on", "--tilts", "0", "--seeds", "1",
+     "--max-steps", "50", "--workers", "1", "--no-progress"],
+])
+def test_cli_refuses_an_unsafe_compile_cache_before_any_run(tmp_path, monkeypatch, capsys, command):
+    """No uncompiled solver exists to fall back to: one error naming the directory and the
+    fix, exit 2, before --out is made (not a traceback per run, nor a study of failed runs)."""
+    from fbmpc_gym import cli
+
+    cache = tmp_path / "xdg" / "fbmpc_gym"
+    cache.mkdir(parents=True)
+    cache.chmod(0o777)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    out = tmp_path / "out"
+    assert cli.main([*command, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"fbmpc {command[0]}: error: compile cache: the MPC controllers ['force'] ")
+    assert f"writable by its group or by others (mode 777); make it user-only (chmod 700 {cache})" in err
+    assert len(err.splitlines()) == 1 and not out.exists()

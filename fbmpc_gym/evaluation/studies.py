@@ -34,7 +34,7 @@ import warnings
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from fbmpc_gym import ENV_ID
+from fbmpc_gym import ENV_ID, option_lists
 from fbmpc_gym.envs import CONTACT_MODELS, PRESETS
 from fbmpc_gym.envs.polishing_env import MAX_TILT_DEG
 from fbmpc_gym.agents import codegen
@@ -46,6 +46,7 @@ from fbmpc_gym.evaluation.metrics import (BEHAVIOUR_METRIC_NAMES, EVENT_METRIC_N
 from fbmpc_gym.evaluation.registry import (
     MPC_CONTROLLERS,
     ControllerSpec,
+    check_compile_cache,
     make_study_env,
     resolve_controller,
 )
@@ -59,11 +60,14 @@ from fbmpc_gym.evaluation.store import (
     load_records,
     write_json,
 )
-from fbmpc_gym.evaluation.tables import StudyTable, aggregate, sort_records, write_table_files
+from fbmpc_gym.evaluation.tables import (
+    NO_METRICS_REASON, StudyTable, aggregate, has_metrics, sort_records, write_table_files,
+)
 from fbmpc_gym.robots import robot_choices
 from fbmpc_gym.validation import check_choice, check_int, check_tilt
 
-__all__ = ["StudyConfig", "StudyOutcome", "run_study", "write_study_outputs"]
+__all__ = ["StudyConfig", "StudyOutcome", "check_same_study", "run_study",
+           "write_study_outputs"]
 
 
 def __getattr__(name: str) -> Any:
@@ -196,18 +200,14 @@ class StudyConfig:
         ]
 
     @staticmethod
-    def parse_robots(text: str) -> tuple[str, ...]:
-        """``"panda,ur5"`` -> ("panda", "ur5"), each a registered robot.
+    def parse_robots(text: str, option: str = "--robots") -> tuple[str, ...]:
+        """``"panda,ur5"`` -> ("panda", "ur5"), each a registered robot
+        (:func:`fbmpc_gym.option_lists.parse_names`).
 
-        :raises ValueError: for an empty list or an unknown name (listing the robots).
+        :raises ValueError: for an empty list or item, a repeat or an unknown name (listing
+            the robots).
         """
-        robots = tuple(r.strip() for r in text.split(",") if r.strip())
-        if not robots:
-            raise ValueError(f"--robots must be comma-separated robot names like panda,ur5 "
-                             f"(robots: {robot_choices()}), got {text!r}")
-        for robot in robots:
-            check_choice("--robots", robot, robot_choices())
-        return robots
+        return option_lists.parse_names(option, text, robot_choices())
 
     @staticmethod
     def parse_pid(text: str) -> tuple[bool, ...]:
@@ -221,37 +221,83 @@ class StudyConfig:
         return choices[text]
 
     @staticmethod
-    def parse_tilts(text: str) -> tuple[float, ...]:
-        """``"6,4,-2"`` -> (6.0, 4.0, -2.0), deg; each must lie within ±``MAX_TILT_DEG``.
+    def parse_tilts(text: str, option: str = "--tilts") -> tuple[float, ...]:
+        """``"6,4,-2"`` -> (6.0, 4.0, -2.0), deg, each within ±``MAX_TILT_DEG``
+        (:func:`fbmpc_gym.option_lists.parse_numbers`).
 
-        :raises ValueError: on a non-number or an angle out of range.
+        :raises ValueError: for an empty list or item, a non-number, a repeat or an angle out
+            of range.
         """
-        try:
-            tilts = tuple(float(t) for t in text.split(",") if t.strip())
-        except ValueError:
-            tilts = ()
-        if not tilts:
-            raise ValueError(f"--tilts must be comma-separated angles in deg like 6,4,-2, got {text!r}")
-        return tuple(check_tilt("--tilts", t, MAX_TILT_DEG) for t in tilts)
+        return option_lists.parse_numbers(
+            option, text, lambda name, value: check_tilt(name, value, MAX_TILT_DEG))
 
     @staticmethod
-    def parse_seeds(text: str) -> tuple[int, ...]:
-        """``"10"`` -> seeds 0..9; ``"0,3,7"`` (any comma) -> those seeds; ``"5,"`` -> (5,).
+    def parse_seeds(text: str, option: str = "--seeds") -> tuple[int, ...]:
+        """``"10"`` -> seeds 0..9; ``"0,3,7"``; ``"0-4,9"``; ``"3-3"`` -> (3,)
+        (:func:`fbmpc_gym.option_lists.parse_seeds`).
 
-        :raises ValueError: on non-integers or negative values.
+        :raises ValueError: for an empty list or item, a count < 1, a negative or non-integer
+            seed, an empty range or a repeat.
         """
-        try:
-            if "," in text:
-                seeds = tuple(int(s) for s in text.split(",") if s.strip())
-            else:
-                seeds = tuple(range(int(text)))
-        except ValueError:
+        return option_lists.parse_seeds(option, text)
+
+
+STUDY_FILE = "study.json"
+"""The study's configuration and title in its directory (``fbmpc table`` reads the title)."""
+
+
+def _plant_of(fingerprint: Any) -> dict[str, Any] | None:
+    """A fingerprint (:meth:`StudyConfig.fingerprint`) with the contact model filled in (no
+    ``contact`` = the env's default, ``"viscoelastic"``), None if it is not one."""
+    if not isinstance(fingerprint, Mapping):
+        return None
+    return {**dict(fingerprint), "contact": fingerprint.get("contact") or CONTACT_MODELS[0]}
+
+
+def check_same_study(out_dir: str | os.PathLike, config: StudyConfig,
+                     records: Sequence[Mapping[str, Any]] | None = None) -> None:
+    """Refuse a study whose directory holds runs (or a ``study.json``) of another one.
+
+    One study directory holds one plant (contact model), preset, episode length, smoothing
+    and env id: every saved run, whether its key is in ``config``'s grid or not, and the
+    saved ``study.json`` must have ``config``'s :meth:`~StudyConfig.fingerprint`.
+
+    :param records: the directory's run records (default: read them).
+    :raises ValueError: naming the directory, a run (or ``study.json``) and both fingerprints.
+    """
+    out = Path(out_dir)
+    ours = config.fingerprint()
+    expected = _plant_of(ours)
+    for record in (load_records(out) if records is None else records):
+        theirs = record.get("study")
+        if _plant_of(theirs) != expected:
+            saved_env = (theirs or {}).get("env_id")
+            hint = (f"; it ran on {saved_env}: pass --env-id {saved_env} (env_id) to resume it"
+                    if saved_env is not None and saved_env != config.env_id else "")
             raise ValueError(
-                f"--seeds must be a count like 10 or a list like 0,3,7, got {text!r}"
-            ) from None
-        if not seeds or any(s < 0 for s in seeds):
-            raise ValueError(f"--seeds must give at least one seed, all >= 0, got {text!r}")
-        return seeds
+                f"out_dir {str(out)!r} holds run {RunKey.from_record(record).stem} of another study "
+                f"({theirs}, this one {ours}): one study directory holds one contact model, "
+                f"preset, env, episode length and smoothing; use another --out{hint}")
+    try:
+        saved = json.loads((out / STUDY_FILE).read_text())
+    except (OSError, ValueError):
+        return  # none yet (or unreadable: the runs decide)
+    if not isinstance(saved, dict):
+        return
+    try:
+        theirs = StudyConfig(**{f.name: saved[f.name] for f in dataclasses.fields(StudyConfig)
+                                if f.name in saved and f.name in _FINGERPRINT_FIELDS
+                                } | {"out_dir": str(out)}).fingerprint()
+    except (TypeError, ValueError):
+        return
+    if _plant_of(theirs) != expected:
+        raise ValueError(
+            f"out_dir {str(out)!r} holds {STUDY_FILE} of another study ({theirs}, this one "
+            f"{ours}): one study directory holds one contact model, preset, env, episode length "
+            "and smoothing; use another --out")
+
+
+_FINGERPRINT_FIELDS = ("preset", "contact", "max_steps", "smoothing_window", "env_id")
 
 
 # --------------------------------------------------------------------------- execution
@@ -364,7 +410,8 @@ class StudyOutcome:
     n_skipped: int
     """Runs found saved and skipped."""
     n_failed: int
-    """Runs of the grid with status failed."""
+    """Runs of the grid left out of the aggregate, as the tables count them: status failed,
+    or ok without metrics (:attr:`n_without_metrics` of them)."""
     wall_time_s: float
     """Wall-clock time of this call, s."""
     files: tuple[str, ...]
@@ -373,6 +420,9 @@ class StudyOutcome:
     """How the runs were executed: ``backend``; for Ray also ``cpus``, ``nodes`` (per node:
     ``address``, ``seconds`` of its warm-up, ``value`` with the ``compilations`` it ran) and
     ``tasks`` (``tasks``, ``lost``, ``wall_time_s`` of the runs)."""
+    n_without_metrics: int = 0
+    """Runs with status ok but no metrics (the episode ended before the circle phase, e.g. a
+    short ``max_steps``), counted in :attr:`n_failed`."""
 
 
 def run_study(
@@ -409,10 +459,14 @@ def run_study(
             resolved[name] = dataclasses.replace(spec, name=name)
     env_factory = env_factory or _default_env_factory
     out = Path(config.out_dir)
+    saved_records = load_records(out)
+    # Checked before anything is written: a refused study leaves the directory as it was.
+    check_same_study(out, config, saved_records)
+    check_compile_cache(resolved.values())
     (out / RUNS_DIR).mkdir(parents=True, exist_ok=True)
-    write_json(out / "study.json", {**dataclasses.asdict(config), "title": title})
+    write_json(out / STUDY_FILE, {**dataclasses.asdict(config), "title": title})
 
-    saved = {RunKey.from_record(r).stem: r for r in load_records(out)}
+    saved = {RunKey.from_record(r).stem: r for r in saved_records}
     keys = config.keys()
     done: dict[str, dict[str, Any]] = {}
     pending: list[RunKey] = []
@@ -421,14 +475,6 @@ def run_study(
         if record is None or (config.retry_failed and record.get("status") != "ok"):
             pending.append(key)
             continue
-        if record.get("study") != config.fingerprint():
-            saved_env = (record.get("study") or {}).get("env_id")
-            hint = (f"; it ran on {saved_env}: pass --env-id {saved_env} (env_id) to resume it"
-                    if saved_env != config.env_id else "")
-            raise ValueError(
-                f"out_dir {str(out)!r} holds run {key.stem} of another study "
-                f"({record.get('study')}, this one {config.fingerprint()}): use another --out{hint}"
-            )
         done[key.stem] = record
     n_skipped = len(done)
 
@@ -464,14 +510,16 @@ def run_study(
     records = tuple(done[k.stem] for k in keys if k.stem in done)
     table = aggregate(sort_records(records, config.controllers, config.robots), title=title)
     wall = _time.perf_counter() - start
-    n_failed = sum(1 for r in records if r.get("status") != "ok")
+    n_failed = sum(1 for r in records if not has_metrics(r))
+    n_without_metrics = sum(1 for r in records if r.get("status") == "ok" and not has_metrics(r))
     files = write_study_outputs(out, table, records, config.controllers, config.robots)
     write_json(out / "last_invocation.json", {
         "new_runs": len(pending), "skipped_runs": n_skipped, "failed_runs": n_failed,
+        "without_metrics_runs": n_without_metrics,
         "wall_time_s": wall, "workers": config.workers, **backend_info,
     })
     return StudyOutcome(table, records, len(pending), n_skipped, n_failed, wall, tuple(files),
-                        backend_info)
+                        backend_info, n_without_metrics)
 
 
 def _worker_init() -> None:
@@ -587,6 +635,8 @@ def write_study_outputs(out_dir: str | os.PathLike, table: StudyTable,
         writer.writeheader()
         for r in sort_records(records, controllers, robots):
             row = {k: r.get(k) for k in fields}
+            if r.get("status") == "ok" and not has_metrics(r):
+                row["reason"] = NO_METRICS_REASON
             row["robot"] = record_robot(r)
             row["env_id"] = record_env_id(r)
             row.update({k: _csv_value((r.get("metrics") or {}).get(k)) for k in metric_names})

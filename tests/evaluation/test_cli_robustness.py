@@ -130,6 +130,28 @@ def test_table_names_and_counts_a_corrupt_run_file(tmp_path, capsys):
     assert json.loads((out / "table.json").read_text())["skipped_files"] == [str(runs[1])]
 
 
+def test_table_skips_and_names_a_run_file_with_a_wrong_type(tmp_path, capsys, monkeypatch):
+    """A tilt "zero" or a metric "abc" is skipped with a warning naming the file, as corrupt
+    JSON is, not an exit 2 "could not convert string to float" without a file."""
+    from fbmpc_gym.evaluation import plots
+
+    monkeypatch.setattr(plots, "save_study_figures", lambda *args, **kwargs: [])
+    out = tmp_path / "study"
+    _fake_study(out)
+    runs = sorted((out / "runs").glob("*.json"))
+    bad_tilt, bad_metric = runs[0], runs[2]
+    bad_tilt.write_text(json.dumps({**json.loads(bad_tilt.read_text()), "tilt_deg": "zero"}))
+    record = json.loads(bad_metric.read_text())
+    bad_metric.write_text(json.dumps({**record, "metrics": {**record["metrics"], "force_mae_n": "abc"}}))
+    assert cli.main(["table", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert (f"fbmpc table: warning: skipped {bad_tilt}: not a run record (tilt_deg must be a "
+            "finite number, got 'zero')") in captured.err
+    assert (f"fbmpc table: warning: skipped {bad_metric}: not a run record (metrics['force_mae_n'] "
+            "must be a finite number or null, got 'abc')") in captured.err
+    assert "Runs aggregated: 2; failed (left out): 0; unreadable run files skipped: 2." in captured.out
+
+
 def test_read_records_reasons_and_load_records_warns(tmp_path):
     runs = tmp_path / "runs"
     runs.mkdir()
@@ -160,7 +182,7 @@ def test_study_help_lists_the_sb3_forms_the_pickle_warning_and_contact(capsys):
     text = " ".join(capsys.readouterr().out.split())
     for algo in ALGOS:
         assert f"{algo}:PATH" in text
-    assert "SB3 unpickles parts of model.zip on load" in text and "people you trust" in text
+    assert "rebuilt from config.yaml and the env, not unpickled" in text and "models you trust" in text
     assert f"--contact {{{','.join(CONTACT_MODELS)}}}" in text and "--allow-pickle" in text
 
 
@@ -218,3 +240,51 @@ def test_mujoco_soft_contact_limit_documented_in_the_readme(tmp_path, capsys, co
     else:
         assert "status failed" in text
         assert "contact_force_limit" in text or "joint_limit" in text
+
+
+# --------------------------------------------------------------------------- refused before running
+@pytest.mark.parametrize("video", ["out", "x.txt", "clip.mp4.bak"])
+def test_video_without_a_video_extension_is_refused_before_the_episode(tmp_path, capsys, video):
+    path = tmp_path / video
+    assert cli.main(["episode", "--controller", "hold", "--max-steps", "2", "--video", str(path)]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"fbmpc episode: error: --video must be a file ending in .mp4 or .gif (the format is "
+        f"chosen by the extension), got {str(path)!r}")
+    assert not path.exists()
+
+
+def test_episode_negative_seed_is_refused_as_in_study(tmp_path, capsys):
+    out = tmp_path / "episode"
+    assert cli.main(["episode", "--controller", "hold", "--seed", "-1", "--max-steps", "2",
+                     "--out", str(out)]) == 2
+    assert capsys.readouterr().err.strip() == "fbmpc episode: error: --seed must be an int >= 0, got -1"
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("argv", [
+    [*STUDY, "--out", ""],
+    ["episode", "--controller", "hold", "--max-steps", "2", "--out", ""],
+    ["episode", "--controller", "hold", "--max-steps", "2", "--video", ""],
+    ["experiment", "force-tracking", "--quick", "--out", ""],
+    ["table", ""],
+])
+def test_empty_out_is_refused_not_the_current_directory(tmp_path, monkeypatch, capsys, argv):
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith(("must name a directory, got ''", "must name a study directory, got ''",
+                         "(the format is chosen by the extension), got ''")), err
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("argv", [["experiment", "--list"], ["table", "STUDY"]])
+def test_stdout_reader_gone_is_a_quiet_exit(tmp_path, argv):
+    """`fbmpc table D | head -1`: the reader closes the pipe; no "Broken pipe" error."""
+    _fake_study(tmp_path / "study")
+    argv = [str(tmp_path / "study") if a == "STUDY" else a for a in argv]
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    proc = subprocess.Popen([sys.executable, "-m", "fbmpc_gym.cli", *argv], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # before the first write: every write meets a closed pipe
+    stderr = proc.stderr.read().decode()
+    assert proc.wait(timeout=300) == 141 and stderr == ""

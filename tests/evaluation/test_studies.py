@@ -35,7 +35,7 @@ def test_config_validation_names_parameter_and_allowed_values():
     assert StudyConfig.parse_tilts("6,4,-2") == (6.0, 4.0, -2.0)
     assert StudyConfig.parse_seeds("3") == (0, 1, 2)
     assert StudyConfig.parse_seeds("0,3,7") == (0, 3, 7)
-    assert StudyConfig.parse_seeds("5,") == (5,)
+    assert StudyConfig.parse_seeds("5-5") == (5,)
     with pytest.raises(ValueError, match="--seeds"):
         StudyConfig.parse_seeds("-1,2")
     with pytest.raises(ValueError, match="preset must be one of"):
@@ -179,3 +179,82 @@ def test_ctrl_c_stops_a_pool_study_keeps_complete_runs_and_a_rerun_resumes(tmp_p
     # a write cut off by the Ctrl-C left at most a hidden temporary file, which the re-run's
     # save of that run replaced
     assert not list(out.glob("runs/.*.tmp"))
+
+
+# --------------------------------------------------------------------------- one study per directory
+@pytest.fixture()
+def no_figures(monkeypatch):
+    """The study figures off (they take most of a tiny study's time)."""
+    from fbmpc_gym.evaluation import plots
+
+    monkeypatch.setattr(plots, "save_study_figures", lambda *args, **kwargs: [])
+
+
+def _zero_study(out, **changes):
+    from fakes import ZeroTorquePolicy
+
+    fields = dict(out_dir=str(out), controllers=("zero",), pid=(True,), tilts=(0.0,), seeds=(0,),
+                  max_steps=5)
+    config = StudyConfig(**{**fields, **changes})
+    return run_study(config, specs={"zero": ControllerSpec("zero", "classical", ZeroTorquePolicy)},
+                     env_factory=lambda spec, pid, cfg: FakePolishingEnv(state_variant=spec.state_variant),
+                     progress=False, title=f"preset {config.preset}")
+
+
+def _snapshot(directory):
+    return {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+_OTHER_STUDIES = ({"preset": "reference"}, {"contact": "mujoco_soft"}, {"max_steps": 6})
+
+
+def test_refused_study_leaves_its_directory_untouched(tmp_path, no_figures):
+    """The refusal comes before study.json is written: `fbmpc table` keeps the right title."""
+    _zero_study(tmp_path)
+    before = _snapshot(tmp_path)
+    for change in _OTHER_STUDIES:
+        with pytest.raises(ValueError, match="of another study"):
+            _zero_study(tmp_path, **change)
+        assert _snapshot(tmp_path) == before, change
+    assert json.loads((tmp_path / "study.json").read_text())["preset"] == "paper"
+
+
+def test_study_with_a_disjoint_grid_and_another_plant_is_refused(tmp_path, no_figures):
+    """Other tilts (no saved run in the new grid) and another plant, preset or episode
+    length: refused, not mixed into the aggregate under the last title."""
+    _zero_study(tmp_path)
+    for change in _OTHER_STUDIES:
+        with pytest.raises(ValueError, match=r"holds run zero_pid-on_tilt\+0\.0_seed000 of another study"):
+            _zero_study(tmp_path, tilts=(2.0,), **change)
+    assert sorted(p.name for p in (tmp_path / "runs").glob("*.json")) == ["zero_pid-on_tilt+0.0_seed000.json"]
+
+
+def test_study_json_of_another_study_is_refused_without_runs(tmp_path, no_figures):
+    _zero_study(tmp_path)
+    for path in (tmp_path / "runs").iterdir():
+        path.unlink()
+    with pytest.raises(ValueError, match="holds study.json of another study"):
+        _zero_study(tmp_path, preset="reference")
+
+
+def test_explicit_default_contact_resumes_a_study_without_one(tmp_path, no_figures):
+    _zero_study(tmp_path)
+    again = _zero_study(tmp_path, contact="viscoelastic")
+    assert again.n_new == 0 and again.n_skipped == 1
+
+
+def test_short_episodes_are_counted_as_the_table_counts_them(tmp_path, capsys, no_figures):
+    """--max-steps 50 (0.1 s) leaves every run ok but without metrics: the summary line,
+    runs.csv and the table agree that none is aggregated, and a warning says why up front."""
+    out = tmp_path / "short"
+    assert cli.main(["study", "--controllers", "hold", "--pid", "on", "--tilts", "0", "--seeds", "1",
+                     "--max-steps", "50", "--workers", "1", "--no-progress", "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert ("fbmpc study: warning: --max-steps 50 ends each episode at 0.1 s, before the metrics' "
+            "window (t >= 3 s, --max-steps >= 1500): no run will have metrics") in captured.err
+    assert ("new runs: 1, skipped (already saved): 0, failed: 1 (1 of them ok but without "
+            "metrics: the episode ended before the circle phase)") in captured.out
+    assert "Runs aggregated: 0; failed (left out): 1." in captured.out
+    rows = (out / "runs.csv").read_text().splitlines()
+    assert ",ok,no metrics (episode ended before the circle phase)," in rows[1]
+    assert json.loads((out / "last_invocation.json").read_text())["failed_runs"] == 1
