@@ -25,6 +25,14 @@ Kq         N·m/rad  weak joint-space posture stiffness towards the start postur
 It measures only q and dq, so it runs on every state variant. Without force feedback, its
 force error is whatever the unmodelled friction, actuation bias and tilt leave.
 
+Its contact phase (the normal stiffness dropped, the force feed-forward on) starts at the
+measured touch, from the same touch stage as the MPCs (:mod:`fbmpc_gym.agents.touch`): the
+F/T reading λ̂ on an env whose observation has ``force``, else the torque signature of its
+own rigid-body model (the commands it sent, acting after the env's OCP delay). Before the
+touch it follows the stage's guarded approach; the task's schedule is
+``touch=TouchConfig(source="schedule")``. :meth:`ImpedanceController.torque` called directly
+(the RL wrappers' residual action) keeps the schedule.
+
 The default gains (:class:`ImpedanceGains`) are tuned for the paper preset, whose delays bound
 the loop gains on the light wrist; the measurements behind them are in ``docs/tuning.md`` ("The
 impedance baseline's gains"), the asserted bounds in ``tests/agents/test_baselines.py``.
@@ -40,7 +48,8 @@ import pinocchio as pin
 
 from fbmpc_gym.agents._config import check_nonnegative_fields
 from fbmpc_gym.agents.costs import ROTATION_REFERENCE
-from fbmpc_gym.agents.policy import BatchedPolicy
+from fbmpc_gym.agents.policy import BatchedPolicy, single_env
+from fbmpc_gym.agents.touch import TouchConfig, TouchStage, TouchState
 from fbmpc_gym.envs.task import PolishingTask
 from fbmpc_gym.robots.iiwa import Robot
 from fbmpc_gym.robots import reference_damping, torque_scale
@@ -82,8 +91,10 @@ class ImpedanceController(BatchedPolicy):
     """Cartesian impedance with force feed-forward, as a policy with the agents' API.
 
     ``predict(obs, state, episode_start, deterministic)`` takes the env's Dict observation
-    (one or a batch; only ``q``, ``dq`` and ``time`` are read) and returns the desired joint
-    torques, N·m, shape (nq,) or (n_envs, nq). It is memoryless.
+    (one or a batch; ``q``, ``dq``, ``time`` and, on the force variant, ``force`` are read)
+    and returns the desired joint torques, N·m, shape (nq,) or (n_envs, nq). Its memory, per
+    env, is the touch stage's and the last commands (for the torque signature); an episode
+    start (or the observed time going back) clears it.
 
     :param env: a polishing env (robot, task and torque limits are read from
         ``env.unwrapped``), or None with ``robot`` and ``task``.
@@ -91,6 +102,12 @@ class ImpedanceController(BatchedPolicy):
     :param task: the task schedule (when ``env`` is None).
     :param torque_limits: τmax, N·m, shape (nq,); default the robot's.
     :param gains: the impedance gains; default :class:`ImpedanceGains()` (tuned).
+    :param touch: the touch stage's settings; None is ``TouchConfig()`` (contact from the
+        measured touch).
+    :param force_signal: whether the touch stage watches λ̂ (the observation's ``force``);
+        None: when the env's state variant is ``"force"`` (False without an env).
+    :param command_delay: the delay before a command acts, s (the torque signature's model);
+        None reads the env's OCP delay, 0 without an env.
     """
 
     def __init__(
@@ -101,10 +118,20 @@ class ImpedanceController(BatchedPolicy):
         task: PolishingTask | None = None,
         torque_limits: np.ndarray | None = None,
         gains: ImpedanceGains | None = None,
+        touch: TouchConfig | None = None,
+        force_signal: bool | None = None,
+        command_delay: float | None = None,
+        control_dt: float | None = None,
     ) -> None:
         if env is not None:
-            base = env.unwrapped
+            base = single_env(env)
             robot, task, torque_limits = base.robot, base.task, base.torque_limits
+            control_dt = base.dt if control_dt is None else control_dt
+            if force_signal is None:
+                force_signal = getattr(base, "state_variant", None) == "force"
+            if command_delay is None:
+                config = getattr(base, "actuation_config", None)
+                command_delay = float(getattr(config, "ocp_delay", 0.0) or 0.0)
         if robot is None or task is None:
             raise ValueError("pass an env, or both robot and task")
         self.robot = robot
@@ -142,13 +169,92 @@ class ImpedanceController(BatchedPolicy):
         }
         self._damping = np.array([g.damping_xy, g.damping_xy, g.damping_z])
         self._wrench = np.zeros(6)
+        self.control_dt = 0.002 if control_dt is None else float(control_dt)
+        """The control period, s (the torque signature's model step)."""
+        self.command_delay = 0.0 if command_delay is None else float(command_delay)
+        """Delay before a sent command acts, s."""
+        self.force_signal = bool(force_signal)
+        self.touch = TouchStage(TouchConfig() if touch is None else touch, task,
+                                self.control_dt, "force" if self.force_signal else "torque")
+        """The touch stage (its settings: ``touch.config``)."""
+        if self.force_signal:
+            self.observation_keys = ("q", "dq", "force", "time")
+        self._touches: dict[int, TouchState] = {}
+        self._history: dict[int, tuple[float, np.ndarray, np.ndarray, list]] = {}
+        """Per env: (time s, q, dq of the last observation, [(time, command)] sent lately)."""
+        self._init = dict(robot=robot, task=task, torque_limits=self.torque_limits.copy(),
+                          gains=self.gains, touch=self.touch.config,
+                          force_signal=self.force_signal, command_delay=self.command_delay,
+                          control_dt=self.control_dt)
+
+    def __reduce__(self):
+        memory = {"_touches": self._touches, "_history": self._history}
+        return (_rebuild_impedance, (dict(self._init), memory))
+
+    def _forget(self, i: int | None) -> None:
+        for memory in (self._touches, self._history):
+            if i is None:
+                memory.clear()
+            else:
+                memory.pop(i, None)
+
+    def touch_time(self, env_index: int = 0) -> float | None:
+        """The touch detected in env ``env_index``'s episode, s (None: not yet)."""
+        state = self._touches.get(env_index)
+        return None if state is None else state.touch_time
 
     def _act(self, obs: Mapping[str, np.ndarray], i: int) -> np.ndarray:
         q, dq = obs["q"][i], obs["dq"][i]
         t = float(obs["time"][i][0])
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
             return np.zeros(self.nq)
-        return self.torque(q, dq, t)
+        if self.touch.scheduled:
+            return self.torque(q, dq, t)
+        history = self._history.get(i)
+        if history is not None and t < history[0]:
+            self._forget(i)  # time went back: a new episode
+            history = None
+        state = self._touches.setdefault(i, TouchState())
+        if history is not None and t == history[0]:
+            return self.torque(q, dq, t, touch=state)  # the same instant again: no new sample
+        if state.touch_time is None:
+            value = None
+            if self.force_signal:
+                value = float(obs["force"][i][2])
+            elif history is not None and abs(t - history[0] - self.control_dt) <= 1e-9:
+                value = self._signature(t, q, dq, history)
+            self.touch.update(state, t, value)
+        tau = self.torque(q, dq, t, touch=state)
+        sent = [] if history is None else history[3]
+        if state.touch_time is None:
+            sent.append((t, tau.copy()))
+            del sent[:-8]
+        self._history[i] = (t, q.copy(), dq.copy(), sent)
+        return tau
+
+    def _signature(self, t: float, q: np.ndarray, dq: np.ndarray, history) -> float | None:
+        """The torque signature λ̃ (N) over [t − dt, t): the normal force that explains the
+        measured velocity change beyond what the free-space model predicts from the command
+        that acted (:mod:`fbmpc_gym.agents.touch`); None before a command has acted."""
+        t_previous, q_previous, dq_previous, sent = history
+        acting_time = t - 0.5 * self.control_dt - self.command_delay + 1e-9
+        torque = None
+        for sent_time, command in sent:
+            if sent_time > acting_time:
+                break
+            torque = command
+        if torque is None:
+            return None
+        model, data = self.model, self.data
+        damping = np.asarray(model.damping, dtype=float)
+        ddq = pin.aba(model, data, q_previous, dq_previous, torque - damping * dq_previous)
+        dq_model = dq_previous + self.control_dt * ddq
+        pin.computeJointJacobians(model, data, q_previous)
+        pin.framesForwardKinematics(model, data, q_previous)
+        jz = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)[2]
+        minv = pin.computeMinverse(model, data, q_previous)
+        minv = np.triu(minv) + np.triu(minv, 1).T
+        return float(jz @ (dq - dq_model) / (self.control_dt * (jz @ minv @ jz)))
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
         """Gravity compensation g(q), N·m, shape (nq,), at joint positions ``q`` (rad)."""
@@ -161,6 +267,7 @@ class ImpedanceController(BatchedPolicy):
         t: float,
         position_offset: np.ndarray | None = None,
         force_offset: float = 0.0,
+        touch: TouchState | None = None,
     ) -> np.ndarray:
         """The commanded joint torque, N·m, shape (nq,), clipped to ±τmax.
 
@@ -171,6 +278,8 @@ class ImpedanceController(BatchedPolicy):
             (its z component only acts before contact, where z is stiff); None = 0.
         :param force_offset: Δλ added to the force feed-forward λ̄(t) from the contact phase
             on, N (positive pushes harder).
+        :param touch: the env's touch memory (:attr:`touch`): the contact phase from its
+            touch, the guarded approach before it; None: the task's schedule.
         """
         model, data, g = self.model, self.data, self.gains
         pin.computeJointJacobians(model, data, q)
@@ -178,17 +287,25 @@ class ImpedanceController(BatchedPolicy):
         jacobian = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
         placement = data.oMf[self.frame_id]
         twist = jacobian @ dq
-        in_contact = bool(self.task.in_contact_phase(t))
+        if touch is None:
+            in_contact = bool(self.task.in_contact_phase(t))
+        else:
+            in_contact = bool(self.touch.in_contact(touch, t))
         stiffness = self._stiffness[in_contact]
         damping = self._damping
         target = self.task.position_reference(t)
+        if touch is not None and not in_contact:
+            target = target - np.array([0.0, 0.0, float(self.touch.descent(t))])
         if position_offset is not None:
             target = target + np.asarray(position_offset, dtype=float)
         position_error = target - placement.translation
         velocity_error = self.task.velocity_reference(t) - twist[:3]
         force = stiffness * position_error + damping * velocity_error
         if in_contact:
-            force[2] -= self.task.force_reference(t) + float(force_offset)
+            reference = self.task.force_reference(t)
+            if touch is not None and touch.touch_time is not None:
+                reference = float(self.touch.force_reference(touch.touch_time, t, reference))
+            force[2] -= reference + float(force_offset)
         rotation = placement.rotation
         error = ROTATION_REFERENCE.T @ rotation - rotation.T @ ROTATION_REFERENCE
         rotation_error = rotation @ (0.5 * np.array([error[2, 1], error[0, 2], error[1, 0]]))
@@ -203,6 +320,14 @@ class ImpedanceController(BatchedPolicy):
             - self.joint_damping * dq
         )
         return np.clip(tau, -self.torque_limits, self.torque_limits)
+
+
+def _rebuild_impedance(init: dict, memory: dict) -> ImpedanceController:
+    """Unpickle an impedance controller: build it from its configuration, restore its memory."""
+    controller = ImpedanceController(**init)
+    for name, value in memory.items():
+        setattr(controller, name, value)
+    return controller
 
 
 class JointPDPolicy:

@@ -24,11 +24,15 @@ One solve goes through the same stages for every formulation (paper Fig. 1, plus
 path of Fig. 2):
 
     observation → measured x̂ → :class:`~fbmpc_gym.agents.estimation.StateEstimator` →
-    disturbance observer → delay predictor (the agent's own model over the OCP delay) → OCP
-    (:mod:`.ocp`, one Gauss-Newton SQP) → command rule → τd
+    disturbance observer → delay predictor (the agent's own model over the OCP delay) →
+    touch stage (:mod:`fbmpc_gym.agents.touch`: the contact phase from the measured touch) →
+    OCP (:mod:`.ocp`, one Gauss-Newton SQP) → command rule → τd
 
-The stages before the OCP are one compiled call per step
-(:class:`~fbmpc_gym.agents.presolve.PresolveStage`).
+The stages before the touch stage are one compiled call per step
+(:class:`~fbmpc_gym.agents.presolve.PresolveStage`); the touch stage watches the sensed λ̂
+(force-feedback) or the torque signature of the formulation's own free-space model
+(classical, torque-feedback), and sets the contact flags of the next steps' models and the
+plan's contact phase (:meth:`MPCAgent.touch_parameters`).
 
 An agent remembers, per env of a batch, its warm start, its estimate, its reach start pose and
 the commands in flight. It forgets them when ``episode_start`` is True, when ``reset()`` is
@@ -68,6 +72,7 @@ from fbmpc_gym.agents.reach import REACH_PROFILES, ReachProfile, ReachReference
 from fbmpc_gym.agents.solver import GaussNewtonSQP, SolverStats, SQPOptions, shift_trajectory
 from fbmpc_gym.agents.sqp_iteration import build_iteration
 from fbmpc_gym.agents.symbolic import SymbolicRobot
+from fbmpc_gym.agents.touch import TouchConfig, TouchStage, TouchState
 from fbmpc_gym.envs.task import Phase, PolishingTask
 from fbmpc_gym.robots.iiwa import Robot
 from fbmpc_gym.robots import per_joint, torque_scale, velocity_scale
@@ -235,6 +240,8 @@ class _Estimate(NamedTuple):
     dt: float | None
     disturbance: np.ndarray | None = None
     previous_disturbance: np.ndarray | None = None
+    previous_measured: np.ndarray | None = None
+    """The measurement of the update ``previous`` came from (the touch stage's signature)."""
 
 
 _JOINT_KEYS = frozenset(("q", "dq", "tau"))
@@ -278,13 +285,16 @@ class MPCAgent(BatchedPolicy):
     :param reach: ``"minimum_jerk"`` (plan the reach phase along a minimum-jerk path from the
         measured start pose, :mod:`fbmpc_gym.agents.reach`) or ``"step"`` (the task's target
         from t = 0).
+    :param touch: the touch stage's settings (:class:`~fbmpc_gym.agents.touch.TouchConfig`);
+        None is ``TouchConfig()``: the contact phase starts at the measured touch.
+        ``TouchConfig(source="schedule")`` starts it at the task's ``approach_end``.
     :raises ValueError: if the env's state variant is not the one this formulation needs.
     """
 
     formulation: ClassVar[str] = ""
     weights_class: ClassVar[type[MPCWeights]] = MPCWeights
     _PER_ENV_MEMORY: ClassVar[tuple[str, ...]] = (
-        "_warm", "_sent", "_estimates", "_reach_paths", "_last_time"
+        "_warm", "_sent", "_estimates", "_reach_paths", "_last_time", "_touches"
     )
     """The per-env dicts an episode start clears (and a pickle carries)."""
     default_estimator: ClassVar[EstimatorConfig] = EstimatorConfig()
@@ -294,6 +304,9 @@ class MPCAgent(BatchedPolicy):
     observer then explains what τ̂ does not (the sensor already sees the actuation's gain and
     bias), and the plan starts from τ̂ + d̂; otherwise it explains what the sent command does
     not, and the plan's torques are command + d̂ by construction."""
+    touch_signal: ClassVar[str] = "torque"
+    """What the touch stage watches (:mod:`fbmpc_gym.agents.touch`): ``"force"``, the sensed
+    λ̂ of the state, or ``"torque"``, the torque signature of the formulation's own model."""
 
     def __init__(
         self,
@@ -311,6 +324,7 @@ class MPCAgent(BatchedPolicy):
         delay_compensation: float | None = None,
         estimator: EstimatorConfig | None = None,
         reach: ReachProfile = "minimum_jerk",
+        touch: TouchConfig | None = None,
     ) -> None:
         if env is not None:
             base = single_env(env)
@@ -367,7 +381,12 @@ class MPCAgent(BatchedPolicy):
         self.torque_limits = limits
         estimator_config = self.default_estimator if estimator is None else estimator
         options = solver_options or SQPOptions()
-        model = _agent_model(self, options, estimator_config.disturbance_cutoff_hz is not None)
+        touch_config = TouchConfig() if touch is None else touch
+        if not isinstance(touch_config, TouchConfig):
+            raise TypeError(f"touch must be a TouchConfig, got {type(touch_config).__name__}")
+        with_signature = touch_config.source != "schedule" and self.touch_signal == "torque"
+        model = _agent_model(self, options, estimator_config.disturbance_cutoff_hz is not None,
+                             with_signature)
         self.dynamics = model.dynamics
         self.stage_model = model.stage_model
         self.problem = model.problem
@@ -383,6 +402,10 @@ class MPCAgent(BatchedPolicy):
             else per_joint(robot, "weights.posture_dq", self.weights.posture_dq))
         self._torque_weight_scale = 1.0 / torque_scale(robot)
         self._templates = self._weight_templates()
+        self._node_offsets = np.arange(horizon + 1) * self.node_dt
+        """k·Δt of the nodes, s (the doubles of node_parameters' node times)."""
+        layout = self.stage_model.layout
+        self._touch_columns = (layout["contact_active"], layout["force_ref"], layout["p_ref"])
         # indexed by (phase, node): the templates of every phase in one array
         self._template_table = np.stack([self._templates[phase] for phase in sorted(Phase)])
         self._parameter_blocks: dict[int, np.ndarray] = {}
@@ -398,6 +421,8 @@ class MPCAgent(BatchedPolicy):
         self._estimates: dict[int, _Estimate] = {}
         self._reach_paths: dict[int, ReachReference] = {}
         self._last_time: dict[int, float] = {}
+        self._touches: dict[int, tuple[TouchState, TouchState]] = {}
+        """Per env: (the touch memory before the latest step's update, after it)."""
         self._solver_env: int | None = None
         """The env whose plan the solver's buffers hold (its warm start is the solver's own shift)."""
         # The commands that can still act within the next delay window, and no more (the
@@ -409,7 +434,7 @@ class MPCAgent(BatchedPolicy):
             state_variant=state_variant, weights=self.weights, horizon=horizon,
             node_dt=self.node_dt, solver_options=solver_options,
             delay_compensation=self.delay_compensation, estimator=self.estimator.config,
-            reach=reach,
+            reach=reach, touch=touch,
         )
         self._predictor = (
             _DelayPredictor(model.predictor, self.delay_compensation, options)
@@ -424,7 +449,16 @@ class MPCAgent(BatchedPolicy):
                              (np.zeros(nx), np.zeros(n), np.zeros(1), np.zeros(n)), np.zeros(n))
             self.disturbance_observer = DisturbanceObserver(
                 self.estimator.config, limits, self.control_dt)
-        self._records_sent = self._predictor is not None or self.disturbance_observer is not None
+        self.touch = TouchStage(touch_config, task, self.control_dt, self.touch_signal)
+        """The touch stage (its settings: ``touch.config``): the contact phase starts at the
+        measured touch, or by the schedule with ``TouchConfig(source="schedule")``."""
+        self._touch_signature = None
+        if self.touch.needs_signature:
+            n, nx = self.nq, self.dynamics.nx
+            self._touch_signature = _bind(model.signature, "fbmpc_touch", options,
+                                          (np.zeros(nx), np.zeros(n), np.zeros(n)), np.zeros(1))
+        self._records_sent = (self._predictor is not None or self.disturbance_observer is not None
+                              or self._touch_signature is not None)
         self._presolve = PresolveStage(
             self.estimator, torque_in_state=self.torque_in_state,
             observer=self.disturbance_observer,
@@ -605,8 +639,12 @@ class MPCAgent(BatchedPolicy):
     def solve_parameters(self, t: float, env_index: int = 0) -> np.ndarray:
         """The (N+1, n_params) parameters the agent solves with at time ``t`` (s) for env
         ``env_index`` of its batch: :meth:`node_parameters`, with that env's reach path (from
-        the pose it measured at the episode's first step) on the nodes in the reach phase."""
+        the pose it measured at the episode's first step) on the nodes in the reach phase, and
+        with that env's contact phase from its touch (:meth:`touch_parameters`)."""
         params = self.node_parameters(t)
+        if not self.touch.scheduled:
+            entry = self._touches.get(env_index)
+            params = self.touch_parameters(params, t, None if entry is None else entry[1].touch_time)
         path = self._reach_paths.get(env_index)
         if path is None or t >= path.end_time:
             return params
@@ -620,6 +658,50 @@ class MPCAgent(BatchedPolicy):
             params[k, layout["p_ref"]] = position
             params[k, layout["R_ref"]] = rotation_parameter(rotation)
         return params
+
+    def touch_parameters(self, params: np.ndarray, t: float,
+                         touch_time: float | None) -> np.ndarray:
+        """The node parameters ``params`` of a solve at ``t`` (s) by the schedule
+        (:meth:`node_parameters`) with the contact phase from the touch at ``touch_time`` (s;
+        None: not touched yet) instead: before the touch the nodes the schedule puts in
+        contact keep the approach's weights, contact model off and λ̄ = 0; after it every node
+        is in contact (the contact phase's weights before ``approach_end``) with the force
+        reference of :meth:`TouchStage.force_reference`. ``params`` itself when nothing
+        changes, else a new array."""
+        task = self.task
+        if touch_time is not None:
+            late = touch_time - task.approach_end
+            if t >= task.approach_end and (late <= 0.0 or t >= task.force_ramp_end + late):
+                return params  # the schedule's contact phase and force reference from here on
+        contact_active, force_ref, p_ref = self._touch_columns
+        if touch_time is None:
+            if t + self._node_offsets[-1] < self.touch.arm_time:
+                return params  # the reach: no guarded descent yet
+            node_times = t + self._node_offsets
+            rows = np.flatnonzero(node_times >= task.approach_end)
+            phase = Phase.APPROACH
+        else:
+            node_times = t + self._node_offsets
+            rows = np.flatnonzero(node_times < task.approach_end)
+            late = touch_time - task.approach_end
+            if rows.size == 0 and not (late > 0.0 and node_times[0] < task.force_ramp_end + late):
+                return params
+            phase = Phase.CONTACT
+        out = params.copy()
+        if rows.size:
+            # the phase's weights; the references the schedule set stay (p̄ is the contact
+            # target before the circle in both phases)
+            out[rows] = self._templates[phase][rows]
+            out[rows, p_ref] = params[rows, p_ref]
+        if touch_time is None:
+            out[rows, force_ref] = 0.0
+            out[rows, contact_active] = 0.0
+            out[:, p_ref.stop - 1] -= self.touch.descent(node_times)  # the guarded approach
+        else:
+            out[:, contact_active] = 1.0
+            out[:, force_ref.start] = self.touch.force_reference(
+                touch_time, node_times, params[:, force_ref.start])
+        return out
 
     def _start_reach(self, i: int, q: np.ndarray, t: float) -> None:
         """Start env ``i``'s reach path at time ``t`` (s) from the contact-frame pose of joint
@@ -717,22 +799,34 @@ class MPCAgent(BatchedPolicy):
         memory = self._estimates.get(i)
         if repeated and memory is not None:
             previous, dt, disturbance = memory.previous, memory.dt, memory.previous_disturbance
+            previous_measured = memory.previous_measured
         elif memory is not None:
             previous, dt, disturbance = memory.estimate, t - memory.time, memory.disturbance
+            previous_measured = memory.measured
         else:
-            previous = dt = disturbance = None
+            previous = dt = disturbance = previous_measured = None
         stage = self._presolve
-        if stage.run(t, measured, previous, dt, disturbance, self._sent.get(i),
-                     self.gravity_compensation) == stage.not_finite:
+        touch = self._touch_memory(i, repeated)
+        # the contact the models assume: the touch as detected before this step's sample
+        # (None: the stage's own schedule)
+        contact_previous = contact_now = None
+        if not self.touch.scheduled:
+            touched = touch.touch_time
+            contact_now = touched is not None and t >= touched
+            contact_previous = contact_now and previous is not None and t - dt >= touched
+        sent = self._sent.get(i)
+        if stage.run(t, measured, previous, dt, disturbance, sent, self.gravity_compensation,
+                     contact_previous, contact_now) == stage.not_finite:
             self.failure_count += 1
             self.solver_stats = None  # no solve at this step
             return self._fallback(row, i, warm), False
         estimate = stage.estimate.copy()
         new_disturbance = stage.disturbance.copy() if stage.observer_on else None
         self._estimates[i] = _Estimate(t, estimate, measured, previous, dt, new_disturbance,
-                                       disturbance)
+                                       disturbance, previous_measured)
         if previous is None:
             self._start_reach(i, estimate[: self.nq], t)
+        self._update_touch(touch, t, measured, previous_measured, dt, sent)
         x0 = stage.plan_state
         params = self.solve_parameters(t + self.delay_compensation, i)
         solver = self.solver
@@ -758,6 +852,70 @@ class MPCAgent(BatchedPolicy):
 
     def _initial_control(self, row: Mapping[str, np.ndarray]) -> np.ndarray:
         return self.gravity_compensation(row["q"])
+
+    # ----------------------------------------------------------- touch stage
+    def _touch_memory(self, i: int, repeated: bool) -> TouchState:
+        """Env ``i``'s touch memory to update at this step (the one before the previous
+        step's update again for a repeated observation)."""
+        entry = self._touches.get(i)
+        if entry is None:
+            state = TouchState()
+            self._touches[i] = (state.copy(), state)
+            return state
+        before, after = entry
+        if repeated:
+            state = before.copy()
+            self._touches[i] = (before, state)
+            return state
+        if after.touch_time is not None or self.touch.scheduled:
+            return after  # latched: nothing changes any more
+        self._touches[i] = (after.copy(), after)
+        return after
+
+    def _update_touch(self, touch: TouchState, t: float, measured: np.ndarray,
+                      previous: np.ndarray | None, dt: float | None,
+                      sent: SentCommands | None) -> None:
+        """Feed the touch stage this step's sample: λ̂ of the measured state, or the torque
+        signature over [t − dt, t) from the measurements at t − dt (``previous``) and t (none
+        before a command has acted, or over an interval other than the control period). The
+        measured, not the estimated, velocities: the estimator smooths out the velocity change
+        that a touch makes."""
+        stage = self.touch
+        if stage.scheduled or touch.touch_time is not None:
+            return
+        n = self.nq
+        value = None
+        if stage.signal == "force":
+            value = float(measured[2 * n])
+        elif previous is not None and abs(dt - self.control_dt) <= 1e-9:
+            if self.torque_in_state:
+                torque = previous[2 * n : 3 * n]
+            else:
+                torque = None
+                if sent is not None:
+                    start, count = sent.window.tolist()
+                    acting_time = t - 0.5 * dt - self.delay_compensation + 1e-9
+                    row = start - 1
+                    for sent_time in sent.times[start : start + count].tolist():
+                        if sent_time > acting_time:
+                            break
+                        row += 1
+                    if row >= start:
+                        torque = sent.commands[row]
+            if torque is not None:
+                signature = self._touch_signature
+                x, u, dq = signature.inputs
+                x[:] = previous
+                u[:] = torque
+                dq[:] = measured[n : 2 * n]
+                value = float(signature()[0])
+        stage.update(touch, t, value)
+
+    def touch_time(self, env_index: int = 0) -> float | None:
+        """The touch the agent detected in env ``env_index``'s episode, s (None: not yet, or
+        the schedule's agent)."""
+        entry = self._touches.get(env_index)
+        return None if entry is None else entry[1].touch_time
 
     def _fallback(self, row, i, warm) -> np.ndarray:
         """The shifted previous plan's first command, else gravity compensation (N·m, before
@@ -863,7 +1021,8 @@ class _AgentModel:
     residual models. Agents of the same structure in one process share one (:func:`_agent_model`);
     their buffers and memories stay their own."""
 
-    def __init__(self, agent: "MPCAgent", options: SQPOptions, with_residual: bool) -> None:
+    def __init__(self, agent: "MPCAgent", options: SQPOptions, with_residual: bool,
+                 with_signature: bool) -> None:
         symbolic = SymbolicRobot(agent.pin_model, "contact")
         self.dynamics = agent._make_dynamics(symbolic, agent.node_dt)
         self.stage_model = PolishingStageModel(self.dynamics)
@@ -871,30 +1030,54 @@ class _AgentModel:
         self.iteration = build_iteration(self.problem, options)
         self.predictor = _delay_model(agent, symbolic) if agent.delay_compensation > 0 else None
         self.residual = _residual_model(agent, symbolic) if with_residual else None
+        self.signature = _signature_model(agent, symbolic) if with_signature else None
 
 
 _AGENT_MODELS: dict[tuple, _AgentModel] = {}
 _AGENT_MODELS_MAX = 8  # a tuning run may vary the model (K, B, N, Δt): keep the recent ones
 
 
-def _agent_model(agent: "MPCAgent", options: SQPOptions, with_residual: bool) -> _AgentModel:
+def _agent_model(agent: "MPCAgent", options: SQPOptions, with_residual: bool,
+                 with_signature: bool) -> _AgentModel:
     """The :class:`_AgentModel` of ``agent``'s structure, built on first use in this process.
 
     Its key is everything the model is built from: the formulation, the Pinocchio model (its
-    serialised bytes), N, Δt, the control period, the delay, whether the observer's residual is
-    needed, the dynamics' own numbers and the solver options.
+    serialised bytes), N, Δt, the control period, the delay, whether the observer's residual and
+    the touch stage's signature are needed, the dynamics' own numbers and the solver options.
     """
     key = (type(agent).__module__, type(agent).__qualname__,
            hashlib.sha256(pickle.dumps(agent.pin_model)).hexdigest(), agent.horizon,
            agent.node_dt, agent.control_dt, agent.delay_compensation, with_residual,
-           agent._dynamics_parameters(), options)
+           with_signature, agent._dynamics_parameters(), options)
     model = _AGENT_MODELS.pop(key, None)
     if model is None:
-        model = _AgentModel(agent, options, with_residual)
+        model = _AgentModel(agent, options, with_residual, with_signature)
     _AGENT_MODELS[key] = model  # the most recent last
     if len(_AGENT_MODELS) > _AGENT_MODELS_MAX:
         del _AGENT_MODELS[next(iter(_AGENT_MODELS))]
     return model
+
+
+def _signature_model(agent: "MPCAgent", robot: SymbolicRobot) -> Any:
+    """λ̃ = Λz·Jz(dq − dq_model)/dt (N): the normal force that explains the formulation's
+    free-space one-period velocity mismatch, the touch stage's torque signature
+    (:mod:`fbmpc_gym.agents.touch`): a CasADi function of (x_previous, torque, dq) that the
+    agent calls, compiled."""
+    import casadi as ca
+
+    dt = agent.control_dt
+    dynamics = agent._make_dynamics(robot, dt)
+    n, nx = agent.nq, dynamics.nx
+    x = ca.SX.sym("x", nx)
+    torque = ca.SX.sym("torque", n)
+    dq = ca.SX.sym("dq", n)
+    state = dynamics.with_plant_torque(x, torque)
+    predicted = dynamics.step(state, torque, 0.0).x_next[n : 2 * n]
+    q = x[:n]
+    jz = robot.frame_jacobian(q)[2, :]
+    minv_jzt = robot.inverse_mass_times(q, jz.T)
+    signature = (jz @ (dq - predicted)) / (dt * (jz @ minv_jzt))
+    return ca.Function("touch_signature", [x, torque, dq], [signature], {"cse": True})
 
 
 class ClassicalMPC(MPCAgent):
@@ -958,6 +1141,7 @@ class ForceFeedbackMPC(MPCAgent):
 
     formulation = "force"
     weights_class = ForceFeedbackWeights
+    touch_signal = "force"
     observation_keys = ("q", "dq", "force", "time")
     default_estimator = EstimatorConfig(acceleration_std=54.6, position_noise_std=3.96e-4,
                                         disturbance_cutoff_hz=2.0)

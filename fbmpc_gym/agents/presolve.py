@@ -14,8 +14,8 @@ dynamics by :mod:`fbmpc_gym.agents.mpc`. The equations are those of
 The arithmetic is the C extension ``fbmpc_gym.agents._presolve`` (``_presolve.c``), built when
 the package is installed with no fused multiply-add, so that it rounds as numpy does; a numpy
 oracle of the whole stage in the tests checks it bit for bit. Python keeps only the choices:
-which memory is the previous estimate, which update interval's gains apply, and the task's
-contact phase. Both per-step calls are the extension's Python functions (``step``, ``send``),
+which memory is the previous estimate, which update interval's gains apply, and the models'
+contact (the agent's touch stage, :mod:`fbmpc_gym.agents.touch`, or the task's schedule). Both per-step calls are the extension's Python functions (``step``, ``send``),
 which take arrays and numbers as they are; the set-up goes through ctypes.
 """
 
@@ -167,7 +167,8 @@ class PresolveStage:
         (nq, substeps), contact)), or None without delay compensation.
     :param substep_offsets: t_j − t of each predictor sub-step's middle, s, (substeps,).
     :param delay: the command delay δ the agent compensates, s.
-    :param task: the agent's task (its contact phase).
+    :param task: the agent's task (its contact phase, when :meth:`run` is not given the
+        contact flags).
     :param torque_limits: the agent's torque limits, N·m, (nq,): the clip of :meth:`send`.
     """
 
@@ -247,7 +248,8 @@ class PresolveStage:
 
     def run(self, t: float, measured: np.ndarray, previous: np.ndarray | None,
             dt: float | None, disturbance: np.ndarray | None, sent: SentCommands | None,
-            gravity: Any) -> int:
+            gravity: Any, contact_previous: bool | None = None,
+            contact_now: bool | None = None) -> int:
         """One step from the measurement ``measured`` (nx,) taken at ``t`` (s).
 
         :param previous: the previous estimate, or None (an episode's start).
@@ -255,24 +257,34 @@ class PresolveStage:
         :param disturbance: the previous d̂ (N·m), or None (an episode's start).
         :param sent: the commands sent so far (none: None).
         :param gravity: ``gravity(q) -> g(q)`` N·m, called when no command acts yet.
+        :param contact_previous: whether the model's contact was on over [t − dt, t) (the
+            observer's residual), None: the task's contact phase at t − dt.
+        :param contact_now: whether it is on at ``t`` (the predictor), None: the task's contact
+            phase at t.
         :return: 0 (outputs in :attr:`estimate`, :attr:`disturbance`, :attr:`plan_state`), or
             :attr:`not_finite` (the measurement has a NaN or inf; nothing computed).
         """
         s = self.state
-        contact_previous = 0.0
+        contact = 0.0
         if previous is not None:
             gains = self.estimator.gains(dt)
             if gains is not self._bound_gains:
                 s.gain_a, s.gain_b = gains.A.ctypes.data, gains.B.ctypes.data
                 self._bound_gains = gains
             if self.observer_on and disturbance is not None:
-                contact_previous = 1.0 if self.task.in_contact_phase(t - dt) else 0.0
+                if contact_previous is None:
+                    contact_previous = self.task.in_contact_phase(t - dt)
+                contact = 1.0 if contact_previous else 0.0
         if sent is not self._bound_sent:
             self._bind_sent(sent)
-        contact_now = 1.0 if self.predictor_on and self.task.in_contact_phase(t) else 0.0
+        now = 0.0
+        if self.predictor_on:
+            if contact_now is None:
+                contact_now = self.task.in_contact_phase(t)
+            now = 1.0 if contact_now else 0.0
         # one call: the inputs into the state, the estimate, d̂, the plan state, the prediction
         status = self._step(self._address, t, measured, previous, dt, disturbance,
-                            contact_previous, contact_now)
+                            contact, now)
         if status == self.needs_gravity:
             self.gravity[:] = gravity(self.estimate[: self.estimator.nq])
             s.gravity = self._gravity_address

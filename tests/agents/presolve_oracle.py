@@ -66,10 +66,16 @@ def _call(bound, *inputs) -> np.ndarray:
     return bound().copy()
 
 
-def presolve(agent, t: float, measured: np.ndarray, previous, dt, disturbance, sent):
+def presolve(agent, t: float, measured: np.ndarray, previous, dt, disturbance, sent,
+             contact_previous=None, contact_now=None):
     """(estimate, d̂ or None, plan state) of ``agent`` at time ``t`` (s) from the measurement,
     the previous estimate and d̂ (None at an episode start), the interval ``dt`` (s) and the
-    (time, command) pairs ``sent``, oldest first; None when the measurement is not finite."""
+    (time, command) pairs ``sent``, oldest first, with the models' contact over [t − dt, t)
+    and at t (None: the task's contact phase); None when the measurement is not finite."""
+    if contact_previous is None and previous is not None:
+        contact_previous = agent.task.in_contact_phase(t - dt)
+    if contact_now is None:
+        contact_now = agent.task.in_contact_phase(t)
     if not np.all(np.isfinite(measured)):
         return None
     n = agent.nq
@@ -91,7 +97,7 @@ def presolve(agent, t: float, measured: np.ndarray, previous, dt, disturbance, s
                 d = disturbance.copy()
             else:
                 torque = previous[2 * n : 3 * n] if agent.torque_in_state else acting
-                contact = 1.0 if agent.task.in_contact_phase(t - dt) else 0.0
+                contact = 1.0 if contact_previous else 0.0
                 residual = functools.partial(_call, agent._presolve.residual_model)
                 d = update_disturbance(observer, residual, disturbance, previous, torque, contact,
                                        x[n : 2 * n], dt)
@@ -114,7 +120,7 @@ def presolve(agent, t: float, measured: np.ndarray, previous, dt, disturbance, s
             torques[j] = active
         if d is not None:
             torques += d
-        contact = 1.0 if agent.task.in_contact_phase(t) else 0.0
+        contact = 1.0 if contact_now else 0.0
         out = _call(predictor.bound, plan, torques, contact)
         if np.all(np.isfinite(out)):
             plan[: 2 * n] = out[: 2 * n]

@@ -139,11 +139,14 @@ def _checked(agent, calls):
     stage = agent._presolve
     run = stage.run
 
-    def checked(t, measured, previous, dt, disturbance, sent, gravity):
+    def checked(t, measured, previous, dt, disturbance, sent, gravity, contact_previous=None,
+                contact_now=None):
         measured = measured.copy()
         sent_pairs = [(s, c.copy()) for s, c in sent] if sent is not None else None
-        status = run(t, measured, previous, dt, disturbance, sent, gravity)
-        expected = presolve_oracle.presolve(agent, t, measured, previous, dt, disturbance, sent_pairs)
+        status = run(t, measured, previous, dt, disturbance, sent, gravity, contact_previous,
+                     contact_now)
+        expected = presolve_oracle.presolve(agent, t, measured, previous, dt, disturbance,
+                                            sent_pairs, contact_previous, contact_now)
         if expected is None:
             assert status == stage.not_finite
             return status
