@@ -64,10 +64,18 @@ typedef int (*casadi_fn)(const double **arg, double **res, int64_t *iw, double *
     X(double, d, observer_period)  /* s, the residual model's step */                          \
     X(double, d, observer_gain)    /* β */                                                     \
     X(const double *, p, observer_limit) /* (nq,) |d̂| bound, N·m */                           \
-    X(double *, p, disturbance_previous) /* (nq,) (used if has_disturbance) */                 \
+    X(int64_t, i, observer_size)   /* observer state: nq (d̂), or 3 nq + 3 with jumps */       \
+    X(double *, p, disturbance_previous) /* (observer_size,) (used if has_disturbance) */      \
     X(int64_t, i, has_disturbance)                                                             \
     X(double, d, contact_previous) /* 1.0: the model's contact is active over [t − dt, t) */   \
-    X(double *, p, disturbance)    /* (nq,) out: d̂, N·m */                                    \
+    X(double *, p, disturbance)    /* (observer_size,) out: d̂ (N·m) first */                 \
+    /* jump detector (jump_on = 0: none); state d̂, LP_fast, LP_slow, until, started, armed */ \
+    X(int64_t, i, jump_on)                                                                     \
+    X(double, d, jump_fast_gain)   /* low-pass gains of the band h = LP_fast(r) − LP_slow(r) */ \
+    X(double, d, jump_slow_gain)                                                               \
+    X(double, d, jump_gate)        /* a jump: |h_j| > gate·limit_j on some joint */            \
+    X(double, d, jump_hold)        /* s after a jump with the gain jump_gain */                \
+    X(double, d, jump_gain)        /* the observer's gain then (0: d̂ held) */                 \
     X(casadi_fn, p, residual)      /* r(x_previous, torque, contact, dq), N·m */               \
     X(const double **, p, residual_arg) /* its argument pointers: the four buffers below */    \
     X(double **, p, residual_res)                                                              \
@@ -134,6 +142,41 @@ void fbmpc_estimate(int64_t n, const double *a, const double *b, const double *x
         for (int64_t j = 0; j < n; ++j) sb += rb[j] * y[j];
         out[i] = sa + sb;
     }
+}
+
+/* The jump detector of the observer (EstimatorConfig.disturbance_jump_gate): the band
+ * h = LP_fast(r) − LP_slow(r) of the residual r (nq,) N·m, in state = (LP_fast (nq),
+ * LP_slow (nq), until s, started, armed) updated in place. A jump is |h_j| > gate·limit_j on
+ * some joint while armed: it sets until = t + hold and disarms the detector, which re-arms
+ * once the band is back under the gate after the hold (so a jump's hold is never extended,
+ * and a loop that keeps the band up cannot keep the observer fast). Returns the observer's
+ * gain at t: jump_gain before until, else gain. The filters start at the first residual. */
+double fbmpc_jump_gain(const fbmpc_presolve_state *s, double t, const double *r, double *state) {
+    const int64_t nq = s->nq;
+    double *fast = state, *slow = state + nq, *until = state + 2 * nq, *started = state + 2 * nq + 1;
+    double *armed = state + 2 * nq + 2;
+    int jump = 0;
+    for (int64_t k = 0; k < nq; ++k) {
+        if (*started == 0.0) {
+            fast[k] = r[k];
+            slow[k] = r[k];
+        } else {
+            fast[k] = fast[k] + s->jump_fast_gain * (r[k] - fast[k]);
+            slow[k] = slow[k] + s->jump_slow_gain * (r[k] - slow[k]);
+        }
+        if (fabs(fast[k] - slow[k]) > s->jump_gate * s->observer_limit[k]) jump = 1;
+    }
+    if (*started == 0.0) *armed = 1.0;
+    *started = 1.0;
+    if (!(t < *until)) {
+        if (jump && *armed != 0.0) {
+            *until = t + s->jump_hold;
+            *armed = 0.0;
+        } else if (!jump) {
+            *armed = 1.0;
+        }
+    }
+    return t < *until ? s->jump_gain : s->observer_gain;
 }
 
 /* The observer's low-pass and bound: out = clip(d + β·(r − d), −limit, limit); returns 0, or
@@ -215,6 +258,14 @@ static const double *acting_at(const fbmpc_presolve_state *s, double tau) {
     return acting;
 }
 
+/* The d̂ the plan state and the prediction use: this step's, or with the jump detector the
+ * previous step's (a fast d̂ of this step holds this sample's velocity error, which the
+ * estimate holds already: the plan would count it twice). */
+static const double *plan_disturbance(const fbmpc_presolve_state *s) {
+    if (s->jump_on && s->has_disturbance && s->has_previous) return s->disturbance_previous;
+    return s->disturbance;
+}
+
 int64_t fbmpc_presolve_estimate(fbmpc_presolve_state *s) {
     const int64_t nq = s->nq, nx = s->nx;
     if (!all_finite(s->measured, nx)) return FBMPC_PRESOLVE_NOT_FINITE;
@@ -226,9 +277,11 @@ int64_t fbmpc_presolve_estimate(fbmpc_presolve_state *s) {
     if (!s->observer_on) return FBMPC_PRESOLVE_OK;
     double *d = s->disturbance;
     if (!s->has_disturbance || !s->has_previous) {
-        for (int64_t k = 0; k < nq; ++k) d[k] = 0.0;  /* an episode's start: d̂ = 0 */
+        /* an episode's start: d̂ = 0, the jump detector's filters not started */
+        for (int64_t k = 0; k < s->observer_size; ++k) d[k] = 0.0;
     } else {
         const double *d_previous = s->disturbance_previous;
+        for (int64_t k = nq; k < s->observer_size; ++k) d[k] = d_previous[k];
         /* the command acting at the middle of [t − dt, t) was sent δ earlier */
         const double *acting = acting_at(s, s->t - 0.5 * s->dt - s->delay + 1e-9);
         const double step = s->dt - s->observer_period;
@@ -243,11 +296,17 @@ int64_t fbmpc_presolve_estimate(fbmpc_presolve_state *s) {
             s->residual_contact[0] = s->contact_previous;
             for (int64_t k = 0; k < nq; ++k) s->residual_dq[k] = s->estimate[nq + k];
             s->residual(s->residual_arg, s->residual_res, s->residual_iw, s->residual_w, 0);
-            fbmpc_observe(nq, s->observer_gain, s->observer_limit, d_previous, s->residual_out, d);
+            const double *r = s->residual_out;
+            double gain = s->observer_gain, rr = 0.0;
+            for (int64_t k = 0; k < nq; ++k) rr += r[k] * r[k];
+            if (s->jump_on && isfinite(rr)) gain = fbmpc_jump_gain(s, s->t, r, d + nq);
+            fbmpc_observe(nq, gain, s->observer_limit, d_previous, r, d);
         }
     }
-    if (s->torque_in_state)  /* the torque that acts is τ̂ + d̂ */
-        for (int64_t k = 0; k < nq; ++k) s->plan_state[2 * nq + k] = s->estimate[2 * nq + k] + d[k];
+    if (s->torque_in_state) { /* the torque that acts is τ̂ + d̂ */
+        const double *dp = plan_disturbance(s);
+        for (int64_t k = 0; k < nq; ++k) s->plan_state[2 * nq + k] = s->estimate[2 * nq + k] + dp[k];
+    }
     return FBMPC_PRESOLVE_OK;
 }
 
@@ -257,6 +316,7 @@ int64_t fbmpc_presolve_predict(fbmpc_presolve_state *s) {
     const in_flight sent = sent_in_flight(s);
     /* the last command sent by the middle of sub-step j acts during it */
     const double *active = NULL;
+    const double *dp = s->observer_on ? plan_disturbance(s) : NULL;
     int64_t next = 0;
     for (int64_t j = 0; j < s->substeps; ++j) {
         const double t_j = s->t + s->substep_offsets[j];
@@ -270,7 +330,7 @@ int64_t fbmpc_presolve_predict(fbmpc_presolve_state *s) {
         }
         double *row = s->predictor_torques + j * nq;
         if (s->observer_on)
-            for (int64_t k = 0; k < nq; ++k) row[k] = active[k] + s->disturbance[k];
+            for (int64_t k = 0; k < nq; ++k) row[k] = active[k] + dp[k];
         else
             for (int64_t k = 0; k < nq; ++k) row[k] = active[k];
     }
@@ -323,8 +383,8 @@ static int read_vector(PyObject *obj, double *out, int64_t n, const char *name) 
 /* Python: step(state_address, t, measured, previous, dt, disturbance, contact_previous,
  * contact_now) -> the status of fbmpc_presolve. The step's inputs, copied into the state and
  * its buffers: the time t (s); the measurement x̂ (nx float64); the previous estimate (nx
- * float64) and dt (s) since it, or None and None at an episode's start; the previous d̂ (nq
- * float64) or None; the contact flags (1.0 or 0.0) of [t − dt, t) and of t. The commands in
+ * float64) and dt (s) since it, or None and None at an episode's start; the previous observer
+ * state (observer_size float64: d̂ first) or None; the contact flags (1.0 or 0.0) of [t − dt, t) and of t. The commands in
  * flight are those of the bound SentCommands. The GIL is released around the arithmetic, as
  * ctypes does. */
 static PyObject *py_step(PyObject *module, PyObject *const *args, Py_ssize_t nargs) {
@@ -342,7 +402,8 @@ static PyObject *py_step(PyObject *module, PyObject *const *args, Py_ssize_t nar
     if (s->observer_on) {
         s->has_disturbance = s->has_previous && args[5] != Py_None;
         if (s->has_disturbance) {
-            if (read_vector(args[5], s->disturbance_previous, s->nq, "presolve step: disturbance") != 0)
+            if (read_vector(args[5], s->disturbance_previous, s->observer_size,
+                            "presolve step: disturbance") != 0)
                 return NULL;
             s->contact_previous = PyFloat_AsDouble(args[6]);
         }

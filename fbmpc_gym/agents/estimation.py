@@ -92,19 +92,42 @@ class EstimatorConfig:
     disturbance_cutoff_hz: float | None = None
     """Cutoff of the input-disturbance observer (:class:`DisturbanceObserver`), Hz; None
     turns it off (no integral action: the paper's scheme)."""
+    disturbance_jump_gate: float | None = None
+    """The observer's jump detector (:class:`DisturbanceObserver`): a jump when the band
+    LP(r, f_high) − LP(r, f_low) of the residual (``disturbance_jump_band_hz``) exceeds this
+    fraction of a joint's bound on some joint (a push starting or ending; the steady circle
+    stays under 0.11); None: no detector, the observer as before."""
+    disturbance_jump_cutoff_hz: float | None = 15.0
+    """The observer's cutoff for ``disturbance_jump_hold_s`` after a jump, Hz: it learns a push
+    and unlearns it at the push's end within a few ms instead of winding up; None holds d̂
+    instead (a freeze)."""
+    disturbance_jump_hold_s: float = 0.1
+    """How long after a jump the observer runs at ``disturbance_jump_cutoff_hz``, s."""
+    disturbance_jump_band_hz: tuple[float, float] = (5.0, 50.0)
+    """(f_low, f_high) of the jump detector's band, Hz."""
 
     def __post_init__(self) -> None:
         if self.kind not in ESTIMATOR_KINDS:
             raise ValueError(f"kind must be one of {ESTIMATOR_KINDS}, got {self.kind!r}")
-        check_nonnegative_fields(self, skip=("kind", "extra_cutoff_hz", "disturbance_cutoff_hz"))
+        check_nonnegative_fields(self, skip=("kind", "extra_cutoff_hz", "disturbance_cutoff_hz",
+                                             "disturbance_jump_gate", "disturbance_jump_cutoff_hz",
+                                             "disturbance_jump_band_hz"))
         for name in ("position_noise_std", "velocity_noise_std", "acceleration_std",
                      "lowpass_cutoff_hz"):
             if not 0.0 < getattr(self, name) < math.inf:
                 raise ValueError(f"{name} must be finite and > 0, got {getattr(self, name)!r}")
-        for name in ("extra_cutoff_hz", "disturbance_cutoff_hz"):
+        for name in ("extra_cutoff_hz", "disturbance_cutoff_hz", "disturbance_jump_gate",
+                     "disturbance_jump_cutoff_hz"):
             value = getattr(self, name)
-            if value is not None and not 0.0 < value < math.inf:
-                raise ValueError(f"{name} must be None or finite and > 0 Hz, got {value!r}")
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                      or not 0.0 < value < math.inf):
+                raise ValueError(f"{name} must be None or finite and > 0, got {value!r}")
+        band = self.disturbance_jump_band_hz
+        if (not isinstance(band, tuple) or len(band) != 2
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in band)
+                or not 0.0 < band[0] < band[1] < math.inf):
+            raise ValueError("disturbance_jump_band_hz must be (f_low, f_high) Hz with "
+                             f"0 < f_low < f_high, got {band!r}")
 
 
 def _lowpass_gain(cutoff_hz: float, dt: float) -> float:
@@ -267,6 +290,23 @@ class DisturbanceObserver:
     agent then plans with the torque that acts, command + d̂, and sends command − d̂. It is one
     stage shared by the three formulations; only the residual's model is the formulation's.
 
+    A slow observer learns a push on the arm as an actuation error while the push lasts and
+    unlearns it only after it ends: the wound-up d̂ then pushes the arm the other way. With
+    :attr:`EstimatorConfig.disturbance_jump_gate` the observer watches the band
+
+        h = LP(r, f_high) − LP(r, f_low),     a jump: |h_j| > gate·bound_j on some joint,
+
+    which a push's start and end trip and the slow disturbances (the actuation's gain and
+    bias, the friction turning with the circle) do not, and for
+    :attr:`~EstimatorConfig.disturbance_jump_hold_s` after each jump it runs at
+    :attr:`~EstimatorConfig.disturbance_jump_cutoff_hz` (β_jump) instead of β: it takes the
+    push up at its start and drops it at its end within a few ms (or, with no jump cutoff,
+    holds d̂). A jump disarms the detector until the band is back under the gate after the
+    hold: a hold is never extended, and a loop that keeps the band up cannot keep the
+    observer fast. Its state per env is then (d̂, LP(r, f_high), LP(r, f_low), the end of the
+    jump's hold, whether the filters started, whether the detector is armed):
+    :attr:`state_size` values, d̂ first.
+
     This class holds β and the bound; the pre-solve stage (:mod:`fbmpc_gym.agents.presolve`)
     runs the update with the formulation's compiled residual. An update over an interval other
     than the control period (a policy queried at another rate) leaves d̂ unchanged, since the
@@ -286,3 +326,20 @@ class DisturbanceObserver:
         """β of the observer's low-pass."""
         self.limit = np.ascontiguousarray(DISTURBANCE_LIMIT_FRACTION * np.asarray(torque_limits, dtype=float))
         """The bound on |d̂ᵢ|, N·m, (nq,)."""
+        nq = self.limit.size
+        self.jump_on = config.disturbance_jump_gate is not None
+        """Whether the jump detector runs."""
+        self.jump_gate = 0.0 if config.disturbance_jump_gate is None else float(config.disturbance_jump_gate)
+        """The detector's threshold, a fraction of the bound."""
+        low, high = config.disturbance_jump_band_hz
+        self.jump_slow_gain = _lowpass_gain(low, self.dt)
+        """The band's low-pass gain at f_low."""
+        self.jump_fast_gain = _lowpass_gain(high, self.dt)
+        """The band's low-pass gain at f_high."""
+        cutoff = config.disturbance_jump_cutoff_hz
+        self.jump_gain = 0.0 if cutoff is None else _lowpass_gain(cutoff, self.dt)
+        """β_jump: the observer's gain after a jump (0: d̂ held)."""
+        self.jump_hold = float(config.disturbance_jump_hold_s)
+        """s after a jump at β_jump."""
+        self.state_size = 3 * nq + 3 if self.jump_on else nq
+        """Values of the observer's state per env (d̂ first)."""

@@ -230,7 +230,7 @@ _ROTATION_REFERENCE_PARAMETER = rotation_parameter(ROTATION_REFERENCE)
 class _Estimate(NamedTuple):
     """One env's estimator memory: the estimate at ``time`` (s), the measurement it used, and
     the estimate and interval (s) it was updated from (to redo an update for a repeated call);
-    with a disturbance observer, the disturbance estimate d̂ (N·m) at ``time`` and the one it
+    with a disturbance observer, its state (d̂, N·m, first) at ``time`` and the one it
     was updated from."""
 
     time: float
@@ -821,7 +821,7 @@ class MPCAgent(BatchedPolicy):
             self.solver_stats = None  # no solve at this step
             return self._fallback(row, i, warm), False
         estimate = stage.estimate.copy()
-        new_disturbance = stage.disturbance.copy() if stage.observer_on else None
+        new_disturbance = stage.observer_state.copy() if stage.observer_on else None
         self._estimates[i] = _Estimate(t, estimate, measured, previous, dt, new_disturbance,
                                        disturbance, previous_measured)
         if previous is None:
@@ -1143,8 +1143,10 @@ class ForceFeedbackMPC(MPCAgent):
     weights_class = ForceFeedbackWeights
     touch_signal = "force"
     observation_keys = ("q", "dq", "force", "time")
+    # The observer's jump detector: a push on the arm is learned and unlearned within a few ms
+    # (docs/tuning.md, "Integral action and pushes"); the rigid-contact MPCs keep it off.
     default_estimator = EstimatorConfig(acceleration_std=54.6, position_noise_std=3.96e-4,
-                                        disturbance_cutoff_hz=2.0)
+                                        disturbance_cutoff_hz=2.0, disturbance_jump_gate=0.13)
 
     def __init__(self, env: Any = None, *, contact_stiffness: float = 1e3,
                  contact_damping: float = 1e2, **kwargs: Any) -> None:

@@ -187,13 +187,17 @@ class PresolveStage:
         self.measured = np.zeros(nx)
         """(nx,) the measurement x̂ of the last :meth:`run`."""
         self._previous = np.zeros(nx)
-        self._disturbance_previous = np.zeros(nq)
+        size = observer.state_size if observer is not None else nq
+        self._disturbance_previous = np.zeros(size)
         self.estimate = np.zeros(nx)
         """(nx,) out: the state estimate."""
         self.plan_state = np.zeros(nx)
         """(nx,) out: the solve's initial state (estimate, + d̂ on τ̂, predicted over δ)."""
-        self.disturbance = np.zeros(nq)
-        """(nq,) out: d̂, N·m (zeros without an observer)."""
+        self.observer_state = np.zeros(size)
+        """(observer state size,) out: the observer's state, d̂ first (the agent keeps it per
+        env and passes it back as the next step's ``disturbance``)."""
+        self.disturbance = self.observer_state[:nq]
+        """(nq,) out: d̂, N·m (zeros without an observer), a view of :attr:`observer_state`."""
         self.gravity = np.zeros(nq)
         """(nq,) the torque the predictor applies before the first command, N·m."""
         self.command = np.zeros(nq)
@@ -210,7 +214,8 @@ class PresolveStage:
         s.passthrough = int(estimator.passthrough)
         s.measured, s.previous = self.measured.ctypes.data, self._previous.ctypes.data
         s.estimate, s.plan_state = self.estimate.ctypes.data, self.plan_state.ctypes.data
-        s.disturbance = self.disturbance.ctypes.data
+        s.disturbance = self.observer_state.ctypes.data
+        s.observer_size = size
         s.disturbance_previous = self._disturbance_previous.ctypes.data
         s.delay = float(delay)
         self._bound_gains: Any = None
@@ -221,6 +226,9 @@ class PresolveStage:
         s.observer_on = int(self.observer_on)
         if observer is not None:
             s.observer_period, s.observer_gain = observer.dt, observer.gain
+            s.jump_on = int(observer.jump_on)
+            s.jump_fast_gain, s.jump_slow_gain = observer.jump_fast_gain, observer.jump_slow_gain
+            s.jump_gate, s.jump_hold, s.jump_gain = observer.jump_gate, observer.jump_hold, observer.jump_gain
             self._limit = np.ascontiguousarray(observer.limit, dtype=np.float64)
             s.observer_limit = self._limit.ctypes.data
             s.residual = residual.address
@@ -254,7 +262,8 @@ class PresolveStage:
 
         :param previous: the previous estimate, or None (an episode's start).
         :param dt: s since ``previous`` (None with it).
-        :param disturbance: the previous d̂ (N·m), or None (an episode's start).
+        :param disturbance: the previous observer state (:attr:`observer_state`: d̂ N·m first),
+            or None (an episode's start).
         :param sent: the commands sent so far (none: None).
         :param gravity: ``gravity(q) -> g(q)`` N·m, called when no command acts yet.
         :param contact_previous: whether the model's contact was on over [t − dt, t) (the

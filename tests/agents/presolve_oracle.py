@@ -49,15 +49,47 @@ def update_estimate(estimator, previous: np.ndarray | None, measured: np.ndarray
     return estimate(gains.A, gains.B, previous, measured)
 
 
+def jump_gain(observer, t: float, r: np.ndarray, state: np.ndarray) -> float:
+    """The observer's gain at ``t`` (s) after the jump detector's update with the residual
+    ``r`` (N·m); ``state`` = (LP_fast (nq), LP_slow (nq), until s, started, armed), updated in
+    place."""
+    n = r.size
+    fast, slow = state[:n], state[n : 2 * n]
+    if state[2 * n + 1] == 0.0:
+        fast[:] = r
+        slow[:] = r
+    else:
+        fast[:] = fast + observer.jump_fast_gain * (r - fast)
+        slow[:] = slow + observer.jump_slow_gain * (r - slow)
+    if state[2 * n + 1] == 0.0:
+        state[2 * n + 2] = 1.0
+    state[2 * n + 1] = 1.0
+    jump = bool(np.any(np.abs(fast - slow) > observer.jump_gate * observer.limit))
+    if not t < state[2 * n]:
+        if jump and state[2 * n + 2] != 0.0:
+            state[2 * n] = t + observer.jump_hold
+            state[2 * n + 2] = 0.0
+        elif not jump:
+            state[2 * n + 2] = 1.0
+    return observer.jump_gain if t < state[2 * n] else observer.gain
+
+
 def update_disturbance(observer, residual, disturbance: np.ndarray, x_previous: np.ndarray,
-                       torque: np.ndarray, contact: float, dq: np.ndarray, dt: float) -> np.ndarray:
-    """d̂ after an interval of ``dt`` s (a new array), with ``residual(x_previous, torque,
-    contact, dq) -> r`` (N·m) the model's velocity mismatch; d̂ unchanged over an interval
-    other than the observer's period."""
+                       torque: np.ndarray, contact: float, dq: np.ndarray, dt: float,
+                       t: float = 0.0) -> np.ndarray:
+    """The observer's state (d̂ first) after an interval of ``dt`` s ending at ``t`` (a new
+    array), with ``residual(x_previous, torque, contact, dq) -> r`` (N·m) the model's velocity
+    mismatch; unchanged over an interval other than the observer's period."""
     if not -1e-9 <= dt - observer.dt <= 1e-9:
         return disturbance.copy()
     r = residual(x_previous, torque, contact, dq)
-    return observe(observer.gain, observer.limit, disturbance, r)
+    n = observer.limit.size
+    out = disturbance.copy()
+    gain = observer.gain
+    if observer.jump_on and math.isfinite(r.dot(r)):
+        gain = jump_gain(observer, t, r, out[n:])
+    out[:n] = observe(gain, observer.limit, disturbance[:n], r)
+    return out
 
 
 def _call(bound, *inputs) -> np.ndarray:
@@ -85,7 +117,7 @@ def presolve(agent, t: float, measured: np.ndarray, previous, dt, disturbance, s
     observer = agent.disturbance_observer
     if observer is not None:
         if disturbance is None or previous is None:
-            d = np.zeros(n)
+            d = np.zeros(observer.state_size)
         else:
             acting_time = t - 0.5 * dt - agent.delay_compensation + 1e-9
             acting = None
@@ -100,10 +132,14 @@ def presolve(agent, t: float, measured: np.ndarray, previous, dt, disturbance, s
                 contact = 1.0 if contact_previous else 0.0
                 residual = functools.partial(_call, agent._presolve.residual_model)
                 d = update_disturbance(observer, residual, disturbance, previous, torque, contact,
-                                       x[n : 2 * n], dt)
+                                       x[n : 2 * n], dt, t)
     plan = x.copy()
+    # the d̂ of the plan: with the jump detector the previous step's
+    d_plan = d
+    if d is not None and observer.jump_on and disturbance is not None and previous is not None:
+        d_plan = disturbance
     if d is not None and agent.torque_in_state:
-        plan[2 * n : 3 * n] += d
+        plan[2 * n : 3 * n] += d_plan[:n]
     predictor = agent._predictor
     if predictor is not None:
         torques = np.zeros((predictor.substeps, n))
@@ -119,7 +155,7 @@ def presolve(agent, t: float, measured: np.ndarray, previous, dt, disturbance, s
                 active = agent.gravity_compensation(plan[:n])
             torques[j] = active
         if d is not None:
-            torques += d
+            torques += d_plan[:n]
         contact = 1.0 if contact_now else 0.0
         out = _call(predictor.bound, plan, torques, contact)
         if np.all(np.isfinite(out)):

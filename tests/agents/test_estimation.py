@@ -149,14 +149,16 @@ def _double_integrator_residual(x_previous, torque, contact, dq):
     return INERTIA * (dq - predicted) / DT
 
 
-def _observe(cutoff_hz, disturbance, steps, noise_std=0.0, limits=(100.0, 100.0), seed=0):
+def _observe(cutoff_hz, disturbance, steps, noise_std=0.0, limits=(100.0, 100.0), seed=0,
+             **jump):
     """d̂ over ``steps`` periods of the plant driven by a sine command plus ``disturbance``
-    (N·m), the velocity measured with ``noise_std`` (rad/s) of noise."""
+    (N·m), the velocity measured with ``noise_std`` (rad/s) of noise; ``jump``: the jump
+    detector's EstimatorConfig fields."""
     rng = np.random.default_rng(seed)
-    observer = DisturbanceObserver(EstimatorConfig(disturbance_cutoff_hz=cutoff_hz),
+    observer = DisturbanceObserver(EstimatorConfig(disturbance_cutoff_hz=cutoff_hz, **jump),
                                    np.array(limits), DT)
     q, dq = np.zeros(2), np.zeros(2)
-    estimate = np.zeros(2)
+    estimate = np.zeros(observer.state_size)
     history = []
     for k in range(steps):
         torque = 3.0 * np.sin(2 * np.pi * 0.7 * k * DT) * np.ones(2)
@@ -165,8 +167,8 @@ def _observe(cutoff_hz, disturbance, steps, noise_std=0.0, limits=(100.0, 100.0)
         q = q + DT * dq
         measured = dq + noise_std * rng.standard_normal(2)
         estimate = update_disturbance(observer, _double_integrator_residual, estimate, x_previous,
-                                      torque, 0.0, measured, DT)
-        history.append(estimate.copy())
+                                      torque, 0.0, measured, DT, (k + 1) * DT)
+        history.append(estimate[:2].copy())
     return observer, np.array(history)
 
 
@@ -216,3 +218,75 @@ def test_disturbance_observer_is_clipped_and_skips_other_intervals():
     np.testing.assert_array_equal(nan, d)
     with pytest.raises(ValueError, match="disturbance_cutoff_hz"):
         DisturbanceObserver(EstimatorConfig(), np.ones(2), DT)
+
+
+def _push(start, end, size):
+    return lambda t: (start <= t < end) * np.asarray(size, dtype=float)
+
+
+def test_the_jump_detector_takes_a_push_up_and_drops_it_at_its_end():
+    """A 0.3 s step of 15 N·m on joint 0 (a push on the arm) over a slow 0.48 Hz disturbance
+    and velocity noise: the plain 2 Hz observer is still 6 N·m (40 %) off 50 ms after each edge
+    and winds up for 0.2 s after the push; with the jump detector (15 Hz for 0.1 s after each
+    edge) d̂ is within 1.6 N·m after 50 ms of either edge."""
+    slow = lambda t: np.array([3.0, 1.0]) * np.sin(3.0 * t)  # noqa: E731
+    push = _push(2.0, 2.3, [15.0, 0.0])
+    total = lambda t: slow(t) + push(t)  # noqa: E731
+    steps = int(3.0 / DT)
+    t = np.arange(1, steps + 1) * DT
+    truth = np.array([total(x - DT) for x in t])  # the residual over [t − DT, t)
+    jump = dict(disturbance_jump_gate=0.05)  # bound 20 N·m on the 100 N·m joint: gate 1 N·m
+    _, plain = _observe(2.0, total, steps, noise_std=2e-4)
+    observer, fast = _observe(2.0, total, steps, noise_std=2e-4, **jump)
+    for edge in (2.0, 2.3):
+        k = int(round((edge + 0.05) / DT)) - 1
+        assert abs(fast[k, 0] - truth[k, 0]) < 1.6, (edge, fast[k, 0], truth[k, 0])
+        assert abs(plain[k, 0] - truth[k, 0]) > 6.0
+    after = (t >= 2.35) & (t < 2.5)
+    assert np.max(np.abs(fast[after, 0] - truth[after, 0])) < 1.6
+    assert np.max(np.abs(plain[after, 0] - truth[after, 0])) > 4.0
+    # the slow disturbance alone does not trip it: the observer is the plain one
+    _, quiet = _observe(2.0, slow, steps, noise_std=2e-4, **jump)
+    _, reference = _observe(2.0, slow, steps, noise_std=2e-4)
+    np.testing.assert_array_equal(quiet, reference)
+
+
+def test_a_jump_hold_is_not_extended_and_a_freeze_holds_d():
+    # a band that stays above the gate (a 4 Hz square wave of 10 N·m) trips the detector once:
+    # after the first hold the detector waits for the band to fall under the gate
+    square = lambda t: np.array([10.0 * (np.sin(2 * np.pi * 4.0 * t) > 0), 0.0])  # noqa: E731
+    observer = DisturbanceObserver(EstimatorConfig(disturbance_cutoff_hz=2.0,
+                                                   disturbance_jump_gate=0.01),
+                                   np.array([100.0, 100.0]), DT)
+    assert observer.state_size == 3 * 2 + 3
+    state = np.zeros(observer.state_size)
+    holds = set()
+    for k in range(500):
+        t = (k + 1) * DT
+        r = square(k * DT)
+        state = update_disturbance(observer, lambda *args: r, state, np.zeros(4), np.zeros(2),
+                                   0.0, np.zeros(2), DT, t)
+        holds.add(round(state[3 * 2], 6))  # (d̂, LP fast, LP slow, until, started, armed)
+    assert len(holds) <= 1 + 8  # at most one hold per half period, none extended
+    # the freeze: no jump cutoff, d̂ held through the hold
+    frozen = DisturbanceObserver(EstimatorConfig(disturbance_cutoff_hz=2.0,
+                                                 disturbance_jump_gate=0.05,
+                                                 disturbance_jump_cutoff_hz=None),
+                                 np.array([100.0, 100.0]), DT)
+    assert frozen.jump_gain == 0.0
+    state = np.zeros(frozen.state_size)
+    state[0] = 1.0
+    state[3 * 2 + 1] = state[3 * 2 + 2] = 1.0  # started and armed
+    state = update_disturbance(frozen, lambda *args: np.array([50.0, 0.0]), state, np.zeros(4),
+                               np.zeros(2), 0.0, np.zeros(2), DT, 1.0)
+    assert state[0] == 1.0 and state[3 * 2] == pytest.approx(1.0 + frozen.jump_hold)
+
+
+def test_the_jump_settings_are_checked():
+    with pytest.raises(ValueError, match="disturbance_jump_gate"):
+        EstimatorConfig(disturbance_cutoff_hz=1.0, disturbance_jump_gate=-0.1)
+    with pytest.raises(ValueError, match="disturbance_jump_band_hz"):
+        EstimatorConfig(disturbance_cutoff_hz=1.0, disturbance_jump_gate=0.1,
+                        disturbance_jump_band_hz=(50.0, 5.0))
+    with pytest.raises(ValueError, match="disturbance_jump_hold_s"):
+        EstimatorConfig(disturbance_jump_hold_s=-1.0)

@@ -254,7 +254,7 @@ def test_the_disturbance_observer_sees_the_actuation_bias_and_shifts_the_command
         for _ in range(150):  # 0.3 s of the reach, 3.8 time constants
             action, _ = agent.predict(obs)
             obs, *_ = env.step(action)
-        estimates[bias] = agent._estimates[0].disturbance
+        estimates[bias] = agent._estimates[0].disturbance[: agent.nq]
     difference = estimates[1.5] - estimates[-1.5]
     expected = 0.0 if cls is TorqueFeedbackMPC else 3.0
     assert np.all(np.abs(difference - expected) < 0.6), difference

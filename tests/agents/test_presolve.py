@@ -155,8 +155,10 @@ def _checked(agent, calls):
         np.testing.assert_array_equal(stage.estimate, x)
         np.testing.assert_array_equal(stage.plan_state, plan)
         if d is not None:
-            np.testing.assert_array_equal(stage.disturbance, d)
-            calls["observed"] += bool(np.any(d != 0.0))
+            np.testing.assert_array_equal(stage.observer_state, d)
+            calls["observed"] += bool(np.any(d[: agent.nq] != 0.0))
+            if d.size > agent.nq:  # the jump detector's hold has started
+                calls["jumps"] += bool(d[3 * agent.nq] > 0.0)
         calls["steps"] += 1
         return status
 
@@ -171,11 +173,16 @@ def _checked(agent, calls):
     (TorqueFeedbackMPC, {"estimator": EstimatorConfig(kind="lowpass", extra_cutoff_hz=40.0,
                                                       disturbance_cutoff_hz=2.0)}, 1),
     (ForceFeedbackMPC, {"estimator": EstimatorConfig(kind="none"), "delay_compensation": 0.0}, 1),
+    # the observer's jump detector, tripped often by a low gate: faster, and held (a freeze)
+    (ForceFeedbackMPC, {"estimator": EstimatorConfig(disturbance_cutoff_hz=2.0,
+                                                     disturbance_jump_gate=0.01)}, 1),
+    (ClassicalMPC, {"estimator": EstimatorConfig(disturbance_cutoff_hz=1.0, disturbance_jump_gate=0.01,
+                                                 disturbance_jump_cutoff_hz=None)}, 1),
 ])
 def test_the_closed_loop_stage_equals_the_oracle_bit_for_bit(cls, agent_kwargs, every):
     env = gym.make(ENV_ID, state_variant=cls.formulation, preset="paper", tilt_deg=2.0)
     agent = cls(env, **agent_kwargs)
-    calls = {"steps": 0, "observed": 0}
+    calls = {"steps": 0, "observed": 0, "jumps": 0}
     _checked(agent, calls)
     obs, _ = env.reset(seed=4)
     steps = 900  # through the reach and the approach into contact (t >= 1 s)
@@ -192,3 +199,5 @@ def test_the_closed_loop_stage_equals_the_oracle_bit_for_bit(cls, agent_kwargs, 
         assert calls["observed"] > steps // 2
     elif agent.disturbance_observer is not None:
         assert calls["observed"] == 0  # the observer's model is one period: other intervals hold d̂
+    if agent.disturbance_observer is not None and agent.disturbance_observer.jump_gate == 0.01:
+        assert calls["jumps"] > steps // 4
