@@ -1,0 +1,41 @@
+"""Pushes on the arm above the F/T sensor: the grid of ``benchmarks/touch_and_pushes.py``
+(12 pushes on ``iiwa_link_7``, three directions, 20-40 N, 0.2-0.5 s, tilts ±5 and ±3°, seeds
+200-211, PID on, contact from the touch, v0 with ``contact_native_impedance=0.5``).
+
+In every case the force-feedback MPC (its observer with the jump detector, as it ships) has
+the lowest push error of the three MPCs, E_λ over the push and the second after it, and no
+higher than with its integral action off. The default suite runs case 11, the case where the
+observer without the jump detector was worse than none (2.55 against 2.38 N); the whole grid
+is slow (48 episodes, about 15 min on one core).
+"""
+
+import pathlib
+import sys
+
+import pytest
+
+BENCH = pathlib.Path(__file__).resolve().parents[2] / "benchmarks"
+sys.path.insert(0, str(BENCH))
+
+import touch_and_pushes  # noqa: E402
+
+
+def _check(k: int) -> None:
+    errors = {name: touch_and_pushes.push_error(name, k) for name in ("classical", "torque", "force")}
+    for name, row in errors.items():
+        assert row["ok"], (name, row["reason"])
+    force = errors["force"]["push0_error_n"]
+    off = touch_and_pushes.push_error("force", k, observer="off")["push0_error_n"]
+    others = {name: row["push0_error_n"] for name, row in errors.items() if name != "force"}
+    assert all(force < value for value in others.values()), (force, others)
+    assert force <= off, (force, off)
+
+
+def test_the_force_feedback_mpc_rejects_a_push_of_the_grid_best():
+    _check(11)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("k", range(len(touch_and_pushes.PUSHES)))
+def test_the_force_feedback_mpc_rejects_every_push_of_the_grid_best(k):
+    _check(k)
