@@ -110,14 +110,25 @@ class _Jumps(_Prototype):
         a, b = memory["a"], memory["b"]
         a += (1.0 - math.exp(-2.0 * math.pi * cfg["fast_hz"] * dt)) * (r - a)
         b += (1.0 - math.exp(-2.0 * math.pi * cfg["slow_hz"] * dt)) * (r - b)
-        if t >= cfg.get("armed_s", 0.0) and np.max(np.abs(a - b) / limit) > cfg["gate"]:
-            memory["until"] = t + cfg["hold_s"]
+        jump = np.max(np.abs(a - b) / limit) > cfg["gate"]
+        if t >= memory.get("until", -math.inf):
+            if jump and memory.get("armed", True) and t >= memory.get("next", -math.inf):
+                memory["until"], memory["armed"] = t + cfg["hold_s"], False
+                memory["next"] = t + cfg.get("refractory_s", 0.0)
+                memory["sum"], memory["count"] = np.zeros_like(r), 0
+            elif not jump:
+                memory["armed"] = True
         jumping = t < memory.get("until", -math.inf)
         if not jumping:
             return d + gain * (r - d)
         if cfg["mode"] == "freeze":
             return d
-        return d + (1.0 - math.exp(-2.0 * math.pi * cfg["jump_hz"] * dt)) * (r - d)
+        target = r
+        if cfg["mode"] == "mean":  # the mean residual since the jump: a step, not a ring
+            memory["sum"] += r
+            memory["count"] += 1
+            target = memory["sum"] / memory["count"]
+        return d + (1.0 - math.exp(-2.0 * math.pi * cfg["jump_hz"] * dt)) * (target - d)
 
 
 OBSERVERS: dict[str, dict[str, Any] | _Prototype] = {
@@ -127,6 +138,8 @@ OBSERVERS: dict[str, dict[str, Any] | _Prototype] = {
     "jump": {"disturbance_jump_gate": 0.13},
     "freeze": _Jumps(mode="freeze", fast_hz=50.0, slow_hz=5.0, gate=0.13, hold_s=0.6),
     "fastjump": _Jumps(mode="fast", fast_hz=50.0, slow_hz=5.0, gate=0.13, hold_s=0.1,
+                       jump_hz=15.0),
+    "meanjump": _Jumps(mode="mean", fast_hz=50.0, slow_hz=5.0, gate=0.13, hold_s=0.1,
                        jump_hz=15.0),
 }
 """Observer variants: EstimatorConfig fields replaced in the controller's default estimator

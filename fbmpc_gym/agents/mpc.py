@@ -1143,10 +1143,11 @@ class ForceFeedbackMPC(MPCAgent):
     weights_class = ForceFeedbackWeights
     touch_signal = "force"
     observation_keys = ("q", "dq", "force", "time")
-    # The observer's jump detector: a push on the arm is learned and unlearned within a few ms
-    # (docs/tuning.md, "Integral action and pushes"); the rigid-contact MPCs keep it off.
+    # disturbance_jump_gate=0.13 (the observer's jump detector) rejects pushes on the arm
+    # better on the tip that does not hop, and rings on v0's default tip: off until the
+    # faithful tip is the default env (docs/tuning.md, "Integral action and pushes").
     default_estimator = EstimatorConfig(acceleration_std=54.6, position_noise_std=3.96e-4,
-                                        disturbance_cutoff_hz=2.0, disturbance_jump_gate=0.13)
+                                        disturbance_cutoff_hz=2.0)
 
     def __init__(self, env: Any = None, *, contact_stiffness: float = 1e3,
                  contact_damping: float = 1e2, **kwargs: Any) -> None:

@@ -2,11 +2,12 @@
 (12 pushes on ``iiwa_link_7``, three directions, 20-40 N, 0.2-0.5 s, tilts ±5 and ±3°, seeds
 200-211, PID on, contact from the touch, v0 with ``contact_native_impedance=0.5``).
 
-In every case the force-feedback MPC (its observer with the jump detector, as it ships) has
-the lowest push error of the three MPCs, E_λ over the push and the second after it, and no
-higher than with its integral action off. The default suite runs case 11, the case where the
-observer without the jump detector was worse than none (2.55 against 2.38 N); the whole grid
-is slow (48 episodes, about 15 min on one core).
+In every case the force-feedback MPC with its observer's jump detector
+(``disturbance_jump_gate=0.13``; off by default until the faithful tip is the default env) has
+the lowest push error of the three MPCs (as they ship), E_λ over the push and the second after
+it, and no higher than with its integral action off. The default suite runs case 11, the case
+where the observer without the jump detector was worse than none (2.55 against 2.38 N); the
+whole grid is slow (48 episodes, about 15 min on one core).
 """
 
 import pathlib
@@ -21,7 +22,8 @@ import touch_and_pushes  # noqa: E402
 
 
 def _check(k: int) -> None:
-    errors = {name: touch_and_pushes.push_error(name, k) for name in ("classical", "torque", "force")}
+    errors = {name: touch_and_pushes.push_error(name, k) for name in ("classical", "torque")}
+    errors["force"] = touch_and_pushes.push_error("force", k, observer="jump")
     for name, row in errors.items():
         assert row["ok"], (name, row["reason"])
     force = errors["force"]["push0_error_n"]
