@@ -21,10 +21,9 @@ Every case here is off the published study's grid (tilts ±6, ±4, ±2, 0°, see
     The touch stage's raw samples (λ̂, or the torque signature before its filters) with the
     ground-truth force, for choosing the thresholds offline (``--out`` gets one .npz per run).
 
-The event metrics are computed here from the episode series with the definitions of the
-harness's event metrics (``landing overshoot``, ``lift-off samples``, ``longest lift-off``,
-``circle-start error``, ``push error``), which this script will read from
-:mod:`fbmpc_gym.evaluation.metrics` once they are there.
+The event metrics are the harness's (:func:`fbmpc_gym.evaluation.metrics.event_metrics`:
+landing overshoot, lift-off samples, longest lift-off, circle-start error, E_λ during and after
+each push), on the episode's series whatever its length.
 
 Usage (one process; the episodes run one at a time)::
 
@@ -33,8 +32,10 @@ Usage (one process; the episodes run one at a time)::
     .venv/bin/python benchmarks/touch_and_pushes.py steady --touch touch,schedule --observer on --out results/steady
 
 Each mode appends one JSON line per run to ``OUT/<mode>.jsonl`` (a rerun skips the runs
-already there) and prints a table at the end. Until the faithful tip is the default env the
-runs use v0 with ``contact_native_impedance=0.5`` (``--native-impedance``, ``--env-id``).
+already there) and prints it. By default the runs use v0 with ``contact_native_impedance=0.5``
+(the tip that does not hop), the env the tables of docs/tuning.md sections 13-14 were measured
+on before v1 existed; ``--env-id fbmpc_gym/IiwaPolishing-v1 --native-impedance none`` runs
+them on v1.
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, TorqueFeedbackM
 from fbmpc_gym.agents.touch import TouchConfig
 from fbmpc_gym.envs.disturbances import Push
 from fbmpc_gym.evaluation.episodes import run_episode
+from fbmpc_gym.evaluation.metrics import EventWindows, event_metrics
 
 CONTROLLERS = {"classical": ClassicalMPC, "torque": TorqueFeedbackMPC, "force": ForceFeedbackMPC,
                "impedance": ImpedanceController}
@@ -181,40 +183,26 @@ LIFTOFF_N = 1e-3
 
 def _events(time_s: np.ndarray, force: np.ndarray, reference: np.ndarray, task,
             pushes: tuple[Push, ...] = ()) -> dict[str, Any]:
-    """The event metrics of one episode's series (the harness's definitions)."""
-    e = force - reference
-    eps = 1e-9
-    period = float(np.median(np.diff(time_s)))
-
-    def within(a, b):
-        return (time_s >= a - eps) & (time_s < b - eps)
-
-    out: dict[str, Any] = {}
-    ramp = within(task.approach_end, task.force_ramp_end)
-    out["landing_overshoot_n"] = float(np.max(e[ramp])) if ramp.any() else None
+    """The harness's event metrics of one episode's series (landing overshoot, lift-offs,
+    circle start, per push E_λ during and after it), the first touch, and per push the push
+    error: E_λ over the push and the second after it."""
+    out = event_metrics(time_s, force, reference, EventWindows.of(task, pushes), LIFTOFF_N)
     touching = force > LIFTOFF_N
     out["first_touch_s"] = float(time_s[int(np.argmax(touching))]) if touching.any() else None
-    if touching.any():
-        after = ~touching[int(np.argmax(touching)):]
-        out["liftoff_samples"] = int(np.count_nonzero(after))
-        padded = np.diff(np.concatenate(([0], after.astype(np.int8), [0])))
-        runs = np.flatnonzero(padded == -1) - np.flatnonzero(padded == 1)
-        out["liftoff_max_ms"] = 1000.0 * period * (int(runs.max()) if runs.size else 0)
-    first = within(task.circle_start, task.circle_start + 1.0)
-    out["circle_start_error_n"] = float(np.max(np.abs(e[first]))) if first.any() else None
+    during, after = out.pop("push_force_mae_n"), out.pop("after_push_force_mae_n")
+    e = np.abs(force - reference)
     for k, push in enumerate(pushes):
         end = push.start + push.duration
-        during, after = within(push.start, end), within(end, end + 1.0)
-        out[f"push{k}_during_n"] = float(np.mean(np.abs(e[during]))) if during.any() else None
-        out[f"push{k}_after_n"] = float(np.mean(np.abs(e[after]))) if after.any() else None
-        both = within(push.start, end + 1.0)
-        out[f"push{k}_error_n"] = float(np.mean(np.abs(e[both]))) if both.any() else None
+        both = (time_s >= push.start - 1e-9) & (time_s < end + 1.0 - 1e-9)
+        out[f"push{k}_during_n"], out[f"push{k}_after_n"] = during[k], after[k]
+        out[f"push{k}_error_n"] = float(np.mean(e[both])) if both.any() else None
     return out
 
 
 ENV_ID = "fbmpc_gym/IiwaPolishing-v0"
 NATIVE_IMPEDANCE = 0.5
-"""v0 with the faithful tip, until the v1 env is the default."""
+"""The env of the measurements in docs/tuning.md sections 13-14: v0 with the tip that does not
+hop (``--env-id fbmpc_gym/IiwaPolishing-v1 --native-impedance none`` runs them on v1)."""
 
 
 def push_case(k: int) -> tuple[Push, float, int]:
@@ -334,7 +322,8 @@ def main(argv=None) -> int:
     parser.add_argument("--cases", default=None, help="push cases to run, e.g. 0,3,7")
     parser.add_argument("--duration", type=float, default=4.0)
     parser.add_argument("--env-id", default=ENV_ID)
-    parser.add_argument("--native-impedance", type=float, default=NATIVE_IMPEDANCE)
+    parser.add_argument("--native-impedance", type=lambda v: None if v == "none" else float(v),
+                        default=NATIVE_IMPEDANCE, help="the env's contact_native_impedance, or none")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     if args.controllers is None:
