@@ -14,8 +14,8 @@ dynamics by :mod:`fbmpc_gym.agents.mpc`. The equations are those of
 The arithmetic is the C extension ``fbmpc_gym.agents._presolve`` (``_presolve.c``), built when
 the package is installed with no fused multiply-add, so that it rounds as numpy does; a numpy
 oracle of the whole stage in the tests checks it bit for bit. Python keeps only the choices:
-which memory is the previous estimate, which update interval's gains apply, and the task's
-contact phase. Both per-step calls are the extension's Python functions (``step``, ``send``),
+which memory is the previous estimate, which update interval's gains apply, and the models'
+contact (the agent's touch stage, :mod:`fbmpc_gym.agents.touch`, or the task's schedule). Both per-step calls are the extension's Python functions (``step``, ``send``),
 which take arrays and numbers as they are; the set-up goes through ctypes.
 """
 
@@ -167,7 +167,8 @@ class PresolveStage:
         (nq, substeps), contact)), or None without delay compensation.
     :param substep_offsets: t_j − t of each predictor sub-step's middle, s, (substeps,).
     :param delay: the command delay δ the agent compensates, s.
-    :param task: the agent's task (its contact phase).
+    :param task: the agent's task (its contact phase, when :meth:`run` is not given the
+        contact flags).
     :param torque_limits: the agent's torque limits, N·m, (nq,): the clip of :meth:`send`.
     """
 
@@ -186,13 +187,17 @@ class PresolveStage:
         self.measured = np.zeros(nx)
         """(nx,) the measurement x̂ of the last :meth:`run`."""
         self._previous = np.zeros(nx)
-        self._disturbance_previous = np.zeros(nq)
+        size = observer.state_size if observer is not None else nq
+        self._disturbance_previous = np.zeros(size)
         self.estimate = np.zeros(nx)
         """(nx,) out: the state estimate."""
         self.plan_state = np.zeros(nx)
         """(nx,) out: the solve's initial state (estimate, + d̂ on τ̂, predicted over δ)."""
-        self.disturbance = np.zeros(nq)
-        """(nq,) out: d̂, N·m (zeros without an observer)."""
+        self.observer_state = np.zeros(size)
+        """(observer state size,) out: the observer's state, d̂ first (the agent keeps it per
+        env and passes it back as the next step's ``disturbance``)."""
+        self.disturbance = self.observer_state[:nq]
+        """(nq,) out: d̂, N·m (zeros without an observer), a view of :attr:`observer_state`."""
         self.gravity = np.zeros(nq)
         """(nq,) the torque the predictor applies before the first command, N·m."""
         self.command = np.zeros(nq)
@@ -209,7 +214,8 @@ class PresolveStage:
         s.passthrough = int(estimator.passthrough)
         s.measured, s.previous = self.measured.ctypes.data, self._previous.ctypes.data
         s.estimate, s.plan_state = self.estimate.ctypes.data, self.plan_state.ctypes.data
-        s.disturbance = self.disturbance.ctypes.data
+        s.disturbance = self.observer_state.ctypes.data
+        s.observer_size = size
         s.disturbance_previous = self._disturbance_previous.ctypes.data
         s.delay = float(delay)
         self._bound_gains: Any = None
@@ -220,6 +226,9 @@ class PresolveStage:
         s.observer_on = int(self.observer_on)
         if observer is not None:
             s.observer_period, s.observer_gain = observer.dt, observer.gain
+            s.jump_on = int(observer.jump_on)
+            s.jump_fast_gain, s.jump_slow_gain = observer.jump_fast_gain, observer.jump_slow_gain
+            s.jump_gate, s.jump_hold, s.jump_gain = observer.jump_gate, observer.jump_hold, observer.jump_gain
             self._limit = np.ascontiguousarray(observer.limit, dtype=np.float64)
             s.observer_limit = self._limit.ctypes.data
             s.residual = residual.address
@@ -247,32 +256,44 @@ class PresolveStage:
 
     def run(self, t: float, measured: np.ndarray, previous: np.ndarray | None,
             dt: float | None, disturbance: np.ndarray | None, sent: SentCommands | None,
-            gravity: Any) -> int:
+            gravity: Any, contact_previous: bool | None = None,
+            contact_now: bool | None = None) -> int:
         """One step from the measurement ``measured`` (nx,) taken at ``t`` (s).
 
         :param previous: the previous estimate, or None (an episode's start).
         :param dt: s since ``previous`` (None with it).
-        :param disturbance: the previous d̂ (N·m), or None (an episode's start).
+        :param disturbance: the previous observer state (:attr:`observer_state`: d̂ N·m first),
+            or None (an episode's start).
         :param sent: the commands sent so far (none: None).
         :param gravity: ``gravity(q) -> g(q)`` N·m, called when no command acts yet.
+        :param contact_previous: whether the model's contact was on over [t − dt, t) (the
+            observer's residual), None: the task's contact phase at t − dt.
+        :param contact_now: whether it is on at ``t`` (the predictor), None: the task's contact
+            phase at t.
         :return: 0 (outputs in :attr:`estimate`, :attr:`disturbance`, :attr:`plan_state`), or
             :attr:`not_finite` (the measurement has a NaN or inf; nothing computed).
         """
         s = self.state
-        contact_previous = 0.0
+        contact = 0.0
         if previous is not None:
             gains = self.estimator.gains(dt)
             if gains is not self._bound_gains:
                 s.gain_a, s.gain_b = gains.A.ctypes.data, gains.B.ctypes.data
                 self._bound_gains = gains
             if self.observer_on and disturbance is not None:
-                contact_previous = 1.0 if self.task.in_contact_phase(t - dt) else 0.0
+                if contact_previous is None:
+                    contact_previous = self.task.in_contact_phase(t - dt)
+                contact = 1.0 if contact_previous else 0.0
         if sent is not self._bound_sent:
             self._bind_sent(sent)
-        contact_now = 1.0 if self.predictor_on and self.task.in_contact_phase(t) else 0.0
+        now = 0.0
+        if self.predictor_on:
+            if contact_now is None:
+                contact_now = self.task.in_contact_phase(t)
+            now = 1.0 if contact_now else 0.0
         # one call: the inputs into the state, the estimate, d̂, the plan state, the prediction
         status = self._step(self._address, t, measured, previous, dt, disturbance,
-                            contact_previous, contact_now)
+                            contact, now)
         if status == self.needs_gravity:
             self.gravity[:] = gravity(self.estimate[: self.estimator.nq])
             s.gravity = self._gravity_address
