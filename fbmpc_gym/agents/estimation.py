@@ -121,7 +121,8 @@ class EstimatorConfig:
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
                                       or not 0.0 < value < math.inf):
-                raise ValueError(f"{name} must be None or finite and > 0, got {value!r}")
+                unit = " Hz" if name.endswith("_hz") else ""
+                raise ValueError(f"{name} must be None or finite and > 0{unit}, got {value!r}")
         band = self.disturbance_jump_band_hz
         if (not isinstance(band, tuple) or len(band) != 2
                 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in band)
