@@ -13,16 +13,18 @@ import pytest
 
 import fbmpc_gym
 from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, MPCAgent, TorqueFeedbackMPC
+from fbmpc_gym.agents.touch import TouchConfig
 from fbmpc_gym.envs.task import Phase
 
 _AGENTS: dict[type, tuple] = {}
 
 
 def _agent(cls: type[MPCAgent] = ForceFeedbackMPC):
-    """(env, agent) of ``cls`` on the paper preset (δo = 5 ms), with every cache cleared."""
+    """(env, agent) of ``cls`` on the paper preset (δo = 5 ms), with every cache cleared. The
+    contact phase is the schedule's: the touch stage's parameters are tested in test_touch."""
     if cls not in _AGENTS:
         env = gym.make(fbmpc_gym.ENV_ID, state_variant=cls.formulation, tilt_deg=0.0)
-        _AGENTS[cls] = (env, cls(env))
+        _AGENTS[cls] = (env, cls(env, touch=TouchConfig(source="schedule")))
     env, agent = _AGENTS[cls]
     agent.reset()
     agent._parameter_blocks.clear()
