@@ -45,13 +45,16 @@ ray-two-nodes: $(VENV)/.installed-distributed
 demo: $(VENV)/.installed
 	$(PY) examples/demo.py $(DEMO_ARGS)
 
+# One pytest worker per core of a 2-core CI machine (pytest-xdist; worksteal balances the long
+# tests). TEST_WORKERS=0 runs the suite in this process.
+TEST_WORKERS ?= 2
 test: $(VENV)/.installed-test
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist worksteal
 
 # The default suite and the slow tier (@pytest.mark.slow: full grids, every Ray and Ctrl-C
 # variant, many-episode comparisons).
 test-all: $(VENV)/.installed-test
-	$(PY) -m pytest -q -m "slow or not slow"
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist worksteal -m "slow or not slow"
 
 # The documentation site (Sphinx, furo, MyST Markdown) into docs/_build/html, warnings as
 # errors. The API reference imports every module, so it needs the test install (SB3, Ray).
