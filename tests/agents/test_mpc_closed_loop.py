@@ -1,16 +1,18 @@
-"""Closed loop: one full 10 s episode per MPC on the untilted table (default suite).
+"""Closed loop: one full 10 s episode per MPC on the untilted table of the default env, v1
+(default suite).
 
 Untilted table, no actuation bias, torque PID on, the paper's default noise and delays. Each
-controller must keep contact through the circle phase and never fail a solve; the
-force-feedback MPC must also track the force and the circle (issue targets, metrics over
-t >= 3 s from the simulator's ground truth).
+controller must keep contact through the circle phase and never fail a solve, land within the
+event bounds, and the force-feedback MPC must also track the force and the circle and start it
+within its bounds (metrics over t >= 3 s and the event windows, from the simulator's ground
+truth).
 """
 
 import gymnasium as gym
 import numpy as np
 import pytest
 
-import fbmpc_gym  # noqa: F401
+import fbmpc_gym
 from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, TorqueFeedbackMPC
 from fbmpc_gym.evaluation import run_episode
 
@@ -21,7 +23,7 @@ NO_BIAS = {"tilt_deg": 0.0, "bias_a": 1.0, "bias_b": 0.0}
                 ids=["classical", "torque", "force"])
 def episode(request):
     cls = request.param
-    env = gym.make("fbmpc_gym/IiwaPolishing-v0", state_variant=cls.formulation, torque_pid=True)
+    env = gym.make(fbmpc_gym.ENV_ID, state_variant=cls.formulation, torque_pid=True)
     agent = cls(env)
     result = run_episode(env, agent, seed=0, options=NO_BIAS)
     env.close()
@@ -76,7 +78,7 @@ def _pushed_force_error(cls) -> float:
     """E_λ (N) over [PUSH_START, WINDOW_END) of a +2° episode with a push on the arm."""
     import mujoco
 
-    env = gym.make("fbmpc_gym/IiwaPolishing-v0", state_variant=cls.formulation, torque_pid=True)
+    env = gym.make(fbmpc_gym.ENV_ID, state_variant=cls.formulation, torque_pid=True)
     base = env.unwrapped
     body = mujoco.mj_name2id(base.model, mujoco.mjtObj.mjOBJ_BODY, PUSH_BODY)
     assert body >= 0
@@ -100,3 +102,16 @@ def test_force_feedback_rejects_a_push_on_the_arm_best():
               for cls in (ClassicalMPC, TorqueFeedbackMPC, ForceFeedbackMPC)}
     assert errors["force"] < errors["classical"], errors
     assert errors["force"] < errors["torque"], errors
+
+
+def test_landing_and_circle_start_are_within_the_event_bounds(episode):
+    """Every MPC lands with at most 5 N over the ramp reference and never leaves the table
+    after its first touch; the force-feedback MPC starts the circle within 8 N of the reference
+    and stays within 5 N of it from 0.3 s into the circle on."""
+    cls, _, result = episode
+    m = result.metrics
+    assert m.landing_overshoot_n <= 5.0
+    assert m.liftoff_samples == 0 and m.liftoff_max_ms == 0.0
+    if cls is ForceFeedbackMPC:
+        assert m.circle_start_error_n <= 8.0
+        assert m.circle_settle_s <= 0.3
