@@ -4,6 +4,9 @@ The updates are the oracle's (``presolve_oracle``), which test_presolve.py holds
 to the agents' C pre-solve stage; the gains and bounds are the estimator's and observer's own.
 """
 
+import math
+import re
+
 import numpy as np
 import pytest
 
@@ -368,3 +371,30 @@ def test_the_jump_settings_are_checked():
                         disturbance_jump_band_hz=(50.0, 5.0))
     with pytest.raises(ValueError, match="disturbance_jump_hold_s"):
         EstimatorConfig(disturbance_jump_hold_s=-1.0)
+
+
+def test_the_jump_settings_are_refused_by_name_with_their_range():
+    band_message = (r"^disturbance_jump_band_hz must be \(f_low, f_high\) Hz with 0 < f_low < f_high, "
+                    r"got {}$")
+    for band in [(-1.0, 5.0), (0.0, 5.0), (5.0, 5.0), (50.0, 5.0), (5.0, math.inf), (5.0,),
+                 [5.0, 50.0], (True, 5.0), (1.0, "a")]:
+        with pytest.raises(ValueError, match=band_message.format(re.escape(repr(band)))):
+            EstimatorConfig(disturbance_cutoff_hz=1.0, disturbance_jump_band_hz=band)
+    EstimatorConfig(disturbance_cutoff_hz=1.0, disturbance_jump_band_hz=(0.5, 5.0))
+    for bad in (0.0, -0.1, math.inf, True, "0.1"):
+        with pytest.raises(ValueError, match=rf"^disturbance_jump_gate must be None or finite and > 0, got {re.escape(repr(bad))}$"):
+            EstimatorConfig(disturbance_cutoff_hz=1.0, disturbance_jump_gate=bad)
+    with pytest.raises(ValueError, match=r"^disturbance_jump_cutoff_hz must be None or finite and > 0 Hz, got 0.0$"):
+        EstimatorConfig(disturbance_cutoff_hz=1.0, disturbance_jump_cutoff_hz=0.0)
+
+
+def test_the_observer_state_is_d_alone_without_the_jump_detector():
+    plain = DisturbanceObserver(EstimatorConfig(disturbance_cutoff_hz=2.0), [100.0, 200.0], DT)
+    assert not plain.jump_on and plain.state_size == 2
+    jump = DisturbanceObserver(EstimatorConfig(disturbance_cutoff_hz=2.0, disturbance_jump_gate=0.1,
+                                               disturbance_jump_band_hz=(4.0, 40.0)),
+                               [100.0, 200.0], DT)
+    assert jump.jump_on and jump.state_size == 3 * 2 + 3 and jump.jump_gate == 0.1
+    assert jump.jump_slow_gain == 1.0 - np.exp(-2.0 * np.pi * 4.0 * DT)
+    assert jump.jump_fast_gain == 1.0 - np.exp(-2.0 * np.pi * 40.0 * DT)
+    assert jump.jump_gain == 1.0 - np.exp(-2.0 * np.pi * 15.0 * DT) and jump.jump_hold == 0.1

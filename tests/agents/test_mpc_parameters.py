@@ -13,10 +13,11 @@ import pytest
 
 import fbmpc_gym
 from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, MPCAgent, TorqueFeedbackMPC
-from fbmpc_gym.agents.touch import TouchConfig
+from fbmpc_gym.agents.touch import TouchConfig, TouchState
 from fbmpc_gym.envs.task import Phase
 
 _AGENTS: dict[type, tuple] = {}
+_TOUCH_AGENTS: dict[type, tuple] = {}
 
 
 def _agent(cls: type[MPCAgent] = ForceFeedbackMPC):
@@ -365,3 +366,29 @@ def test_torque_feedback_fallback_interpolates_the_shifted_plan():
     command = agent._fallback(obs, 0, (xs, np.zeros((n, nq))))
     eps = agent.interpolation
     np.testing.assert_allclose(command, np.full(nq, 1.0 + eps))  # shifted: τ₀ = 1, τ₁ = 2
+
+
+def test_solve_parameters_take_each_envs_contact_phase_from_its_own_touch():
+    """With the touch stage on (the default), a solve's contact phase is the one of its env's
+    latest touch memory: before the touch the approach's (:meth:`touch_parameters` with no
+    touch), after it the touch's, and another env's touch does not change it."""
+    if ForceFeedbackMPC not in _TOUCH_AGENTS:
+        env = gym.make(fbmpc_gym.ENV_ID, state_variant="force", tilt_deg=0.0)
+        _TOUCH_AGENTS[ForceFeedbackMPC] = (env, ForceFeedbackMPC(env))
+    _, agent = _TOUCH_AGENTS[ForceFeedbackMPC]
+    agent.reset()
+    assert not agent.touch.scheduled
+    t = 0.7
+    plain = agent.node_parameters(t)
+    before = agent.touch_parameters(plain, t, None)
+    after = agent.touch_parameters(plain, t, 0.65)
+    assert not np.array_equal(before, after)
+    np.testing.assert_array_equal(agent.solve_parameters(t, 0), before)  # no memory yet
+    untouched, touched = TouchState(), TouchState()
+    touched.touch_time = 0.65
+    agent._touches[1] = (untouched, touched)  # (before the latest update, after it)
+    np.testing.assert_array_equal(agent.solve_parameters(t, 1), after)
+    np.testing.assert_array_equal(agent.solve_parameters(t, 0), before)
+    agent._touches[0] = (touched, untouched)  # the latest update is what counts
+    np.testing.assert_array_equal(agent.solve_parameters(t, 0), before)
+    agent.reset()
