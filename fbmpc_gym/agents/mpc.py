@@ -1143,8 +1143,8 @@ class ForceFeedbackMPC(MPCAgent):
     touch_signal = "force"
     observation_keys = ("q", "dq", "force", "time")
     # disturbance_jump_gate=0.13 (the observer's jump detector) rejects pushes on the arm
-    # better on the tip that does not hop, and rings on v0's default tip: off until the
-    # faithful tip is the default env (docs/tuning.md, "Integral action and pushes").
+    # better on v1's tip and rings on v0's hopping one; whether it ships on is left to the
+    # equal tuning on v1, which searches it (docs/tuning.md, "Integral action and pushes").
     default_estimator = EstimatorConfig(acceleration_std=54.6, position_noise_std=3.96e-4,
                                         disturbance_cutoff_hz=2.0)
 
