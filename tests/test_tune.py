@@ -1,8 +1,11 @@
-"""benchmarks/tune.py: its runs stay off the published study's grid, every run's options are
-ones the env accepts, a trial's parameters rebuild the agent settings, bad arguments are named."""
+"""benchmarks/tune.py: its runs stay off every published grid, every run is one the env accepts,
+trial 0 is each controller's shipped settings inside the search space, a trial's failure is
+recorded, a study resumes after a kill, bad arguments are named."""
 
 from __future__ import annotations
 
+import json
+import math
 import pathlib
 import sys
 
@@ -11,79 +14,276 @@ import numpy as np
 import pytest
 
 import fbmpc_gym  # noqa: F401  (registers the env ids)
+from fbmpc_gym import ENV_ID
+from fbmpc_gym.evaluation.experiments import EXPERIMENTS
+from fbmpc_gym.evaluation.objective import TUNING_FAILED_RUN_COST
 from fbmpc_gym.evaluation.studies import StudyConfig
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+import touch_and_pushes  # noqa: E402
 import tune  # noqa: E402
 
+optuna = pytest.importorskip("optuna")
 
-def test_tuning_and_validation_runs_share_no_tilt_or_seed_with_the_study():
+
+def _published_grids():
+    """(tilts, seeds) of every published table: the study's default grid and every
+    experiment's full and quick grid."""
     study = StudyConfig(out_dir="unused")
-    runs = tune.TUNING_RUNS + tune.VALIDATION_RUNS
-    assert not {tilt for tilt, *_ in runs} & set(study.tilts)
-    assert not {seed for _, seed, *_ in runs} & set(study.seeds)
-    assert len({seed for _, seed, *_ in runs}) == len(runs)
+    tilts, seeds = set(study.tilts), set(study.seeds)
+    for experiment in EXPERIMENTS.values():
+        for grid in (experiment.grid, experiment.quick):
+            if grid is not None:
+                tilts |= set(grid.tilts)
+                seeds |= set(grid.seeds)
+    return tilts, seeds
 
 
-def test_every_runs_gain_is_accepted_by_the_env_and_reaches_the_plant():
-    env = gym.make("fbmpc_gym/IiwaPolishing-v0", state_variant="force", torque_pid=False)
-    strong = [run for run in tune.TUNING_RUNS + tune.VALIDATION_RUNS
-              if isinstance(run[3], tuple)]
-    assert {int(np.argmax(run[3])) for run in strong} == {1, 3}  # the shoulder A2, the elbow A4
-    for tilt, seed, _, gain in tune.TUNING_RUNS + tune.VALIDATION_RUNS:
-        options = {"tilt_deg": tilt} if gain is None else {"tilt_deg": tilt, "bias_a": gain}
-        env.reset(seed=seed, options=options)
-        a = env.unwrapped.bias_a
+def _published_pushes():
+    """(body, start, duration, force) of every published push: the experiments' and the push
+    grid of benchmarks/touch_and_pushes.py."""
+    pushes = set()
+    for experiment in EXPERIMENTS.values():
+        for push in experiment.plant.get("disturbances", ()):
+            pushes.add((push["body"], push["start"], push["duration"], tuple(push["force"])))
+    for k in range(len(touch_and_pushes.PUSHES)):
+        push, _, _ = touch_and_pushes.push_case(k)
+        pushes.add((push.body, push.start, push.duration, push.force))
+    return pushes
+
+
+def _key(push):
+    return push.body, push.start, push.duration, push.force
+
+
+def test_tuning_runs_share_no_tilt_seed_or_push_with_anything_published():
+    tilts, seeds = _published_grids()
+    assert {0.0, 4.0, -4.0, 6.0, -6.0} <= tilts and set(range(10)) <= seeds  # the grids are read
+    runs = tune.TUNING_RUNS
+    assert not {r.tilt_deg for r in runs} & tilts
+    assert not {r.seed for r in runs} & seeds
+    # nor with the benchmarks' cases, the held-out validation and each other
+    others = {s for _, s, _ in touch_and_pushes.EVENT_CASES + touch_and_pushes.STEADY_CASES}
+    others |= {seed for *_, seed in touch_and_pushes.PUSHES}
+    others |= {r.seed for r in tune.VALIDATION_RUNS}
+    assert not {r.seed for r in runs} & others
+    assert len({r.seed for r in runs}) == len(runs)
+    published = _published_pushes()
+    assert len(published) == 3 + len(touch_and_pushes.PUSHES)
+    pushes = [_key(r.push) for r in runs + tune.VALIDATION_RUNS if r.push is not None]
+    assert pushes and not set(pushes) & published and len(set(pushes)) == len(pushes)
+    # validation: off the published grids too
+    assert not {r.tilt_deg for r in tune.VALIDATION_RUNS} & tilts
+    assert not {r.seed for r in tune.VALIDATION_RUNS} & seeds
+
+
+def test_the_runs_cover_every_exercise_with_and_without_the_pid():
+    runs = tune.TUNING_RUNS
+    assert {(r.exercise, r.pid) for r in runs} == {(e, p) for e in tune.EXERCISES for p in (True, False)}
+    assert sum(not r.pid for r in runs) >= 3  # the worst of several actuation draws
+    assert any(r.push is not None for r in runs)
+    assert not runs[0].pid and isinstance(runs[0].gain, tuple)  # the pruner sees a hard run first
+
+
+def test_every_runs_env_takes_its_task_push_and_gain():
+    for run in tune.TUNING_RUNS + tune.VALIDATION_RUNS:
+        env = gym.make(ENV_ID, state_variant="classical", torque_pid=run.pid, **run.env_kwargs())
+        env.reset(seed=run.seed, options=run.options)
+        base = env.unwrapped
+        task = EXPERIMENTS[run.exercise].task
+        for name, value in task.items():
+            assert getattr(base.task, name) == value
+        a = base.bias_a
         assert np.all((a >= 0.8) & (a <= 1.2))
-        if gain is not None:
-            np.testing.assert_array_equal(a, np.broadcast_to(gain, a.shape))
-    env.close()
+        if run.gain is not None:
+            np.testing.assert_array_equal(a, np.broadcast_to(run.gain, a.shape))
+        assert tuple(base.disturbances) == (() if run.push is None else (run.push,))
+        if run.push is not None:  # on the arm above the F/T sensor, inside the episode
+            assert run.push.body in ("iiwa_link_4", "iiwa_link_7")
+            assert run.push.start + run.push.duration + 1.0 <= run.duration
+        env.close()
 
 
-@pytest.mark.parametrize("formulation", ["classical", "torque", "force"])
-def test_trial_zero_rebuilds_the_shipped_weights_and_estimator(formulation):
-    weights, estimator = tune._agent_settings(formulation, tune.default_parameters(formulation))
-    cls = tune.AGENTS[formulation]
-    assert weights == cls.weights_class()
-    assert estimator == cls.default_estimator
+class _RecordingTrial(tune.FixedTrial):
+    """Replays parameters and records each float's range."""
+
+    def __init__(self, params):
+        super().__init__(params)
+        self.ranges = {}
+
+    def suggest_float(self, name, low, high, log=False):
+        self.ranges[name] = (low, high)
+        return super().suggest_float(name, low, high, log)
 
 
-def test_duration_out_of_range_is_named(capsys):
-    pytest.importorskip("optuna")
-    with pytest.raises(SystemExit):
-        tune.main(["--duration", "2"])
-    assert "--duration must lie in [3.5, 10] s, got 2.0" in capsys.readouterr().err
+@pytest.mark.parametrize("controller", list(tune.CONTROLLERS))
+def test_trial_zero_is_the_shipped_settings_inside_the_search_space(controller):
+    params = tune.default_parameters(controller)
+    trial = _RecordingTrial(params)
+    settings = tune.suggest(trial, controller)
+    assert settings == tune.Settings.shipped(controller)
+    assert set(trial.ranges) == {k for k, v in params.items() if not isinstance(v, (bool, str))}
+    for name, (low, high) in trial.ranges.items():
+        assert low <= params[name] <= high, name
 
 
-@pytest.mark.parametrize("scan, word", [
-    ("translation_circle_rampp=0,0.1", "unknown field 'translation_circle_rampp'"),
-    ("disturbance_cutoff_hz=one,2", "values must be numbers or none"),
-    ("disturbance_cutoff_hz=", "needs FIELD=V1,V2"),
+def test_every_controller_searches_the_shared_stages():
+    # the touch stage for all four; the observer and its jump detector for the MPCs
+    full = {"touch_source": "touch", "touch_threshold_n": 2.0, "observe_disturbance": True,
+            "jump_detector": True, "disturbance_cutoff_hz": 1.5, "disturbance_jump_gate": 0.2,
+            "filter_extra": True, "extra_cutoff_hz": 80.0}
+    for controller in tune.CONTROLLERS:
+        params = {**tune.default_parameters(controller), **full}
+        settings = tune.settings_of(controller, params)
+        kind = "force" if tune.touch_signal(controller) == "force" else "signature"
+        assert getattr(settings.touch, f"{kind}_threshold_n") == 2.0
+        assert getattr(settings.touch, f"{kind}_release_n") < 2.0
+        if controller in tune.MPCS:
+            assert settings.estimator.disturbance_cutoff_hz == 1.5
+            assert settings.estimator.disturbance_jump_gate == 0.2
+        scheduled = tune.settings_of(controller, {**params, "touch_source": "schedule"})
+        assert scheduled.touch.source == "schedule"
+
+
+def _short_runs():
+    return (tune.TuningRun("slow-circle", 5.0, 400, False, duration=3.1),
+            tune.TuningRun("force-tracking", 1.0, 403, True, duration=3.1))
+
+
+def test_a_short_study_records_each_trial_and_resumes_after_a_kill(tmp_path):
+    result = tune.tune("impedance", 2, 0, tmp_path, runs=_short_runs()[1:], log=lambda _: None)
+    assert result["finished"] == 2 and result["default_objective"] is not None
+    directory = tmp_path / "impedance"
+    lines = [json.loads(line) for line in (directory / "trials.jsonl").read_text().splitlines()]
+    assert [r["trial"] for r in lines] == [0, 1]
+    assert lines[0]["params"] == tune.default_parameters("impedance")
+    assert all(math.isfinite(r["objective"]) and len(r["runs"]) == 1 for r in lines)
+    assert lines[0]["runs"][0]["exercise"] == "force-tracking"
+    assert len((directory / "trials.csv").read_text().splitlines()) == 3
+    # a kill in the middle of a trial leaves it running in the storage
+    study = tune.load_study(tmp_path, "impedance")
+    killed = study.ask()
+    tune.suggest(killed, "impedance")
+    params = dict(killed.params)
+    del study
+    result = tune.tune("impedance", 3, 0, tmp_path, runs=_short_runs()[1:], log=lambda _: None)
+    assert result["finished"] == 3
+    study = tune.load_study(tmp_path, "impedance")
+    assert study.trials[killed.number].state.name == "FAIL"
+    rerun = [t for t in study.trials if t.number > killed.number]
+    assert len(rerun) == 1 and rerun[0].params == params and rerun[0].state.name == "COMPLETE"
+    assert rerun[0].user_attrs[tune.RERUN_OF] == killed.number
+    # nothing left to do: the same command again runs no trial
+    assert tune.tune("impedance", 3, 0, tmp_path, runs=_short_runs()[1:],
+                     log=lambda _: None)["finished"] == 3
+    assert len(tune.load_study(tmp_path, "impedance").trials) == len(study.trials)
+
+
+def test_a_killed_trial_zero_is_run_again_as_the_shipped_settings(tmp_path):
+    directory = tmp_path / "impedance"
+    directory.mkdir()
+    study = optuna.create_study(study_name="fbmpc-impedance", storage=tune.storage_url(directory))
+    study.enqueue_trial(tune.default_parameters("impedance"), user_attrs={tune.SHIPPED: True})
+    tune.suggest(study.ask(), "impedance")  # trial 0 starts, and the process is killed
+    result = tune.tune("impedance", 1, 0, tmp_path, runs=_short_runs()[:1], log=lambda _: None)
+    assert result["finished"] == 1 and result["shipped_trial"] == 1
+    assert result["default_objective"] == result["best_objective"]
+    assert result["best_params"] == tune.default_parameters("impedance")
+
+
+def test_a_failing_run_is_recorded_not_raised(tmp_path, monkeypatch):
+    def explode(self, env):
+        raise FloatingPointError("overflow in the plan")
+
+    monkeypatch.setattr(tune.Settings, "build", explode)
+    result = tune.tune("impedance", 1, 0, tmp_path, runs=_short_runs()[:1], log=lambda _: None)
+    assert result["complete"] == 1
+    line = json.loads((tmp_path / "impedance" / "trials.jsonl").read_text())
+    run = line["runs"][0]
+    assert run["status"] == "failed" and run["share"] == TUNING_FAILED_RUN_COST
+    assert run["reason"] == "FloatingPointError: overflow in the plan"
+    assert line["failed"] == 1 and line["objective"] > TUNING_FAILED_RUN_COST
+
+
+def test_a_trial_that_raises_is_recorded_and_counted(tmp_path, monkeypatch):
+    def broken(trial, controller):
+        raise ValueError("touch_threshold_n out of range")
+
+    monkeypatch.setattr(tune, "suggest", broken)
+    result = tune.tune("impedance", 2, 0, tmp_path, runs=_short_runs()[:1], log=lambda _: None)
+    assert result["finished"] == 2 and result["complete"] == 0
+    lines = [json.loads(x) for x in (tmp_path / "impedance" / "trials.jsonl").read_text().splitlines()]
+    assert [r["state"] for r in lines] == ["fail", "fail"]
+    assert "touch_threshold_n out of range" in lines[0]["fail_reason"]
+
+
+def test_a_second_process_on_the_same_study_is_refused(tmp_path):
+    directory = tmp_path / "force"
+    directory.mkdir()
+    with tune._locked(directory):
+        with pytest.raises(RuntimeError, match="another process is tuning in"):
+            tune.tune("force", 1, 0, tmp_path, runs=_short_runs(), log=lambda _: None)
+
+
+@pytest.mark.parametrize("controller", [
+    pytest.param("classical", marks=pytest.mark.slow), pytest.param("torque", marks=pytest.mark.slow),
+    "force"])
+def test_one_mpc_trial_on_a_short_run(tmp_path, controller):
+    result = tune.tune(controller, 1, 0, tmp_path, runs=_short_runs()[1:], log=lambda _: None)
+    assert result["complete"] == 1 and result["best_trial"] == 0
+    line = json.loads((tmp_path / controller / "trials.jsonl").read_text())
+    assert line["runs"][0]["status"] == "ok" and line["runs"][0]["converged_pct"] > 50
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"exercise": "circle"}, "exercise must be one of"),
+    ({"duration": 2.0}, r"duration must lie in \(3, 10\] s, got 2.0"),
+    ({"duration": 12.0}, r"duration must lie in \(3, 10\] s, got 12.0"),
+    ({"push": (1.0, 2.0)}, "push must be a Push or None"),
 ])
-def test_scan_arguments_are_named(capsys, scan, word):
+def test_a_bad_run_is_named(kwargs, message):
+    fields = {"exercise": "slow-circle", "tilt_deg": 1.0, "seed": 400, "pid": True, **kwargs}
+    with pytest.raises((ValueError, TypeError), match=message):
+        tune.TuningRun(**fields)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--trials", "0"], "--trials must be >= 1, got 0"),
+    (["--seed", "-1"], "--seed must be >= 0, got -1"),
+    (["--controllers", "lqr"], "--controllers: unknown ['lqr']"),
+    (["--scan", "translation_circle_rampp=0,0.1", "--controllers", "force"],
+     "unknown field 'translation_circle_rampp'"),
+    (["--scan", "disturbance_cutoff_hz=one,2", "--controllers", "force"],
+     "values must be numbers or none"),
+    (["--scan", "disturbance_cutoff_hz=", "--controllers", "force"], "needs FIELD=V1,V2"),
+    (["--validate", "/nonexistent/tune", "--controllers", "force"], "no study of 'force'"),
+])
+def test_bad_arguments_are_named(capsys, argv, message):
     with pytest.raises(SystemExit):
-        tune.main(["--scan", scan, "--controllers", "force"])
-    assert word in capsys.readouterr().err
+        tune.main(argv)
+    assert message in capsys.readouterr().err
 
 
-def test_scan_sets_a_weight_or_an_estimator_field(monkeypatch, tmp_path):
+def test_scan_sets_a_weight_an_estimator_or_a_touch_field(monkeypatch, tmp_path):
     # the scan scores each value on the validation runs: here a stand-in scorer records what
     # it was given, so the test checks the plumbing, not 10 full episodes
     seen = []
 
-    def fake_score(cls, envs, weights, estimator):
-        seen.append((weights.translation_circle_ramp, estimator.disturbance_cutoff_hz))
-        row = {"status": "ok", "pid": True, "force_mae_n": 1.0, "position_mae_mm": 2.0,
-               "chatter_nm": 0.5, "velocity_ratio_max": 0.9}
-        return 3.5, [3.5], 0, [row, {**row, "pid": False}]
+    def fake_score(self, settings, report=None, records=None):
+        seen.append((settings.weights.translation_circle_ramp,
+                     settings.estimator.disturbance_cutoff_hz, settings.touch.force_threshold_n))
+        return 3.5, [{"status": "ok", "share": 3.5, "force_mae_n": 1.0}]
 
-    monkeypatch.setattr(tune, "score_validation", fake_score)
+    monkeypatch.setattr(tune.Runner, "score", fake_score)
     tune.main(["--scan", "disturbance_cutoff_hz=none,2", "--controllers", "force",
                "--out", str(tmp_path)])
     tune.main(["--scan", "translation_circle_ramp=0.25", "--controllers", "force",
                "--out", str(tmp_path)])
-    shipped_ramp = tune.AGENTS["force"].weights_class().translation_circle_ramp
-    shipped_cutoff = tune.AGENTS["force"].default_estimator.disturbance_cutoff_hz
-    assert seen == [(shipped_ramp, None), (shipped_ramp, 2.0), (0.25, shipped_cutoff)]
+    tune.main(["--scan", "force_threshold_n=2", "--controllers", "force", "--out", str(tmp_path)])
+    shipped = tune.Settings.shipped("force")
+    ramp, cutoff = shipped.weights.translation_circle_ramp, shipped.estimator.disturbance_cutoff_hz
+    threshold = shipped.touch.force_threshold_n
+    assert seen == [(ramp, None, threshold), (ramp, 2.0, threshold), (0.25, cutoff, threshold),
+                    (ramp, cutoff, 2.0)]
     rows = (tmp_path / "scan_disturbance_cutoff_hz.csv").read_text().splitlines()
     assert rows[0].startswith("controller,disturbance_cutoff_hz,objective") and len(rows) == 3
