@@ -98,6 +98,7 @@ from fbmpc_gym.agents.estimation import EstimatorConfig
 from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, TorqueFeedbackMPC
 from fbmpc_gym.agents.touch import TouchConfig
 from fbmpc_gym.envs.disturbances import Push
+from fbmpc_gym.envs.polishing_env import MAX_TILT_DEG
 from fbmpc_gym.evaluation.episodes import run_episode
 from fbmpc_gym.evaluation.experiments import EXPERIMENTS
 from fbmpc_gym.evaluation.metrics import MetricsConfig
@@ -105,6 +106,7 @@ from fbmpc_gym.evaluation.objective import (
     TUNING_FAILED_RUN_COST, TUNING_WEIGHTS, TUNING_WORST_WEIGHT, objective_value, score_run,
 )
 from fbmpc_gym.evaluation.registry import resolve_controller
+from fbmpc_gym.validation import check_tilt
 
 CONTROLLERS: dict[str, type] = {
     "classical": ClassicalMPC,
@@ -148,6 +150,9 @@ class TuningRun:
     def __post_init__(self) -> None:
         if self.exercise not in EXERCISES:
             raise ValueError(f"exercise must be one of {EXERCISES}, got {self.exercise!r}")
+        object.__setattr__(self, "tilt_deg", check_tilt("tilt_deg", self.tilt_deg, MAX_TILT_DEG))
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
         t_start = MetricsConfig().t_start
         if not (isinstance(self.duration, (int, float)) and t_start < self.duration <= 10.0):
             raise ValueError(f"duration must lie in ({t_start:g}, 10] s, got {self.duration!r}")

@@ -240,6 +240,8 @@ def test_one_mpc_trial_on_a_short_run(tmp_path, controller):
     ({"duration": 2.0}, r"duration must lie in \(3, 10\] s, got 2.0"),
     ({"duration": 12.0}, r"duration must lie in \(3, 10\] s, got 12.0"),
     ({"push": (1.0, 2.0)}, "push must be a Push or None"),
+    ({"tilt_deg": 20.0}, r"tilt_deg must .*\[-15, 15\] deg"),
+    ({"seed": -1}, "seed must be an int >= 0, got -1"),
 ])
 def test_a_bad_run_is_named(kwargs, message):
     fields = {"exercise": "slow-circle", "tilt_deg": 1.0, "seed": 400, "pid": True, **kwargs}
