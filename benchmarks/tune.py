@@ -55,7 +55,8 @@ loop rings).
 RDB storage); each finished trial is appended to ``OUT/<controller>/trials.jsonl`` (parameters,
 objective, every run's metrics) and ``OUT/<controller>/trials.csv`` is rewritten, as the trial
 ends. Re-running the same command continues: a trial cut off by a kill is marked failed and its
-parameters are queued again, and ``--trials`` counts the finished trials of the study. The
+parameters are queued again, a journal line the kill cut short or left out is written again
+from the study, and ``--trials`` counts the finished trials of the study. The
 sampler's seed on a resume is ``--seed`` plus the trials already in the study, so that its
 random start-up trials do not repeat. A lock file stops two processes tuning one controller in
 the same directory.
@@ -573,6 +574,31 @@ def _record_of(trial: Any) -> dict[str, Any]:
     })
 
 
+def _append(journal: Path, record: Mapping[str, Any]) -> None:
+    with open(journal, "a") as handle:
+        handle.write(json.dumps(record) + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+def sync_journal(study: Any, journal: Path) -> int:
+    """Append the finished trials ``journal`` lacks (a kill between the study's commit and the
+    journal's line, or in the middle of that line, which is dropped); return how many."""
+    seen = set()
+    if journal.exists():
+        text = journal.read_text()
+        if text and not text.endswith("\n"):  # a line cut off by a kill
+            text = text[: text.rfind("\n") + 1]
+            journal.write_text(text)
+        for line in text.splitlines():
+            with contextlib.suppress(ValueError, KeyError, TypeError):
+                seen.add(json.loads(line)["trial"])
+    missing = [t for t in _finished(study) if t.number not in seen]
+    for trial in missing:
+        _append(journal, _record_of(trial))
+    return len(missing)
+
+
 def write_csv(study: Any, path: Path) -> None:
     """Every finished trial of ``study`` as one row (its parameters, summary and objective)."""
     rows = []
@@ -629,6 +655,7 @@ def tune(controller: str, trials: int, seed: int, out: Path,
             + (f", {requeued} interrupted trial(s) queued again" if requeued else ""))
         runner = Runner(controller, runs, env_id)
         journal = directory / "trials.jsonl"
+        sync_journal(study, journal)
 
         def objective(trial: optuna.Trial) -> float:
             start = time.perf_counter()
@@ -654,10 +681,7 @@ def tune(controller: str, trials: int, seed: int, out: Path,
 
         def on_finish(study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
             record = _record_of(trial)
-            with open(journal, "a") as handle:
-                handle.write(json.dumps(record) + "\n")
-                handle.flush()
-                os.fsync(handle.fileno())
+            _append(journal, record)
             write_csv(study, directory / "trials.csv")
             log(f"{controller}: trial {trial.number} {record['state']}, J "
                 f"{'-' if trial.value is None else format(trial.value, '.3f')}, "

@@ -166,6 +166,9 @@ def test_a_short_study_records_each_trial_and_resumes_after_a_kill(tmp_path):
     tune.suggest(killed, "impedance")
     params = dict(killed.params)
     del study
+    # and a kill cut the journal's last line short
+    text = (directory / "trials.jsonl").read_text().splitlines()
+    (directory / "trials.jsonl").write_text(text[0] + "\n" + text[1][:25])
     result = tune.tune("impedance", 3, 0, tmp_path, runs=_short_runs()[1:], log=lambda _: None)
     assert result["finished"] == 3
     study = tune.load_study(tmp_path, "impedance")
@@ -173,10 +176,42 @@ def test_a_short_study_records_each_trial_and_resumes_after_a_kill(tmp_path):
     rerun = [t for t in study.trials if t.number > killed.number]
     assert len(rerun) == 1 and rerun[0].params == params and rerun[0].state.name == "COMPLETE"
     assert rerun[0].user_attrs[tune.RERUN_OF] == killed.number
+    lines = [json.loads(line) for line in (directory / "trials.jsonl").read_text().splitlines()]
+    assert sorted(r["trial"] for r in lines) == [0, 1, rerun[0].number]
     # nothing left to do: the same command again runs no trial
     assert tune.tune("impedance", 3, 0, tmp_path, runs=_short_runs()[1:],
                      log=lambda _: None)["finished"] == 3
     assert len(tune.load_study(tmp_path, "impedance").trials) == len(study.trials)
+
+
+@pytest.mark.slow
+def test_a_study_killed_by_a_signal_resumes(tmp_path):
+    # a real SIGKILL of the tuning process, wherever it lands (in a trial or between two)
+    import signal
+    import subprocess
+    import time
+
+    script = (f"import sys; sys.path.insert(0, {str(pathlib.Path(tune.__file__).parent)!r}); "
+              "import pathlib, tune; "
+              "runs = (tune.TuningRun('force-tracking', 1.0, 403, True, duration=3.1),); "
+              f"tune.tune('impedance', 20, 0, pathlib.Path({str(tmp_path)!r}), runs=runs)")
+    process = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.DEVNULL)
+    journal = tmp_path / "impedance" / "trials.jsonl"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (
+            not journal.exists() or len(journal.read_text().splitlines()) < 2):
+        time.sleep(0.2)
+    time.sleep(0.7)  # into the next trial's episode
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    before = len(journal.read_text().splitlines())
+    assert before >= 2
+    runs = (tune.TuningRun("force-tracking", 1.0, 403, True, duration=3.1),)
+    result = tune.tune("impedance", before + 1, 0, tmp_path, runs=runs, log=lambda _: None)
+    assert result["finished"] == before + 1 and result["shipped_trial"] == 0
+    study = tune.load_study(tmp_path, "impedance")
+    assert not [t for t in study.trials if t.state.name in ("RUNNING", "WAITING")]
+    assert len(journal.read_text().splitlines()) >= before + 1
 
 
 def test_a_killed_trial_zero_is_run_again_as_the_shipped_settings(tmp_path):
