@@ -547,15 +547,26 @@ def _finished(study: Any) -> list[Any]:
 
 def _requeue_interrupted(study: Any) -> int:
     """Fail the trials a kill left running and queue their parameters again (their own
-    trial's attributes kept, :data:`RERUN_OF` naming them); return how many."""
+    trial's attributes kept, :data:`RERUN_OF` naming them), except a re-run that was cut off
+    too, which stays failed (a crash in those parameters would otherwise repeat on every
+    resume); return how many were queued."""
+    import optuna
     from optuna.trial import TrialState
 
     stale = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
+    requeued = 0
     for t in stale:
+        if RERUN_OF in t.user_attrs:  # the process died in these parameters twice: a failure
+            optuna.Trial(study, t._trial_id).set_user_attr(
+                "error", f"the process ended twice during these parameters (trials "
+                         f"{t.user_attrs[RERUN_OF]} and {t.number})")
+            study.tell(t.number, state=TrialState.FAIL)
+            continue
         study.tell(t.number, state=TrialState.FAIL)
         attrs = {k: v for k, v in t.user_attrs.items() if k == SHIPPED}
         study.enqueue_trial(dict(t.params), user_attrs={**attrs, RERUN_OF: t.number})
-    return len(stale)
+        requeued += 1
+    return requeued
 
 
 def _shipped(trials: Sequence[Any]) -> Any | None:

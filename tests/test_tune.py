@@ -226,6 +226,20 @@ def test_a_killed_trial_zero_is_run_again_as_the_shipped_settings(tmp_path):
     assert result["best_params"] == tune.default_parameters("impedance")
 
 
+def test_parameters_that_end_the_process_twice_fail_for_good(tmp_path):
+    directory = tmp_path / "impedance"
+    directory.mkdir()
+    study = optuna.create_study(study_name="fbmpc-impedance", storage=tune.storage_url(directory))
+    study.enqueue_trial(tune.default_parameters("impedance"), user_attrs={tune.SHIPPED: True})
+    tune.suggest(study.ask(), "impedance")  # trial 0 dies with its process
+    assert tune._requeue_interrupted(study) == 1
+    tune.suggest(study.ask(), "impedance")  # and its re-run, trial 1, too
+    assert tune._requeue_interrupted(study) == 0
+    trial = study.trials[1]
+    assert trial.state.name == "FAIL" and "ended twice" in trial.user_attrs["error"]
+    assert [t.number for t in tune._finished(study)] == [1]
+
+
 def test_a_failing_run_is_recorded_not_raised(tmp_path, monkeypatch):
     def explode(self, env):
         raise FloatingPointError("overflow in the plan")
