@@ -56,7 +56,9 @@ RDB storage); each finished trial is appended to ``OUT/<controller>/trials.jsonl
 objective, every run's metrics) and ``OUT/<controller>/trials.csv`` is rewritten, as the trial
 ends. Re-running the same command continues: a trial cut off by a kill is marked failed and its
 parameters are queued again, a journal line the kill cut short or left out is written again
-from the study, and ``--trials`` counts the finished trials of the study. The
+from the study, and ``--trials`` counts the finished trials of the study. When a study ends,
+``OUT/<controller>/summary.json`` holds its best trial (the constructor arguments that differ
+from the shipped ones) and ``OUT/summary.json`` every controller's so far. The
 sampler's seed on a resume is ``--seed`` plus the trials already in the study, so that its
 random start-up trials do not repeat. A lock file stops two processes tuning one controller in
 the same directory.
@@ -911,25 +913,29 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    summary = []
     for controller in controllers:
         try:
             result = tune(controller, args.trials, args.seed, out, log=log)
         except RuntimeError as exc:  # the lock is held by another process
             parser.error(str(exc))
-        summary.append(result)
+        _write_atomic(out / controller / "summary.json", json.dumps(result, indent=2))
         log(f"{controller}: {result['finished']} trials ({result['complete']} complete, "
             f"{result['pruned']} pruned); J trial 0 {result['default_objective']}, best "
             f"{result.get('best_objective')} (trial {result.get('best_trial')})")
         if "best_settings" in result:
             log(result["best_settings"])
-    path = out / "summary.json"
-    previous = json.loads(path.read_text()) if path.exists() else []
-    done = {r["controller"] for r in summary}
-    merged = [r for r in previous if r["controller"] not in done] + summary
-    path.write_text(json.dumps(merged, indent=2))
-    log(f"wrote {out}/<controller>/trials.csv and {path}")
+    # every controller's summary so far, whichever process wrote it
+    merged = [json.loads((out / c / "summary.json").read_text()) for c in CONTROLLERS
+              if (out / c / "summary.json").exists()]
+    _write_atomic(out / "summary.json", json.dumps(merged, indent=2))
+    log(f"wrote {out}/<controller>/trials.csv and {out / 'summary.json'}")
     return 0
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
 
 
 if __name__ == "__main__":

@@ -315,6 +315,21 @@ def test_bad_arguments_are_named(capsys, argv, message):
     assert message in capsys.readouterr().err
 
 
+def test_each_process_adds_its_controller_to_the_summary(monkeypatch, tmp_path):
+    # one process per controller: each writes its own summary, and the merged one holds all
+    def fake_tune(controller, trials, seed, out, **_):
+        return {"controller": controller, "finished": trials, "complete": trials, "pruned": 0,
+                "default_objective": 2.0, "best_objective": 1.0, "best_trial": 3}
+
+    monkeypatch.setattr(tune, "tune", fake_tune)
+    for controller in ("force", "impedance"):
+        (tmp_path / controller).mkdir()
+        tune.main(["--controllers", controller, "--trials", "4", "--out", str(tmp_path)])
+    merged = json.loads((tmp_path / "summary.json").read_text())
+    assert [r["controller"] for r in merged] == ["force", "impedance"]
+    assert json.loads((tmp_path / "force" / "summary.json").read_text())["finished"] == 4
+
+
 def test_scan_sets_a_weight_an_estimator_or_a_touch_field(monkeypatch, tmp_path):
     # the scan scores each value on the validation runs: here a stand-in scorer records what
     # it was given, so the test checks the plumbing, not 10 full episodes
