@@ -40,6 +40,7 @@ seeds 110-119 and two more pushes, to choose between trial 0 and the best trials
             + 10·max(0, peak dq/dq_max − 1) + 0.1·max(0, 95 − converged [%])
             + 0.2·max(0, landing overshoot [N]) + 0.02·longest lift-off after first touch [ms]
             + 0.1·circle-start error [N] + 1·circle settle time [s] + 1·push error [N]
+            + 0.5·E_λ over the contact phase [N]
 
 (the circle-start terms are left out of the square-wave runs, whose first second is a force
 step), and

@@ -95,6 +95,7 @@ __all__ = [
     "EVENT_METRIC_NAMES",
     "PUSH_METRIC_NAMES",
     "EventWindows",
+    "phase_force_mae",
     "METRIC_LABELS",
     "METRIC_UNITS",
     "MetricsConfig",
@@ -388,6 +389,31 @@ def event_metrics(time: np.ndarray, force_normal: np.ndarray, force_reference: n
         out["after_push_force_mae_n"] = tuple(mae(within(b, b + EVENT_WINDOW_S))
                                               for _, b in windows.pushes)
     return out
+
+
+def phase_force_mae(force_normal: np.ndarray, force_reference: np.ndarray, phase: np.ndarray,
+                    which: int) -> float | None:
+    """E_λ over the samples logged in one task phase: mean |λ_n − λ̄|, N.
+
+    Over the contact phase (the force ramp and the hold before the circle) it measures the
+    landing as a whole: a tool that overshoots, rings or hovers above the table there scores
+    high, where the landing overshoot sees only the first.
+
+    :param force_normal: ground-truth normal force, shape (T,), N.
+    :param force_reference: λ̄(t), shape (T,), N.
+    :param phase: the task phase of each sample, shape (T,) (``fbmpc_gym.envs.task.Phase``).
+    :param which: the phase's integer value.
+    :return: the mean, or None when no sample is in that phase.
+    :raises ValueError: for series of different lengths.
+    """
+    fn = np.asarray(force_normal, dtype=float)
+    ref = np.asarray(force_reference, dtype=float)
+    ph = np.asarray(phase)
+    if not fn.shape == ref.shape == ph.shape or fn.ndim != 1:
+        raise ValueError(f"force_normal, force_reference and phase must be (T,) series of one "
+                         f"length, got {fn.shape}, {ref.shape} and {ph.shape}")
+    mask = ph == int(which)
+    return float(np.mean(np.abs(fn[mask] - ref[mask]))) if mask.any() else None
 
 
 def compute_metrics(

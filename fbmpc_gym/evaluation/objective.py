@@ -14,8 +14,9 @@ ratio above 1 (max(0, dq/dq_max − 1)), the converged solves below 95 % (max(0,
 the event metrics (:func:`fbmpc_gym.evaluation.metrics.event_metrics`): the landing
 overshoot above the reference (max(0, overshoot), N), the longest lift-off after the first
 touch (ms), the circle-start error (N), the circle's settle time (s) and the push error (the
-mean over the run's pushes of E_λ during each push and over the second after it, N). An event
-term whose metric the run does not have (no push, no circle) is 0.
+mean over the run's pushes of E_λ during each push and over the second after it, N); and E_λ
+over the contact phase (N). An event term whose metric the run does not have (no push, no
+circle) is 0.
 
 :data:`TUNING_WEIGHTS` is the tuning objective of every controller (``benchmarks/tune.py``);
 :data:`MPC_WEIGHTS` is its earlier form, without the event terms; :data:`RL_WEIGHTS`
@@ -30,6 +31,9 @@ from __future__ import annotations
 import dataclasses
 import math
 from typing import Any, Sequence
+
+from fbmpc_gym.envs.task import Phase
+from fbmpc_gym.evaluation.metrics import phase_force_mae
 
 __all__ = [
     "FAILED_RUN_COST",
@@ -84,6 +88,10 @@ class ObjectiveWeights:
     push: float = 0.0
     """The push error: mean over the pushes of E_λ during the push and over the second after
     it, per N."""
+    contact: float = 0.0
+    """E_λ over the contact phase (the force ramp and the hold before the circle,
+    :func:`~fbmpc_gym.evaluation.metrics.phase_force_mae`), per N: a landing that hovers
+    above the table through the ramp has no overshoot and no lift-off, but scores here."""
 
     def __post_init__(self) -> None:
         for field in dataclasses.fields(self):
@@ -101,10 +109,11 @@ RL_WEIGHTS = ObjectiveWeights()
 """``fbmpc sweep``'s objective: E_λ + E_P (module docstring)."""
 TUNING_WEIGHTS = ObjectiveWeights(force=1.0, position=1.0, chatter=1.0, torque=0.5,
                                   overspeed=10.0, unconverged=0.1, landing=0.2, liftoff=0.02,
-                                  circle_start=0.1, settle=1.0, push=1.0)
+                                  circle_start=0.1, settle=1.0, push=1.0, contact=0.5)
 """The tuning objective of every controller (``benchmarks/tune.py``): :data:`MPC_WEIGHTS`
 plus the event terms, scaled so that a 5 N landing overshoot, a 50 ms lift-off, a 10 N
-circle-start error, a 1 s settle time and a 1 N push error each weigh as much as 1 N of E_λ."""
+circle-start error, a 1 s settle time and a 1 N push error each weigh as much as 1 N of E_λ,
+and E_λ over the contact phase half as much."""
 
 
 def _push_error(metrics: Any) -> float:
@@ -147,6 +156,11 @@ def score_run(result: Any, weights: ObjectiveWeights = MPC_WEIGHTS,
         value += weights.settle * event("circle_settle_s")
     if weights.push:
         value += weights.push * _push_error(m)
+    series = getattr(result, "series", None)
+    if weights.contact and series is not None:
+        contact = phase_force_mae(series.force_normal, series.force_reference, series.phase,
+                                  int(Phase.CONTACT))
+        value += weights.contact * (contact or 0.0)
     return value, {"status": "ok", **m.as_dict()}
 
 

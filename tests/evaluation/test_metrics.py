@@ -443,3 +443,15 @@ def test_float32_series_are_computed_in_float64():
     smoothed = causal_moving_average(series["force_normal"], 5)
     assert smoothed.dtype == np.float64
     np.testing.assert_array_equal(smoothed, causal_moving_average(as64["force_normal"], 5))
+
+
+def test_phase_force_mae_is_the_mean_error_over_one_phase():
+    from fbmpc_gym.evaluation.metrics import phase_force_mae
+
+    phase = np.array([1, 2, 2, 2, 3])
+    force = np.array([0.0, 0.0, 12.0, 50.0, 40.0])
+    reference = np.array([5.0, 5.0, 10.0, 50.0, 50.0])
+    assert phase_force_mae(force, reference, phase, 2) == pytest.approx((5.0 + 2.0 + 0.0) / 3)
+    assert phase_force_mae(force, reference, phase, 0) is None
+    with pytest.raises(ValueError, match="must be \\(T,\\) series of one length"):
+        phase_force_mae(force[:4], reference, phase, 2)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import types
 
+import numpy as np
 import pytest
 
 from fbmpc_gym.evaluation.metrics import EpisodeMetrics
@@ -41,6 +42,18 @@ def test_event_terms_of_missing_events_and_an_undershoot_are_zero():
                                  push_force_mae_n=None, after_push_force_mae_n=None),
                          TUNING_WEIGHTS)
     assert value == pytest.approx(3.0 + 2.0 + 0.5 + 0.5 + 5.0 + 0.5)
+
+
+def test_the_contact_phase_error_counts_a_landing_that_hovers():
+    # the same metrics; the series' contact phase (2) has λ 0, 10 N and 50 N against 5, 10, 50 N
+    series = types.SimpleNamespace(phase=np.array([1, 2, 2, 2, 3]),
+                                   force_normal=np.array([0.0, 0.0, 10.0, 50.0, 50.0]),
+                                   force_reference=np.array([5.0, 5.0, 10.0, 50.0, 50.0]))
+    plain, _ = score_run(_result(), TUNING_WEIGHTS)
+    hovering = _result()
+    hovering.series = series
+    assert score_run(hovering, TUNING_WEIGHTS)[0] == pytest.approx(plain + 0.5 * 5.0 / 3)
+    assert score_run(hovering, MPC_WEIGHTS)[0] == score_run(_result(), MPC_WEIGHTS)[0]
 
 
 def test_the_earlier_objectives_ignore_the_event_terms():
