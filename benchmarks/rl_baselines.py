@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from fbmpc_gym.training.callbacks import evaluate_policy_on_tilts
+from fbmpc_gym.training.callbacks import evaluate_policy_on_grid
 from fbmpc_gym.evaluation.registry import make_study_env, resolve_controller
 from fbmpc_gym.evaluation.studies import StudyConfig
 
@@ -41,7 +41,7 @@ def main() -> None:
         env = make_study_env(spec, pid, args.preset)
         policy = spec.factory(env)
         start = time.perf_counter()
-        runs = [r for s in seeds for r in evaluate_policy_on_tilts(env, policy, tilts, seed=s)["per_tilt"]]
+        runs = evaluate_policy_on_grid(env, policy, tilts, seeds)["per_run"]
         wall = time.perf_counter() - start
         ok = [r for r in runs if r["status"] == "ok"]
         ret = np.array([r["return"] for r in runs])

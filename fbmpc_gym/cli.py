@@ -490,7 +490,15 @@ def _add_train_parser(sub: Any) -> None:
     train.add_argument("--eval-freq", type=int, default=10_000, help="policy steps between evaluations")
     train.add_argument("--eval-tilts", default="-4,0,4",
                        help="a list of evaluation tilts, deg (default %(default)s)")
-    train.add_argument("--eval-seed", type=int, default=0, help="reset seed of the evaluation episodes")
+    eval_seeds = train.add_mutually_exclusive_group()
+    eval_seeds.add_argument("--eval-seed", type=int, default=None,
+                            help="reset seed of the evaluation episodes (default 0)")
+    eval_seeds.add_argument("--eval-seeds", default=None,
+                            help="reset seeds of the evaluation episodes, one episode per tilt and "
+                                 "seed: " + _SEEDS_HELP)
+    train.add_argument("--stop-when-flat", action="store_true",
+                       help="stop a run once its last 3 evaluations lie within 5 %% of each other "
+                            "(the sweep's objective J; fbmpc_gym.training.curves.FlatRule)")
     train.add_argument("--checkpoint-freq", type=int, default=50_000,
                        help="policy steps between checkpoints in OUT/checkpoints (and one at the "
                             "end; 0 = none); the same command run again resumes from the last one "
@@ -512,6 +520,7 @@ def _train(args: argparse.Namespace) -> int:
         run_state,
     )
     from fbmpc_gym.evaluation.studies import StudyConfig  # noqa: PLC0415
+    from fbmpc_gym.training.curves import FlatRule  # noqa: PLC0415
     from fbmpc_gym.training.seeds import (  # noqa: PLC0415
         EvalSettings,
         evaluation_callbacks,
@@ -543,8 +552,12 @@ def _train(args: argparse.Namespace) -> int:
     changes = {k: v for k, v in (("action", args.action), ("decimation", args.decimation)) if v is not None}
     if changes:
         config = dataclasses.replace(config, wrapper=dataclasses.replace(wrapper, **changes))
+    if args.eval_seeds is not None:
+        eval_seeds = parse_seed_range(args.eval_seeds, "--eval-seeds")
+    else:
+        eval_seeds = (check_int("--eval-seed", 0 if args.eval_seed is None else args.eval_seed, 0),)
     evaluation = EvalSettings(args.eval_freq, StudyConfig.parse_tilts(args.eval_tilts, "--eval-tilts"),
-                              args.eval_seed)
+                              eval_seeds, FlatRule() if args.stop_when_flat else None)
     if seeds is None:  # another run in --out: refused before anything is written
         state = run_state(config, evaluation_callbacks(evaluation))
     _output_dir(args.out, "--out")
@@ -557,6 +570,8 @@ def _train(args: argparse.Namespace) -> int:
     run = run_training(config, evaluation)
     if run["resumed_from"] is not None and state == "resume":
         print(f"resumed from the checkpoint at {run['resumed_from']} policy steps")
+    if run["stopped"] == "flat":
+        print(f"stopped at {run['flat_at']} policy steps: the curve is flat")
     last, base = run["last_eval"], run["baseline"] or {}
     out = Path(run["out_dir"])
     print(f"trained {run['timesteps']} policy steps ({run['env_steps']} env steps) in "

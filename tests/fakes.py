@@ -7,6 +7,8 @@ physics. The policies work on the fake env and on the real one:
 * :class:`ZeroTorquePolicy`: always 0 N·m.
 * :class:`FailingPolicy`: raises after a number of steps, or returns NaN: a deliberately
   failing policy.
+
+:func:`run_record` builds a study's run record with chosen metrics.
 """
 
 from __future__ import annotations
@@ -183,3 +185,17 @@ class FailingPolicy:
                 raise RuntimeError(f"deliberate failure at step {step}")
             return np.full(self.nq, math.nan), state
         return np.zeros(self.nq), state
+
+
+def run_record(seed, tilt, force, position, force_max, status="ok", **more):
+    """A study's run record of controller ``c`` with the PID on: the given E_λ (N), E_P (mm),
+    λ_max (N) and ``more`` metrics, the other paper metrics 0; ``status="failed"`` has none."""
+    from fbmpc_gym.evaluation.metrics import METRIC_NAMES  # noqa: PLC0415
+
+    metrics = None
+    if status == "ok":
+        metrics = dict.fromkeys(METRIC_NAMES, 0.0)
+        metrics.update(force_mae_n=force, position_mae_mm=position, force_max_n=force_max,
+                       n_samples=3500, **more)
+    return {"controller": "c", "pid": True, "tilt_deg": tilt, "seed": seed, "status": status,
+            "reason": None if status == "ok" else "terminated", "metrics": metrics}

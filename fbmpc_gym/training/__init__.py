@@ -1,7 +1,8 @@
 """Training the learned baselines: stable-baselines3 runs on the polishing env
 (:mod:`~fbmpc_gym.training.trainer`), one run per seed on a process pool or Ray
 (:mod:`~fbmpc_gym.training.seeds`), periodic evaluation with the study metrics
-(:mod:`~fbmpc_gym.training.callbacks`) and Optuna sweeps over a yaml's search space
+(:mod:`~fbmpc_gym.training.callbacks`), learning curves and the flat rule
+(:mod:`~fbmpc_gym.training.curves`) and Optuna sweeps over a yaml's search space
 (:mod:`~fbmpc_gym.training.sweeps`). The hyperparameters are the yaml files of
 ``fbmpc_gym/training/hyperparams/``. A trained run is loaded back as a policy by
 :func:`fbmpc_gym.agents.rl.load_policy`.

@@ -36,6 +36,7 @@ from fbmpc_gym.training.trainer import TrainConfig
 from fbmpc_gym.envs.polishing_env import MAX_TILT_DEG
 from fbmpc_gym.evaluation import backends
 from fbmpc_gym.evaluation.store import write_json
+from fbmpc_gym.training.curves import FlatRule, read_curve
 from fbmpc_gym.validation import check_choice, check_int, check_tilt
 
 __all__ = [
@@ -46,7 +47,11 @@ __all__ = [
     "SeedsOutcome",
     "parse_seed_range",
     "seed_dir",
+    "evaluation_callbacks",
+    "finished_run",
+    "one_thread",
     "run_training",
+    "train_task",
     "train_seeds",
 ]
 
@@ -77,16 +82,31 @@ class EvalSettings:
     """Policy steps between evaluations (>= 1)."""
     tilts: tuple[float, ...] = (-4.0, 0.0, 4.0)
     """Table tilts of the evaluation episodes, deg."""
-    seed: int = 0
-    """Reset seed of every evaluation episode (>= 0)."""
+    seeds: tuple[int, ...] = (0,)
+    """Reset seeds of the evaluation episodes (ints >= 0): one episode per tilt and seed."""
+    stop_when_flat: FlatRule | None = None
+    """Stop a run once its curve is flat by this rule; None = train to the budget."""
+    max_steps: int | None = None
+    """Steps of each evaluation episode (2 ms each; the metrics need more than 1500); None =
+    the full 10 s."""
 
     def __post_init__(self) -> None:
         check_int("eval_freq", self.eval_freq, 1)
-        check_int("eval_seed", self.seed, 0)
+        if isinstance(self.seeds, int) or not self.seeds:
+            raise ValueError(f"eval_seeds must be a non-empty tuple of ints >= 0, got {self.seeds!r}")
+        for seed in self.seeds:
+            check_int("eval_seeds", seed, 0)
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"eval_seeds must not repeat, got {self.seeds!r}")
         if not self.tilts:
             raise ValueError("eval_tilts must hold at least one tilt, deg")
         for tilt in self.tilts:
             check_tilt("eval_tilts", tilt, MAX_TILT_DEG)
+        if self.max_steps is not None:
+            check_int("eval max_steps", self.max_steps, 1)
+        if self.stop_when_flat is not None and not isinstance(self.stop_when_flat, FlatRule):
+            raise TypeError(f"stop_when_flat must be a FlatRule or None, got "
+                            f"{type(self.stop_when_flat).__name__}")
 
 
 def seed_dir(out_dir: str | os.PathLike, seed: int) -> Path:
@@ -101,28 +121,8 @@ def evaluation_callbacks(evaluation: EvalSettings | None, verbose: int = 0) -> l
     from fbmpc_gym.training.callbacks import StudyEvalCallback  # noqa: PLC0415
 
     return [StudyEvalCallback(eval_freq=evaluation.eval_freq, tilts=evaluation.tilts,
-                              seed=evaluation.seed, verbose=verbose)]
-
-
-def _read_rows(path: Path) -> list[dict[str, Any]]:
-    import csv  # noqa: PLC0415
-
-    if not path.is_file():
-        return []
-    with open(path, newline="") as handle:
-        rows = list(csv.DictReader(handle))
-    out = []
-    for row in rows:
-        parsed: dict[str, Any] = {}
-        for key, value in row.items():
-            try:
-                number = float(value)
-            except (TypeError, ValueError):
-                parsed[key] = value
-                continue
-            parsed[key] = int(number) if key in ("timesteps", "env_steps", "n_failed") else number
-        out.append(parsed)
-    return out
+                              seeds=evaluation.seeds, stop_when_flat=evaluation.stop_when_flat,
+                              max_steps=evaluation.max_steps, verbose=verbose)]
 
 
 def run_training(config: TrainConfig, evaluation: EvalSettings | None = EvalSettings(),
@@ -139,7 +139,8 @@ def run_training(config: TrainConfig, evaluation: EvalSettings | None = EvalSett
         ``env_steps``, ``wall_time_s`` (s), ``torch_threads`` (torch's threads at the end),
         ``resumed_from`` (policy steps of the checkpoint resumed from, or None),
         ``last_eval`` and ``baseline`` (the evaluation's rows, or None), ``best_return``,
-        ``learning_curve`` (PNG path or None).
+        ``learning_curve`` (PNG path or None), ``stopped`` ("flat": at ``flat_at`` policy
+        steps by ``evaluation.stop_when_flat``, or "budget").
     :raises ValueError: if ``config.out_dir`` holds another run.
     """
     import torch  # noqa: PLC0415 - an optional dependency, checked by train()
@@ -154,19 +155,22 @@ def run_training(config: TrainConfig, evaluation: EvalSettings | None = EvalSett
         shutil.copyfile(out / CONFIG_FILE, out / "best" / CONFIG_FILE)
     png, rows, baseline = None, [], None
     if evaluation is not None:
-        from fbmpc_gym.training.callbacks import plot_learning_curve  # noqa: PLC0415
+        from fbmpc_gym.training.curves import plot_learning_curve  # noqa: PLC0415
 
+        rows = read_curve(out)
+        try:
+            baseline = {k: v for k, v in json.loads((out / "baseline.json").read_text()).items()
+                        if k not in ("per_tilt", "per_run", "policy", "wrapper", "tilts", "seed",
+                                     "seeds")}
+        except (OSError, ValueError):
+            baseline = None
         png = str(out / "learning_curve.png")
         if trained or not Path(png).is_file():
             plot_learning_curve(
-                out / "evaluations.csv", png, out / "baseline.json",
+                out, png, baseline,
                 title=f"{config.algo.upper()} {config.state_variant}, seed {config.seed}")
-        rows = _read_rows(out / "evaluations.csv")
-        try:
-            baseline = {k: v for k, v in json.loads((out / "baseline.json").read_text()).items()
-                        if k not in ("per_tilt", "policy", "wrapper", "tilts", "seed")}
-        except (OSError, ValueError):
-            baseline = None
+    flat = evaluation.stop_when_flat if evaluation is not None else None
+    flat_at = flat.flat_at(rows) if flat is not None else None
     ok = [r["return_mean"] for r in rows if r.get("n_failed") == 0]
     return {
         "status": "done", "seed": config.seed, "out_dir": str(out),
@@ -177,17 +181,19 @@ def run_training(config: TrainConfig, evaluation: EvalSettings | None = EvalSett
         "baseline": baseline,
         "best_return": max(ok) if ok else (None if evaluation is None else -math.inf),
         "learning_curve": png,
+        "stopped": "flat" if flat_at is not None else "budget", "flat_at": flat_at,
     }
 
 
-def _train_task(config: TrainConfig, evaluation: EvalSettings | None) -> dict[str, Any]:
+def train_task(config: TrainConfig, evaluation: EvalSettings | None,
+                verbose: int = 0) -> dict[str, Any]:
     """One seed in a worker: train and write its :data:`RUN_FILE`; an exception is recorded
-    as the seed's failure, never raised."""
+    as the seed's failure, never raised. ``verbose`` 1 prints a line per evaluation."""
     for var in _THREAD_VARS:  # before torch is imported in this worker
         os.environ.setdefault(var, "1")
     start = time.perf_counter()
     try:
-        summary = run_training(config, evaluation, verbose=0)
+        summary = run_training(config, evaluation, verbose=verbose)
     except Exception as exc:  # noqa: BLE001 - the seed fails, the others go on
         summary = {"status": "failed", "seed": config.seed, "out_dir": config.out_dir,
                    "reason": f"{type(exc).__name__}: {exc}",
@@ -196,7 +202,8 @@ def _train_task(config: TrainConfig, evaluation: EvalSettings | None) -> dict[st
     return summary
 
 
-def _one_thread() -> None:
+def one_thread() -> None:
+    """One BLAS and OpenMP thread in this process (a worker's initializer)."""
     for var in _THREAD_VARS:
         os.environ.setdefault(var, "1")
 
@@ -209,8 +216,9 @@ def _read_run(directory: Path) -> dict[str, Any] | None:
     return data if isinstance(data, dict) else None
 
 
-def _finished(directory: Path) -> dict[str, Any] | None:
-    """The seed's summary if it trained to the end (its model saved), else None."""
+def finished_run(directory: Path) -> dict[str, Any] | None:
+    """The run's :data:`RUN_FILE` if it ended (status done, its model saved: at its budget,
+    or flat), else None."""
     run = _read_run(directory)
     if run is not None and run.get("status") == "done" and (directory / MODEL_FILE).is_file():
         return run
@@ -282,7 +290,7 @@ def train_seeds(
     }
     done: dict[int, dict[str, Any]] = {}
     for s in seeds:
-        finished = _finished(seed_dir(out, s))
+        finished = finished_run(seed_dir(out, s))
         if finished is not None:
             done[s] = finished
     n_skipped = len(done)
@@ -315,7 +323,7 @@ def train_seeds(
             backend_info.update(_run_ray(pending, evaluation, out, workers, address, max_retries, record))
         elif not parallel:
             for c in pending:
-                record(_train_task(c, evaluation))
+                record(train_task(c, evaluation))
         else:
             _run_pool(pending, evaluation, workers, record)
     finally:
@@ -330,7 +338,7 @@ def train_seeds(
 
 def _failed(config: TrainConfig, reason: str) -> dict[str, Any]:
     """Record a seed whose task produced no summary (its worker died)."""
-    saved = _finished(Path(config.out_dir))
+    saved = finished_run(Path(config.out_dir))
     if saved is not None:  # the worker died after writing its run
         return saved
     summary = {"status": "failed", "seed": config.seed, "out_dir": config.out_dir,
@@ -345,10 +353,10 @@ def _run_pool(pending: list[TrainConfig], evaluation: EvalSettings | None, worke
     """One spawned process per seed, ``workers`` at a time; a seed whose process died is
     run once more, then recorded as failed."""
 
-    backends.map_on_pool(_train_task, pending, lambda c: (c, evaluation),
+    backends.map_on_pool(train_task, pending, lambda c: (c, evaluation),
                          lambda c, summary: record(summary),
                          lambda c, reason: record(_failed(c, reason)), workers=workers,
-                         initializer=_one_thread, max_retries=1)
+                         initializer=one_thread, max_retries=1)
 
 
 def _run_ray(pending: list[TrainConfig], evaluation: EvalSettings | None, out: Path, workers: int,
@@ -358,7 +366,7 @@ def _run_ray(pending: list[TrainConfig], evaluation: EvalSettings | None, out: P
     with backends.RaySession(address, num_cpus=workers) as session:
         session.check_store(out)
         tasks = session.map_unordered(
-            _train_task, pending, lambda c: (c, evaluation), lambda c, summary: record(summary),
+            train_task, pending, lambda c: (c, evaluation), lambda c, summary: record(summary),
             lambda c, reason: record(_failed(c, reason)), max_retries=max_retries,
         )
         return {"cpus": session.cpus(), "tasks": tasks}

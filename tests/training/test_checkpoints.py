@@ -58,7 +58,7 @@ class StopAt(BaseCallback):
 
 def evaluation():
     """Short evaluation episodes (0.8 s: the return is scored, the metrics need 3 s)."""
-    return StudyEvalCallback(eval_freq=64, tilts=(0.0,), seed=0, max_steps=400)
+    return StudyEvalCallback(eval_freq=64, tilts=(0.0,), seeds=(0,), max_steps=400)
 
 
 def rows(path, drop=("wall_time_s",)):

@@ -116,3 +116,40 @@ def test_ctrl_c_stops_every_seed_keeps_the_finished_one_and_a_rerun_resumes(tmp_
     runs = json.loads((out / SEEDS_FILE).read_text())["runs"]
     assert [(r["seed"], r["status"], r["timesteps"]) for r in runs] == [
         (0, "done", 64), (1, "done", 64), (2, "done", 64), (3, "done", 64)]
+
+
+@pytest.mark.parametrize("kwargs, error, match", [
+    ({"seeds": ()}, ValueError, "eval_seeds must be a non-empty tuple of ints >= 0"),
+    ({"seeds": 3}, ValueError, "eval_seeds must be a non-empty tuple"),
+    ({"seeds": (1, 1)}, ValueError, "eval_seeds must not repeat"),
+    ({"seeds": (-1,)}, ValueError, "eval_seeds must be an int >= 0"),
+    ({"max_steps": 0}, ValueError, "eval max_steps must be an int >= 1"),
+    ({"stop_when_flat": 0.05}, TypeError, "stop_when_flat must be a FlatRule or None"),
+])
+def test_eval_settings_errors_name_the_parameter(kwargs, error, match):
+    from fbmpc_gym.training.seeds import EvalSettings  # noqa: PLC0415
+
+    with pytest.raises(error, match=match):
+        EvalSettings(**kwargs)
+
+
+def test_eval_seeds_reach_the_callback_and_one_seed_keeps_the_old_identity(tmp_path, capsys):
+    from fbmpc_gym.training.curves import FlatRule  # noqa: PLC0415
+    from fbmpc_gym.training.seeds import EvalSettings, evaluation_callbacks  # noqa: PLC0415
+
+    [one] = evaluation_callbacks(EvalSettings(tilts=(5.0,), seeds=(300,)))
+    assert one.run_identity() == {"eval_freq": 10_000, "tilts": [5.0], "seed": 300,
+                                  "state_variant": None, "env_kwargs": None, "max_steps": None}
+    [two] = evaluation_callbacks(EvalSettings(tilts=(5.0,), seeds=(300, 301),
+                                              stop_when_flat=FlatRule()))
+    identity = two.run_identity()
+    assert identity["seeds"] == [300, 301] and "seed" not in identity
+    assert identity["stop_when_flat"] == {"metric": "objective", "window": 3, "tolerance": 0.05}
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exit_:
+        main(["train", "--algo", "ppo", "--eval-seed", "1", "--eval-seeds", "0-1", "--out", str(out)])
+    assert exit_.value.code == 2
+    assert "argument --eval-seeds: not allowed with argument --eval-seed" in capsys.readouterr().err
+    assert main(["train", "--algo", "ppo", "--eval-seeds", "3-1", "--out", str(out)]) == 2
+    assert "--eval-seeds: the range '3-1' is empty" in capsys.readouterr().err
+    assert not out.exists()
