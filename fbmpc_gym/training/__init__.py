@@ -2,7 +2,8 @@
 (:mod:`~fbmpc_gym.training.trainer`), one run per seed on a process pool or Ray
 (:mod:`~fbmpc_gym.training.seeds`), periodic evaluation with the study metrics
 (:mod:`~fbmpc_gym.training.callbacks`), learning curves and the flat rule
-(:mod:`~fbmpc_gym.training.curves`) and Optuna sweeps over a yaml's search space
+(:mod:`~fbmpc_gym.training.curves`), the declared grid of runs to their plateau
+(:mod:`~fbmpc_gym.training.grid`) and Optuna sweeps over a yaml's search space
 (:mod:`~fbmpc_gym.training.sweeps`). The hyperparameters are the yaml files of
 ``fbmpc_gym/training/hyperparams/``. A trained run is loaded back as a policy by
 :func:`fbmpc_gym.agents.rl.load_policy`.

@@ -1,0 +1,81 @@
+"""The learning-curve grid: train (or resume) it, and draw its figures.
+
+Run::
+
+    .venv/bin/python benchmarks/learning_curves.py run --out results/curves [--workers 1]
+    .venv/bin/python benchmarks/learning_curves.py plot --out results/curves [--reference DIR]
+    .venv/bin/python benchmarks/learning_curves.py status --out results/curves
+
+``run`` trains the declared grid (:data:`fbmpc_gym.training.grid.CURVE_GRID`: PPO × the three
+state variants × seeds 0-2 to 1 M policy steps, SAC on the force variant × seeds 0-2 to 300 k,
+each stopped early when its curve is flat), after the reference study of the MPCs and the
+impedance baseline on the evaluation episodes; the same command, run again after the process
+was stopped, continues every run from its last checkpoint. ``plot`` draws
+``OUT/figures/<metric>_vs_{env_steps,wall_time}.png`` from the run directories as they are
+(a grid still training included); ``status`` prints each run's last evaluation.
+``--smoke`` shrinks every budget to 2 000 policy steps, evaluations to every 1 000 (a check
+of the machinery, into another directory).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+
+from fbmpc_gym.training.curves import read_curve
+from fbmpc_gym.training.grid import (
+    CURVE_EVALUATION,
+    CURVE_GRID,
+    GridConfig,
+    draw_grid_figures,
+    run_grid,
+)
+
+
+def _config(args: argparse.Namespace) -> GridConfig:
+    entries, evaluation, checkpoint_freq = CURVE_GRID, CURVE_EVALUATION, 50_000
+    if args.smoke:
+        entries = tuple(dataclasses.replace(e, timesteps=2_000) for e in CURVE_GRID)
+        evaluation = dataclasses.replace(CURVE_EVALUATION, eval_freq=1_000)
+        checkpoint_freq = 1_000
+    return GridConfig(out_dir=args.out, entries=entries, evaluation=evaluation,
+                      checkpoint_freq=checkpoint_freq, workers=args.workers,
+                      n_envs=args.n_envs, torque_pid=args.pid == "on")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("command", choices=("run", "plot", "status"))
+    parser.add_argument("--out", required=True, help="the grid's directory")
+    parser.add_argument("--workers", type=int, default=1, help="runs at a time (default 1)")
+    parser.add_argument("--n-envs", type=int, default=1, help="envs per run (default 1)")
+    parser.add_argument("--pid", default="on", choices=("on", "off"), help="torque PID (default on)")
+    parser.add_argument("--reference", default=None,
+                        help="plot: a study directory with runs on the evaluation episodes "
+                             "(default OUT/reference)")
+    parser.add_argument("--smoke", action="store_true", help="tiny budgets (a check of the machinery)")
+    args = parser.parse_args(argv)
+    config = _config(args)
+    if args.command == "run":
+        outcome = run_grid(config)
+        print(f"new runs {outcome.n_new}, ended before {outcome.n_skipped}, failed "
+              f"{outcome.n_failed}, {outcome.wall_time_s:.0f} s; {len(outcome.figures)} figures in "
+              f"{args.out}/figures")
+        return 1 if outcome.n_failed else 0
+    if args.command == "plot":
+        figures = draw_grid_figures(config, args.reference)
+        print("\n".join(str(p) for p in figures) or "no run has an evaluation yet")
+        return 0
+    for c in config.train_configs():
+        rows = read_curve(c.out_dir)
+        last = rows[-1] if rows else None
+        text = ("no evaluation" if last is None else
+                f"{last['timesteps']:>8} steps, {last['wall_time_s']:>7.0f} s: J {last['objective']:.3f}, "
+                f"E_λ {last['force_mae_n']:.2f} N, E_P {last['position_mae_mm']:.2f} mm")
+        print(f"{c.algo}_{c.state_variant} seed {c.seed}: {text}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
