@@ -5,12 +5,14 @@ Run::
     .venv/bin/python benchmarks/learning_curves.py run --out results/curves [--workers 1]
     .venv/bin/python benchmarks/learning_curves.py plot --out results/curves [--reference DIR]
     .venv/bin/python benchmarks/learning_curves.py status --out results/curves
+    .venv/bin/python benchmarks/learning_curves.py reference --out results/curves
 
 ``run`` trains the declared grid (:data:`fbmpc_gym.training.grid.CURVE_GRID`: PPO × the three
 state variants × seeds 0-2 to 1 M policy steps, SAC on the force variant × seeds 0-2 to 300 k,
-each stopped early when its curve is flat), after the reference study of the MPCs and the
+each stopped early when its curve is flat), then the reference study of the MPCs and the
 impedance baseline on the evaluation episodes; the same command, run again after the process
-was stopped, continues every run from its last checkpoint. ``plot`` draws
+was stopped, continues every run from its last checkpoint. ``reference`` runs (or resumes) the
+reference study alone, for the lines of figures drawn while the grid trains. ``plot`` draws
 ``OUT/figures/<metric>_vs_{env_steps,wall_time}.png`` from the run directories as they are
 (a grid still training included); ``status`` prints each run's last evaluation.
 ``--smoke`` shrinks every budget to 2 000 policy steps, evaluations to every 1 000 (a check
@@ -30,6 +32,7 @@ from fbmpc_gym.training.grid import (
     GridConfig,
     draw_grid_figures,
     run_grid,
+    run_reference_study,
 )
 
 
@@ -46,7 +49,7 @@ def _config(args: argparse.Namespace) -> GridConfig:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("command", choices=("run", "plot", "status"))
+    parser.add_argument("command", choices=("run", "plot", "status", "reference"))
     parser.add_argument("--out", required=True, help="the grid's directory")
     parser.add_argument("--workers", type=int, default=1, help="runs at a time (default 1)")
     parser.add_argument("--n-envs", type=int, default=1, help="envs per run (default 1)")
@@ -63,6 +66,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{outcome.n_failed}, {outcome.wall_time_s:.0f} s; {len(outcome.figures)} figures in "
               f"{args.out}/figures")
         return 1 if outcome.n_failed else 0
+    if args.command == "reference":
+        print(run_reference_study(config, progress=True))
+        return 0
     if args.command == "plot":
         figures = draw_grid_figures(config, args.reference)
         print("\n".join(str(p) for p in figures) or "no run has an evaluation yet")

@@ -21,8 +21,8 @@ tilt and no seed of the study (tilts 0, ±2, ±4, ±6°, seeds 0-9), and no seed
 at which it is flat (:class:`~fbmpc_gym.training.curves.FlatRule`), else at its budget.
 
 The reference lines are a study of the MPCs and the impedance baseline on the same episodes
-(:func:`run_reference_study`, ``OUT/reference``, resumable like any study), reduced like the
-evaluations (:func:`~fbmpc_gym.training.curves.score_records`). :func:`draw_grid_figures`
+(:func:`run_reference_study`, ``OUT/reference``, resumable like any study, run after the
+training runs), reduced like the evaluations (:func:`~fbmpc_gym.training.curves.score_records`). :func:`draw_grid_figures`
 writes ``OUT/figures/<metric>_vs_{env_steps,wall_time}.png`` from the run directories.
 
 Files in ``OUT``: ``grid.json`` (the declaration; another grid's ``OUT`` is refused),
@@ -328,7 +328,9 @@ def run_grid(config: GridConfig, *, reference: bool = True, figures: bool = True
     before any run trains (:func:`~fbmpc_gym.training.trainer.run_state`).
 
     :param config: the grid.
-    :param reference: first run (or resume) the reference study (:func:`run_reference_study`).
+    :param reference: after the runs, run (or resume) the reference study
+        (:func:`run_reference_study`; 16 episodes, against hours of training: the runs go
+        first).
     :param figures: draw the figures (:func:`draw_grid_figures`) after each run that ends.
     :param verbose: 1 prints a line per run and per evaluation.
     :return: what was done.
@@ -354,11 +356,6 @@ def run_grid(config: GridConfig, *, reference: bool = True, figures: bool = True
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / GRID_FILE, config.identity())
-    if reference:
-        if verbose:
-            print(f"reference study of {', '.join(REFERENCE_CONTROLLERS)} in {out / REFERENCE_DIR}",
-                  flush=True)
-        run_reference_study(config)
 
     drawn: list[Path] = []
 
@@ -393,7 +390,12 @@ def run_grid(config: GridConfig, *, reference: bool = True, figures: bool = True
                              max_retries=1)
     runs = _runs_summary(config)
     write_json(out / RUNS_FILE, {"runs": runs})
-    if figures and not pending:
+    if reference:
+        if verbose:
+            print(f"reference study of {', '.join(REFERENCE_CONTROLLERS)} in {out / REFERENCE_DIR}",
+                  flush=True)
+        run_reference_study(config)
+    if figures and (reference or not pending):
         drawn[:] = draw_grid_figures(config)
     return GridOutcome(tuple(runs), len(pending), len(configs) - len(pending),
                        sum(1 for r in runs if r.get("status") != "done"),
