@@ -487,6 +487,11 @@ def _add_train_parser(sub: Any) -> None:
                        help="action parametrization: impedance_residual or torque (default: the yaml's)")
     train.add_argument("--decimation", type=int, default=None,
                        help="env steps per policy step (default: the yaml's, 10 = 50 Hz)")
+    train.add_argument("--position-weight", type=float, default=None,
+                       help="the training env's position_weight, 1/m (default the env's, 100)")
+    train.add_argument("--force-weight", type=float, default=None,
+                       help="the training env's force_weight, 1/N (default the env's, 0.02; 0.1 "
+                            "makes 1 N cost as much as 1 mm)")
     train.add_argument("--eval-freq", type=int, default=10_000, help="policy steps between evaluations")
     train.add_argument("--eval-tilts", default="-4,0,4",
                        help="a list of evaluation tilts, deg (default %(default)s)")
@@ -547,6 +552,7 @@ def _train(args: argparse.Namespace) -> int:
         preset=args.preset, hyperparams_file=args.hyperparams, tensorboard=args.tensorboard,
         progress_bar=not args.no_progress, n_threads=args.threads,
         checkpoint_freq=args.checkpoint_freq or None, env_id=args.env_id,
+        position_weight=args.position_weight, force_weight=args.force_weight,
     )
     _, wrapper, _ = resolve_settings(config)
     changes = {k: v for k, v in (("action", args.action), ("decimation", args.decimation)) if v is not None}

@@ -21,6 +21,11 @@ name                    m    τd from the normalized action a
                              its position target offset by ``Δp = position_scale · (a0, a1, 0)``
                              (m, world x-y) and its force feed-forward by
                              ``Δλ = force_scale · a2`` (N); a = 0 is the plain baseline
+``impedance_force_``    3    the same residual over a base law with closed-loop force
+``feedback``                 feedback: from the contact phase on its normal force is
+                             ``λ̄ + Δλ + force_feedback_gain · (λ̄ − λ̂_z)`` (N), with λ̂_z the
+                             measured contact force's z component; the ``force`` state variant
+                             only (the others do not measure λ̂)
 ======================  ===  ==================================================================
 
 **Default: ``impedance_residual``** (the returns that chose it: ``docs/tuning.md``, "The
@@ -61,9 +66,9 @@ __all__ = [
     "rl_wrappers",
 ]
 
-ActionParametrization = Literal["torque", "impedance_residual"]
+ActionParametrization = Literal["torque", "impedance_residual", "impedance_force_feedback"]
 ObservationMode = Literal["flat", "dict"]
-ACTION_PARAMETRIZATIONS: tuple[str, ...] = ("torque", "impedance_residual")
+ACTION_PARAMETRIZATIONS: tuple[str, ...] = ("torque", "impedance_residual", "impedance_force_feedback")
 """Legal values of :attr:`WrapperConfig.action`."""
 OBSERVATION_MODES: tuple[str, ...] = ("flat", "dict")
 """Legal values of :attr:`WrapperConfig.observation`."""
@@ -79,7 +84,8 @@ class WrapperConfig:
     """How the polishing env is wrapped for RL (also stored with a trained model)."""
 
     action: ActionParametrization = "impedance_residual"
-    """Action parametrization: "torque" or "impedance_residual" (module docstring)."""
+    """Action parametrization: "torque", "impedance_residual" or "impedance_force_feedback"
+    (module docstring)."""
     decimation: int = 10
     """Env steps (2 ms each) per policy step, the action held: 10 = 50 Hz, 5 = 100 Hz, 1 =
     the env's 500 Hz."""
@@ -91,6 +97,9 @@ class WrapperConfig:
     """``impedance_residual``: position-target offset at |a| = 1, m (per axis x, y)."""
     force_scale: float = 10.0
     """``impedance_residual``: force feed-forward offset at |a| = 1, N."""
+    force_feedback_gain: float = 0.5
+    """``impedance_force_feedback``: commanded normal force per N of measured force error
+    λ̄ − λ̂_z (dimensionless, > 0)."""
 
     def __post_init__(self) -> None:
         if self.action not in ACTION_PARAMETRIZATIONS:
@@ -106,7 +115,7 @@ class WrapperConfig:
                 f"decimation must be an int >= 1 (env steps per policy step; 10 = 50 Hz), "
                 f"got {self.decimation!r}"
             )
-        for name in ("torque_scale", "position_scale", "force_scale"):
+        for name in ("torque_scale", "position_scale", "force_scale", "force_feedback_gain"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
                 np.isfinite(value) and value > 0
@@ -116,8 +125,13 @@ class WrapperConfig:
             raise ValueError(f"torque_scale must be <= 1 (a fraction of τmax), got {self.torque_scale}")
 
     def as_dict(self) -> dict[str, Any]:
-        """The fields as a plain dict (for yaml)."""
-        return dataclasses.asdict(self)
+        """The fields as a plain dict (for yaml); ``force_feedback_gain`` only for
+        ``impedance_force_feedback``, so that the runs written before it existed keep their
+        configuration."""
+        fields = dataclasses.asdict(self)
+        if self.action != "impedance_force_feedback":
+            fields.pop("force_feedback_gain")
+        return fields
 
 
 class ActionMap:
@@ -136,6 +150,12 @@ class ActionMap:
         self.torque_limits = np.asarray(self.impedance.torque_limits, dtype=float)
         self.dim = self.nq if config.action == "torque" else 3
         """Dimension m of the normalized action."""
+        self.force_feedback = config.action == "impedance_force_feedback"
+        if self.force_feedback and "force" not in getattr(env.observation_space, "spaces", {}):
+            raise ValueError(
+                "action 'impedance_force_feedback' feeds the measured contact force back and "
+                "needs the env's force observation: make the env with state_variant='force'"
+            )
 
     @property
     def action_space(self) -> spaces.Box:
@@ -169,8 +189,13 @@ class ActionMap:
         a0, a1, a2 = min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0), min(max(a2, -1.0), 1.0)
         scale = self.config.position_scale
         t = float(np.asarray(obs["time"]).reshape(-1)[0])
+        force_offset = self.config.force_scale * a2
+        if self.force_feedback:  # acts from the contact phase on, as the feed-forward
+            measured = float(np.asarray(obs["force"]).reshape(-1)[2])
+            force_offset += self.config.force_feedback_gain * (
+                float(self.impedance.task.force_reference(t)) - measured)
         return self.impedance.torque(q, dq, t, position_offset=(a0 * scale, a1 * scale, 0.0),
-                                     force_offset=self.config.force_scale * a2)
+                                     force_offset=force_offset)
 
 
 class ParametrizedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):

@@ -56,9 +56,10 @@ from fbmpc_gym.agents.wrappers import (
 )
 from fbmpc_gym.envs import PRESETS, STATE_VARIANTS
 from fbmpc_gym.envs.polishing_env import CONTROL_DT
-from fbmpc_gym.validation import check_choice
+from fbmpc_gym.validation import check_choice, check_real
 
 __all__ = [
+    "METRIC_FORCE_WEIGHT",
     "TrainConfig",
     "TrainResult",
     "check_hyperparameter_path",
@@ -77,6 +78,10 @@ __all__ = [
 _LEGACY_KEYS = {"n_timesteps", "policy", "normalize", "wrapper", "model", "search_space"}
 """The keys of a section in the layout before the rl-baselines3-zoo one (``wrapper`` and
 ``model`` sections; ``search_space`` inside the section). Still read, for old files."""
+METRIC_FORCE_WEIGHT = 0.1
+"""``force_weight`` (1/N) at which 1 N of force error costs as much as 1 mm of position
+error under the env's default ``position_weight`` (100 /m): the weighting of the study's
+E_λ [N] + E_P [mm]."""
 ZOO_WRAPPER = "fbmpc_gym.agents.wrappers.rl_wrappers"
 """The ``env_wrapper`` entry of a zoo-layout section: :func:`~fbmpc_gym.agents.wrappers.
 rl_wrappers`, its keyword arguments the :class:`WrapperConfig` fields."""
@@ -396,6 +401,14 @@ class TrainConfig:
     env_id: str = ENV_ID
     """Gymnasium id of the training env (and of the yaml section read); default the latest
     version's."""
+    position_weight: float | None = None
+    """The training env's ``position_weight`` (1/m: ``reward_position = −w · ‖e_t‖``); None =
+    the env's default (100 /m, 1 mm costs 0.1)."""
+    force_weight: float | None = None
+    """The training env's ``force_weight`` (1/N: ``reward_force = −w · |λn − λ̄|``); None = the
+    env's default (0.02 /N, so 1 mm costs as much as 5 N). :data:`METRIC_FORCE_WEIGHT` makes
+    1 N cost as much as 1 mm, the weighting of E_λ + E_P. The study metrics do not depend on
+    the weights."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -419,14 +432,21 @@ class TrainConfig:
             raise TypeError(f"wrapper must be a WrapperConfig or None, got {type(self.wrapper).__name__}")
         if not isinstance(self.torque_pid, bool):
             raise TypeError(f"torque_pid must be a bool, got {self.torque_pid!r}")
+        for name in ("position_weight", "force_weight"):
+            if getattr(self, name) is not None:
+                check_real(name, getattr(self, name), 0.0)
 
     def env_kwargs(self) -> dict[str, Any]:
-        """Keyword arguments of ``gym.make`` for the training env."""
+        """Keyword arguments of ``gym.make`` for the training env (the reward weights only
+        when set, so that the runs written before they existed keep their identity)."""
         kwargs: dict[str, Any] = {
             "state_variant": self.state_variant, "torque_pid": self.torque_pid, "preset": self.preset,
         }
         if self.tilt_deg is not None:
             kwargs["tilt_deg"] = self.tilt_deg
+        for name in ("position_weight", "force_weight"):
+            if getattr(self, name) is not None:
+                kwargs[name] = float(getattr(self, name))
         return kwargs
 
 

@@ -44,7 +44,8 @@ def make(**kwargs):
     "kwargs, match",
     [({"action": "residual"}, "action must be one of"), ({"observation": "image"}, "observation"),
      ({"decimation": 0}, "decimation"), ({"force_scale": -1.0}, "force_scale"),
-     ({"torque_scale": 2.0}, "torque_scale")],
+     ({"torque_scale": 2.0}, "torque_scale"),
+     ({"force_feedback_gain": 0.0}, "force_feedback_gain must be a finite number > 0")],
 )
 def test_wrapper_config_errors_name_the_parameter(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -73,6 +74,50 @@ def test_zero_residual_is_the_impedance_baseline():
         expected, _ = baseline.predict(obs)
         obs, _, _, _, info = env.step(np.zeros(3))
         np.testing.assert_allclose(info["desired_torque"], expected)
+
+
+def test_force_feedback_residual_feeds_the_measured_force_into_the_normal_force():
+    from fbmpc_gym.agents.wrappers import ActionMap  # noqa: PLC0415
+    from fbmpc_gym.evaluation.episodes import run_episode  # noqa: PLC0415
+
+    raw = make()
+    config = WrapperConfig(action="impedance_force_feedback", force_feedback_gain=0.5)
+    assert config.as_dict()["force_feedback_gain"] == 0.5
+    assert "force_feedback_gain" not in WrapperConfig().as_dict()  # older runs' identity kept
+    feedback, plain = ActionMap(raw, config), ActionMap(raw, WrapperConfig())
+    obs, _ = raw.reset(seed=1, options={"tilt_deg": 0.0})
+    t = 2.0  # the contact phase: λ̄ = 50 N
+    obs = {**obs, "time": np.array([t]), "force": np.array([0.0, 0.0, 42.0])}
+    action = np.array([0.2, -0.1, 0.3])
+    expected = feedback.impedance.torque(obs["q"], obs["dq"], t, position_offset=(0.002, -0.001, 0.0),
+                                         force_offset=10.0 * 0.3 + 0.5 * (50.0 - 42.0))
+    np.testing.assert_allclose(feedback.torque(obs, action), expected, rtol=0, atol=1e-12)
+    assert not np.allclose(plain.torque(obs, action), expected)
+    with pytest.raises(ValueError, match="needs the env's force observation: make the env with "
+                                         "state_variant='force'"):
+        ActionMap(make(state_variant="classical"), config)
+
+    def zero(action_map):
+        class Zero:
+            def predict(self, observation, state=None, episode_start=None, deterministic=True):
+                single = {k: np.asarray(v).reshape(np.shape(v)[-1:]) for k, v in observation.items()}
+                return action_map.torque(single, np.zeros(3)), state
+        return Zero()
+
+    # closed loop, 4 s (the metrics over 3-4 s): λ̂ fed back lowers E_λ of the zero residual
+    errors = [run_episode(raw, zero(m), seed=300, options={"tilt_deg": 5.0}, max_steps=2000)
+              .metrics.force_mae_n for m in (plain, feedback)]
+    assert errors[1] < 0.85 * errors[0], errors
+
+
+def test_reward_weights_reach_the_training_env_only_when_set():
+    assert "force_weight" not in TrainConfig().env_kwargs()  # older runs' identity kept
+    config = TrainConfig(force_weight=0.1, position_weight=100.0)
+    assert config.env_kwargs()["force_weight"] == 0.1 and config.env_kwargs()["position_weight"] == 100.0
+    env = gym.make(ENV_ID, **config.env_kwargs())
+    assert env.unwrapped.force_weight == 0.1
+    with pytest.raises(ValueError, match="force_weight must be a finite number >= 0"):
+        TrainConfig(force_weight=-1.0)
 
 
 def test_action_repeat_sums_rewards_and_terms():
