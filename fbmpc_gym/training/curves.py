@@ -237,6 +237,7 @@ def _draw(ax: Any, groups: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]], 
                        label=f"{name} ({float(value):.3g})")
     ax.set_xlabel(CURVE_X_AXES[x])
     ax.set_ylabel(_label(metric))
+    ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))  # 1e5 steps, not 100000
     ax.grid(alpha=0.3)
 
 
