@@ -487,10 +487,23 @@ def _add_train_parser(sub: Any) -> None:
                        help="action parametrization: impedance_residual or torque (default: the yaml's)")
     train.add_argument("--decimation", type=int, default=None,
                        help="env steps per policy step (default: the yaml's, 10 = 50 Hz)")
+    train.add_argument("--position-weight", type=float, default=None,
+                       help="the training env's position_weight, 1/m (default the env's, 100)")
+    train.add_argument("--force-weight", type=float, default=None,
+                       help="the training env's force_weight, 1/N (default the env's, 0.02; 0.1 "
+                            "makes 1 N cost as much as 1 mm)")
     train.add_argument("--eval-freq", type=int, default=10_000, help="policy steps between evaluations")
     train.add_argument("--eval-tilts", default="-4,0,4",
                        help="a list of evaluation tilts, deg (default %(default)s)")
-    train.add_argument("--eval-seed", type=int, default=0, help="reset seed of the evaluation episodes")
+    eval_seeds = train.add_mutually_exclusive_group()
+    eval_seeds.add_argument("--eval-seed", type=int, default=None,
+                            help="reset seed of the evaluation episodes (default 0)")
+    eval_seeds.add_argument("--eval-seeds", default=None,
+                            help="reset seeds of the evaluation episodes, one episode per tilt and "
+                                 "seed: " + _SEEDS_HELP)
+    train.add_argument("--stop-when-flat", action="store_true",
+                       help="stop a run once its last 3 evaluations lie within 5 %% of each other "
+                            "(the sweep's objective J; fbmpc_gym.training.curves.FlatRule)")
     train.add_argument("--checkpoint-freq", type=int, default=50_000,
                        help="policy steps between checkpoints in OUT/checkpoints (and one at the "
                             "end; 0 = none); the same command run again resumes from the last one "
@@ -512,6 +525,7 @@ def _train(args: argparse.Namespace) -> int:
         run_state,
     )
     from fbmpc_gym.evaluation.studies import StudyConfig  # noqa: PLC0415
+    from fbmpc_gym.training.curves import FlatRule  # noqa: PLC0415
     from fbmpc_gym.training.seeds import (  # noqa: PLC0415
         EvalSettings,
         evaluation_callbacks,
@@ -538,13 +552,18 @@ def _train(args: argparse.Namespace) -> int:
         preset=args.preset, hyperparams_file=args.hyperparams, tensorboard=args.tensorboard,
         progress_bar=not args.no_progress, n_threads=args.threads,
         checkpoint_freq=args.checkpoint_freq or None, env_id=args.env_id,
+        position_weight=args.position_weight, force_weight=args.force_weight,
     )
     _, wrapper, _ = resolve_settings(config)
     changes = {k: v for k, v in (("action", args.action), ("decimation", args.decimation)) if v is not None}
     if changes:
         config = dataclasses.replace(config, wrapper=dataclasses.replace(wrapper, **changes))
+    if args.eval_seeds is not None:
+        eval_seeds = parse_seed_range(args.eval_seeds, "--eval-seeds")
+    else:
+        eval_seeds = (check_int("--eval-seed", 0 if args.eval_seed is None else args.eval_seed, 0),)
     evaluation = EvalSettings(args.eval_freq, StudyConfig.parse_tilts(args.eval_tilts, "--eval-tilts"),
-                              args.eval_seed)
+                              eval_seeds, FlatRule() if args.stop_when_flat else None)
     if seeds is None:  # another run in --out: refused before anything is written
         state = run_state(config, evaluation_callbacks(evaluation))
     _output_dir(args.out, "--out")
@@ -557,6 +576,8 @@ def _train(args: argparse.Namespace) -> int:
     run = run_training(config, evaluation)
     if run["resumed_from"] is not None and state == "resume":
         print(f"resumed from the checkpoint at {run['resumed_from']} policy steps")
+    if run["stopped"] == "flat":
+        print(f"stopped at {run['flat_at']} policy steps: the curve is flat")
     last, base = run["last_eval"], run["baseline"] or {}
     out = Path(run["out_dir"])
     print(f"trained {run['timesteps']} policy steps ({run['env_steps']} env steps) in "
