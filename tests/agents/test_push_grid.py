@@ -21,23 +21,27 @@ sys.path.insert(0, str(BENCH))
 import touch_and_pushes  # noqa: E402
 
 
-def _check(k: int) -> None:
+def _push_errors(k: int) -> tuple[float, dict[str, float], float]:
+    """Case k's push errors (N): the force-feedback MPC's with the jump detector, the other
+    MPCs' as they ship, and the force-feedback MPC's with its integral action off."""
     errors = {name: touch_and_pushes.push_error(name, k) for name in ("classical", "torque")}
     errors["force"] = touch_and_pushes.push_error("force", k, observer="jump")
     for name, row in errors.items():
         assert row["ok"], (name, row["reason"])
-    force = errors["force"]["push0_error_n"]
     off = touch_and_pushes.push_error("force", k, observer="off")["push0_error_n"]
     others = {name: row["push0_error_n"] for name, row in errors.items() if name != "force"}
-    assert all(force < value for value in others.values()), (force, others)
-    assert force <= off, (force, off)
+    return errors["force"]["push0_error_n"], others, off
 
 
 def test_the_force_feedback_mpc_rejects_a_push_of_the_grid_best():
-    _check(11)
+    force, others, off = _push_errors(11)
+    assert all(force < value for value in others.values()), (force, others)
+    assert force <= off, (force, off)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("k", range(len(touch_and_pushes.PUSHES)))
 def test_the_force_feedback_mpc_rejects_every_push_of_the_grid_best(k):
-    _check(k)
+    force, others, off = _push_errors(k)
+    assert all(force < value for value in others.values()), (force, others)
+    assert force <= off, (force, off)
