@@ -289,7 +289,7 @@ class Settings:
         agent = CONTROLLERS[controller]
         if controller == "impedance":
             return cls(controller, ImpedanceGains(), None, TouchConfig())
-        return cls(controller, agent.weights_class(), agent.default_estimator, TouchConfig())
+        return cls(controller, agent.weights_class(), agent.default_estimator, agent.default_touch)
 
     def changes(self) -> str:
         """The fields that differ from the shipped defaults, as constructor arguments."""
@@ -342,7 +342,7 @@ def suggest(trial: Any, controller: str) -> Settings:
     touch = TouchConfig(source="schedule")
     if c("touch_source", ["touch", "schedule"]) == "touch":
         kind = "force" if touch_signal(controller) == "force" else "signature"
-        default = TouchConfig()
+        default = Settings.shipped(controller).touch
         threshold = f("touch_threshold_n", *TOUCH_THRESHOLD_RANGES[touch_signal(controller)],
                       log=True)
         release = getattr(default, f"{kind}_release_n") * (

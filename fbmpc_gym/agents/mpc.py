@@ -184,16 +184,16 @@ class TorqueFeedbackWeights(MPCWeights):
     """Torque-feedback MPC weights (docs/tuning.md)."""
 
     posture_q: float | tuple[float, ...] = 1.0
-    torque: float = 1.05e-5
-    rotation: float = 2260.0
+    torque: float = 4.51e-5
+    rotation: float = 1280.0
     translation_contact: float = 200.0
-    translation_circle: float = 2.95e4
+    translation_circle: float = 1.06e4
     translation_circle_ramp: float = 0.1
     track_z_in_contact: bool = False
-    velocity: float = 0.0537
-    force: float = 328.0
-    force_terminal: float = 328.0
-    extra: float = 4.47e-6
+    velocity: float = 0.0304
+    force: float = 1080.0
+    force_terminal: float = 1080.0
+    extra: float = 3.11e-6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -201,20 +201,20 @@ class ForceFeedbackWeights(MPCWeights):
     """Force-feedback MPC weights (docs/tuning.md): force terminal 0.05, translation contact 50."""
 
     posture_q: float | tuple[float, ...] = 1.0
-    torque: float = 1.43e-5
-    rotation: float = 309.0
-    force: float = 0.16
+    torque: float = 4.31e-5
+    rotation: float = 395.0
+    force: float = 0.488
     force_terminal: float = 0.05
     translation_contact: float = 50.0
-    translation_circle: float = 6.01e4
+    translation_circle: float = 4.93e4
     translation_circle_ramp: float = 0.1
     track_z_in_contact: bool = False
     # In contact the joint-velocity term also damps the force loop: this formulation keeps it
     # per rad/s there, the rigid-contact ones scaled (the UR3 grids: docs/tuning.md,
     # "Joint-velocity weights in contact").
     velocity_scale_in_contact: bool = False
-    velocity: float = 0.273
-    extra: float = 3.75e-4
+    velocity: float = 0.0253
+    extra: float = 4.31e-4
 
 
 # Node parameters are computed for blocks of consecutive control steps at once (vectorised,
@@ -287,7 +287,8 @@ class MPCAgent(BatchedPolicy):
         measured start pose, :mod:`fbmpc_gym.agents.reach`) or ``"step"`` (the task's target
         from t = 0).
     :param touch: the touch stage's settings (:class:`~fbmpc_gym.agents.touch.TouchConfig`);
-        None is ``TouchConfig()``: the contact phase starts at the measured touch.
+        None takes the formulation's :attr:`default_touch`: the contact phase starts at the
+        measured touch.
         ``TouchConfig(source="schedule")`` starts it at the task's ``approach_end``.
     :raises ValueError: if the env's state variant is not the one this formulation needs.
     """
@@ -300,6 +301,8 @@ class MPCAgent(BatchedPolicy):
     """The per-env dicts an episode start clears (and a pickle carries)."""
     default_estimator: ClassVar[EstimatorConfig] = EstimatorConfig()
     """The estimator an agent gets when built without ``estimator=``."""
+    default_touch: ClassVar[TouchConfig] = TouchConfig()
+    """The touch stage an agent gets when built without ``touch=``."""
     torque_in_state: ClassVar[bool] = False
     """Whether the state holds the sensed joint torque τ̂ (entries 2n..3n). The disturbance
     observer then explains what τ̂ does not (the sensor already sees the actuation's gain and
@@ -378,7 +381,7 @@ class MPCAgent(BatchedPolicy):
         self.torque_limits = limits
         estimator_config = self.default_estimator if estimator is None else estimator
         options = solver_options or SQPOptions()
-        touch_config = TouchConfig() if touch is None else touch
+        touch_config = self.default_touch if touch is None else touch
         if not isinstance(touch_config, TouchConfig):
             raise TypeError(f"touch must be a TouchConfig, got {type(touch_config).__name__}")
         with_signature = touch_config.source != "schedule" and self.touch_signal == "torque"
@@ -1104,9 +1107,10 @@ class TorqueFeedbackMPC(MPCAgent):
     # With the PID on, the loop τ̂ → command → PID → τ̂ rings through the OCP delay; a low-pass
     # on τ̂ damps it (docs/tuning.md, "The estimator stage"); cutoff, noise: benchmarks/tune.py.
     default_estimator = EstimatorConfig(
-        acceleration_std=122.0, position_noise_std=4.01e-4, extra_cutoff_hz=55.3,
-        disturbance_cutoff_hz=1.0,
+        acceleration_std=24.1, position_noise_std=3.50e-4, extra_cutoff_hz=62.5,
+        disturbance_cutoff_hz=1.90,
     )
+    default_touch = TouchConfig(signature_threshold_n=4.76, signature_release_n=1.36)
 
     def _make_dynamics(self, robot, dt):
         return DynamicsLowPassActuation(robot, dt)
@@ -1142,11 +1146,11 @@ class ForceFeedbackMPC(MPCAgent):
     weights_class = ForceFeedbackWeights
     touch_signal = "force"
     observation_keys = ("q", "dq", "force", "time")
-    # disturbance_jump_gate=0.13 (the observer's jump detector) rejects pushes on the arm
-    # better on v1's tip and rings on v0's hopping one; whether it ships on is left to the
-    # equal tuning on v1, which searches it (docs/tuning.md, "Integral action and pushes").
-    default_estimator = EstimatorConfig(acceleration_std=54.6, position_noise_std=3.96e-4,
-                                        disturbance_cutoff_hz=2.0)
+    # The equal tuning on v1 (docs/tuning.md §15) searched the observer's jump detector too;
+    # the setting it chose leaves the detector off.
+    default_estimator = EstimatorConfig(acceleration_std=141.0, position_noise_std=5.46e-4,
+                                        disturbance_cutoff_hz=2.68)
+    default_touch = TouchConfig(force_threshold_n=1.03, force_release_n=0.309)
 
     def __init__(self, env: Any = None, *, contact_stiffness: float = 1e3,
                  contact_damping: float = 1e2, **kwargs: Any) -> None:
