@@ -13,6 +13,10 @@ policy`` and the observation keys the policy reads). Built in:
 * the prefixes ``sac:``, ``td3:``, ``ppo:`` (one per :data:`fbmpc_gym.agents.rl.ALGOS`): a
   trained stable-baselines3 run, ``"sac:models/sac"``.
 
+Each entry carries its sample cost (:attr:`ControllerSpec.sample_cost`, the env steps spent to
+make it; :mod:`fbmpc_gym.evaluation.sample_cost`): the tuning of the MPCs and the impedance
+baseline, the training read from a trained run's directory, None for the others.
+
 :func:`register_controller` adds a plain name, :func:`register_controller_prefix` a builder of
 parametrised names ``"<prefix>:<argument>"``.
 """
@@ -30,9 +34,10 @@ import gymnasium as gym
 from fbmpc_gym import ENV_ID
 from fbmpc_gym.agents import mpc
 from fbmpc_gym.agents.baselines import ImpedanceController
-from fbmpc_gym.agents.rl import ALGOS, SB3PolicyLoader
+from fbmpc_gym.agents.rl import ALGOS, MissingExtraError, SB3PolicyLoader
 from fbmpc_gym.envs import STATE_VARIANTS
 from fbmpc_gym.evaluation.episodes import Policy
+from fbmpc_gym.evaluation.sample_cost import TUNING_SAMPLE_COSTS, SampleCost, training_sample_cost
 from fbmpc_gym.agents.baselines import JointPDPolicy
 from fbmpc_gym.validation import check_choice
 
@@ -44,6 +49,7 @@ __all__ = [
     "register_controller_prefix",
     "resolve_controller",
     "controller_names",
+    "sample_cost_of",
     "make_study_env",
     "check_compile_cache",
 ]
@@ -74,6 +80,10 @@ class ControllerSpec:
     observation_keys: tuple[str, ...] = ()
     """The observation entries the policy reads, checked against the env by :meth:`build`
     (empty: not declared, not checked)."""
+    sample_cost: SampleCost | None = None
+    """The env steps (2 ms each) spent to make the controller: its tuning or its training
+    (:mod:`fbmpc_gym.evaluation.sample_cost`); None when unknown. :meth:`configured` keeps it:
+    a variant runs the same weights."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -84,6 +94,8 @@ class ControllerSpec:
         if isinstance(self.observation_keys, str) or not all(
                 isinstance(k, str) for k in self.observation_keys):
             raise TypeError(f"observation_keys must be a tuple of str, got {self.observation_keys!r}")
+        if self.sample_cost is not None and not isinstance(self.sample_cost, SampleCost):
+            raise TypeError(f"sample_cost must be a SampleCost or None, got {self.sample_cost!r}")
 
     def build(self, env: Any) -> Policy:
         """The policy for ``env``: ``factory(env)``, after checking that the env's observation
@@ -186,14 +198,14 @@ def mpc_spec(cls: type[mpc.MPCAgent]) -> ControllerSpec:
     """The registry entry of an MPC agent class: named and run on its ``formulation`` (the
     agents require that state variant), reading its ``observation_keys``."""
     return ControllerSpec(cls.formulation, cls.formulation, cls, (), _summary(cls),
-                          tuple(cls.observation_keys))
+                          tuple(cls.observation_keys), TUNING_SAMPLE_COSTS.get(cls.formulation))
 
 
 def _builtin_controllers() -> dict[str, ControllerSpec]:
     specs = {spec.name: spec for spec in map(mpc_spec, mpc_agent_classes())}
     specs["impedance"] = ControllerSpec(
         "impedance", "classical", ImpedanceController, (), "Cartesian impedance baseline",
-        tuple(ImpedanceController.observation_keys),
+        tuple(ImpedanceController.observation_keys), TUNING_SAMPLE_COSTS["impedance"],
     )
     specs["hold"] = ControllerSpec(
         "hold", "classical", JointPDPolicy, (),
@@ -258,6 +270,21 @@ def resolve_controller(name: str) -> ControllerSpec:
     raise ValueError(f"controllers: unknown controller {name!r}; registered: {controller_names()}")
 
 
+def sample_cost_of(name: str) -> SampleCost | None:
+    """The sample cost of the controller ``name`` as a study directory names it, for tables
+    made again from saved runs: :func:`resolve_controller`'s, else that of the controller
+    before the last ``@`` (an experiment's variant ``"force@horizon=1"`` runs its weights);
+    None when neither resolves (a custom spec, a trained run no longer at its path or without
+    the ``rl`` extra to read it).
+    """
+    for candidate in dict.fromkeys((name, name.rpartition("@")[0] or name)):
+        try:
+            return resolve_controller(candidate).sample_cost
+        except (ValueError, OSError, MissingExtraError):
+            continue
+    return None
+
+
 def _compiles(factory: Any) -> bool:
     """Whether ``factory`` builds an MPC agent (which loads compiled solvers from the cache)."""
     while isinstance(factory, ConfiguredFactory):
@@ -306,7 +333,8 @@ def _sb3_controller(algo: str, argument: str) -> ControllerSpec:
     """``"<algo>:PATH"``: a trained SB3 run (directory or model.zip, or ``pretrained``)."""
     loader = SB3PolicyLoader.from_argument(algo, argument)
     return ControllerSpec(f"{algo}:{argument}", loader.state_variant, loader, (),
-                          f"{algo.upper()} policy from {loader.path}")
+                          f"{algo.upper()} policy from {loader.path}",
+                          sample_cost=training_sample_cost(loader.path))
 
 
 for _algo in ALGOS:

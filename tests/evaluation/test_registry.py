@@ -81,3 +81,35 @@ def test_the_registry_and_store_names_read_from_the_runner_are_deprecated():
             assert getattr(studies, name) is getattr(module, name), name
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         studies.nope
+
+
+def test_specs_carry_their_sample_cost():
+    from fbmpc_gym.evaluation.sample_cost import TUNING_SAMPLE_COSTS  # noqa: PLC0415
+
+    for name in ("classical", "torque", "force", "impedance"):
+        assert resolve_controller(name).sample_cost is TUNING_SAMPLE_COSTS[name], name
+    assert resolve_controller("hold").sample_cost is None  # a smoke test, never made for the task
+    # a configured variant runs the same weights: the same cost
+    variant = resolve_controller("force").configured("force@horizon=1", agent_kwargs={"horizon": 1})
+    assert variant.sample_cost is TUNING_SAMPLE_COSTS["force"]
+    assert ControllerSpec("custom", "classical", ZeroTorquePolicy).sample_cost is None
+    with pytest.raises(TypeError, match="sample_cost must be a SampleCost or None, got 5"):
+        ControllerSpec("custom", "classical", ZeroTorquePolicy, sample_cost=5)
+
+
+def test_a_trained_agent_spec_reads_its_cost_from_its_run_directory():
+    pytest.importorskip("yaml")
+    spec = resolve_controller("ppo:pretrained")
+    assert (spec.sample_cost.env_steps, spec.sample_cost.lower_bound) == (600_000, False)
+    assert resolve_controller("ppo:pretrained/ppo_torque").sample_cost.env_steps == 600_000
+
+
+def test_sample_cost_of_a_saved_name():
+    from fbmpc_gym.evaluation.sample_cost import TUNING_SAMPLE_COSTS  # noqa: PLC0415
+
+    assert registry.sample_cost_of("torque") is TUNING_SAMPLE_COSTS["torque"]
+    # an experiment's variant: the controller before the last '@'
+    assert registry.sample_cost_of("force@horizon=1") is TUNING_SAMPLE_COSTS["force"]
+    assert registry.sample_cost_of("zero") is None  # a custom spec of a test
+    assert registry.sample_cost_of("ppo:/no/such/run") is None  # a run moved away
+    assert registry.sample_cost_of("ppo:pretrained@a-variant").env_steps == 600_000
