@@ -437,6 +437,7 @@ def _experiment(args: argparse.Namespace) -> int:
 def _table(args: argparse.Namespace) -> int:
     import json  # noqa: PLC0415
 
+    from fbmpc_gym.evaluation.registry import sample_cost_of  # noqa: PLC0415
     from fbmpc_gym.evaluation.store import read_records  # noqa: PLC0415
     from fbmpc_gym.evaluation.studies import write_study_outputs  # noqa: PLC0415
     from fbmpc_gym.evaluation.tables import aggregate, sort_records  # noqa: PLC0415
@@ -451,8 +452,11 @@ def _table(args: argparse.Namespace) -> int:
         raise ValueError(f"out: no run records in {out / 'runs'}; run `fbmpc study --out {out}` first")
     study = json.loads((out / "study.json").read_text()) if (out / "study.json").exists() else {}
     controllers = study.get("controllers") or list(dict.fromkeys(r["controller"] for r in records))
+    # the saved runs do not say what their controllers cost: the registry does, by name
     table = aggregate(sort_records(records, controllers), title=study.get("title", ""),
-                      skipped_files=tuple(str(p) for p, _ in skipped))
+                      skipped_files=tuple(str(p) for p, _ in skipped),
+                      sample_costs={c: sample_cost_of(c) for c in
+                                    dict.fromkeys(r["controller"] for r in records)})
     write_study_outputs(out, table, records, controllers)
     print(table.to_markdown())
     return 0

@@ -436,7 +436,8 @@ def run_study(
     """Run (or resume) a study, then write its tables and figures.
 
     Files in ``config.out_dir``: ``study.json`` (config), ``runs/<stem>.json|npz`` (one run
-    each), ``runs.csv`` (one row per run), ``table.md|csv|json`` (Tables II-IV),
+    each), ``runs.csv`` (one row per run), ``table.md|csv|json`` (Tables II-IV, with each
+    controller's :attr:`~fbmpc_gym.evaluation.registry.ControllerSpec.sample_cost`),
     ``figures/*.png`` (bars by controller and PID, metrics against tilt, traces), and
     ``figures/runs/<stem>.png`` per run if ``config.run_figures``.
 
@@ -508,7 +509,8 @@ def run_study(
             bar.close()
 
     records = tuple(done[k.stem] for k in keys if k.stem in done)
-    table = aggregate(sort_records(records, config.controllers, config.robots), title=title)
+    table = aggregate(sort_records(records, config.controllers, config.robots), title=title,
+                      sample_costs={name: spec.sample_cost for name, spec in resolved.items()})
     wall = _time.perf_counter() - start
     n_failed = sum(1 for r in records if not has_metrics(r))
     n_without_metrics = sum(1 for r in records if r.get("status") == "ok" and not has_metrics(r))

@@ -15,6 +15,13 @@ it always gave, a study across arms one table by robot, controller and PID):
   the runs (the push errors over every push of every run), the lift-offs with the number of
   runs that had one.
 
+Given the controllers' sample costs (``aggregate(..., sample_costs=...)``, as the study passes
+them), Tables II and III end with the row "env steps to make it": the env steps (2 ms each)
+spent to tune or train each controller (:mod:`fbmpc_gym.evaluation.sample_cost`), ``≥`` for a
+lower bound, ``—`` when unknown; the table across robots gets it as its last column, the CSV
+and JSON rows the columns ``sample_cost_env_steps`` and ``sample_cost_lower_bound``, the JSON
+each cost with its tuning rounds (``sample_costs``).
+
 When a controller ran with and without PID, Table IV gives ΔE_λ and ΔE_τ = (mean without PID)
 − (mean with PID); their std is that of the paired differences over the (tilt, seed) pairs
 where both runs are ok (None without pairs). The paper's values
@@ -44,6 +51,7 @@ from fbmpc_gym.evaluation.metrics import (
     PUSH_METRIC_NAMES,
 )
 from fbmpc_gym.evaluation.paper_values import PAPER_DELTAS, paper_value
+from fbmpc_gym.evaluation.sample_cost import SampleCost, check_sample_costs
 from fbmpc_gym.evaluation.store import DEFAULT_ROBOT, record_env_id, record_robot
 
 __all__ = [
@@ -54,6 +62,7 @@ __all__ = [
     "DeltaSummary",
     "StudyTable",
     "NO_METRICS_REASON",
+    "SAMPLE_COST_LABEL",
     "aggregate",
     "has_metrics",
 ]
@@ -62,6 +71,25 @@ MAX_METRICS: tuple[str, ...] = ("force_max_n", "break_pct", "velocity_ratio_max"
 """Metrics aggregated by their maximum over runs (the others by mean ± std)."""
 DELTA_METRICS: tuple[str, ...] = ("force_mae_n", "torque_mae_nm")
 """Metrics whose change without/with PID forms Table IV."""
+SAMPLE_COST_LABEL = "env steps to make it"
+"""The name of the sample-cost row of the study's and the experiments' tables."""
+SAMPLE_COST_NOTE = (
+    f"{SAMPLE_COST_LABEL[0].upper()}{SAMPLE_COST_LABEL[1:]} (2 ms each): the tuning "
+    "(benchmarks/tune.py) of an MPC or the impedance baseline, the training of a learned agent; "
+    "0 = hand-tuned weights, ≥ a lower bound, — unknown.")
+"""The line under a table with the sample-cost row that says what it counts."""
+
+
+def sample_cost_cell(cost: SampleCost | None) -> str:
+    """A controller's cell of the sample-cost row: ``≥ 3.1 M``, ``600 k``, ``—`` when unknown."""
+    return "—" if cost is None else cost.label
+
+
+def sample_cost_columns(cost: SampleCost | None) -> dict[str, Any]:
+    """The CSV columns of a controller's sample cost: env steps and whether they are a lower
+    bound (both None when unknown)."""
+    return {"sample_cost_env_steps": None if cost is None else cost.env_steps,
+            "sample_cost_lower_bound": None if cost is None else cost.lower_bound}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,6 +168,9 @@ class StudyTable:
     """Run files found but not aggregated because they are not readable run records."""
     env_id: str | None = None
     """Gymnasium id of the env every run ran on (None: records that do not say)."""
+    sample_costs: Mapping[str, SampleCost | None] | None = None
+    """Controller -> the env steps spent to make it (None: unknown); None: no sample-cost
+    row (the tables as before it existed)."""
 
     @property
     def controllers(self) -> list[str]:
@@ -150,6 +181,10 @@ class StudyTable:
     def robots(self) -> list[str]:
         """Robots in order of appearance."""
         return list(dict.fromkeys(g.robot for g in self.groups))
+
+    def sample_cost(self, controller: str) -> SampleCost | None:
+        """The sample cost of ``controller``, None if unknown or not given."""
+        return (self.sample_costs or {}).get(controller)
 
     def group(self, controller: str, pid: bool, robot: str = DEFAULT_ROBOT) -> GroupSummary | None:
         """The group of ``controller`` on ``robot`` with/without PID, or None."""
@@ -187,12 +222,16 @@ class StudyTable:
         λ_max and t_break by their max) and the runs ok / failed."""
         header = ["robot", "controller", "PID"] + [
             f"{METRIC_LABELS[m]} ({METRIC_UNITS[m]})" for m in METRIC_NAMES] + ["runs ok / failed"]
+        if self.sample_costs is not None:
+            header.append(SAMPLE_COST_LABEL)
         lines = ["### Across robots (E: mean ± std over runs; λ_max, t_break: max)", "",
                  "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         for g in self.groups:
             row = [g.robot, g.controller, "on" if g.pid else "off"]
             row += [self._cell(g, m) for m in METRIC_NAMES]
             row.append(f"{g.n_ok} / {g.n_failed}")
+            if self.sample_costs is not None:
+                row.append(sample_cost_cell(self.sample_cost(g.controller)))
             lines.append("| " + " | ".join(row) + " |")
         return lines + [""]
 
@@ -230,6 +269,11 @@ class StudyTable:
                 g = self.group(c, pid)
                 row += [f"{g.n_ok} / {g.n_failed}" if g else "—", ""]
             lines.append("| " + " | ".join(row) + " |")
+            if self.sample_costs is not None:
+                row = [SAMPLE_COST_LABEL]
+                for c in controllers:
+                    row += [sample_cost_cell(self.sample_cost(c)), ""]
+                lines.append("| " + " | ".join(row) + " |")
             lines.append("")
         if self.deltas:
             lines += ["### Table IV — change without minus with PID", ""]
@@ -258,6 +302,8 @@ class StudyTable:
             f"Runs aggregated: {sum(g.n_ok for g in self.groups)}; failed (left out): {n_failed}"
             f"{unreadable}. E_P: mean over circle-phase samples of the norm of the 2D tangential error."
         )
+        if self.sample_costs is not None:
+            lines += ["", SAMPLE_COST_NOTE]
         failures = [f for g in self.groups for f in g.failures]
         if failures:
             lines += ["", "Failed runs:", ""] + [f"- {f}" for f in failures]
@@ -319,6 +365,9 @@ class StudyTable:
         if self.robots == [DEFAULT_ROBOT]:
             for row in out:
                 del row["robot"]
+        if self.sample_costs is not None:
+            for row in out:
+                row.update(sample_cost_columns(self.sample_cost(row["controller"])))
         return json_safe(out)
 
     def to_csv(self) -> str:
@@ -326,15 +375,21 @@ class StudyTable:
         return rows_as_csv(self.rows(), empty_header="table")
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict: groups (with every metric's mean/std/max/n), deltas, rows."""
-        return json_safe({
+        """JSON-ready dict: groups (with every metric's mean/std/max/n), deltas, rows, and
+        with sample costs each controller's (:meth:`SampleCost.as_dict
+        <fbmpc_gym.evaluation.sample_cost.SampleCost.as_dict>`, None when unknown)."""
+        data: dict[str, Any] = {
             "title": self.title,
             "env_id": self.env_id,
             "groups": [dataclasses.asdict(g) for g in self.groups],
             "deltas": [dataclasses.asdict(d) for d in self.deltas],
             "skipped_files": list(self.skipped_files),
             "rows": self.rows(),
-        })
+        }
+        if self.sample_costs is not None:
+            data["sample_costs"] = {c: None if (cost := self.sample_cost(c)) is None else cost.as_dict()
+                                    for c in self.controllers}
+        return json_safe(data)
 
     def to_json(self) -> str:
         """:meth:`to_dict` as JSON text (no NaN: missing values are null)."""
@@ -361,7 +416,8 @@ NO_METRICS_REASON = "no metrics (episode ended before the circle phase)"
 
 
 def aggregate(records: Iterable[Mapping[str, Any]], title: str = "",
-              skipped_files: Sequence[str] = ()) -> StudyTable:
+              skipped_files: Sequence[str] = (),
+              sample_costs: Mapping[str, SampleCost | None] | None = None) -> StudyTable:
     """Aggregate run records into a :class:`StudyTable`.
 
     :param records: one dict per run with keys ``controller`` (str), ``pid`` (bool),
@@ -369,10 +425,14 @@ def aggregate(records: Iterable[Mapping[str, Any]], title: str = "",
         ``metrics`` (dict of :data:`METRIC_NAMES`, or None): the run JSON files of a study.
     :param title: heading of the markdown.
     :param skipped_files: run files that could not be read, counted and listed in the summary.
+    :param sample_costs: controller -> the env steps spent to make it (a controller missing or
+        None: unknown, ``—``); None: no sample-cost row.
     :return: the aggregate; groups in order of first appearance, PID off before on.
     :raises ValueError: if the records ran on several env ids (versions must not mix).
+    :raises TypeError: if ``sample_costs`` is not a mapping of names to SampleCost or None.
     """
     records = list(records)
+    sample_costs = check_sample_costs("sample_costs", sample_costs)
     env_ids = sorted({e for e in map(record_env_id, records) if e is not None})
     if len(env_ids) > 1:
         raise ValueError(f"the run records come from several envs {env_ids}: a table "
@@ -439,8 +499,10 @@ def aggregate(records: Iterable[Mapping[str, Any]], title: str = "",
                 controller, name, mean, float(diffs.std()) if diffs.size else None, len(pairs),
                 robot,
             ))
+    costs = None if sample_costs is None else {
+        c: sample_costs.get(c) for c in dict.fromkeys(g.controller for g in groups)}
     return StudyTable(tuple(groups), tuple(deltas), title, tuple(str(f) for f in skipped_files),
-                      env_ids[0] if env_ids else None)
+                      env_ids[0] if env_ids else None, costs)
 
 
 def sort_records(records: Sequence[Mapping[str, Any]], controllers: Sequence[str],

@@ -258,3 +258,42 @@ def test_short_episodes_are_counted_as_the_table_counts_them(tmp_path, capsys, n
     rows = (out / "runs.csv").read_text().splitlines()
     assert ",ok,no metrics (episode ended before the circle phase)," in rows[1]
     assert json.loads((out / "last_invocation.json").read_text())["failed_runs"] == 1
+
+
+def _saved_run(out, controller, pid, e_l):
+    """A finished run of ``controller`` saved in the study directory ``out``, as a study of the
+    default configuration saves it (no episode run)."""
+    from fbmpc_gym.evaluation.store import RunKey, write_json  # noqa: PLC0415
+
+    config = StudyConfig(out_dir=str(out), controllers=(controller,))
+    key = RunKey(controller, pid, 0.0, 0)
+    metrics = dict(position_mae_mm=2.0, force_mae_n=e_l, force_max_n=60.0, break_pct=0.0,
+                   torque_mae_nm=1.0)
+    write_json(key.record_path(out), {**key.as_dict(), "status": "ok", "reason": None,
+                                      "metrics": metrics, "env_id": config.env_id,
+                                      "study": config.fingerprint()})
+
+
+def test_a_finished_study_made_again_gets_the_sample_cost_row(tmp_path, capsys, no_figures):
+    """Saved runs (of before the row existed) and `fbmpc study` on their directory: no run,
+    the tables written again with the row; `fbmpc table` writes it too, from the names."""
+    pytest.importorskip("yaml")
+    for controller in ("force", "ppo:pretrained"):
+        for pid, e_l in ((False, 9.0), (True, 3.0)):
+            _saved_run(tmp_path, controller, pid, e_l)
+    config = StudyConfig(out_dir=str(tmp_path), controllers=("force", "ppo:pretrained"),
+                         tilts=(0.0,), seeds=(0,))
+    outcome = run_study(config, progress=False)
+    assert (outcome.n_new, outcome.n_skipped) == (0, 4)
+    row = "| env steps to make it | ≥ 3.0 M |  | 600 k |  |"
+    md = (tmp_path / "table.md").read_text()
+    assert md.count(row) == 2 and md == outcome.table.to_markdown()  # Tables II and III
+    csv_lines = (tmp_path / "table.csv").read_text().splitlines()
+    assert csv_lines[0].endswith(",sample_cost_env_steps,sample_cost_lower_bound")
+    assert json.loads((tmp_path / "table.json").read_text())["sample_costs"]["ppo:pretrained"][
+        "env_steps"] == 600_000
+
+    (tmp_path / "table.md").write_text("stale\n")
+    assert cli.main(["table", str(tmp_path)]) == 0
+    assert row in capsys.readouterr().out
+    assert (tmp_path / "table.md").read_text() == md

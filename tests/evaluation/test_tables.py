@@ -379,3 +379,51 @@ def test_robots_table_with_both_pid_settings_and_their_deltas():
     assert {d.robot for d in table.deltas} == {"panda"}
     assert table.deltas[0].mean == 5.0
     assert {r["robot"] for r in table.rows()} == {"panda"}
+
+
+# --------------------------------------------------------------------------- sample cost
+def test_the_sample_cost_row_column_and_json_entry():
+    from fbmpc_gym.evaluation.sample_cost import TUNING_SAMPLE_COSTS, SampleCost  # noqa: PLC0415
+
+    costs = {"force": TUNING_SAMPLE_COSTS["force"], "impedance": SampleCost(600_000, source="x"),
+             "not in the table": SampleCost(1)}
+    table = aggregate(RECS, title="probe", skipped_files=("runs/bad.json",), sample_costs=costs)
+    md = table.to_markdown()
+    # each table of the paper's layout ends with the row, after the runs' counts; the rest is as before
+    for part in ("| runs ok / failed | 2 / 0 |  | — |  |\n| env steps to make it | ≥ 3.0 M |  | 600 k |  |\n",
+                 "| runs ok / failed | 1 / 2 |  | 1 / 0 |  |\n| env steps to make it | ≥ 3.0 M |  | 600 k |  |\n"):
+        assert part in md
+    assert "Env steps to make it (2 ms each): the tuning (benchmarks/tune.py)" in md
+    without = [line for line in md.splitlines() if "nv steps to make it" not in line]
+    assert "\n".join(without).replace("\n\n\n", "\n\n") == GOLDEN_MARKDOWN.rstrip("\n")
+    # CSV and JSON rows: two columns appended to every row, the rows in their order
+    lines = table.to_csv().replace("\r\n", "\n").splitlines()
+    assert lines[0] == GOLDEN_CSV.splitlines()[0] + ",sample_cost_env_steps,sample_cost_lower_bound"
+    assert [line.rsplit(",", 2)[0] for line in lines[1:]] == GOLDEN_CSV.splitlines()[1:]
+    assert lines[1].endswith(",3033200,True") and lines[-3].endswith(",600000,False")
+    data = json.loads(table.to_json())
+    assert list(data) == ["title", "env_id", "groups", "deltas", "skipped_files", "rows", "sample_costs"]
+    assert list(data["sample_costs"]) == ["force", "impedance"]  # the table's controllers
+    assert data["sample_costs"]["force"]["env_steps"] == 3_033_200
+    assert [r["env_steps"] for r in data["sample_costs"]["force"]["rounds"]][:3] == [580_000, 620_000, 525_000]
+    assert data["sample_costs"]["impedance"] == {"env_steps": 600_000, "lower_bound": False,
+                                                 "source": "x", "rounds": []}
+
+
+def test_a_controller_without_a_known_cost_gets_a_dash():
+    table = aggregate(RECS, sample_costs={"force": None})
+    assert "| env steps to make it | — |  | — |  |" in table.to_markdown()
+    row = table.rows()[0]
+    assert (row["sample_cost_env_steps"], row["sample_cost_lower_bound"]) == (None, None)
+    assert json.loads(table.to_json())["sample_costs"] == {"force": None, "impedance": None}
+    assert "sample_cost_env_steps" not in aggregate(RECS).rows()[0]  # not given: not there
+    with pytest.raises(TypeError, match="sample_costs must map controller names to SampleCost or None"):
+        aggregate(RECS, sample_costs={"force": 3_000_000})
+
+
+def test_the_table_across_robots_gets_a_sample_cost_column():
+    from fbmpc_gym.evaluation.sample_cost import TUNING_SAMPLE_COSTS  # noqa: PLC0415
+
+    md = aggregate(ARMS, title="arms", sample_costs=TUNING_SAMPLE_COSTS).to_markdown()
+    assert "| E_τ (N·m) | runs ok / failed | env steps to make it |\n|---|---|---|---|---|---|---|---|---|---|\n" in md
+    assert "| panda | force | on | 2.50 ± 0.00 | 3.50 ± 0.00 | 60.00 | 0.00 | 1.25 ± 0.00 | 1 / 1 | ≥ 3.0 M |" in md
