@@ -8,6 +8,12 @@ t >= the task's ``circle_start`` (the study's metrics use the default 3 s):
   over the circles of all runs of a group (the paper's Table V: over the 10 circles of a run);
 * ``pushes``: separately over the samples inside the pushes' [start, end) windows and outside.
 
+Given the controllers' sample costs (``build_table(..., sample_costs=...)``, as
+:func:`~fbmpc_gym.evaluation.experiments.run_experiment` passes them), the tables end with the
+row "env steps to make it" (the ``sweep``, ``heatmap`` and ``effects`` layouts: one table of it
+after their metrics), the same for every variant of a controller: a variant runs its weights.
+The CSV and JSON rows get the columns ``sample_cost_env_steps`` and ``sample_cost_lower_bound``.
+
 A group is (controller, variant, PID). Failed runs are left out of the means and counted; for
 ``stable_pct`` they count as unstable: a run is *stable* if it finished (no divergence or
 termination), lost contact in less than 1 % of the window and never pushed harder than twice
@@ -26,8 +32,12 @@ import numpy as np
 
 from fbmpc_gym.evaluation.episodes import EpisodeResult, json_safe
 from fbmpc_gym.evaluation.plots import new_figure, plot_force, plot_position_error
+from fbmpc_gym.evaluation.sample_cost import SampleCost, check_sample_costs
 from fbmpc_gym.evaluation.store import RunKey
-from fbmpc_gym.evaluation.tables import rows_as_csv, write_table_files
+from fbmpc_gym.evaluation.tables import (
+    SAMPLE_COST_LABEL, SAMPLE_COST_NOTE, rows_as_csv, sample_cost_cell, sample_cost_columns,
+    write_table_files,
+)
 
 __all__ = ["EXPERIMENT_METRICS", "GroupRow", "ExperimentTable", "run_values", "build_table",
            "write_outputs"]
@@ -171,6 +181,20 @@ class ExperimentTable:
     """controller -> metric -> (mean, std or None), the paper's hardware results."""
     hardware_note: str
     """Where they come from."""
+    sample_costs: Mapping[str, SampleCost | None] | None = None
+    """Controller -> the env steps spent to make it (None: unknown); None: no sample-cost
+    row."""
+
+    def sample_cost(self, controller: str) -> SampleCost | None:
+        """The sample cost of ``controller``, None if unknown or not given."""
+        return (self.sample_costs or {}).get(controller)
+
+    def _sample_cost_row(self) -> list[str]:
+        """The sample-cost row of a table with one (ours, hardware) column pair per controller."""
+        row = [SAMPLE_COST_LABEL]
+        for c in self.controllers:
+            row += [sample_cost_cell(self.sample_cost(c)), ""]
+        return ["| " + " | ".join(row) + " |"]
 
     @property
     def controllers(self) -> list[str]:
@@ -216,7 +240,10 @@ class ExperimentTable:
                 for c in self.controllers:
                     g = next((g for g in groups if g.controller == c), None)
                     row += [f"{g.n_ok} / {g.n_failed}" if g else "—", ""]
-                lines += ["| " + " | ".join(row) + " |", ""]
+                lines.append("| " + " | ".join(row) + " |")
+                if self.sample_costs is not None:
+                    lines += self._sample_cost_row()
+                lines.append("")
             elif self.layout == "heatmap":
                 first, second = self.axes
                 for c in self.controllers:
@@ -251,9 +278,17 @@ class ExperimentTable:
                             cells.append(cell)
                         lines.append("| " + " | ".join([v or "nominal", *cells]) + " |")
                     lines.append("")
+        if self.sample_costs is not None and self.layout in ("sweep", "heatmap", "effects"):
+            header = ["metric", *self.controllers]
+            lines += [f"**{SAMPLE_COST_LABEL}** (every variant)", "",
+                      "| " + " | ".join(header) + " |", "|" + "---|" * len(header),
+                      "| " + " | ".join([SAMPLE_COST_LABEL, *(sample_cost_cell(self.sample_cost(c))
+                                                             for c in self.controllers)]) + " |", ""]
         n_ok = sum(g.n_ok for g in self.groups)
         n_failed = sum(g.n_failed for g in self.groups)
         lines.append(f"Runs ok: {n_ok}; failed: {n_failed}. Hardware: {self.hardware_note or '—'}.")
+        if self.sample_costs is not None:
+            lines += ["", SAMPLE_COST_NOTE]
         failures = [f for g in self.groups for f in g.failures]
         if failures:
             lines += ["", "Failed runs:", ""] + [f"- {f}" for f in failures]
@@ -272,6 +307,7 @@ class ExperimentTable:
                     "metric": metric, "mean": s.get("mean"), "std": s.get("std"), "max": s.get("max"),
                     "n": s.get("n"), "hardware_mean": None if hw is None else hw[0],
                     "hardware_std": None if hw is None else hw[1], "n_ok": g.n_ok, "n_failed": g.n_failed,
+                    **({} if self.sample_costs is None else sample_cost_columns(self.sample_cost(g.controller))),
                 })
         return json_safe(out)
 
@@ -280,25 +316,35 @@ class ExperimentTable:
         return rows_as_csv(self.rows(), empty_header="controller")
 
     def to_json(self) -> str:
-        """Everything as JSON."""
-        return json.dumps(json_safe({
+        """Everything as JSON; with sample costs, each controller's under ``sample_costs``
+        (None when unknown)."""
+        data: dict[str, Any] = {
             "name": self.name, "layout": self.layout, "title": self.title, "metrics": list(self.metrics),
             "axes": list(self.axes), "groups": [dataclasses.asdict(g) for g in self.groups],
             "hardware_values": self.hardware_values, "hardware_note": self.hardware_note,
-        }), indent=2, ensure_ascii=False)
+        }
+        if self.sample_costs is not None:
+            data["sample_costs"] = {c: None if (cost := self.sample_cost(c)) is None else cost.as_dict()
+                                    for c in self.controllers}
+        return json.dumps(json_safe(data), indent=2, ensure_ascii=False)
 
 
 def build_table(experiment: Any, grid: Any, runs: Mapping[str, tuple[str, Any]],
-                records: Sequence[Mapping[str, Any]], out_dir: str | Path, title: str = "") -> ExperimentTable:
+                records: Sequence[Mapping[str, Any]], out_dir: str | Path, title: str = "",
+                sample_costs: Mapping[str, SampleCost | None] | None = None) -> ExperimentTable:
     """Aggregate the runs of ``experiment`` (an :class:`~fbmpc_gym.evaluation.experiments.Experiment`).
 
     :param grid: the grid that ran.
     :param runs: study controller name -> (controller, :class:`Variant`).
     :param records: the study's run records.
     :param out_dir: the study directory (its saved series are read).
+    :param sample_costs: controller (the registry name, without the variant) -> the env steps
+        spent to make it (missing or None: unknown); None: no sample-cost row.
+    :raises TypeError: if ``sample_costs`` is not a mapping of names to SampleCost or None.
     """
     from fbmpc_gym.envs.task import PolishingTask  # noqa: PLC0415
 
+    sample_costs = check_sample_costs("sample_costs", sample_costs)
     axes = tuple(experiment.axes(grid))
     metrics = tuple(f"{m}@{w}" for m in experiment.metrics for w in ("in", "out")
                     if EXPERIMENT_METRICS[m][2] != "share" and m != "solve_time_ms") \
@@ -331,8 +377,10 @@ def build_table(experiment: Any, grid: Any, runs: Mapping[str, tuple[str, Any]],
                                        "max": 100.0 * float(np.mean(stable)), "n": len(stable)}
             groups.append(GroupRow(controller, variant.label, pid, {a: variant.value(a) for a in axes},
                                    len(mine) - len(failures), len(failures), stats, tuple(failures)))
+    costs = None if sample_costs is None else {
+        c: sample_costs.get(c) for c in dict.fromkeys(g.controller for g in groups)}
     return ExperimentTable(experiment.name, experiment.layout, title or experiment.name, metrics, axes,
-                           tuple(groups), experiment.hardware_values, experiment.hardware_note)
+                           tuple(groups), experiment.hardware_values, experiment.hardware_note, costs)
 
 
 # --------------------------------------------------------------------------- figures

@@ -572,7 +572,10 @@ def run_experiment(experiment: Experiment, out_dir: str | os.PathLike, *, quick:
     study = run_study(config, specs={n: s for n, (s, _, _) in specs.items()}, progress=progress,
                       title=title)
     runs = {name: (controller, variant) for name, (_, controller, variant) in specs.items()}
-    table = experiment_tables.build_table(experiment, grid, runs, study.records, out, title=title)
+    # a variant keeps its controller's sample cost (ControllerSpec.configured)
+    costs = {controller: spec.sample_cost for spec, controller, _ in specs.values()}
+    table = experiment_tables.build_table(experiment, grid, runs, study.records, out, title=title,
+                                          sample_costs=costs)
     traces = []
     if experiment.layout in ("controllers", "circles", "pushes"):
         for name, (controller, variant) in runs.items():

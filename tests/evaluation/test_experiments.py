@@ -238,3 +238,47 @@ def test_experiment_axis_values_are_checked_before_any_run(tmp_path, capsys, axi
         len(err.splitlines()) == 1, err
     assert re.search(message, err), err
     assert not out.exists()
+
+
+# --------------------------------------------------------------------------- sample cost
+def _experiment_table(layout, sample_costs, axes=(), variants=(("", {}),)):
+    from fbmpc_gym.evaluation.experiment_tables import ExperimentTable, GroupRow  # noqa: PLC0415
+
+    stats = {"force_mae_n": {"mean": 2.0, "std": 0.5, "max": 3.0, "n": 2}}
+    groups = tuple(GroupRow(c, label, True, params, 2, 0, stats)
+                   for label, params in variants for c in ("force", "ppo:pretrained"))
+    return ExperimentTable("probe", layout, "probe", ("force_mae_n",), axes, groups,
+                           {"force": {"force_mae_n": (2.16, None)}}, "the paper", sample_costs)
+
+
+def test_experiment_tables_end_with_the_sample_cost_row():
+    from fbmpc_gym.evaluation.sample_cost import TUNING_SAMPLE_COSTS, SampleCost  # noqa: PLC0415
+
+    costs = {"force": TUNING_SAMPLE_COSTS["force"], "ppo:pretrained": SampleCost(600_000)}
+    md = _experiment_table("controllers", costs).to_markdown()
+    assert ("| runs ok / failed | 2 / 0 |  | 2 / 0 |  |\n"
+            "| env steps to make it | ≥ 3.0 M |  | 600 k |  |\n") in md
+    assert md.rstrip().endswith("the impedance baseline, the training of a learned agent; "
+                                "0 = hand-tuned weights, ≥ a lower bound, — unknown.")
+    # a sweep: one table of it after the metrics', the same for every variant
+    variants = (("h=1", {"agent.horizon": 1}), ("h=5", {"agent.horizon": 5}))
+    swept = _experiment_table("sweep", {"force": costs["force"]}, ("agent.horizon",), variants)
+    assert ("**env steps to make it** (every variant)\n\n| metric | force | ppo:pretrained |\n|---|---|---|\n"
+            "| env steps to make it | ≥ 3.0 M | — |\n") in swept.to_markdown()
+    rows = swept.rows()
+    assert [(r["variant"], r["sample_cost_env_steps"], r["sample_cost_lower_bound"]) for r in rows] == [
+        ("h=1", 3_033_200, True), ("h=1", None, None), ("h=5", 3_033_200, True), ("h=5", None, None)]
+    assert swept.to_csv().splitlines()[0].endswith(",n_failed,sample_cost_env_steps,sample_cost_lower_bound")
+    data = json.loads(swept.to_json())
+    assert data["sample_costs"]["force"]["lower_bound"] is True and data["sample_costs"]["ppo:pretrained"] is None
+
+
+def test_experiment_tables_without_sample_costs_are_as_before():
+    table = _experiment_table("controllers", None)
+    assert "env steps" not in table.to_markdown().lower()
+    assert "sample_cost_env_steps" not in table.rows()[0]
+    assert "sample_costs" not in json.loads(table.to_json())
+    from fbmpc_gym.evaluation.experiment_tables import build_table  # noqa: PLC0415
+
+    with pytest.raises(TypeError, match="sample_costs must map controller names to SampleCost or None"):
+        build_table(EXPERIMENTS["horizon"], EXPERIMENTS["horizon"].quick, {}, [], ".", sample_costs=["force"])

@@ -80,6 +80,9 @@ def test_quick_run_of_every_experiment(name, tmp_path):
     assert len(table.groups) == len(experiment.controllers_of(grid)) * len(grid.variants) * len(grid.pid)
     text = (tmp_path / name / "experiment.md").read_text()
     assert experiment.paper_ref in text
+    # every controller of the paper's experiments is tuned: a lower bound or a count, never "—"
+    cost_row = next(line for line in text.splitlines() if line.startswith("| env steps to make it |"))
+    assert "—" not in cost_row and cost_row.count(" M ") == len(experiment.controllers_of(grid)), cost_row
     for f in outcome.files:
         assert (tmp_path / name).joinpath(f).exists()
     assert any(f.endswith(".png") for f in outcome.files)
@@ -131,6 +134,9 @@ def test_user_yaml_experiment_runs_with_quick_and_resumes(tmp_path, capsys):
     means = {g["variant"]: g["stats"]["force_mae_n"]["mean"] for g in table["groups"]}
     assert len(means) == 2 and all(0.0 < m < 20.0 for m in means.values())
     assert means["contact_stiffness=5000"] != means["contact_stiffness=10000"]  # the plant changed
+    # the plant's variants share the classical MPC's weights, so its cost
+    assert table["sample_costs"]["classical"]["env_steps"] == 3_167_900
+    assert "| env steps to make it | ≥ 3.1 M |" in (out / "experiment.md").read_text()
     assert main(args) == 0  # resumed: nothing runs again
     assert "new runs: 0, skipped (already saved): 2" in capsys.readouterr().out
     path.write_text(_USER_EXPERIMENT.replace("5000.0, 10000.0]\n", "3000.0]\n"))
