@@ -23,7 +23,7 @@ from typing import Literal
 import numpy as np
 import pinocchio as pin
 
-__all__ = ["REACH_PROFILES", "ReachProfile", "ReachReference", "minimum_jerk"]
+__all__ = ["REACH_PROFILES", "ReachProfile", "ReachReference", "minimum_jerk", "minimum_jerk_rate"]
 
 ReachProfile = Literal["minimum_jerk", "step"]
 REACH_PROFILES: tuple[str, ...] = ("minimum_jerk", "step")
@@ -34,6 +34,14 @@ def minimum_jerk(tau: float) -> float:
     """s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ for τ clipped to [0, 1] (dimensionless)."""
     tau = min(max(tau, 0.0), 1.0)
     return tau * tau * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
+
+
+def minimum_jerk_rate(tau: float) -> float:
+    """ds/dτ = 30τ²(1 − τ)² of :func:`minimum_jerk` (dimensionless): 0 outside [0, 1], where
+    the path rests at its start or its end."""
+    if not 0.0 < tau < 1.0:
+        return 0.0
+    return 30.0 * tau * tau * (1.0 - tau) * (1.0 - tau)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,3 +82,13 @@ class ReachReference:
         position = self.start_position + s * (self.target_position - self.start_position)
         rotation = self.start_rotation @ pin.exp3(s * self._rotation_vector)
         return position, rotation
+
+    def velocity(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The time derivative of :meth:`at` at ``t`` (s): linear velocity (3,) m/s and angular
+        velocity (3,) rad/s, both world; zero before ``start_time`` and after ``end_time``."""
+        rate = minimum_jerk_rate((t - self.start_time) / self.duration) / self.duration
+        linear = rate * (self.target_position - self.start_position)
+        # the turn is about one fixed axis, which exp3 leaves where it is: the world rate is
+        # that axis in the start frame, times ds/dt
+        angular = rate * (self.start_rotation @ self._rotation_vector)
+        return linear, angular
