@@ -6,21 +6,32 @@ is compensated, and from the contact phase on the normal stiffness is dropped an
 reference force λ̄(t) is commanded open loop along −z (the nominal table normal):
 
     F = Kp (p̄ + Δp − p) + Kd (ṗ̄ − ṗ) − (λ̄(t) + Δλ)·e_z   (N, world, force of the tool on the table)
-    M = −Kr·vee(R̄ᵀR − RᵀR̄)/2 − Dr·ω                      (N·m, world)
+    M = −Kr·vee(R̄ᵀR − RᵀR̄)/2 − Dr·(ω − ω̄)                (N·m, world)
     tau = g(q) + Jᵀ (F, M) + Kq (q0 − q) − D_joint·dq     (N·m)
 
 =========  =======  ======================================================================
 symbol     unit     meaning
 =========  =======  ======================================================================
 p, ṗ       m, m/s   contact-frame position and velocity (world), from the measured q, dq
-p̄, ṗ̄       m, m/s   the task's position reference and its derivative
-R, R̄       -        contact-frame orientation and the reference (tool pointing down)
-ω          rad/s    contact-frame angular velocity (world)
+p̄, ṗ̄       m, m/s   the position target and its derivative: the reach path in the reach
+                    phase, then the task's position reference
+R, R̄       -        contact-frame orientation and its target: the reach path, then the tool
+                    pointing down
+ω, ω̄       rad/s    contact-frame angular velocity (world) and the reach path's (0 after it)
 λ̄          N        the task's normal-force reference
 Δp, Δλ     m, N     offsets to the position target and the force feed-forward (0 for the
                     plain baseline; the ``impedance_residual`` RL action sets them)
 Kq         N·m/rad  weak joint-space posture stiffness towards the start posture q0
 =========  =======  ======================================================================
+
+**The reach.** The task's position reference is the contact target from t = 0, a step of
+about 10 cm and 15° from the start pose; pulled straight at it, the arm drives its joints at
+several times their velocity limits. With ``reach="minimum_jerk"`` (the default) the targets
+p̄, R̄ and their rates ṗ̄, ω̄ instead follow the MPC agents' path
+(:class:`~fbmpc_gym.agents.reach.ReachReference`) over the reach phase [0, ``task.reach_end``),
+from the contact-frame pose measured at the episode's first observation; ``reach="step"`` keeps
+the task's step. :meth:`ImpedanceController.torque` follows a path only when it is given one,
+so its direct callers (the RL wrappers) keep the step.
 
 It measures only q and dq, so it runs on every state variant. Without force feedback, its
 force error is whatever the unmodelled friction, actuation bias and tilt leave.
@@ -49,6 +60,7 @@ import pinocchio as pin
 from fbmpc_gym.agents._config import check_nonnegative_fields
 from fbmpc_gym.agents.costs import ROTATION_REFERENCE
 from fbmpc_gym.agents.policy import BatchedPolicy, single_env, vector_env_size
+from fbmpc_gym.agents.reach import REACH_PROFILES, ReachProfile, ReachReference
 from fbmpc_gym.agents.touch import TouchConfig, TouchStage, TouchState
 from fbmpc_gym.envs.task import PolishingTask
 from fbmpc_gym.robots.iiwa import Robot
@@ -93,8 +105,8 @@ class ImpedanceController(BatchedPolicy):
     ``predict(obs, state, episode_start, deterministic)`` takes the env's Dict observation
     (one or a batch; ``q``, ``dq``, ``time`` and, on the force variant, ``force`` are read)
     and returns the desired joint torques, N·m, shape (nq,) or (n_envs, nq). Its memory, per
-    env, is the touch stage's and the last commands (for the torque signature); an episode
-    start (or the observed time going back) clears it.
+    env, is its reach path, the touch stage's and the last commands (for the torque
+    signature); an episode start (or the observed time going back) clears it.
 
     :param env: a polishing env (robot, task and torque limits are read from
         ``env.unwrapped``), or None with ``robot`` and ``task``.
@@ -102,6 +114,9 @@ class ImpedanceController(BatchedPolicy):
     :param task: the task schedule (when ``env`` is None).
     :param torque_limits: τmax, N·m, shape (nq,); default the robot's.
     :param gains: the impedance gains; default :class:`ImpedanceGains()` (tuned).
+    :param reach: ``"minimum_jerk"`` (follow a minimum-jerk path from the pose measured at the
+        episode's first observation to the task's target over the reach phase,
+        :mod:`fbmpc_gym.agents.reach`) or ``"step"`` (the task's target from t = 0).
     :param touch: the touch stage's settings; None is ``TouchConfig()`` (contact from the
         measured touch).
     :param force_signal: whether the touch stage watches λ̂ (the observation's ``force``);
@@ -118,6 +133,7 @@ class ImpedanceController(BatchedPolicy):
         task: PolishingTask | None = None,
         torque_limits: np.ndarray | None = None,
         gains: ImpedanceGains | None = None,
+        reach: ReachProfile = "minimum_jerk",
         touch: TouchConfig | None = None,
         force_signal: bool | None = None,
         command_delay: float | None = None,
@@ -135,6 +151,10 @@ class ImpedanceController(BatchedPolicy):
                 command_delay = float(getattr(config, "ocp_delay", 0.0) or 0.0)
         if robot is None or task is None:
             raise ValueError("pass an env, or both robot and task")
+        if reach not in REACH_PROFILES:
+            raise ValueError(f"reach must be one of {REACH_PROFILES}, got {reach!r}")
+        self.reach = reach
+        """``"minimum_jerk"`` or ``"step"``: the reach reference :meth:`predict` follows."""
         self.robot = robot
         self.task = task
         self.gains = gains if gains is not None else ImpedanceGains()
@@ -183,17 +203,20 @@ class ImpedanceController(BatchedPolicy):
         self._touches: dict[int, TouchState] = {}
         self._history: dict[int, tuple[float, np.ndarray, np.ndarray, list]] = {}
         """Per env: (time s, q, dq of the last observation, [(time, command)] sent lately)."""
+        self._reach_paths: dict[int, ReachReference] = {}
+        """Per env: the reach path started at the episode's first observation."""
         self._init = dict(robot=robot, task=task, torque_limits=self.torque_limits.copy(),
-                          gains=self.gains, touch=self.touch.config,
+                          gains=self.gains, reach=self.reach, touch=self.touch.config,
                           force_signal=self.force_signal, command_delay=self.command_delay,
                           control_dt=self.control_dt)
 
     def __reduce__(self):
-        memory = {"_touches": self._touches, "_history": self._history}
+        memory = {"_touches": self._touches, "_history": self._history,
+                  "_reach_paths": self._reach_paths}
         return (_rebuild_impedance, (dict(self._init), memory))
 
     def _forget(self, i: int | None) -> None:
-        for memory in (self._touches, self._history):
+        for memory in (self._touches, self._history, self._reach_paths):
             if i is None:
                 memory.clear()
             else:
@@ -204,20 +227,46 @@ class ImpedanceController(BatchedPolicy):
         state = self._touches.get(env_index)
         return None if state is None else state.touch_time
 
+    def reach_path(self, env_index: int = 0) -> ReachReference | None:
+        """The reach path env ``env_index``'s episode follows (None: the task's step, or no
+        observation of the reach phase yet)."""
+        return self._reach_paths.get(env_index)
+
+    def _start_reach(self, i: int, q: np.ndarray, t: float) -> None:
+        """Start env ``i``'s reach path at time ``t`` (s) from the contact-frame pose of joint
+        positions ``q`` (rad); none with the step reach or after the reach phase."""
+        if self.reach != "minimum_jerk" or t >= self.task.reach_end:
+            return
+        pin.framesForwardKinematics(self.model, self.data, q)
+        placement = self.data.oMf[self.frame_id]
+        self._reach_paths[i] = ReachReference(
+            start_position=placement.translation.copy(),
+            start_rotation=placement.rotation.copy(),
+            target_position=self.task.position_reference(self.task.reach_end),
+            target_rotation=ROTATION_REFERENCE,
+            duration=self.task.reach_end - t,
+            start_time=t,
+        )
+
     def _act(self, obs: Mapping[str, np.ndarray], i: int) -> np.ndarray:
         q, dq = obs["q"][i], obs["dq"][i]
         t = float(obs["time"][i][0])
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
             return np.zeros(self.nq)
-        if self.touch.scheduled:
-            return self.torque(q, dq, t)
         history = self._history.get(i)
         if history is not None and t < history[0]:
             self._forget(i)  # time went back: a new episode
             history = None
+        if history is None:
+            self._start_reach(i, q, t)
+        reach = self._reach_paths.get(i)
+        if self.touch.scheduled:
+            self._history[i] = (t, q.copy(), dq.copy(), [])  # its time tells a new episode
+            return self.torque(q, dq, t, reach=reach)
         state = self._touches.setdefault(i, TouchState())
         if history is not None and t == history[0]:
-            return self.torque(q, dq, t, touch=state)  # the same instant again: no new sample
+            # the same instant again: no new sample
+            return self.torque(q, dq, t, touch=state, reach=reach)
         if state.touch_time is None:
             value = None
             if self.force_signal:
@@ -225,7 +274,7 @@ class ImpedanceController(BatchedPolicy):
             elif history is not None and abs(t - history[0] - self.control_dt) <= 1e-9:
                 value = self._signature(t, q, dq, history)
             self.touch.update(state, t, value)
-        tau = self.torque(q, dq, t, touch=state)
+        tau = self.torque(q, dq, t, touch=state, reach=reach)
         sent = [] if history is None else history[3]
         if state.touch_time is None:
             sent.append((t, tau.copy()))
@@ -269,6 +318,7 @@ class ImpedanceController(BatchedPolicy):
         position_offset: np.ndarray | None = None,
         force_offset: float = 0.0,
         touch: TouchState | None = None,
+        reach: ReachReference | None = None,
     ) -> np.ndarray:
         """The commanded joint torque, N·m, shape (nq,), clipped to ±τmax.
 
@@ -281,6 +331,9 @@ class ImpedanceController(BatchedPolicy):
             on, N (positive pushes harder).
         :param touch: the env's touch memory (:attr:`touch`): the contact phase from its
             touch, the guarded approach before it; None: the task's schedule.
+        :param reach: a reach path: before its ``end_time`` the position and orientation
+            targets and their rates are its pose and velocity at ``t``; None: the task's step
+            (the position reference and the tool pointing down from t = 0).
         """
         model, data, g = self.model, self.data, self.gains
         pin.computeJointJacobians(model, data, q)
@@ -294,13 +347,19 @@ class ImpedanceController(BatchedPolicy):
             in_contact = bool(self.touch.in_contact(touch, t))
         stiffness = self._stiffness[in_contact]
         damping = self._damping
-        target = self.task.position_reference(t)
+        on_path = reach is not None and t < reach.end_time
+        if on_path:
+            target, rotation_target = reach.at(t)
+            velocity_target, angular_velocity_target = reach.velocity(t)
+        else:
+            target, rotation_target = self.task.position_reference(t), ROTATION_REFERENCE
+            velocity_target = self.task.velocity_reference(t)
         if touch is not None and not in_contact:
             target = target - np.array([0.0, 0.0, float(self.touch.descent(t))])
         if position_offset is not None:
             target = target + np.asarray(position_offset, dtype=float)
         position_error = target - placement.translation
-        velocity_error = self.task.velocity_reference(t) - twist[:3]
+        velocity_error = velocity_target - twist[:3]
         force = stiffness * position_error + damping * velocity_error
         if in_contact:
             reference = self.task.force_reference(t)
@@ -308,9 +367,12 @@ class ImpedanceController(BatchedPolicy):
                 reference = float(self.touch.force_reference(touch.touch_time, t, reference))
             force[2] -= reference + float(force_offset)
         rotation = placement.rotation
-        error = ROTATION_REFERENCE.T @ rotation - rotation.T @ ROTATION_REFERENCE
+        error = rotation_target.T @ rotation - rotation.T @ rotation_target
         rotation_error = rotation @ (0.5 * np.array([error[2, 1], error[0, 2], error[1, 0]]))
-        moment = -g.rotational_stiffness * rotation_error - g.rotational_damping * twist[3:]
+        angular_velocity = twist[3:]
+        if on_path:
+            angular_velocity = angular_velocity - angular_velocity_target
+        moment = -g.rotational_stiffness * rotation_error - g.rotational_damping * angular_velocity
         wrench = self._wrench
         wrench[:3] = force
         wrench[3:] = moment

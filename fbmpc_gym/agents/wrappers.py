@@ -145,7 +145,9 @@ class ActionMap:
 
     def __init__(self, env: Any, config: WrapperConfig, gains: ImpedanceGains | None = None) -> None:
         self.config = config
-        self.impedance = ImpedanceController(env, gains=gains)
+        # the step reach: the residual policies were trained on it, and torque() is called
+        # directly, which follows no path
+        self.impedance = ImpedanceController(env, gains=gains, reach="step")
         self.nq = self.impedance.nq
         self.torque_limits = np.asarray(self.impedance.torque_limits, dtype=float)
         self.dim = self.nq if config.action == "torque" else 3

@@ -68,7 +68,7 @@ def test_wrapped_env_passes_both_checkers(action, observation):
 def test_zero_residual_is_the_impedance_baseline():
     raw = make()
     env = ParametrizedAction(raw, WrapperConfig())
-    baseline = ImpedanceController(raw)
+    baseline = ImpedanceController(raw, reach="step")  # the residual wrappers keep the step
     obs, _ = env.reset(seed=3, options={"tilt_deg": 2.0})
     for _ in range(5):
         expected, _ = baseline.predict(obs)
