@@ -288,7 +288,7 @@ class Settings:
         """The controller's shipped defaults."""
         agent = CONTROLLERS[controller]
         if controller == "impedance":
-            return cls(controller, ImpedanceGains(), None, TouchConfig())
+            return cls(controller, ImpedanceGains(), None, agent.default_touch)
         return cls(controller, agent.weights_class(), agent.default_estimator, TouchConfig())
 
     def changes(self) -> str:
@@ -342,7 +342,7 @@ def suggest(trial: Any, controller: str) -> Settings:
     touch = TouchConfig(source="schedule")
     if c("touch_source", ["touch", "schedule"]) == "touch":
         kind = "force" if touch_signal(controller) == "force" else "signature"
-        default = TouchConfig()
+        default = Settings.shipped(controller).touch
         threshold = f("touch_threshold_n", *TOUCH_THRESHOLD_RANGES[touch_signal(controller)],
                       log=True)
         release = getattr(default, f"{kind}_release_n") * (

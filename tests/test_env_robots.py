@@ -295,7 +295,8 @@ def test_force_feedback_mpc_full_episode(name: str) -> None:
 
 
 # Measured (tilt 0°, seed 0, PID on, paper preset): E_P / E_λ / λ_max = 0.66 mm / 17.2 N /
-# 92 N classical, 0.56 mm / 17.4 N / 93 N torque-feedback, 6.1 mm / 5.1 N / 59 N impedance.
+# 92 N classical, 0.56 mm / 17.4 N / 93 N torque-feedback, 6.2 mm / 5.5 N / 62 N impedance
+# (its v1-tuned gains, minimum-jerk reach and scheduled contact).
 # Before the velocity scale of the MPCs' joint-velocity weights the MPCs were still 30 mm
 # above the table when their rigid contact models switched on (1 s), hit it at 355 N and left
 # the joint range at 2.0-2.2 s; before the impedance's damping top-up, its tool pitch swung

@@ -36,23 +36,25 @@ so its direct callers (the RL wrappers) keep the step.
 It measures only q and dq, so it runs on every state variant. Without force feedback, its
 force error is whatever the unmodelled friction, actuation bias and tilt leave.
 
-Its contact phase (the normal stiffness dropped, the force feed-forward on) starts at the
-measured touch, from the same touch stage as the MPCs (:mod:`fbmpc_gym.agents.touch`): the
-F/T reading λ̂ on an env whose observation has ``force``, else the torque signature of its
-own rigid-body model (the commands it sent, acting after the env's OCP delay). Before the
-touch it follows the stage's guarded approach; the task's schedule is
-``touch=TouchConfig(source="schedule")``. :meth:`ImpedanceController.torque` called directly
+Its contact phase (the normal stiffness dropped, the force feed-forward on) starts by
+default at the task's ``approach_end`` (:attr:`ImpedanceController.default_touch`, the
+schedule, which the equal tuning on v1 chose). With ``touch=TouchConfig()`` it starts at the
+measured touch instead, from the same touch stage as the MPCs (:mod:`fbmpc_gym.agents.touch`):
+the F/T reading λ̂ on an env whose observation has ``force``, else the torque signature of
+its own rigid-body model (the commands it sent, acting after the env's OCP delay), with the
+stage's guarded approach before the touch. :meth:`ImpedanceController.torque` called directly
 (the RL wrappers' residual action) keeps the schedule.
 
-The default gains (:class:`ImpedanceGains`) are tuned for the paper preset, whose delays bound
-the loop gains on the light wrist; the measurements behind them are in ``docs/tuning.md`` ("The
-impedance baseline's gains"), the asserted bounds in ``tests/agents/test_baselines.py``.
+The default gains (:class:`ImpedanceGains`) and touch stage are the equal tuning's on
+``fbmpc_gym/IiwaPolishing-v1``, paper preset, with the minimum-jerk reach (``docs/tuning.md``
+§15, "The impedance baseline's reach"); the preset's delays bound the loop gains on the light
+wrist (§11). The asserted bounds are in ``tests/agents/test_baselines.py``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping
+from typing import Any, ClassVar, Mapping
 
 import numpy as np
 import pinocchio as pin
@@ -72,25 +74,25 @@ __all__ = ["ImpedanceGains", "ImpedanceController", "JointPDPolicy"]
 @dataclasses.dataclass(frozen=True)
 class ImpedanceGains:
     """Gains of the Cartesian impedance baseline (SI units); defaults tuned for the paper
-    preset on the iiwa (``docs/tuning.md``). On another arm the joint-space gains
+    preset on the iiwa (v1's equal tuning, ``docs/tuning.md`` §15). On another arm the joint-space gains
     (``posture_stiffness``, ``joint_damping``) are multiplied per joint by the arm's torque
     scale (:func:`fbmpc_gym.robots.torque_scale`, 1 on the iiwa); the Cartesian ones are the
     task's and stay. A joint with less viscous damping than its iiwa reference joint gets the
     difference added to ``joint_damping`` (:attr:`ImpedanceController.joint_damping`)."""
 
-    stiffness_xy: float = 6000.0
+    stiffness_xy: float = 6450.0
     """Translational stiffness along world x and y, N/m."""
-    stiffness_z_free: float = 2000.0
+    stiffness_z_free: float = 7280.0
     """Stiffness along z before contact (reach and approach), N/m."""
-    damping_xy: float = 60.0
+    damping_xy: float = 32.2
     """Translational damping along x and y, N·s/m."""
-    damping_z: float = 20.0
+    damping_z: float = 77.9
     """Damping along z (also in contact, where it damps the force), N·s/m."""
-    rotational_stiffness: float = 30.0
+    rotational_stiffness: float = 33.8
     """Orientation stiffness, N·m/rad."""
-    rotational_damping: float = 0.5
+    rotational_damping: float = 1.27
     """Orientation damping, N·m·s/rad."""
-    posture_stiffness: float = 10.0
+    posture_stiffness: float = 5.44
     """Joint-space stiffness towards the start posture q0, N·m/rad (stops the arm drifting)."""
     joint_damping: float = 0.0
     """Extra joint-space damping, N·m·s/rad."""
@@ -117,13 +119,16 @@ class ImpedanceController(BatchedPolicy):
     :param reach: ``"minimum_jerk"`` (follow a minimum-jerk path from the pose measured at the
         episode's first observation to the task's target over the reach phase,
         :mod:`fbmpc_gym.agents.reach`) or ``"step"`` (the task's target from t = 0).
-    :param touch: the touch stage's settings; None is ``TouchConfig()`` (contact from the
-        measured touch).
+    :param touch: the touch stage's settings; None is :attr:`default_touch` (the task's
+        schedule); ``TouchConfig()`` starts the contact phase at the measured touch.
     :param force_signal: whether the touch stage watches λ̂ (the observation's ``force``);
         None: when the env's state variant is ``"force"`` (False without an env).
     :param command_delay: the delay before a command acts, s (the torque signature's model);
         None reads the env's OCP delay, 0 without an env.
     """
+
+    default_touch: ClassVar[TouchConfig] = TouchConfig(source="schedule")
+    """The touch stage a controller gets when built without ``touch=``."""
 
     def __init__(
         self,
@@ -195,7 +200,7 @@ class ImpedanceController(BatchedPolicy):
         self.command_delay = 0.0 if command_delay is None else float(command_delay)
         """Delay before a sent command acts, s."""
         self.force_signal = bool(force_signal)
-        self.touch = TouchStage(TouchConfig() if touch is None else touch, task,
+        self.touch = TouchStage(self.default_touch if touch is None else touch, task,
                                 self.control_dt, "force" if self.force_signal else "torque")
         """The touch stage (its settings: ``touch.config``)."""
         if self.force_signal:

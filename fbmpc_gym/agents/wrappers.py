@@ -20,7 +20,9 @@ name                    m    τd from the normalized action a
 ``impedance_residual``  3    the :class:`~fbmpc_gym.agents.baselines.ImpedanceController` with
                              its position target offset by ``Δp = position_scale · (a0, a1, 0)``
                              (m, world x-y) and its force feed-forward by
-                             ``Δλ = force_scale · a2`` (N); a = 0 is the plain baseline
+                             ``Δλ = force_scale · a2`` (N); a = 0 is the plain impedance
+                             law with the task's step reach and schedule and
+                             :data:`RESIDUAL_BASE_GAINS` (what the agents were trained on)
 ``impedance_force_``    3    the same residual over a base law with closed-loop force
 ``feedback``                 feedback: from the contact phase on its normal force is
                              ``λ̄ + Δλ + force_feedback_gain · (λ̄ − λ̂_z)`` (N), with λ̂_z the
@@ -64,7 +66,17 @@ __all__ = [
     "EpisodeRewardTerms",
     "wrap_env",
     "rl_wrappers",
+    "RESIDUAL_BASE_GAINS",
 ]
+
+RESIDUAL_BASE_GAINS = ImpedanceGains(
+    stiffness_xy=6000.0, stiffness_z_free=2000.0, damping_xy=60.0, damping_z=20.0,
+    rotational_stiffness=30.0, rotational_damping=0.5, posture_stiffness=10.0, joint_damping=0.0)
+"""The impedance gains the residual parametrizations add their action to by default (SI
+units, :class:`~fbmpc_gym.agents.baselines.ImpedanceGains`): the baseline's hand-tuned gains
+(``docs/tuning.md`` §11), which the shipped residual agents in ``fbmpc_gym/pretrained`` were
+trained on. The impedance baseline itself has the v1 tuning's since; its gains here would
+change every command those agents send."""
 
 ActionParametrization = Literal["torque", "impedance_residual", "impedance_force_feedback"]
 ObservationMode = Literal["flat", "dict"]
@@ -140,14 +152,16 @@ class ActionMap:
 
     :param env: a polishing env (robot, task and τmax are read from ``env.unwrapped``).
     :param config: the wrapper configuration (parametrization and scales).
-    :param gains: gains of the impedance baseline (``impedance_residual``); default tuned.
+    :param gains: gains of the base impedance law (``impedance_residual``); default
+        :data:`RESIDUAL_BASE_GAINS`.
     """
 
     def __init__(self, env: Any, config: WrapperConfig, gains: ImpedanceGains | None = None) -> None:
         self.config = config
         # the step reach: the residual policies were trained on it, and torque() is called
         # directly, which follows no path
-        self.impedance = ImpedanceController(env, gains=gains, reach="step")
+        self.impedance = ImpedanceController(
+            env, gains=RESIDUAL_BASE_GAINS if gains is None else gains, reach="step")
         self.nq = self.impedance.nq
         self.torque_limits = np.asarray(self.impedance.torque_limits, dtype=float)
         self.dim = self.nq if config.action == "torque" else 3
@@ -208,7 +222,8 @@ class ParametrizedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     :param env: the raw polishing env (its action is τd, N·m).
     :param config: the wrapper configuration.
-    :param gains: impedance gains for ``impedance_residual``; default tuned.
+    :param gains: impedance gains for ``impedance_residual``; default
+        :data:`RESIDUAL_BASE_GAINS`.
     """
 
     def __init__(self, env: gym.Env, config: WrapperConfig = WrapperConfig(),
@@ -299,7 +314,8 @@ def wrap_env(env: gym.Env, config: WrapperConfig = WrapperConfig(),
 
     :param env: a raw polishing env, e.g. ``gym.make("fbmpc_gym/IiwaPolishing-v0", ...)``.
     :param config: the wrapper configuration.
-    :param gains: impedance gains for ``impedance_residual``; default tuned.
+    :param gains: impedance gains for ``impedance_residual``; default
+        :data:`RESIDUAL_BASE_GAINS`.
     :return: the wrapped env; its ``observation_space`` is a float64 Box ("flat") or the
         env's Dict, its ``action_space`` ``Box(-1, 1, (m,), float32)``.
     """

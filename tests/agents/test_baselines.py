@@ -87,8 +87,8 @@ def test_predict_single_and_batched_and_offsets():
 @pytest.mark.parametrize("seed", [0, 1])
 def test_keeps_contact_through_the_circle_on_the_untilted_table(seed):
     """Default env (paper preset: 5 ms OCP delay), PID on, θ = 0: no contact break after
-    t = 3 s. Measured with the default gains (seeds 0-5): E_P 4.4-4.6 mm, E_λ 3.1-3.4 N,
-    λ_max 61-63 N, smallest normal force 32-37 N."""
+    t = 3 s. Measured with the default gains, reach and touch stage (seeds 0-5): E_P 4.2-4.5 mm,
+    E_λ 2.3-3.0 N, λ_max 63-65 N, smallest normal force 32-37 N."""
     env = gym.make(ENV_ID, state_variant="force", torque_pid=True)
     result = run_episode(env, ImpedanceController(env), seed=seed, options={"tilt_deg": 0.0})
     assert result.ok, result.reason
@@ -242,8 +242,8 @@ def test_reach_path_on_the_schedule_restarts_when_time_goes_back():
 def test_minimum_jerk_reach_keeps_the_joints_inside_their_velocity_limits_on_v1(seed):
     """v1, PID on, θ = 0, the default (minimum-jerk) reach: the peak joint speed stays under
     dq_max over the whole episode, where the step reach peaks at 7.9-9.8 × dq_max. Measured
-    (seeds 0-3): peak dq/dq_max 0.64-0.80, E_λ 3.02-3.19 N, E_P 4.42-4.61 mm, λ_max 53-55 N,
-    smallest normal force in the circle 41-43 N."""
+    with the default gains and touch stage (seeds 0-3): peak dq/dq_max 0.71-0.80, E_λ 1.86-2.44 N,
+    E_P 4.21-4.53 mm, λ_max 54.0-54.8 N, smallest normal force in the circle 41.7-43.8 N."""
     env = gym.make(V1_ENV_ID, state_variant="classical", torque_pid=True)
     result = run_episode(env, ImpedanceController(env), seed=seed, options={"tilt_deg": 0.0})
     env.close()
@@ -252,6 +252,6 @@ def test_minimum_jerk_reach_keeps_the_joints_inside_their_velocity_limits_on_v1(
     assert result.series.time[-1] == pytest.approx(10.0)
     assert m.velocity_ratio_max <= 1.0
     assert m.break_pct == 0.0
-    assert m.force_mae_n < 3.6
-    assert m.position_mae_mm < 5.2
-    assert m.force_max_n < 62.0
+    assert m.force_mae_n < 3.0
+    assert m.position_mae_mm < 5.0
+    assert m.force_max_n < 60.0

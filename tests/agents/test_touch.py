@@ -225,7 +225,7 @@ def test_a_closed_loop_landing_starts_contact_at_the_measured_touch(name):
            "impedance": ImpedanceController}[name]
     variant = "classical" if name == "impedance" else cls.formulation
     env = gym.make(ENV_ID, state_variant=variant, torque_pid=True, contact_native_impedance=0.5)
-    agent = cls(env)
+    agent = cls(env, touch=TouchConfig())  # the impedance baseline ships the schedule
     result = run_episode(env, agent, seed=LANDING_SEED, options=LANDING,
                          max_steps=int(round(2.2 / env.unwrapped.dt)))
     env.close()

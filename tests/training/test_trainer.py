@@ -18,6 +18,7 @@ pytest.importorskip("yaml")
 import fbmpc_gym  # noqa: E402, F401
 from fbmpc_gym import ENV_ID  # noqa: E402
 from fbmpc_gym.agents.baselines import ImpedanceController  # noqa: E402
+from fbmpc_gym.agents.touch import TouchConfig  # noqa: E402
 from fbmpc_gym.agents.rl import (
     ALGOS,
     ObservationNormalizer,
@@ -30,7 +31,8 @@ from fbmpc_gym.agents.rl import (
 )  # noqa: E402
 from fbmpc_gym.training.trainer import TrainConfig, _model_kwargs, load_hyperparams  # noqa: E402
 from fbmpc_gym.agents.wrappers import (  # noqa: E402
-    EPISODE_REWARD_KEYS, REWARD_TERMS, ActionRepeat, ParametrizedAction, WrapperConfig, wrap_env,
+    EPISODE_REWARD_KEYS, REWARD_TERMS, RESIDUAL_BASE_GAINS, ActionRepeat, ParametrizedAction,
+    WrapperConfig, wrap_env,
 )
 from fbmpc_gym.cli import main  # noqa: E402
 
@@ -68,7 +70,9 @@ def test_wrapped_env_passes_both_checkers(action, observation):
 def test_zero_residual_is_the_impedance_baseline():
     raw = make()
     env = ParametrizedAction(raw, WrapperConfig())
-    baseline = ImpedanceController(raw, reach="step")  # the residual wrappers keep the step
+    # the base law of the residual: the step reach, the schedule and the gains it was trained on
+    baseline = ImpedanceController(raw, gains=RESIDUAL_BASE_GAINS, reach="step",
+                                   touch=TouchConfig(source="schedule"))
     obs, _ = env.reset(seed=3, options={"tilt_deg": 2.0})
     for _ in range(5):
         expected, _ = baseline.predict(obs)
