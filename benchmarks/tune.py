@@ -288,7 +288,7 @@ class Settings:
         """The controller's shipped defaults."""
         agent = CONTROLLERS[controller]
         if controller == "impedance":
-            return cls(controller, ImpedanceGains(), None, TouchConfig())
+            return cls(controller, ImpedanceGains(), None, agent.default_touch)
         return cls(controller, agent.weights_class(), agent.default_estimator, agent.default_touch)
 
     def changes(self) -> str:

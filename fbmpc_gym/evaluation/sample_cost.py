@@ -260,12 +260,13 @@ TUNING_SAMPLE_COSTS: Mapping[str, SampleCost] = types.MappingProxyType({
     "force": SampleCost.of_rounds(
         _v0_rounds((18, 22), (16, 14), (15, 15)) + _v1_rounds(22, 18, 256, 748_200),
         _TUNED.format("5-7 and 15")),
-    # hand-tuned on v0 (section 11), tuned once on v1, which kept them (section 15)
-    "impedance": SampleCost.of_rounds(_v1_rounds(32, 8, 337, 981_950), _TUNED.format("11 and 15")),
+    # hand-tuned on v0 (section 11); on v1 its gains come from the tuning with the minimum-jerk
+    # reach (section 15, "The impedance baseline's reach"); the step reach's round chose nothing
+    "impedance": SampleCost.of_rounds(_v1_rounds(24, 16, 278, 811_400), _TUNED.format("11 and 15")),
 })
 """Registry name -> the env steps ``benchmarks/tune.py`` spent to choose its shipped weights.
-The first start of the v1 tuning is not counted: it was abandoned and chose nothing that
-ships (docs/tuning.md, section 15)."""
+The first start of the v1 tuning and the impedance baseline's round with the step reach are not
+counted: they chose nothing that ships (docs/tuning.md, section 15)."""
 
 
 # --------------------------------------------------------------------------- trained agents

@@ -24,7 +24,7 @@ DOCUMENTED_ROUNDS = {
     "classical": [600_000, 800_000, 735_000, 160_000, 200_000, 472_900, 200_000],
     "torque": [710_000, 700_000, 714_000, 160_000, 200_000, 961_850, 200_000],
     "force": [580_000, 620_000, 525_000, 160_000, 200_000, 748_200, 200_000],
-    "impedance": [981_950, 200_000],
+    "impedance": [811_400, 200_000],
 }
 
 
@@ -43,7 +43,7 @@ def test_the_tuning_costs_are_the_sums_of_their_rounds_fields():
         assert cost.env_steps == sum(per_round), name
     # the totals the tables show, from the sums above
     assert {n: c.env_steps for n, c in TUNING_SAMPLE_COSTS.items()} == {
-        "classical": 3_167_900, "torque": 3_645_850, "force": 3_033_200, "impedance": 1_181_950}
+        "classical": 3_167_900, "torque": 3_645_850, "force": 3_033_200, "impedance": 1_011_400}
 
 
 def test_v0_rounds_with_pruned_trials_make_a_lower_bound_v1_rounds_are_exact():
