@@ -1,6 +1,6 @@
 """Shared test setup and fixtures. Being the rootdir's conftest, this file puts ``tests/`` on
 ``sys.path`` (and on the ``PYTHONPATH`` of the interpreters the tests start), so that every test
-imports the helpers here (``fakes``, ``plant_oracle``, ``pushers``) by name."""
+imports the helpers here (``fakes``, ``plant_oracle``, ``processes``, ``pushers``) by name."""
 
 import contextlib
 import os
@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+from processes import default_sigint
 
 REPO = Path(__file__).resolve().parents[1]
 TESTS = REPO / "tests"
@@ -67,7 +68,8 @@ def interrupt_cli(argv, ready, cwd, timeout_s=180.0):
     path = os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])
     proc = subprocess.Popen([sys.executable, "-m", "fbmpc_gym.cli", *argv], cwd=cwd,
                             env={**os.environ, "PYTHONPATH": path}, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=default_sigint)
     try:
         end = time.monotonic() + timeout_s
         while not ready():

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import default_sigint
 
 ray = pytest.importorskip("ray")
 
@@ -216,7 +217,8 @@ def test_ctrl_c_cancels_the_tasks_keeps_the_store_and_a_rerun_resumes(tmp_path, 
                                        out=str(out), short=SHORT)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.Popen([sys.executable, "-c", script], env=env, cwd=tmp_path,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=default_sigint)
     victim = marker / "victim.pid"
     end = time.monotonic() + 90
     # interrupt once the other three runs are saved and one sleeps in a Ray worker
