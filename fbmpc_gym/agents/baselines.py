@@ -62,7 +62,7 @@ import pinocchio as pin
 from fbmpc_gym.agents._config import check_nonnegative_fields
 from fbmpc_gym.agents.costs import ROTATION_REFERENCE
 from fbmpc_gym.agents.policy import BatchedPolicy, single_env, vector_env_size
-from fbmpc_gym.agents.reach import REACH_PROFILES, ReachProfile, ReachReference
+from fbmpc_gym.agents.reach import REACH_PROFILES, ReachProfile, ReachReference, measured_reach
 from fbmpc_gym.agents.touch import TouchConfig, TouchStage, TouchState
 from fbmpc_gym.envs.task import PolishingTask
 from fbmpc_gym.robots.iiwa import Robot
@@ -240,18 +240,12 @@ class ImpedanceController(BatchedPolicy):
     def _start_reach(self, i: int, q: np.ndarray, t: float) -> None:
         """Start env ``i``'s reach path at time ``t`` (s) from the contact-frame pose of joint
         positions ``q`` (rad); none with the step reach or after the reach phase."""
-        if self.reach != "minimum_jerk" or t >= self.task.reach_end:
+        if self.reach != "minimum_jerk":
             return
-        pin.framesForwardKinematics(self.model, self.data, q)
-        placement = self.data.oMf[self.frame_id]
-        self._reach_paths[i] = ReachReference(
-            start_position=placement.translation.copy(),
-            start_rotation=placement.rotation.copy(),
-            target_position=self.task.position_reference(self.task.reach_end),
-            target_rotation=ROTATION_REFERENCE,
-            duration=self.task.reach_end - t,
-            start_time=t,
-        )
+        path = measured_reach(self.model, self.data, self.frame_id, q, t, self.task,
+                              ROTATION_REFERENCE)
+        if path is not None:
+            self._reach_paths[i] = path
 
     def _act(self, obs: Mapping[str, np.ndarray], i: int) -> np.ndarray:
         q, dq = obs["q"][i], obs["dq"][i]

@@ -68,7 +68,7 @@ from fbmpc_gym.agents.estimation import DisturbanceObserver, EstimatorConfig, St
 from fbmpc_gym.agents.ocp import OptimalControlProblem
 from fbmpc_gym.agents.policy import BatchedPolicy, single_env, vector_env_size
 from fbmpc_gym.agents.presolve import PresolveStage, SentCommands
-from fbmpc_gym.agents.reach import REACH_PROFILES, ReachProfile, ReachReference
+from fbmpc_gym.agents.reach import REACH_PROFILES, ReachProfile, ReachReference, measured_reach
 from fbmpc_gym.agents.solver import GaussNewtonSQP, SolverStats, SQPOptions, shift_trajectory
 from fbmpc_gym.agents.sqp_iteration import build_iteration
 from fbmpc_gym.agents.symbolic import SymbolicRobot
@@ -706,18 +706,12 @@ class MPCAgent(BatchedPolicy):
     def _start_reach(self, i: int, q: np.ndarray, t: float) -> None:
         """Start env ``i``'s reach path at time ``t`` (s) from the contact-frame pose of joint
         positions ``q`` (none when the memory starts after the reach phase)."""
-        if self.reach != "minimum_jerk" or t >= self.task.reach_end:
+        if self.reach != "minimum_jerk":
             return
-        pin.framesForwardKinematics(self.pin_model, self._pin_data, q)
-        placement = self._pin_data.oMf[self._frame_id]
-        self._reach_paths[i] = ReachReference(
-            start_position=placement.translation.copy(),
-            start_rotation=placement.rotation.copy(),
-            target_position=self.task.position_reference(self.task.reach_end),
-            target_rotation=ROTATION_REFERENCE,
-            duration=self.task.reach_end - t,
-            start_time=t,
-        )
+        path = measured_reach(self.pin_model, self._pin_data, self._frame_id, q, t, self.task,
+                              ROTATION_REFERENCE)
+        if path is not None:
+            self._reach_paths[i] = path
 
     # ----------------------------------------------------------- policy API
     def _forget(self, i: int | None) -> None:

@@ -18,7 +18,7 @@ d = 0.1 m over T = 0.5 s, 0.375 m/s, and 0.98 rad/s for a 15° turn. The env's o
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import pinocchio as pin
@@ -92,3 +92,30 @@ class ReachReference:
         # that axis in the start frame, times ds/dt
         angular = rate * (self.start_rotation @ self._rotation_vector)
         return linear, angular
+
+
+def measured_reach(model: pin.Model, data: pin.Data, frame_id: int, q: np.ndarray, t: float,
+                   task: Any, target_rotation: np.ndarray) -> ReachReference | None:
+    """The path a controller follows from the pose it measures at an episode's first step.
+
+    :param model: the arm's Pinocchio model, with ``data`` its data (overwritten).
+    :param frame_id: the contact frame's id.
+    :param q: the measured joint positions, rad.
+    :param t: the time of the measurement, s.
+    :param task: the task (``reach_end`` s, ``position_reference(t)`` m).
+    :param target_rotation: the contact frame's orientation at the end of the reach, (3, 3).
+    :return: the minimum-jerk path from the contact frame's pose at ``q`` to the task's target at
+        ``task.reach_end``; None from ``task.reach_end`` on.
+    """
+    if t >= task.reach_end:
+        return None
+    pin.framesForwardKinematics(model, data, q)
+    placement = data.oMf[frame_id]
+    return ReachReference(
+        start_position=placement.translation.copy(),
+        start_rotation=placement.rotation.copy(),
+        target_position=task.position_reference(task.reach_end),
+        target_rotation=target_rotation,
+        duration=task.reach_end - t,
+        start_time=t,
+    )
