@@ -63,7 +63,7 @@ from fbmpc_gym.agents._config import check_nonnegative_fields
 from fbmpc_gym.agents.costs import ROTATION_REFERENCE
 from fbmpc_gym.agents.policy import BatchedPolicy, single_env, vector_env_size
 from fbmpc_gym.agents.reach import REACH_PROFILES, ReachProfile, ReachReference, measured_reach
-from fbmpc_gym.agents.touch import TouchConfig, TouchStage, TouchState
+from fbmpc_gym.agents.touch import commands_acted, TouchConfig, TouchStage, TouchState
 from fbmpc_gym.envs.task import PolishingTask
 from fbmpc_gym.robots.iiwa import Robot
 from fbmpc_gym.robots import reference_damping, torque_scale
@@ -286,14 +286,11 @@ class ImpedanceController(BatchedPolicy):
         measured velocity change beyond what the free-space model predicts from the command
         that acted (:mod:`fbmpc_gym.agents.touch`); None before a command has acted."""
         t_previous, q_previous, dq_previous, sent = history
-        acting_time = t - 0.5 * self.control_dt - self.command_delay + 1e-9
-        torque = None
-        for sent_time, command in sent:
-            if sent_time > acting_time:
-                break
-            torque = command
-        if torque is None:
+        acted = commands_acted([sent_time for sent_time, _ in sent], t, self.control_dt,
+                               self.command_delay)
+        if not acted:
             return None
+        torque = sent[acted - 1][1]
         model, data = self.model, self.data
         damping = np.asarray(model.damping, dtype=float)
         ddq = pin.aba(model, data, q_previous, dq_previous, torque - damping * dq_previous)

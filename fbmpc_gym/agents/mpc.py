@@ -72,7 +72,7 @@ from fbmpc_gym.agents.reach import REACH_PROFILES, ReachProfile, ReachReference,
 from fbmpc_gym.agents.solver import GaussNewtonSQP, SolverStats, SQPOptions, shift_trajectory
 from fbmpc_gym.agents.sqp_iteration import build_iteration
 from fbmpc_gym.agents.symbolic import SymbolicRobot
-from fbmpc_gym.agents.touch import TouchConfig, TouchStage, TouchState
+from fbmpc_gym.agents.touch import commands_acted, TouchConfig, TouchStage, TouchState
 from fbmpc_gym.envs.task import Phase, PolishingTask
 from fbmpc_gym.robots.iiwa import Robot
 from fbmpc_gym.robots import per_joint, torque_scale, velocity_scale
@@ -890,14 +890,10 @@ class MPCAgent(BatchedPolicy):
                 torque = None
                 if sent is not None:
                     start, count = sent.window.tolist()
-                    acting_time = t - 0.5 * dt - self.delay_compensation + 1e-9
-                    row = start - 1
-                    for sent_time in sent.times[start : start + count].tolist():
-                        if sent_time > acting_time:
-                            break
-                        row += 1
-                    if row >= start:
-                        torque = sent.commands[row]
+                    acted = commands_acted(sent.times[start : start + count].tolist(), t, dt,
+                                           self.delay_compensation)
+                    if acted:
+                        torque = sent.commands[start + acted - 1]
             if torque is not None:
                 signature = self._touch_signature
                 x, u, dq = signature.inputs

@@ -61,6 +61,8 @@ t_c         ()         s       the detected touch
 
 from __future__ import annotations
 
+import bisect
+
 import dataclasses
 import math
 from typing import Literal
@@ -69,7 +71,16 @@ import numpy as np
 
 from fbmpc_gym.agents._config import check_nonnegative_fields
 
-__all__ = ["TOUCH_SIGNALS", "TOUCH_SOURCES", "TouchConfig", "TouchStage", "TouchState"]
+__all__ = ["TOUCH_SIGNALS", "TOUCH_SOURCES", "TouchConfig", "TouchStage", "TouchState", "commands_acted"]
+
+
+
+def commands_acted(sent_times: list[float], t: float, control_dt: float, delay: float) -> int:
+    """How many of the commands sent at ``sent_times`` (s, increasing) had begun to act over
+    the period [t − control_dt, t) of the torque signature: those sent at least half a period
+    plus ``delay`` (s) before ``t``. The last of them is the command that acted."""
+    return bisect.bisect_right(sent_times, t - 0.5 * control_dt - delay + 1e-9)
+
 
 TouchSource = Literal["touch", "schedule"]
 TOUCH_SOURCES: tuple[str, ...] = ("touch", "schedule")
