@@ -24,6 +24,18 @@ Part 2, ``fbmpc train``'s PPO (the shipped ``ppo.yaml``) for ``--train-steps`` p
 with ``--n-envs`` 1 and 2 (SubprocVecEnv), no evaluation: policy steps per second over
 ``learn`` (rollouts and updates), and the speed-up of 2 envs over 1.
 
+Part 3, what the machine allows, in the same rounds as part 2 (so that both see the same load):
+the wrapped env stepped with the zero action, in policy steps per second,
+
+* ``independent``: in 1 process, then in 2 processes at once that share nothing (the ceiling
+  of any two-env scheme on this machine);
+* ``vec``: in a ``DummyVecEnv`` of 1 env; then 2 envs in SB3's ``SubprocVecEnv`` (a process
+  each: every policy step wakes two processes and waits on two pipes), and in the
+  ``LocalFirstVecEnv`` that training uses (env 0 steps in the learner's process meanwhile).
+
+The speed-ups are medians over the rounds: on a shared virtual machine one round's figure can
+be off by ±40 %.
+
 Every figure is printed with the load average (``os.getloadavg``) at its end: the machine
 may be shared, so read the ratios beside the load.
 """
@@ -130,6 +142,77 @@ def time_training(n_envs: int, train_steps: int) -> dict[str, float]:
             "policy_steps_per_s": result.timesteps / result.wall_time_s, "load": _load()}
 
 
+_MACHINE_STEPS = 1500
+
+
+def _wrapped_training_env() -> gym.Env:
+    from fbmpc_gym.agents.wrappers import WrapperConfig
+    from fbmpc_gym.training.trainer import load_hyperparams, make_training_env
+
+    params = load_hyperparams("ppo")
+    return make_training_env({"state_variant": "force"}, WrapperConfig(**params["wrapper"]))
+
+
+def _step_alone(_: int) -> float:
+    """Policy steps per second of one wrapped env in this process (a pool worker)."""
+    env = _wrapped_training_env()
+    env.reset(seed=0)
+    action = np.zeros(env.action_space.shape, dtype=env.action_space.dtype)
+    for _ in range(50):
+        env.step(action)
+    start = time.perf_counter()
+    for _ in range(_MACHINE_STEPS):
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            env.reset()
+    return _MACHINE_STEPS / (time.perf_counter() - start)
+
+
+def _step_vec(n_envs: int, subproc: bool = False) -> float:
+    """Policy steps per second (all envs) of the training ``VecEnv`` of ``n_envs`` envs, or of
+    SB3's ``SubprocVecEnv`` of them (``subproc``)."""
+    import functools
+
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    from fbmpc_gym.agents.wrappers import WrapperConfig
+    from fbmpc_gym.training.trainer import TrainConfig, load_hyperparams, make_training_env, make_vec_env
+
+    wrapper = WrapperConfig(**load_hyperparams("ppo")["wrapper"])
+    with tempfile.TemporaryDirectory() as tmp:
+        if subproc:
+            env_fn = functools.partial(make_training_env, {"state_variant": "force"}, wrapper)
+            venv = SubprocVecEnv([env_fn] * n_envs, start_method="spawn")
+        else:
+            venv = make_vec_env(TrainConfig(algo="ppo", n_envs=n_envs, out_dir=tmp), wrapper, None)
+        venv.reset()
+        action = np.zeros((n_envs, *venv.action_space.shape), dtype=venv.action_space.dtype)
+        for _ in range(50):
+            venv.step(action)
+        start = time.perf_counter()
+        for _ in range(_MACHINE_STEPS):
+            venv.step(action)
+        rate = _MACHINE_STEPS * n_envs / (time.perf_counter() - start)
+        venv.close()
+    return rate
+
+
+def time_machine() -> dict[str, float]:
+    """Part 3 (module docstring): one round of the independent and lock-step figures."""
+    import multiprocessing
+
+    spawn = multiprocessing.get_context("spawn")
+    with spawn.Pool(1) as pool:
+        one = pool.map(_step_alone, [0])[0]
+    with spawn.Pool(2) as pool:
+        two = sum(pool.map(_step_alone, [0, 1]))
+    vec_one, subproc_two, local_first_two = _step_vec(1), _step_vec(2, subproc=True), _step_vec(2)
+    return {"independent_1": one, "independent_2": two, "independent_speedup": two / one,
+            "vec_1": vec_one, "subproc_2": subproc_two, "subproc_speedup": subproc_two / vec_one,
+            "local_first_2": local_first_two, "local_first_speedup": local_first_two / vec_one,
+            "load": _load()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=3000, help="env steps of part 1 (< 5000)")
@@ -151,22 +234,36 @@ def main() -> None:
               f"the wrapped step: base law {row['share_base_law']:.0%}, action checks "
               f"{row['share_action_checks']:.0%}, other wrappers {row['share_other_wrappers']:.0%}, "
               f"bare env {row['share_bare']:.0%} (load {row['load']})")
-    train_rows = []
+    train_rows, machine_rows, speedups = [], [], []
     if not args.skip_training:
         for r in range(args.repeat):
+            rates = {}
             for n in (int(x) for x in args.n_envs.split(",")):
                 row = time_training(n, args.train_steps)
                 train_rows.append(row)
+                rates[n] = row["policy_steps_per_s"]
                 print(f"[{r}] PPO, {n} env(s): {row['policy_steps_per_s']:.0f} policy steps/s "
                       f"({row['policy_steps']} in {row['wall_s']:.1f} s, load {row['load']})")
-        by_n: dict[int, list[float]] = {}
-        for row in train_rows:
-            by_n.setdefault(row["n_envs"], []).append(row["policy_steps_per_s"])
-        if 1 in by_n and 2 in by_n:
-            print(f"2 envs / 1 env: {max(by_n[2]) / max(by_n[1]):.2f}x (best of {args.repeat} each)")
+            machine = time_machine()
+            machine_rows.append(machine)
+            print(f"[{r}] machine: independent 1 {machine['independent_1']:.0f}, 2 "
+                  f"{machine['independent_2']:.0f} policy steps/s "
+                  f"({machine['independent_speedup']:.2f}x); DummyVecEnv 1 {machine['vec_1']:.0f}, "
+                  f"SubprocVecEnv 2 {machine['subproc_2']:.0f} ({machine['subproc_speedup']:.2f}x), "
+                  f"LocalFirstVecEnv 2 {machine['local_first_2']:.0f} "
+                  f"({machine['local_first_speedup']:.2f}x) (load {machine['load']})")
+            if 1 in rates and 2 in rates:
+                speedups.append(rates[2] / rates[1])
+        if speedups:
+            median = lambda key: float(np.median([m[key] for m in machine_rows]))  # noqa: E731
+            print(f"median speed-ups over {len(speedups)} rounds: PPO 2 envs / 1 env "
+                  f"{np.median(speedups):.2f}x; stepping alone, SubprocVecEnv "
+                  f"{median('subproc_speedup'):.2f}x, LocalFirstVecEnv "
+                  f"{median('local_first_speedup'):.2f}x, independent {median('independent_speedup'):.2f}x")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps({"env_step": steps_rows, "training": train_rows}, indent=1))
+        Path(args.out).write_text(json.dumps({"env_step": steps_rows, "training": train_rows,
+                                              "machine": machine_rows}, indent=1))
 
 
 if __name__ == "__main__":

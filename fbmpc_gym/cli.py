@@ -479,7 +479,8 @@ def _add_train_parser(sub: Any) -> None:
                        help="with --seeds: runs at a time (processes, or the CPUs of a local Ray "
                             "runtime; default the number of cores, here %(default)s)")
     _add_backend_arguments(train)
-    train.add_argument("--n-envs", type=int, default=1, help="parallel envs; > 1 uses SubprocVecEnv")
+    train.add_argument("--n-envs", type=int, default=1,
+                       help="parallel envs; > 1 steps envs 1..K-1 in subprocesses")
     train.add_argument("--out", required=True,
                        help="run directory (model.zip, vecnormalize.json, config.yaml, logs); with "
                             "--seeds the directory of the seed_<s>/ runs")

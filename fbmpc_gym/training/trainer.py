@@ -8,11 +8,12 @@
 builds ``n_envs`` copies of ``gym.make(fbmpc_gym.ENV_ID, state_variant=...,
 torque_pid=..., preset=...)`` wrapped by :func:`fbmpc_gym.agents.wrappers.wrap_env` and
 ``Monitor(info_keywords=EPISODE_REWARD_KEYS)`` (the reward terms of every episode in
-``monitor.csv``), in a ``DummyVecEnv`` (``n_envs == 1``) or a ``SubprocVecEnv``, under
-``VecNormalize``. The reward is the env's documented tracking reward, summed over the held
-steps. Hyperparameters come from one yaml per algorithm (``fbmpc_gym/training/hyperparams/
-<algo>.yaml``, a section per env id). Periodic evaluation with the study metrics is passed in
-as an SB3 callback (:mod:`fbmpc_gym.training.callbacks`).
+``monitor.csv``), in a ``DummyVecEnv`` (``n_envs == 1``) or a ``LocalFirstVecEnv`` (env 0
+in this process, the others in subprocesses), under ``VecNormalize``. The reward is the env's
+documented tracking reward, summed over the held steps. Hyperparameters come from one yaml per
+algorithm (``fbmpc_gym/training/hyperparams/<algo>.yaml``, a section per env id). Periodic
+evaluation with the study metrics is passed in as an SB3 callback
+(:mod:`fbmpc_gym.training.callbacks`).
 
 Files written in ``out_dir``: those :mod:`fbmpc_gym.agents.rl` loads (``model.zip``,
 ``vecnormalize.json``, ``config.yaml``), and ``monitor*.csv`` (one row per training episode:
@@ -374,7 +375,7 @@ class TrainConfig:
     seed: int = 0
     """Seed of the model and of the envs (env k gets seed + k)."""
     n_envs: int = 1
-    """Parallel envs; > 1 uses a ``SubprocVecEnv`` (one process each)."""
+    """Parallel envs; > 1 uses a ``LocalFirstVecEnv`` (a subprocess for each env but the first)."""
     out_dir: str = "runs/rl"
     """Directory of the model, statistics, config and logs (created)."""
     torque_pid: bool = True
@@ -497,7 +498,7 @@ def make_training_env(env_kwargs: Mapping[str, Any], wrapper: WrapperConfig,
                       env_id: str = ENV_ID) -> gym.Env:
     """One training env: ``gym.make(env_id)`` → :func:`wrap_env` → ``Monitor`` logging the
     reward terms → :class:`~fbmpc_gym.training.checkpoints.EpisodeLog` (what a resume
-    replays). Module-level so that ``SubprocVecEnv`` can pickle it (via functools.partial).
+    replays). Module-level so that the subprocesses can unpickle it (via functools.partial).
 
     :param append: append to the monitor file (a resumed run) instead of starting it anew.
     """
@@ -512,9 +513,11 @@ def make_training_env(env_kwargs: Mapping[str, Any], wrapper: WrapperConfig,
 
 def make_vec_env(config: TrainConfig, wrapper: WrapperConfig, normalize: Mapping[str, Any] | None,
                  monitor_dir: str | None = None, append: bool = False) -> Any:
-    """``n_envs`` training envs in a Dummy/SubprocVecEnv under ``VecNormalize(**normalize)``
-    (none if ``normalize`` is None), seeded ``config.seed + k``."""
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize  # noqa: PLC0415
+    """``n_envs`` training envs in a ``DummyVecEnv`` or a ``LocalFirstVecEnv`` under
+    ``VecNormalize(**normalize)`` (none if ``normalize`` is None), seeded ``config.seed + k``."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize  # noqa: PLC0415
+
+    from fbmpc_gym.training.vec_env import LocalFirstVecEnv  # noqa: PLC0415
 
     fns = [
         functools.partial(
@@ -524,7 +527,7 @@ def make_vec_env(config: TrainConfig, wrapper: WrapperConfig, normalize: Mapping
         )
         for k in range(config.n_envs)
     ]
-    venv = SubprocVecEnv(fns, start_method="spawn") if config.n_envs > 1 else DummyVecEnv(fns)
+    venv = LocalFirstVecEnv(fns) if config.n_envs > 1 else DummyVecEnv(fns)
     venv.seed(config.seed)
     return venv if normalize is None else VecNormalize(venv, **dict(normalize))
 

@@ -133,8 +133,8 @@ def test_sac_resumed_with_its_replay_buffer_equals_the_uninterrupted_run(tmp_pat
 
 
 @pytest.mark.slow
-def test_ppo_on_two_subprocess_envs_resumes_with_the_same_curve(tmp_path, tiny_yaml):
-    """SubprocVecEnv: each env replays its episode in its own process (about a minute)."""
+def test_ppo_on_two_envs_resumes_with_the_same_curve(tmp_path, tiny_yaml):
+    """LocalFirstVecEnv: env 0 replays its episode in this process, env 1 in its subprocess."""
     a, b, step = straight_and_resumed(tmp_path, "ppo", tiny_yaml, 256, 150, n_envs=2, freq=96)
     assert step == 128  # rollouts of 2 x 32 steps
     assert_same_run(a, b, "ppo", n_envs=2)
