@@ -9,7 +9,9 @@ Run::
 
 ``run`` trains the declared grid (:data:`fbmpc_gym.training.grid.CURVE_GRID`: PPO × the three
 state variants × seeds 0-2 to 1 M policy steps, SAC on the force variant × seeds 0-2 to 300 k,
-each stopped early when its curve is flat), then the reference study of the MPCs and the
+each stopped early when its curve is flat; ``--grid ablation``:
+:data:`~fbmpc_gym.training.grid.ABLATION_GRID`, the two suspects of "PPO ignores λ̂"), then
+the reference study of the MPCs and the
 impedance baseline on the evaluation episodes; the same command, run again after the process
 was stopped, continues every run from its last checkpoint. ``reference`` runs (or resumes) the
 reference study alone, for the lines of figures drawn while the grid trains. ``plot`` draws
@@ -24,9 +26,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+from pathlib import Path
 
 from fbmpc_gym.training.curves import read_curve
 from fbmpc_gym.training.grid import (
+    ABLATION_GRID,
     CURVE_EVALUATION,
     CURVE_GRID,
     GridConfig,
@@ -36,10 +40,14 @@ from fbmpc_gym.training.grid import (
 )
 
 
+GRIDS = {"curves": CURVE_GRID, "ablation": ABLATION_GRID}
+"""``--grid``: the declared grids."""
+
+
 def _config(args: argparse.Namespace) -> GridConfig:
-    entries, evaluation, checkpoint_freq = CURVE_GRID, CURVE_EVALUATION, 50_000
+    entries, evaluation, checkpoint_freq = GRIDS[args.grid], CURVE_EVALUATION, 50_000
     if args.smoke:
-        entries = tuple(dataclasses.replace(e, timesteps=2_000) for e in CURVE_GRID)
+        entries = tuple(dataclasses.replace(e, timesteps=2_000) for e in entries)
         evaluation = dataclasses.replace(CURVE_EVALUATION, eval_freq=1_000)
         checkpoint_freq = 1_000
     return GridConfig(out_dir=args.out, entries=entries, evaluation=evaluation,
@@ -51,6 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("command", choices=("run", "plot", "status", "reference"))
     parser.add_argument("--out", required=True, help="the grid's directory")
+    parser.add_argument("--grid", default="curves", choices=tuple(GRIDS),
+                        help="curves: the learning-curve grid (default); ablation: the two "
+                             "suspects of 'PPO ignores the force estimate'")
     parser.add_argument("--workers", type=int, default=1, help="runs at a time (default 1)")
     parser.add_argument("--n-envs", type=int, default=1, help="envs per run (default 1)")
     parser.add_argument("--pid", default="on", choices=("on", "off"), help="torque PID (default on)")
@@ -79,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         text = ("no evaluation" if last is None else
                 f"{last['timesteps']:>8} steps, {last['wall_time_s']:>7.0f} s: J {last['objective']:.3f}, "
                 f"E_λ {last['force_mae_n']:.2f} N, E_P {last['position_mae_mm']:.2f} mm")
-        print(f"{c.algo}_{c.state_variant} seed {c.seed}: {text}")
+        print(f"{Path(c.out_dir).parent.name} seed {c.seed}: {text}")
     return 0
 
 

@@ -39,6 +39,7 @@ from typing import Any, Mapping, Sequence
 
 from fbmpc_gym import ENV_ID
 from fbmpc_gym.agents.rl import ALGOS, Algo
+from fbmpc_gym.agents.wrappers import ACTION_PARAMETRIZATIONS, ActionParametrization, WrapperConfig
 from fbmpc_gym.envs import PRESETS, STATE_VARIANTS
 from fbmpc_gym.evaluation.store import write_json
 from fbmpc_gym.training.curves import (
@@ -49,14 +50,15 @@ from fbmpc_gym.training.curves import (
     score_records,
 )
 from fbmpc_gym.training.seeds import RUN_FILE, EvalSettings, seed_dir
-from fbmpc_gym.training.trainer import TrainConfig
-from fbmpc_gym.validation import check_choice, check_int
+from fbmpc_gym.training.trainer import METRIC_FORCE_WEIGHT, TrainConfig
+from fbmpc_gym.validation import check_choice, check_int, check_real
 
 __all__ = [
     "CURVE_EVAL_TILTS",
     "CURVE_EVAL_SEEDS",
     "CURVE_EVALUATION",
     "CURVE_GRID",
+    "ABLATION_GRID",
     "GRID_FILE",
     "REFERENCE_CONTROLLERS",
     "REFERENCE_DIR",
@@ -103,9 +105,25 @@ class GridEntry:
     """Training seeds (model and env), ints >= 0."""
     hyperparams_file: str | None = None
     """A yaml of hyperparameters (``fbmpc train --hyperparams``); None = the package's."""
+    label: str = ""
+    """Suffix of :attr:`name` that tells a variant of the entry apart (lower-case letters,
+    digits and ``_``)."""
+    force_weight: float | None = None
+    """The training env's ``force_weight``, 1/N (``fbmpc train --force-weight``); None = the
+    env's default."""
+    action: ActionParametrization | None = None
+    """The wrapper's action parametrization, the rest of the wrapper from the hyperparameter
+    file; None = the file's."""
 
     def __post_init__(self) -> None:
         check_choice("algo", self.algo, ALGOS)
+        if not isinstance(self.label, str) or not all(c.islower() or c.isdigit() or c == "_"
+                                                       for c in self.label):
+            raise ValueError(f"label must be lower-case letters, digits and '_', got {self.label!r}")
+        if self.force_weight is not None:
+            check_real("force_weight", self.force_weight, 0.0)
+        if self.action is not None:
+            check_choice("action", self.action, ACTION_PARAMETRIZATIONS)
         check_choice("state_variant", self.state_variant, STATE_VARIANTS)
         check_int("timesteps", self.timesteps, 1)
         if isinstance(self.seeds, int) or not self.seeds:
@@ -117,8 +135,24 @@ class GridEntry:
 
     @property
     def name(self) -> str:
-        """The entry's directory in the grid and its label in the figures, ``<algo>_<variant>``."""
-        return f"{self.algo}_{self.state_variant}"
+        """The entry's directory in the grid and its label in the figures,
+        ``<algo>_<variant>[_<label>]``."""
+        return f"{self.algo}_{self.state_variant}" + (f"_{self.label}" if self.label else "")
+
+    def wrapper(self, env_id: str) -> WrapperConfig | None:
+        """The wrapper of the entry's runs: the hyperparameter file's with :attr:`action`;
+        None (the file's as it is) without one."""
+        if self.action is None:
+            return None
+        from fbmpc_gym.training.trainer import load_hyperparams  # noqa: PLC0415
+
+        fields = dict(load_hyperparams(self.algo, self.hyperparams_file, env_id=env_id)["wrapper"])
+        return WrapperConfig(**{**fields, "action": self.action})
+
+
+_ENTRY_OPTIONS: dict[str, Any] = {"label": "", "force_weight": None, "action": None}
+"""Fields of :class:`GridEntry` left out of a grid's identity at their default, so that a grid
+declared before they existed keeps its ``grid.json``."""
 
 
 CURVE_GRID: tuple[GridEntry, ...] = (
@@ -128,6 +162,16 @@ CURVE_GRID: tuple[GridEntry, ...] = (
     GridEntry("sac", "force", 300_000),
 )
 """The declared grid (module docstring)."""
+
+ABLATION_GRID: tuple[GridEntry, ...] = (
+    GridEntry("ppo", "force", 1_000_000, label="metric_reward", force_weight=METRIC_FORCE_WEIGHT),
+    GridEntry("ppo", "classical", 1_000_000, label="metric_reward", force_weight=METRIC_FORCE_WEIGHT),
+    GridEntry("ppo", "force", 1_000_000, label="force_feedback_base", action="impedance_force_feedback"),
+)
+"""The two suspects of "PPO ignores λ̂", beside :data:`CURVE_GRID`'s PPO runs: (a) a reward
+that values 1 N of force error like 1 mm (:data:`~fbmpc_gym.training.trainer.METRIC_FORCE_WEIGHT`),
+on the force and classical variants; (b) the residual over a base law that feeds λ̂ back into
+the normal force (the force variant only: the classical one does not observe λ̂)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,7 +187,7 @@ class GridConfig:
     checkpoint_freq: int = 50_000
     """Policy steps between checkpoints (>= 1)."""
     n_envs: int = 1
-    """Parallel envs of each run (> 1: a ``SubprocVecEnv``)."""
+    """Parallel envs of each run (> 1: a ``LocalFirstVecEnv``)."""
     workers: int = 1
     """Runs at a time (processes; 1 = in this process)."""
     torque_pid: bool = True
@@ -158,7 +202,8 @@ class GridConfig:
             raise ValueError(f"entries must be a non-empty tuple of GridEntry, got {self.entries!r}")
         names = [e.name for e in self.entries]
         if len(set(names)) != len(names):
-            raise ValueError(f"entries must not repeat an algorithm and state variant, got {names}")
+            raise ValueError(f"entries must not repeat a name (algorithm, state variant and label), "
+                             f"got {names}")
         if not isinstance(self.evaluation, EvalSettings):
             raise TypeError(f"evaluation must be an EvalSettings, got {type(self.evaluation).__name__}")
         check_int("checkpoint_freq", self.checkpoint_freq, 1)
@@ -173,6 +218,10 @@ class GridConfig:
         data = dataclasses.asdict(self)
         for key in ("out_dir", "workers"):
             data.pop(key)
+        for entry in data["entries"]:
+            for key, default in _ENTRY_OPTIONS.items():
+                if entry[key] == default:
+                    entry.pop(key)
         return json.loads(json.dumps(data))
 
     def run_dir(self, entry: GridEntry, seed: int) -> Path:
@@ -188,7 +237,8 @@ class GridConfig:
                         seed=e.seeds[k], n_envs=self.n_envs, out_dir=str(self.run_dir(e, e.seeds[k])),
                         torque_pid=self.torque_pid, preset=self.preset, progress_bar=False,
                         checkpoint_freq=self.checkpoint_freq, env_id=self.env_id,
-                        hyperparams_file=e.hyperparams_file)
+                        hyperparams_file=e.hyperparams_file, force_weight=e.force_weight,
+                        wrapper=e.wrapper(self.env_id))
             for k in range(depth) for e in self.entries if k < len(e.seeds)
         ]
 
@@ -364,7 +414,7 @@ def run_grid(config: GridConfig, *, reference: bool = True, figures: bool = True
         if figures:
             drawn[:] = draw_grid_figures(config)
         if verbose:
-            where = f"{c.algo}_{c.state_variant} seed {c.seed}"
+            where = f"{Path(c.out_dir).parent.name} seed {c.seed}"
             if summary.get("status") == "done":
                 print(f"{where}: {summary['timesteps']} policy steps in {summary['wall_time_s']} s, "
                       f"stopped: {summary.get('stopped')}", flush=True)
@@ -377,7 +427,7 @@ def run_grid(config: GridConfig, *, reference: bool = True, figures: bool = True
     if config.workers == 1 or len(pending) <= 1:
         for c in pending:
             if verbose:
-                print(f"{c.algo}_{c.state_variant} seed {c.seed}: {c.out_dir}", flush=True)
+                print(f"{Path(c.out_dir).parent.name} seed {c.seed}: {c.out_dir}", flush=True)
             finished(c, train_task(c, config.evaluation, verbose))
     else:
         def lost(c: TrainConfig, reason: str) -> None:

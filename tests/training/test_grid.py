@@ -16,7 +16,7 @@ from fbmpc_gym.training.curves import (
     CURVE_METRICS, FlatRule, curve_figure, read_curve, save_curve_figures, seed_band,
 )
 from fbmpc_gym.training.grid import (
-    CURVE_EVALUATION, CURVE_GRID, FIGURES_DIR, GRID_FILE, GridConfig, GridEntry, collect_curves,
+    ABLATION_GRID, CURVE_EVALUATION, CURVE_GRID, FIGURES_DIR, GRID_FILE, GridConfig, GridEntry, collect_curves,
     draw_grid_figures, reference_rows,
 )
 from fbmpc_gym.training.seeds import EvalSettings, seed_dir
@@ -106,7 +106,7 @@ def test_grid_figures_without_runs_or_reference(tmp_path):
 @pytest.mark.parametrize("kwargs, error, match", [
     ({"entries": ()}, ValueError, "entries must be a non-empty tuple of GridEntry"),
     ({"entries": (GridEntry("ppo", "force", 10), GridEntry("ppo", "force", 20))}, ValueError,
-     "must not repeat an algorithm and state variant"),
+     "must not repeat a name"),
     ({"checkpoint_freq": 0}, ValueError, "checkpoint_freq must be an int >= 1"),
     ({"workers": 0}, ValueError, "workers must be an int >= 1"),
     ({"evaluation": {"eval_freq": 10}}, TypeError, "evaluation must be an EvalSettings"),
@@ -123,6 +123,9 @@ def test_grid_config_errors_name_the_parameter(tmp_path, kwargs, error, match):
     ({"timesteps": 0}, "timesteps must be an int >= 1"),
     ({"seeds": ()}, "seeds must be a non-empty tuple"),
     ({"seeds": (1, 1)}, "seeds must not repeat"),
+    ({"label": "Metric-Reward"}, "label must be lower-case letters, digits and '_'"),
+    ({"force_weight": -0.1}, "force_weight must be a finite number >= 0"),
+    ({"action": "joint_targets"}, "action must be one of"),
 ])
 def test_grid_entry_errors_name_the_parameter(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -146,6 +149,32 @@ def test_declared_grid_and_its_evaluation_episodes_are_outside_every_published_t
         ("ppo", "classical", 0), ("ppo", "torque", 0), ("ppo", "force", 0), ("sac", "force", 0),
         ("ppo", "classical", 1)]
     assert all(c.checkpoint_freq == 50_000 for c in configs) and len(configs) == 12
+
+
+def test_ablation_grid_changes_only_the_reward_weight_or_the_base_law():
+    from fbmpc_gym.agents.wrappers import WrapperConfig
+    from fbmpc_gym.training.trainer import METRIC_FORCE_WEIGHT, load_hyperparams
+
+    assert [e.name for e in ABLATION_GRID] == [
+        "ppo_force_metric_reward", "ppo_classical_metric_reward", "ppo_force_force_feedback_base"]
+    configs = {c.out_dir: c for c in GridConfig(out_dir="g", entries=ABLATION_GRID).train_configs()}
+    assert len(configs) == 9
+    shipped = WrapperConfig(**load_hyperparams("ppo")["wrapper"])
+    for out_dir, c in configs.items():
+        assert c.timesteps == 1_000_000 and c.checkpoint_freq == 50_000 and c.n_envs == 1
+        if "metric_reward" in out_dir:
+            assert c.force_weight == METRIC_FORCE_WEIGHT and c.wrapper is None
+            assert c.env_kwargs() == {**plain_kwargs(c), "force_weight": METRIC_FORCE_WEIGHT}
+        else:
+            assert c.force_weight is None and c.state_variant == "force"
+            assert c.wrapper == WrapperConfig(**{**shipped.as_dict(), "action": "impedance_force_feedback"})
+    # the grid declared before the options existed keeps its identity
+    keys = {k for e in GridConfig(out_dir="g").identity()["entries"] for k in e}
+    assert keys == {"algo", "state_variant", "timesteps", "seeds", "hyperparams_file"}
+
+
+def plain_kwargs(config):
+    return {"state_variant": config.state_variant, "torque_pid": True, "preset": "paper"}
 
 
 pytest.importorskip("stable_baselines3")
