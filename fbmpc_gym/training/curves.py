@@ -229,11 +229,14 @@ def _draw(ax: Any, groups: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]], 
                 label=f"{name} ({len([r for r in runs if r])} seed{'s' if len(runs) != 1 else ''})")
         if np.any(n > 1):
             ax.fill_between(xs, low, high, color=color, alpha=0.2, lw=0)
-    styles = ("--", "-.", ":", (0, (5, 1, 1, 1)))
+    # a (shade, dash) pair per line, all different for up to 6 lines
+    looks = [(shade, dash) for shade in ("0.1", "0.55") for dash in ("--", "-.", ":")]
+    looks = looks[::3] + looks[1::3] + looks[2::3]  # dark dashed, light dashed, dark dash-dot, ...
     for k, (name, row) in enumerate(references.items()):
         value = row.get(metric)
+        shade, dash = looks[k % len(looks)]
         if value is not None and math.isfinite(float(value)):
-            ax.axhline(float(value), color="0.25", lw=1.0, ls=styles[k % len(styles)],
+            ax.axhline(float(value), color=shade, lw=1.1, ls=dash,
                        label=f"{name} ({float(value):.3g})")
     ax.set_xlabel(CURVE_X_AXES[x])
     ax.set_ylabel(_label(metric))
