@@ -17,7 +17,10 @@ was stopped, continues every run from its last checkpoint. ``reference`` runs (o
 reference study alone, for the lines of figures drawn while the grid trains. ``plot`` draws
 ``OUT/figures/<metric>_vs_{env_steps,wall_time}.png`` from the run directories as they are
 (a grid still training included); ``status`` prints each run's last evaluation.
-``--smoke`` shrinks every budget to 2 000 policy steps, evaluations to every 1 000 (a check
+``ship`` copies each PPO entry's best seed (the lowest J at its last evaluation, on the
+grid's evaluation episodes) into the package's ``pretrained/`` with its README
+(:mod:`fbmpc_gym.training.shipping`), the agents trained on an earlier env version moving
+to ``pretrained/v0/``. ``--smoke`` shrinks every budget to 2 000 policy steps, evaluations to every 1 000 (a check
 of the machinery, into another directory).
 """
 
@@ -38,8 +41,11 @@ from fbmpc_gym.training.grid import (
     run_grid,
     run_reference_study,
 )
+from fbmpc_gym.training.shipping import ship_grid
 
 
+PRETRAINED = Path(__file__).resolve().parents[1] / "fbmpc_gym" / "pretrained"
+"""``ship --to``'s default: the agents shipped with the package."""
 GRIDS = {"curves": CURVE_GRID, "ablation": ABLATION_GRID}
 """``--grid``: the declared grids."""
 
@@ -57,7 +63,7 @@ def _config(args: argparse.Namespace) -> GridConfig:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("command", choices=("run", "plot", "status", "reference"))
+    parser.add_argument("command", choices=("run", "plot", "status", "reference", "ship"))
     parser.add_argument("--out", required=True, help="the grid's directory")
     parser.add_argument("--grid", default="curves", choices=tuple(GRIDS),
                         help="curves: the learning-curve grid (default); ablation: the two "
@@ -69,6 +75,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="plot: a study directory with runs on the evaluation episodes "
                              "(default OUT/reference)")
     parser.add_argument("--smoke", action="store_true", help="tiny budgets (a check of the machinery)")
+    parser.add_argument("--to", default=str(PRETRAINED),
+                        help="ship: where the agents go (default the package's pretrained/)")
+    parser.add_argument("--entries", default=None,
+                        help="ship: comma-separated entry names (default every PPO entry)")
+    parser.add_argument("--partial", action="store_true",
+                        help="ship: choose among the seeds that ended, before all have")
     args = parser.parse_args(argv)
     config = _config(args)
     if args.command == "run":
@@ -79,6 +91,18 @@ def main(argv: list[str] | None = None) -> int:
         return 1 if outcome.n_failed else 0
     if args.command == "reference":
         print(run_reference_study(config, progress=True))
+        return 0
+    if args.command == "ship":
+        names = args.entries.split(",") if args.entries else [e.name for e in config.entries
+                                                              if e.algo == "ppo"]
+        unknown = sorted(set(names) - {e.name for e in config.entries})
+        if unknown:
+            parser.error(f"--entries: {unknown} are not entries of the grid "
+                         f"({[e.name for e in config.entries]})")
+        entries = [e for e in config.entries if e.name in names]
+        command = f"benchmarks/learning_curves.py run --grid {args.grid} --out OUT"
+        for path in ship_grid(config, args.to, entries, require_all=not args.partial, command=command):
+            print(path)
         return 0
     if args.command == "plot":
         figures = draw_grid_figures(config, args.reference)

@@ -294,14 +294,15 @@ def algo_class(algo: str) -> Any:
 
 # --------------------------------------------------------------------------- loading
 def pretrained_dir(name: str = "ppo_force") -> Path:
-    """Directory of a pretrained agent shipped with the package (``fbmpc_gym/pretrained``).
+    """Directory of a pretrained agent shipped with the package (``fbmpc_gym/pretrained``):
+    ``ppo_force``, or an agent of an earlier env version, ``v0/ppo_force``.
 
     :raises ValueError: naming the shipped agents if ``name`` is not one.
     """
     root = Path(str(resources.files("fbmpc_gym").joinpath("pretrained")))
     path = root / name
     if not (path / MODEL_FILE).exists():
-        shipped = sorted(p.name for p in root.iterdir() if (p / MODEL_FILE).exists()) if root.exists() else []
+        shipped = sorted(str(p.parent.relative_to(root)) for p in root.rglob(MODEL_FILE)) if root.exists() else []
         raise ValueError(f"name must be a shipped pretrained agent {shipped}, got {name!r}")
     return path
 
