@@ -290,3 +290,32 @@ def test_closed_loop_splits_the_env_step(capsys):
     assert float(c_row.group(1)) == pytest.approx(1e6 * env_c, abs=0.06)
     assert float(py_row.group(1)) == pytest.approx(1e6 * (env_mean - env_c), abs=0.06)
     assert closed_loop._ENV_C not in out  # printed as the env step's split, not as an agent stage
+
+
+def test_force_probe_blinds_only_what_the_network_sees():
+    """``rl_force_use.py``: λ̂_z becomes λ̄(t) (0 before the contact phase), λ̂_x,y stay unless
+    the tangential components are blinded too."""
+    import rl_force_use  # noqa: PLC0415
+
+    task = gym.make("fbmpc_gym/IiwaPolishing-v1").unwrapped.task
+
+    class Network:
+        def __init__(self):
+            self.seen = []
+
+        def _model_input(self, obs):
+            self.seen.append(np.array(obs["force"]))
+            return obs
+
+    t_contact = 0.5 * (task.force_ramp_end + task.circle_start)
+    for tangential, expected in ((False, [1.0, -2.0, task.force_reference(t_contact)]),
+                                 (True, [0.0, 0.0, task.force_reference(t_contact)])):
+        net = Network()
+        rl_force_use._blind(net, task, tangential)
+        observed = np.array([1.0, -2.0, 42.0])
+        net._model_input({"time": np.array([t_contact]), "force": observed})
+        np.testing.assert_array_equal(net.seen[-1], expected)
+        np.testing.assert_array_equal(observed, [1.0, -2.0, 42.0])  # the env's obs is not changed
+        net._model_input({"time": np.array([0.2]), "force": observed})
+        assert net.seen[-1][2] == 0.0
+    assert task.force_reference(t_contact) == 50.0
