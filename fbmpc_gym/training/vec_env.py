@@ -26,21 +26,37 @@ class _InProcessRemote:
     """Env 0's end of the "pipe": the protocol of SB3's subprocess worker, run in this process.
 
     ``send`` only stores the command; ``recv`` carries it out. ``SubprocVecEnv.step_wait``
-    receives from env 0 first, so env 0 steps while the subprocesses step theirs.
+    receives from env 0 first, so env 0 steps while the subprocesses step theirs. "close",
+    which SB3 sends without receiving, is carried out at once. After env 0 raised, every
+    command but "close" raises again (as a dead worker's pipe does in SB3).
     """
 
     def __init__(self, env_fn: Callable[[], gym.Env]) -> None:
         self.env = _patch_env(env_fn())
         self.reset_info: dict[str, Any] | None = {}
+        self.error: BaseException | None = None
         self._pending: tuple[str, Any] | None = None
 
     def send(self, message: tuple[str, Any]) -> None:
+        if message[0] == "close":
+            self._pending = None
+            self.env.close()
+            return
+        if self.error is not None:
+            raise RuntimeError(f"env 0 raised {self.error!r} earlier; close this VecEnv")
         self._pending = message
 
     def recv(self) -> Any:
         if self._pending is None:
             raise RuntimeError("recv without a command sent")
         (cmd, data), self._pending = self._pending, None
+        try:
+            return self._carry_out(cmd, data)
+        except BaseException as error:
+            self.error = error
+            raise
+
+    def _carry_out(self, cmd: str, data: Any) -> Any:
         env = self.env
         if cmd == "step":
             observation, reward, terminated, truncated, info = env.step(data)
@@ -56,9 +72,6 @@ class _InProcessRemote:
             return observation, self.reset_info
         if cmd == "render":
             return env.render()
-        if cmd == "close":
-            env.close()
-            return None
         if cmd == "get_spaces":
             return env.observation_space, env.action_space
         if cmd == "env_method":
@@ -78,12 +91,15 @@ class _InProcessRemote:
         raise NotImplementedError(f"`{cmd}` is not implemented in the worker")
 
     def close(self) -> None:
-        """The pipe's ``close``: nothing to release (the env closes on the "close" command)."""
+        """The pipe's ``close``: nothing to release (the env closed on the "close" command)."""
 
 
 class LocalFirstVecEnv(SubprocVecEnv):
     """``len(env_fns)`` ≥ 2 envs: ``env_fns[0]`` in this process, the others each in a subprocess
     of ``start_method``. Env ``k`` is seeded ``seed + k``, as in SB3.
+
+    Unlike ``SubprocVecEnv``, ``get_attr`` and ``env_method`` on env 0 return its live objects,
+    not copies through a pipe.
 
     :param env_fns: callables that build the envs; all but the first are pickled to their
         subprocess.
@@ -94,5 +110,22 @@ class LocalFirstVecEnv(SubprocVecEnv):
         if len(env_fns) < 2:
             raise ValueError(f"env_fns must hold at least 2 env builders, got {len(env_fns)}")
         super().__init__(list(env_fns[1:]), start_method=start_method)
-        self.remotes = (_InProcessRemote(env_fns[0]), *self.remotes)
+        try:
+            local = _InProcessRemote(env_fns[0])
+        except BaseException:
+            super().close()  # the subprocesses must not outlive a failed build
+            raise
+        self.remotes = (local, *self.remotes)
         VecEnv.__init__(self, len(env_fns), self.observation_space, self.action_space)
+
+    def step_wait(self) -> Any:
+        try:
+            return super().step_wait()
+        except BaseException:
+            if self.remotes[0].error is not None:
+                # env 0 (received first) raised: take the others' replies, so that the pipes
+                # stay in step and close() does not wait for them again
+                for remote in self.remotes[1:]:
+                    remote.recv()
+                self.waiting = False
+            raise

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -31,8 +32,20 @@ def rollout(venv, steps=120):
         obs.append(o)
         rewards.append(r)
         dones.append(d)
-        infos.append([i.get("force_error") for i in info])
+        infos.append(info)
     return np.array(obs), np.array(rewards), np.array(dones), infos
+
+
+def assert_same_infos(a, b):
+    assert len(a) == len(b)
+    for step_a, step_b in zip(a, b):
+        for info_a, info_b in zip(step_a, step_b, strict=True):
+            assert info_a.keys() == info_b.keys()
+            for key in info_a:
+                if key == "episode":  # Monitor's summary: its "t" is the wall time
+                    assert {**info_a[key], "t": 0} == {**info_b[key], "t": 0}
+                    continue
+                np.testing.assert_array_equal(np.asarray(info_a[key]), np.asarray(info_b[key]), err_msg=key)
 
 
 def test_local_first_steps_like_subproc_vec_env():
@@ -45,7 +58,9 @@ def test_local_first_steps_like_subproc_vec_env():
         assert a[2].any()  # an episode ended and was reset inside the rollout
         for x, y in zip(a[:3], b[:3]):
             np.testing.assert_array_equal(x, y)
-        assert a[3] == b[3]
+        assert_same_infos(a[3], b[3])
+        ended = [i for step in a[3] for i in step if "terminal_observation" in i]
+        assert ended and all("TimeLimit.truncated" in i for i in ended)
         assert local_first.num_envs == 3 and local_first.observation_space == subproc.observation_space
         assert len(local_first.reset_infos) == 3
     finally:
@@ -73,3 +88,66 @@ def test_local_first_maps_indices_to_its_envs():
 def test_local_first_needs_two_envs():
     with pytest.raises(ValueError, match="env_fns must hold at least 2 env builders, got 1"):
         LocalFirstVecEnv([ENV_FN])
+
+
+class Counter(gym.Env):
+    """A tiny env that counts its steps, raises at step ``fail_at`` and records its close."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (1,))
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,))
+
+    def __init__(self, fail_at=None):
+        self.fail_at, self.count, self.closed = fail_at, 0, False
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.count = 0
+        return np.zeros(1, dtype=np.float32), {}
+
+    def step(self, action):
+        self.count += 1
+        if self.count == self.fail_at:
+            raise FloatingPointError("the plant diverged")
+        return np.full(1, self.count, dtype=np.float32), 0.0, False, False, {}
+
+    def close(self):
+        self.closed = True
+
+
+def test_local_first_closes_env_0_and_keeps_its_pipes_in_step_after_env_0_raises():
+    venv = LocalFirstVecEnv([functools.partial(Counter, fail_at=3), Counter, Counter])
+    venv.reset()
+    action = np.zeros((3, 1), dtype=np.float32)
+    for _ in range(2):
+        venv.step(action)
+    with pytest.raises(FloatingPointError, match="the plant diverged"):
+        venv.step(action)
+    # the subprocess envs' replies of the failed step were taken: they stand at 3 steps
+    assert venv.env_method("get_wrapper_attr", "count", indices=[1, 2]) == [3, 3]
+    with pytest.raises(RuntimeError, match="env 0 raised FloatingPointError"):
+        venv.step(action)
+    local_env = venv.remotes[0].env
+    venv.close()
+    assert venv.closed and local_env.unwrapped.closed
+    assert all(not p.is_alive() for p in venv.processes)
+
+
+def test_local_first_closes_env_0_after_a_normal_run():
+    venv = LocalFirstVecEnv([Counter, Counter])
+    venv.reset()
+    venv.step(np.zeros((2, 1), dtype=np.float32))
+    local_env = venv.remotes[0].env
+    venv.close()
+    assert local_env.unwrapped.closed and all(not p.is_alive() for p in venv.processes)
+
+
+def test_a_failed_build_of_env_0_stops_the_subprocesses():
+    def broken():
+        raise OSError("no model file")
+
+    import multiprocessing
+
+    before = set(multiprocessing.active_children())
+    with pytest.raises(OSError, match="no model file"):
+        LocalFirstVecEnv([broken, Counter])
+    assert set(multiprocessing.active_children()) <= before
