@@ -20,12 +20,13 @@ from fbmpc_gym.training.curves import read_curve
 from fbmpc_gym.training.grid import GridConfig, GridEntry
 from fbmpc_gym.training.seeds import finished_run, seed_dir
 
-__all__ = ["SHIPPED_FILES", "SeedChoice", "agent_readme", "choose_seed", "failure_modes", "ship_agent",
+__all__ = ["REQUIRED_FILES", "SHIPPED_FILES", "SeedChoice", "agent_readme", "choose_seed", "failure_modes", "ship_agent",
            "ship_grid"]
 
-SHIPPED_FILES: tuple[str, ...] = (MODEL_FILE, STATS_FILE, CONFIG_FILE, "evaluations.csv",
-                                  "baseline.json", "learning_curve.png")
-"""The files of a run directory that a shipped agent keeps (what loading needs, its curve)."""
+REQUIRED_FILES: tuple[str, ...] = (MODEL_FILE, STATS_FILE, CONFIG_FILE, "evaluations.csv")
+"""The files a run directory must have to be shipped: what loading needs, and its curve."""
+SHIPPED_FILES: tuple[str, ...] = (*REQUIRED_FILES, "baseline.json", "learning_curve.png")
+"""The files of a run directory that a shipped agent keeps (those of them that exist)."""
 
 LANDING_LIMIT_N = 5.0
 """Landing overshoot above which the README lists the landing as a failure mode, N."""
@@ -64,13 +65,44 @@ def choose_seed(config: GridConfig, entry: GridEntry, require_all: bool = True) 
     if not runs or (require_all and missing):
         raise ValueError(f"{entry.name}: seeds {missing} of {list(entry.seeds)} have not ended in "
                          f"{root}; ship once they have")
-    best = min(runs, key=lambda s: (_finite(rows[s].get("objective")), s))
+    scores = {s: _number(rows[s].get("objective")) for s in runs}
+    finite = [s for s in runs if math.isfinite(scores[s])]
+    if not finite:
+        raise ValueError(f"{entry.name}: no ended seed has a finite J at its last evaluation "
+                         f"({scores}); nothing to ship")
+    best = min(finite, key=lambda s: (scores[s], s))
     return SeedChoice(entry, best, seed_dir(root, best), rows, runs)
 
 
-def _finite(value: Any) -> float:
-    value = float(value) if value is not None else math.nan
-    return value if math.isfinite(value) else math.inf
+def _number(value: Any) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _plan(choice: SeedChoice, root: Path, name: str) -> tuple[Path, Path | None]:
+    """Where ``choice`` goes, and where the agent there now moves (None: it is replaced or
+    there is none), or ValueError before anything is written."""
+    dest = (root / name).resolve()
+    run_dir = choice.run_dir.resolve()
+    grid_dir = run_dir.parent.parent
+    for inside in (run_dir, grid_dir):
+        if dest == inside or inside in dest.parents or dest in inside.parents:
+            raise ValueError(f"root: {root} would put the agent in {dest}, inside or around the "
+                             f"grid's {inside}; ship somewhere else")
+    missing = [f for f in REQUIRED_FILES if not (run_dir / f).is_file()]
+    if missing:
+        raise ValueError(f"{choice.entry.name}: {run_dir} lacks {missing}; nothing to ship")
+    if not (dest / CONFIG_FILE).is_file():
+        return dest, None
+    old_env, env_id = read_run_config(dest)["env_id"], read_run_config(run_dir)["env_id"]
+    if old_env == env_id:
+        return dest, None
+    archive = root.resolve() / old_env.rpartition("-")[2] / name
+    if archive.exists():
+        raise ValueError(f"root: {archive} exists; the agent in {dest} ({old_env}) has nowhere to go")
+    return dest, archive
 
 
 def ship_agent(choice: SeedChoice, root: str | Path, name: str | None = None,
@@ -78,32 +110,40 @@ def ship_agent(choice: SeedChoice, root: str | Path, name: str | None = None,
     """Copy the chosen run into ``root/name`` (default the entry's name) with its README.
 
     A previous agent in ``root/name`` trained on another env id moves to
-    ``root/<its version>/name`` first (``v0`` for ``...-v0``); one on the same env id is
-    replaced.
+    ``root/<its version>/name`` (``v0`` for ``...-v0``); one on the same env id is replaced.
+    Every check comes first, and the new agent is assembled beside the old one before they
+    swap, so a refusal or a failed copy leaves ``root`` as it was.
 
     :param command: the command that trained the grid, quoted in the README.
     :return: the agent's directory.
+    :raises ValueError: if ``root/name`` lies inside the grid (or holds it), the run lacks a
+        file of :data:`REQUIRED_FILES`, or the old agent's archive place is taken.
     """
     root = Path(root)
     name = name or choice.entry.name
-    dest = root / name
-    env_id = read_run_config(choice.run_dir)["env_id"]
-    if (dest / CONFIG_FILE).is_file():
-        old_env = read_run_config(dest)["env_id"]
-        if old_env != env_id:
-            archive = root / old_env.rpartition("-")[2] / name
-            if archive.exists():
-                raise ValueError(f"root: {archive} exists; the agent in {dest} ({old_env}) has "
-                                 "nowhere to go")
-            archive.parent.mkdir(parents=True, exist_ok=True)
-            shutil.move(str(dest), str(archive))
-    if dest.exists():
-        shutil.rmtree(dest)
-    dest.mkdir(parents=True)
+    dest, archive = _plan(choice, root, name)
+    readme = agent_readme(choice, name, command)
+    partial = dest.with_name(f".{dest.name}.partial")
+    if partial.exists():
+        shutil.rmtree(partial)
+    partial.mkdir(parents=True)
     for file in SHIPPED_FILES:
         if (choice.run_dir / file).is_file():
-            shutil.copy2(choice.run_dir / file, dest / file)
-    (dest / "README.md").write_text(agent_readme(choice, name, command))
+            shutil.copy2(choice.run_dir / file, partial / file)
+    (partial / "README.md").write_text(readme)
+    old = None
+    if dest.exists():
+        if archive is not None:
+            archive.parent.mkdir(parents=True, exist_ok=True)
+            shutil.move(str(dest), str(archive))
+        else:
+            old = dest.with_name(f".{dest.name}.old")
+            if old.exists():
+                shutil.rmtree(old)
+            dest.rename(old)
+    partial.rename(dest)
+    if old is not None:
+        shutil.rmtree(old)
     return dest
 
 
@@ -124,20 +164,24 @@ def failure_modes(row: Mapping[str, Any], baseline: Mapping[str, Any] | None = N
         return f" (the zero residual: {_cell(base.get(key), digits)} {unit})" if key in base else ""
 
     modes = []
-    if float(row.get("n_failed", 0) or 0) > 0:
+    missing = [k for k in ("liftoff_samples", "landing_overshoot_n", "circle_start_error_n",
+                           "break_pct", "n_failed") if not math.isfinite(_number(row.get(k)))]
+    if missing:
+        modes.append(f"**Not measured:** {', '.join(missing)} (the run's evaluations lack them).")
+    if _number(row.get("n_failed")) > 0:
         modes.append(f"**Failed episodes:** {int(row['n_failed'])} of the evaluation's.")
-    if float(row.get("liftoff_samples", 0) or 0) > 0:
+    if _number(row.get("liftoff_samples")) > 0:
         modes.append(f"**Lift-offs after the first touch:** {_cell(row['liftoff_samples'], 1)} "
                      f"samples of 2 ms per episode on average"
                      f"{beside('liftoff_samples', 'samples', 1)}.")
-    if float(row.get("landing_overshoot_n", 0) or 0) > LANDING_LIMIT_N:
+    if _number(row.get("landing_overshoot_n")) > LANDING_LIMIT_N:
         modes.append(f"**Landing overshoot** above {LANDING_LIMIT_N:g} N: "
                      f"{_cell(row['landing_overshoot_n'])} N{beside('landing_overshoot_n', 'N')}.")
-    if float(row.get("circle_start_error_n", 0) or 0) > CIRCLE_START_LIMIT_N:
+    if _number(row.get("circle_start_error_n")) > CIRCLE_START_LIMIT_N:
         modes.append(f"**Circle start:** max |λ − λ̄| over its first second "
                      f"{_cell(row['circle_start_error_n'])} N, above {CIRCLE_START_LIMIT_N:g} N"
                      f"{beside('circle_start_error_n', 'N')}.")
-    if float(row.get("break_pct", 0) or 0) > 0:
+    if _number(row.get("break_pct")) > 0:
         modes.append(f"**Contact breaks:** {_cell(row['break_pct'])} % of the circle.")
     return modes or ["None of the event metrics' limits is crossed on the evaluation episodes."]
 
@@ -203,7 +247,13 @@ def agent_readme(choice: SeedChoice, name: str, command: str = "") -> str:
 
 def ship_grid(config: GridConfig, root: str | Path, entries: Sequence[GridEntry] | None = None,
               require_all: bool = True, command: str = "") -> list[Path]:
-    """:func:`ship_agent` for every entry of ``config`` (or ``entries``); all choices are made
-    before anything is copied, so that a missing seed stops the whole call."""
-    choices = [choose_seed(config, e, require_all) for e in (entries or config.entries)]
+    """:func:`ship_agent` for every entry of ``config`` (or of ``entries``); every choice and
+    every check is made before anything is copied, so that a missing seed or a taken place
+    stops the whole call."""
+    chosen = config.entries if entries is None else tuple(entries)
+    if not chosen:
+        raise ValueError("entries must name at least one entry of the grid, got none")
+    choices = [choose_seed(config, e, require_all) for e in chosen]
+    for c in choices:
+        _plan(c, Path(root), c.entry.name)
     return [ship_agent(c, root, command=command) for c in choices]

@@ -76,8 +76,50 @@ def test_shipping_copies_the_run_and_moves_the_earlier_version_aside(grid, tmp_p
     # a second shipping on the same env version replaces the agent and keeps the archive
     ship_agent(choice, root)
     assert (root / "v0" / "ppo_force" / "model.zip").read_bytes() == old_model
-    with pytest.raises(ValueError, match="seeds \\[2\\]"):
-        ship_grid(grid, root)  # every choice before any copy
+    assert sorted(p.name for p in root.iterdir()) == ["ppo_force", "v0"]  # no partial left
+
+
+def listing(path):
+    return sorted((str(p.relative_to(path)), p.stat().st_size) for p in path.rglob("*"))
+
+
+def test_refusals_write_nothing(grid, tmp_path):
+    root = tmp_path / "pretrained"
+    root.mkdir()
+    grid_before = listing(tmp_path / "grid")
+    choice = choose_seed(grid, ENTRY, require_all=False)
+    with pytest.raises(ValueError, match="inside or around the grid"):
+        ship_agent(choice, tmp_path / "grid")  # OUT/ppo_force is the entry's seeds
+    with pytest.raises(ValueError, match="inside or around the grid"):
+        ship_agent(choice, choice.run_dir)
+    assert listing(tmp_path / "grid") == grid_before
+    # a second entry with every seed ended: ship_grid still stops on the first one's seed 2
+    other = GridEntry("ppo", "classical", 200_000)
+    for seed in other.seeds:
+        fake_run(seed_dir(tmp_path / "grid" / other.name, seed), [6.0, 5.0])
+    two = GridConfig(out_dir=grid.out_dir, entries=(other, ENTRY))
+    with pytest.raises(ValueError, match=r"ppo_force: seeds \[2\]"):
+        ship_grid(two, root)
+    with pytest.raises(ValueError, match="entries must name at least one entry"):
+        ship_grid(two, root, entries=[])
+    # the archive's place taken: refused before the first entry is copied
+    fake_run(root / "ppo_force", [9.0], env_id="fbmpc_gym/IiwaPolishing-v0")
+    fake_run(root / "v0" / "ppo_force", [9.0], env_id="fbmpc_gym/IiwaPolishing-v0")
+    root_before = listing(root)
+    with pytest.raises(ValueError, match="has nowhere to go"):
+        ship_grid(two, root, require_all=False)
+    assert listing(root) == root_before
+    (choice.run_dir / "vecnormalize.json").unlink()
+    with pytest.raises(ValueError, match=r"lacks \['vecnormalize.json'\]"):
+        ship_agent(choice, tmp_path / "elsewhere")
+    assert not (tmp_path / "elsewhere").exists()
+
+
+def test_a_seed_without_a_finite_j_is_not_chosen(tmp_path):
+    config = GridConfig(out_dir=str(tmp_path / "grid"), entries=(GridEntry("ppo", "force", 10, seeds=(0,)),))
+    fake_run(seed_dir(tmp_path / "grid" / "ppo_force", 0), [float("nan")])
+    with pytest.raises(ValueError, match="no ended seed has a finite J"):
+        choose_seed(config, config.entries[0])
 
 
 def test_failure_modes_name_the_event_metrics_with_their_numbers():
@@ -90,3 +132,6 @@ def test_failure_modes_name_the_event_metrics_with_their_numbers():
     assert failure_modes({"n_failed": 0, "liftoff_samples": 0.0, "landing_overshoot_n": 1.0,
                           "circle_start_error_n": 4.0, "break_pct": 0.0}) == [
         "None of the event metrics' limits is crossed on the evaluation episodes."]
+    # an older run's missing columns are "not measured", never "not crossed"
+    assert failure_modes({"n_failed": 0, "liftoff_samples": float("nan")})[0].startswith(
+        "**Not measured:** liftoff_samples, landing_overshoot_n, circle_start_error_n, break_pct")
