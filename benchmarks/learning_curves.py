@@ -93,14 +93,17 @@ def main(argv: list[str] | None = None) -> int:
         print(run_reference_study(config, progress=True))
         return 0
     if args.command == "ship":
-        names = args.entries.split(",") if args.entries else [e.name for e in config.entries
-                                                              if e.algo == "ppo"]
+        if args.smoke and args.to == str(PRETRAINED):
+            parser.error("--smoke: the smoke grid's agents do not go into the package; give --to")
+        names = ([n.strip() for n in args.entries.split(",") if n.strip()] if args.entries
+                 else [e.name for e in config.entries if e.algo == "ppo"])
         unknown = sorted(set(names) - {e.name for e in config.entries})
         if unknown:
             parser.error(f"--entries: {unknown} are not entries of the grid "
                          f"({[e.name for e in config.entries]})")
         entries = [e for e in config.entries if e.name in names]
-        command = f"benchmarks/learning_curves.py run --grid {args.grid} --out OUT"
+        command = (f"benchmarks/learning_curves.py run --grid {args.grid} --out OUT --pid {args.pid}"
+                   f" --n-envs {args.n_envs}" + (" --smoke" if args.smoke else ""))
         for path in ship_grid(config, args.to, entries, require_all=not args.partial, command=command):
             print(path)
         return 0

@@ -1,6 +1,7 @@
 """What a learned residual on the force variant does with λ̂, measured.
 
-Run: ``.venv/bin/python benchmarks/rl_force_use.py RUN_DIR [RUN_DIR ...] [--out FILE.json]``
+Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/rl_force_use.py RUN_DIR [RUN_DIR ...]
+[--delta 5] [--out FILE.json]``
 (run directories of ``fbmpc train --state-variant force``, e.g. the learning-curve grid's
 ``OUT/ppo_force/seed_0``).
 
@@ -24,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -94,6 +94,8 @@ def measure(run_dir: str, delta: float) -> dict[str, Any]:
     policy = load_policy(run_dir, env)
     gains = np.concatenate([force_gains(policy, env, t, s, delta)
                             for t in CURVE_EVAL_TILTS for s in CURVE_EVAL_SEEDS])
+    if not gains.size:
+        raise SystemExit(f"{run_dir}: no policy step after the circle's start; no gain to measure")
     row["force_gain_per_n"] = {"median": float(np.median(gains)), "p10": float(np.percentile(gains, 10)),
                                "p90": float(np.percentile(gains, 90)), "steps": int(gains.size)}
     return row
@@ -105,7 +107,8 @@ def main() -> None:
     parser.add_argument("--delta", type=float, default=5.0, help="λ̂_z moved by ± this, N")
     parser.add_argument("--out", default=None, help="write the rows as JSON")
     args = parser.parse_args()
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if not (np.isfinite(args.delta) and args.delta > 0.0):
+        parser.error(f"--delta must be a finite number > 0 N, got {args.delta}")
     rows = []
     for run in args.runs:
         row = measure(run, args.delta)

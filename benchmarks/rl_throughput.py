@@ -21,7 +21,7 @@ and the shares of the wrapped step: the base law, the rest of the action map, th
 wrappers (``wrapped − parametrized``), and the bare env.
 
 Part 2, ``fbmpc train``'s PPO (the shipped ``ppo.yaml``) for ``--train-steps`` policy steps
-with ``--n-envs`` 1 and 2 (SubprocVecEnv), no evaluation: policy steps per second over
+with ``--n-envs`` 1 and 2 (``LocalFirstVecEnv``), no evaluation: policy steps per second over
 ``learn`` (rollouts and updates), and the speed-up of 2 envs over 1.
 
 Part 3, what the machine allows, in the same rounds as part 2 (so that both see the same load):
@@ -33,8 +33,8 @@ the wrapped env stepped with the zero action, in policy steps per second,
   each: every policy step wakes two processes and waits on two pipes), and in the
   ``LocalFirstVecEnv`` that training uses (env 0 steps in the learner's process meanwhile).
 
-The speed-ups are medians over the rounds: on a shared virtual machine one round's figure can
-be off by ±40 %.
+The speed-ups are medians over the rounds, since one round's figure scatters with the
+machine's load.
 
 Every figure is printed with the load average (``os.getloadavg``) at its end: the machine
 may be shared, so read the ratios beside the load.
@@ -185,15 +185,17 @@ def _step_vec(n_envs: int, subproc: bool = False) -> float:
             venv = SubprocVecEnv([env_fn] * n_envs, start_method="spawn")
         else:
             venv = make_vec_env(TrainConfig(algo="ppo", n_envs=n_envs, out_dir=tmp), wrapper, None)
-        venv.reset()
-        action = np.zeros((n_envs, *venv.action_space.shape), dtype=venv.action_space.dtype)
-        for _ in range(50):
-            venv.step(action)
-        start = time.perf_counter()
-        for _ in range(_MACHINE_STEPS):
-            venv.step(action)
-        rate = _MACHINE_STEPS * n_envs / (time.perf_counter() - start)
-        venv.close()
+        try:
+            venv.reset()
+            action = np.zeros((n_envs, *venv.action_space.shape), dtype=venv.action_space.dtype)
+            for _ in range(50):
+                venv.step(action)
+            start = time.perf_counter()
+            for _ in range(_MACHINE_STEPS):
+                venv.step(action)
+            rate = _MACHINE_STEPS * n_envs / (time.perf_counter() - start)
+        finally:
+            venv.close()
     return rate
 
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import time
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -89,6 +90,7 @@ REFERENCE_DIR = "reference"
 """In the grid's directory: the study of :data:`REFERENCE_CONTROLLERS`."""
 FIGURES_DIR = "figures"
 """In the grid's directory: the curves' figures."""
+_LABEL = re.compile(r"[a-z0-9]+(_[a-z0-9]+)*")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,8 +108,8 @@ class GridEntry:
     hyperparams_file: str | None = None
     """A yaml of hyperparameters (``fbmpc train --hyperparams``); None = the package's."""
     label: str = ""
-    """Suffix of :attr:`name` that tells a variant of the entry apart (lower-case letters,
-    digits and ``_``)."""
+    """Suffix of :attr:`name` that tells a variant of the entry apart (words of a-z and 0-9
+    joined by ``_``)."""
     force_weight: float | None = None
     """The training env's ``force_weight``, 1/N (``fbmpc train --force-weight``); None = the
     env's default."""
@@ -117,9 +119,9 @@ class GridEntry:
 
     def __post_init__(self) -> None:
         check_choice("algo", self.algo, ALGOS)
-        if not isinstance(self.label, str) or not all(c.islower() or c.isdigit() or c == "_"
-                                                       for c in self.label):
-            raise ValueError(f"label must be lower-case letters, digits and '_', got {self.label!r}")
+        if not isinstance(self.label, str) or not (self.label == "" or _LABEL.fullmatch(self.label)):
+            raise ValueError(f"label must be words of a-z and 0-9 joined by '_' (or empty), "
+                             f"got {self.label!r}")
         if self.force_weight is not None:
             check_real("force_weight", self.force_weight, 0.0)
         if self.action is not None:
@@ -146,11 +148,12 @@ class GridEntry:
             return None
         from fbmpc_gym.training.trainer import load_hyperparams  # noqa: PLC0415
 
-        fields = dict(load_hyperparams(self.algo, self.hyperparams_file, env_id=env_id)["wrapper"])
-        return WrapperConfig(**{**fields, "action": self.action})
+        hp = load_hyperparams(self.algo, self.hyperparams_file, env_id=env_id)
+        return dataclasses.replace(WrapperConfig(**dict(hp.get("wrapper") or {})), action=self.action)
 
 
-_ENTRY_OPTIONS: dict[str, Any] = {"label": "", "force_weight": None, "action": None}
+_ENTRY_OPTIONS: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(GridEntry)
+                                  if f.name in ("label", "force_weight", "action")}
 """Fields of :class:`GridEntry` left out of a grid's identity at their default, so that a grid
 declared before they existed keeps its ``grid.json``."""
 

@@ -123,7 +123,9 @@ def test_grid_config_errors_name_the_parameter(tmp_path, kwargs, error, match):
     ({"timesteps": 0}, "timesteps must be an int >= 1"),
     ({"seeds": ()}, "seeds must be a non-empty tuple"),
     ({"seeds": (1, 1)}, "seeds must not repeat"),
-    ({"label": "Metric-Reward"}, "label must be lower-case letters, digits and '_'"),
+    ({"label": "Metric-Reward"}, "label must be words of a-z and 0-9 joined by '_'"),
+    ({"label": "_"}, "label must be words"),
+    ({"label": "métrique"}, "label must be words"),
     ({"force_weight": -0.1}, "force_weight must be a finite number >= 0"),
     ({"action": "joint_targets"}, "action must be one of"),
 ])
