@@ -68,6 +68,7 @@ from fbmpc_gym.agents.estimation import DisturbanceObserver, EstimatorConfig, St
 from fbmpc_gym.agents.ocp import OptimalControlProblem
 from fbmpc_gym.agents.policy import BatchedPolicy, single_env, vector_env_size
 from fbmpc_gym.agents.presolve import PresolveStage, SentCommands
+from fbmpc_gym.agents.circle_start import CircleStartConfig, CircleStartReference
 from fbmpc_gym.agents.reach import REACH_PROFILES, ReachProfile, ReachReference, measured_reach
 from fbmpc_gym.agents.solver import GaussNewtonSQP, SolverStats, SQPOptions, shift_trajectory
 from fbmpc_gym.agents.sqp_iteration import build_iteration
@@ -290,6 +291,9 @@ class MPCAgent(BatchedPolicy):
         None takes the formulation's :attr:`default_touch`: the contact phase starts at the
         measured touch.
         ``TouchConfig(source="schedule")`` starts it at the task's ``approach_end``.
+    :param circle_reference: the circle-start prefilter's settings
+        (:class:`~fbmpc_gym.agents.circle_start.CircleStartConfig`, or a dict of its fields);
+        None is ``CircleStartConfig()``, the task's reference unchanged (off).
     :raises ValueError: if the env's state variant is not the one this formulation needs.
     """
 
@@ -329,6 +333,7 @@ class MPCAgent(BatchedPolicy):
         estimator: EstimatorConfig | None = None,
         reach: ReachProfile = "minimum_jerk",
         touch: TouchConfig | None = None,
+        circle_reference: CircleStartConfig | Mapping[str, Any] | None = None,
     ) -> None:
         if env is not None:
             base = single_env(env)
@@ -415,6 +420,13 @@ class MPCAgent(BatchedPolicy):
         """The state estimator (its settings: ``estimator.config``)."""
         self.reach = reach
         """``"minimum_jerk"`` or ``"step"``: the reach reference the agent plans with."""
+        if circle_reference is None:
+            circle_reference = CircleStartConfig()
+        elif isinstance(circle_reference, Mapping):
+            circle_reference = CircleStartConfig(**circle_reference)
+        self.circle_reference = CircleStartReference(circle_reference, task)
+        """The circle-start prefilter (:mod:`fbmpc_gym.agents.circle_start`; its settings:
+        ``circle_reference.config``): the p̄ the nodes track around ``task.circle_start``."""
         self._frame_id = self.pin_model.getFrameId("contact")
         # Per-env memory, keyed by the env's index in the batch.
         self._warm: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -434,7 +446,7 @@ class MPCAgent(BatchedPolicy):
             state_variant=state_variant, weights=self.weights, horizon=horizon,
             node_dt=self.node_dt, solver_options=solver_options,
             delay_compensation=self.delay_compensation, estimator=self.estimator.config,
-            reach=reach, touch=touch,
+            reach=reach, touch=touch, circle_reference=circle_reference,
         )
         self._predictor = (
             _DelayPredictor(model.predictor, self.delay_compensation, options)
@@ -580,8 +592,9 @@ class MPCAgent(BatchedPolicy):
             params[k, layout["p_ref"]] = task.position_reference(t_k)
             params[k, layout["force_ref"]] = task.force_reference(t_k)
             params[k, layout["contact_active"]] = 1.0 if task.in_contact_phase(t_k) else 0.0
-        self._ramp_translation(params, t + np.arange(self.horizon + 1) * self.node_dt,
-                               np.arange(self.horizon + 1))
+        node_times = t + np.arange(self.horizon + 1) * self.node_dt
+        self.circle_reference.overwrite(params[:, layout["p_ref"]], node_times)
+        self._ramp_translation(params, node_times, np.arange(self.horizon + 1))
         params.flags.writeable = False
         if len(self._parameter_cache) < _PARAMETER_CACHE_SIZE:
             self._parameter_cache[t] = params
@@ -592,16 +605,25 @@ class MPCAgent(BatchedPolicy):
         """Overwrite, in ``params`` (rows of node parameters at ``node_times`` s, node indices
         ``nodes``), the translation weights of the nodes inside the circle's weight ramp
         (:attr:`MPCWeights.translation_circle_ramp`); elementwise, so one row at a time and a
-        block give the same doubles."""
+        block give the same doubles. The ramp starts at ``task.circle_start``, or where the
+        circle-start prefilter's reference starts to move (:attr:`CircleStartReference.weight_ramp_start`,
+        before ``circle_start``; the nodes between the ramp's end and ``circle_start`` then get
+        the circle's c₄)."""
         w = self.weights
         ramp = w.translation_circle_ramp
-        if ramp <= 0.0:
+        circle_start = self.task.circle_start
+        # the circle-start prefilter moves the ramp to where its reference starts to move
+        start = self.circle_reference.weight_ramp_start
+        if ramp <= 0.0 and start >= circle_start:
             return
-        start = self.task.circle_start
-        inside = np.flatnonzero((node_times >= start) & (node_times < start + ramp))
+        inside = np.flatnonzero((node_times >= start)
+                                & (node_times < max(start + ramp, circle_start)))
         if inside.size == 0:
             return
-        fraction = (node_times[inside] - start) / ramp
+        fraction = ((node_times[inside] - start) / ramp if ramp > 0.0
+                    else np.ones(inside.size))
+        if start < circle_start:
+            fraction = np.minimum(fraction, 1.0)
         c = w.translation_contact + (w.translation_circle - w.translation_contact) * fraction
         scale = np.where(nodes[inside] == self.horizon, 1.0, self.node_dt)
         columns = self.stage_model.layout["w_translation"]
@@ -627,6 +649,7 @@ class MPCAgent(BatchedPolicy):
             contact = np.array([task.in_contact_phase(t_k) for t_k in flat.tolist()])
         nodes = np.tile(np.arange(self.horizon + 1), _PARAMETER_BLOCK)
         params = self._template_table[phase, nodes]
+        self.circle_reference.overwrite(p_ref, flat)
         params[:, layout["p_ref"]] = p_ref
         params[:, layout["force_ref"]] = force_ref[:, None]
         params[:, layout["contact_active"]] = contact.astype(float)[:, None]
