@@ -1,5 +1,5 @@
 """The circle-start prefilter: the position reference the MPC agents plan with around the
-start of the circle (issue 23).
+start of the circle.
 
 At ``task.circle_start`` (t₀) the task's p̄(t) starts a circle of radius r at ω rad/s from
 rest: p̄ is continuous but its velocity steps from 0 to v₀ = r·ω (0.21 m/s at 3 rad/s, 0.42 m/s
@@ -27,8 +27,8 @@ The reference starts to move T/2 before t₀, in the contact phase, whose transl
 is low (50 for the force-feedback MPC, 4.93e4 in the circle): with
 :attr:`CircleStartConfig.move_weight_ramp` (the default) the agents' circle weight ramp
 (``MPCWeights.translation_circle_ramp``) starts there too, at t₀ − T/2, so that the moving
-reference is tracked; without it the tool does not follow the first half and catches up at t₀,
-and the prefilter gains almost nothing (issue 23).
+reference is tracked; without it the tool does not follow the first half and catches up at
+t₀ with the same torque pulse (``docs/controllers.md``).
 
 The env's own p̄ (rewards,
 metrics) is unchanged: this is the controllers' plan, like the reach path. One object is
