@@ -189,6 +189,8 @@ class CircleStartReference:
 
     def overwrite(self, p_ref: np.ndarray, times: np.ndarray) -> None:
         """Replace, in ``p_ref`` ((T, 3) m, p̄ at ``times`` s), the rows in the window by p̃."""
+        if not self.active:  # the shipped default: nothing to do on the node-parameter path
+            return
         inside = np.flatnonzero(self.inside(times))
         if inside.size:
             p_ref[inside] = self.positions(np.asarray(times, dtype=float)[inside])
