@@ -56,6 +56,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from fbmpc_gym.agents.reach import minimum_jerk
+
 __all__ = ["CIRCLE_START_PROFILES", "CircleStartConfig", "CircleStartReference",
            "smoothed_clock", "smoothed_clock_rate", "LEAD_FACTOR"]
 
@@ -90,8 +92,8 @@ def smoothed_clock_rate(times: np.ndarray, start: float, duration: float) -> np.
     times = np.asarray(times, dtype=float)
     if duration <= 0.0:
         return (times >= start).astype(float)
-    tau = np.clip((times - start + 0.5 * duration) / duration, 0.0, 1.0)
-    return tau ** 3 * (10.0 + tau * (-15.0 + 6.0 * tau))
+    tau = (times - start + 0.5 * duration) / duration
+    return np.fromiter((minimum_jerk(x) for x in tau.ravel().tolist()), float, tau.size).reshape(tau.shape)
 
 
 @dataclasses.dataclass(frozen=True)
