@@ -146,10 +146,11 @@ class GridEntry:
         None (the file's as it is) without one."""
         if self.action is None:
             return None
-        from fbmpc_gym.training.trainer import load_hyperparams  # noqa: PLC0415
+        from fbmpc_gym.training.trainer import resolve_settings  # noqa: PLC0415
 
-        hp = load_hyperparams(self.algo, self.hyperparams_file, env_id=env_id)
-        return dataclasses.replace(WrapperConfig(**dict(hp.get("wrapper") or {})), action=self.action)
+        _, wrapper, _ = resolve_settings(TrainConfig(algo=self.algo, env_id=env_id,
+                                                     hyperparams_file=self.hyperparams_file))
+        return dataclasses.replace(wrapper, action=self.action)
 
 
 _ENTRY_OPTIONS: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(GridEntry)
