@@ -78,13 +78,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--to", default=str(PRETRAINED),
                         help="ship: where the agents go (default the package's pretrained/)")
     parser.add_argument("--entries", default=None,
-                        help="ship: comma-separated entry names (default every PPO entry)")
+                        help="run: train only these entries' runs (comma-separated names; "
+                             "default all); ship: ship these (default every PPO entry)")
     parser.add_argument("--partial", action="store_true",
                         help="ship: choose among the seeds that ended, before all have")
     args = parser.parse_args(argv)
     config = _config(args)
+    names = [n.strip() for n in args.entries.split(",") if n.strip()] if args.entries else None
+    if names is not None:
+        unknown = sorted(set(names) - {e.name for e in config.entries})
+        if unknown:
+            parser.error(f"--entries: {unknown} are not entries of the grid "
+                         f"({[e.name for e in config.entries]})")
     if args.command == "run":
-        outcome = run_grid(config)
+        outcome = run_grid(config, entries=names)
         print(f"new runs {outcome.n_new}, ended before {outcome.n_skipped}, failed "
               f"{outcome.n_failed}, {outcome.wall_time_s:.0f} s; {len(outcome.figures)} figures in "
               f"{args.out}/figures")
@@ -95,12 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "ship":
         if args.smoke and args.to == str(PRETRAINED):
             parser.error("--smoke: the smoke grid's agents do not go into the package; give --to")
-        names = ([n.strip() for n in args.entries.split(",") if n.strip()] if args.entries
-                 else [e.name for e in config.entries if e.algo == "ppo"])
-        unknown = sorted(set(names) - {e.name for e in config.entries})
-        if unknown:
-            parser.error(f"--entries: {unknown} are not entries of the grid "
-                         f"({[e.name for e in config.entries]})")
+        names = names if names is not None else [e.name for e in config.entries if e.algo == "ppo"]
         entries = [e for e in config.entries if e.name in names]
         command = (f"benchmarks/learning_curves.py run --grid {args.grid} --out OUT --pid {args.pid}"
                    f" --n-envs {args.n_envs}" + (" --smoke" if args.smoke else ""))

@@ -36,7 +36,7 @@ import json
 import re
 import time
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Collection, Mapping, Sequence
 
 from fbmpc_gym import ENV_ID
 from fbmpc_gym.agents.rl import ALGOS, Algo
@@ -373,8 +373,8 @@ def _runs_summary(config: GridConfig) -> list[dict[str, Any]]:
     return runs
 
 
-def run_grid(config: GridConfig, *, reference: bool = True, figures: bool = True,
-             verbose: int = 1) -> GridOutcome:
+def run_grid(config: GridConfig, *, entries: Collection[str] | None = None, reference: bool = True,
+             figures: bool = True, verbose: int = 1) -> GridOutcome:
     """Train (or resume) every run of the grid, then draw its figures (module docstring).
 
     Runs that ended (``run.json`` done and ``model.zip``) are skipped; the others continue
@@ -382,6 +382,9 @@ def run_grid(config: GridConfig, *, reference: bool = True, figures: bool = True
     before any run trains (:func:`~fbmpc_gym.training.trainer.run_state`).
 
     :param config: the grid.
+    :param entries: train only the runs of these entries (:attr:`GridEntry.name`), e.g. to
+        give them a process of their own; ``None`` trains every run. The grid's identity is
+        the whole grid's either way.
     :param reference: after the runs, run (or resume) the reference study
         (:func:`run_reference_study`; 16 episodes, against hours of training: the runs go
         first).
@@ -389,7 +392,7 @@ def run_grid(config: GridConfig, *, reference: bool = True, figures: bool = True
     :param verbose: 1 prints a line per run and per evaluation.
     :return: what was done.
     :raises ValueError: if ``out_dir`` holds another grid, or a run directory another run,
-        before anything is written.
+        or ``entries`` names an entry the grid does not have, before anything is written.
     """
     from fbmpc_gym.evaluation import backends  # noqa: PLC0415
     from fbmpc_gym.training.seeds import (  # noqa: PLC0415
@@ -404,6 +407,13 @@ def run_grid(config: GridConfig, *, reference: bool = True, figures: bool = True
     start = time.perf_counter()
     _check_grid_file(config)
     configs = config.train_configs()
+    if entries is not None:
+        names = [e.name for e in config.entries]
+        unknown = sorted(set(entries) - set(names))
+        if unknown:
+            raise ValueError(f"entries: {unknown} are not entries of the grid ({names})")
+        chosen = {str(config.run_dir(e, s)) for e in config.entries if e.name in entries for s in e.seeds}
+        configs = [c for c in configs if c.out_dir in chosen]
     pending = [c for c in configs if finished_run(Path(c.out_dir)) is None]
     for c in pending:
         run_state(c, evaluation_callbacks(config.evaluation))

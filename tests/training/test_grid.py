@@ -277,6 +277,23 @@ def test_grid_resumed_run_has_the_uninterrupted_curve_and_parameters(tmp_path, m
     assert all(a[k].numpy().tobytes() == b[k].numpy().tobytes() for k in a)
 
 
+def test_grid_trains_only_the_named_entries_and_refuses_an_unknown_one(tmp_path):
+    import dataclasses
+
+    config = tiny_grid(tmp_path, "some")
+    force = config.entries[0]
+    classical = dataclasses.replace(force, state_variant="classical")
+    config = dataclasses.replace(config, entries=(force, classical))
+    with pytest.raises(ValueError, match=r"entries: \['ppo_torque'\] are not entries"):
+        run_grid(config, entries=["ppo_torque"], reference=False, figures=False, verbose=0)
+    assert not (tmp_path / "some").exists()
+    outcome = run_grid(config, entries=[force.name], reference=False, figures=False, verbose=0)
+    assert (outcome.n_new, outcome.n_skipped, outcome.n_failed) == (1, 0, 0)
+    assert (config.run_dir(force, 0) / "run.json").exists()
+    assert not config.run_dir(classical, 0).exists()
+    assert [r["seed"] for r in outcome.runs] == [0]  # the grid's runs that exist
+
+
 def test_grid_stops_a_flat_run_and_a_rerun_keeps_it_stopped(tmp_path):
     import dataclasses
 
