@@ -76,8 +76,8 @@ typedef int (*casadi_fn)(const double **arg, double **res, int64_t *iw, double *
     X(double, d, jump_gate)        /* a jump: |h_j| > gate·limit_j on some joint */            \
     X(double, d, jump_hold)        /* s after a jump with the gain jump_gain */                \
     X(double, d, jump_gain)        /* the observer's gain then (0: d̂ held) */                 \
-    X(casadi_fn, p, residual)      /* r(x_previous, torque, contact, dq), N·m */               \
-    X(const double **, p, residual_arg) /* its argument pointers: the four buffers below */    \
+    X(casadi_fn, p, residual)      /* r(x_previous, torque, contact, dq, d̂), N·m */           \
+    X(const double **, p, residual_arg) /* its argument pointers: the five buffers below */    \
     X(double **, p, residual_res)                                                              \
     X(int64_t *, p, residual_iw)                                                               \
     X(double *, p, residual_w)                                                                 \
@@ -85,6 +85,7 @@ typedef int (*casadi_fn)(const double **arg, double **res, int64_t *iw, double *
     X(double *, p, residual_torque) /* (nq,) */                                                \
     X(double *, p, residual_contact) /* (1,) */                                                \
     X(double *, p, residual_dq)    /* (nq,) */                                                 \
+    X(double *, p, residual_disturbance) /* (nq,) the previous d̂ */                           \
     X(const double *, p, residual_out) /* (nq,) */                                             \
     /* the commands in flight, oldest first: the arrays of a presolve.SentCommands */          \
     X(double *, p, sent_times_base) /* (sent_rows,) s */                                       \
@@ -295,6 +296,7 @@ int64_t fbmpc_presolve_estimate(fbmpc_presolve_state *s) {
             for (int64_t k = 0; k < nq; ++k) s->residual_torque[k] = torque[k];
             s->residual_contact[0] = s->contact_previous;
             for (int64_t k = 0; k < nq; ++k) s->residual_dq[k] = s->estimate[nq + k];
+            for (int64_t k = 0; k < nq; ++k) s->residual_disturbance[k] = d_previous[k];
             s->residual(s->residual_arg, s->residual_res, s->residual_iw, s->residual_w, 0);
             const double *r = s->residual_out;
             double gain = s->observer_gain, rr = 0.0;

@@ -63,6 +63,7 @@ __all__ = [
     "DisturbanceObserver",
     "ESTIMATOR_KINDS",
     "EstimatorConfig",
+    "STICK_MODES",
     "StateEstimator",
     "steady_state_kalman_gain",
 ]
@@ -70,6 +71,9 @@ __all__ = [
 EstimatorKind = Literal["none", "lowpass", "kalman"]
 ESTIMATOR_KINDS: tuple[str, ...] = ("none", "lowpass", "kalman")
 """Legal values of :attr:`EstimatorConfig.kind`."""
+StickMode = Literal["hold", "decay"]
+STICK_MODES: tuple[str, ...] = ("hold", "decay")
+"""Legal values of :attr:`EstimatorConfig.disturbance_stick_mode`."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,23 +109,35 @@ class EstimatorConfig:
     """How long after a jump the observer runs at ``disturbance_jump_cutoff_hz``, s."""
     disturbance_jump_band_hz: tuple[float, float] = (5.0, 50.0)
     """(f_low, f_high) of the jump detector's band, Hz."""
+    disturbance_stick_speed: float | None = None
+    """The tool's speed along the table under which it counts as sticking, m/s: in the contact
+    phase the observer then does not learn what a force along the table (world x and y) at the
+    tool explains, with weight exp(−|v_t|²/v_s²) at the tool's speed v_t along x and y
+    (:class:`DisturbanceObserver`); None: the whole residual."""
+    disturbance_stick_mode: StickMode = "hold"
+    """What d̂'s part along the table does while the tool sticks: ``"hold"`` keeps it,
+    ``"decay"`` lets it decay at the observer's cutoff (:class:`DisturbanceObserver`)."""
 
     def __post_init__(self) -> None:
         if self.kind not in ESTIMATOR_KINDS:
             raise ValueError(f"kind must be one of {ESTIMATOR_KINDS}, got {self.kind!r}")
+        if self.disturbance_stick_mode not in STICK_MODES:
+            raise ValueError(f"disturbance_stick_mode must be one of {STICK_MODES}, got "
+                             f"{self.disturbance_stick_mode!r}")
         check_nonnegative_fields(self, skip=("kind", "extra_cutoff_hz", "disturbance_cutoff_hz",
                                              "disturbance_jump_gate", "disturbance_jump_cutoff_hz",
-                                             "disturbance_jump_band_hz"))
+                                             "disturbance_jump_band_hz", "disturbance_stick_speed",
+                                             "disturbance_stick_mode"))
         for name in ("position_noise_std", "velocity_noise_std", "acceleration_std",
                      "lowpass_cutoff_hz"):
             if not 0.0 < getattr(self, name) < math.inf:
                 raise ValueError(f"{name} must be finite and > 0, got {getattr(self, name)!r}")
         for name in ("extra_cutoff_hz", "disturbance_cutoff_hz", "disturbance_jump_gate",
-                     "disturbance_jump_cutoff_hz"):
+                     "disturbance_jump_cutoff_hz", "disturbance_stick_speed"):
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
                                       or not 0.0 < value < math.inf):
-                unit = " Hz" if name.endswith("_hz") else ""
+                unit = " Hz" if name.endswith("_hz") else " m/s" if name.endswith("_speed") else ""
                 raise ValueError(f"{name} must be None or finite and > 0{unit}, got {value!r}")
         band = self.disturbance_jump_band_hz
         if (not isinstance(band, tuple) or len(band) != 2
@@ -307,6 +323,20 @@ class DisturbanceObserver:
     observer fast. Its state per env is then (d̂, LP(r, f_high), LP(r, f_low), the end of the
     jump's hold, whether the filters started, whether the detector is armed):
     :attr:`state_size` values, d̂ first.
+
+    No plan model has the table's Coulomb friction. While the tool slides, the observer learns
+    it as a slowly turning disturbance, which helps; while the tool sticks, the friction takes
+    whatever tangential push the plan makes, the observer learns that as an actuation deficit
+    and winds up until the tool slips (stick and slip before the circle). With
+    :attr:`EstimatorConfig.disturbance_stick_speed` v_s the residual, in the contact phase,
+    loses the part f_t that a force along the table (world x, y) at the tool explains,
+    weighted by exp(−|v_t|²/v_s²) at the tool's speed v_t along the table:
+
+        r ← r − w·J_tᵀ·f_t,     f_t = (J_t M⁻¹ J_tᵀ)⁻¹ J_t M⁻¹ e,     w = exp(−|J_t·dq|²/v_s²)
+
+    with e = r − d̂ (:attr:`~EstimatorConfig.disturbance_stick_mode` ``"hold"``: while the
+    tool sticks, the update leaves d̂'s part along the table as it was) or e = r (``"decay"``:
+    that part decays at the cutoff). While the tool slides, w ≈ 0 and d̂ learns it all.
 
     This class holds β and the bound; the pre-solve stage (:mod:`fbmpc_gym.agents.presolve`)
     runs the update with the formulation's compiled residual. An update over an interval other

@@ -391,7 +391,8 @@ class MPCAgent(BatchedPolicy):
             raise TypeError(f"touch must be a TouchConfig, got {type(touch_config).__name__}")
         with_signature = touch_config.source != "schedule" and self.touch_signal == "torque"
         model = _agent_model(self, options, estimator_config.disturbance_cutoff_hz is not None,
-                             with_signature)
+                             with_signature, (estimator_config.disturbance_stick_speed,
+                                              estimator_config.disturbance_stick_mode))
         self.dynamics = model.dynamics
         self.stage_model = model.stage_model
         self.problem = model.problem
@@ -458,7 +459,8 @@ class MPCAgent(BatchedPolicy):
         if self.estimator.config.disturbance_cutoff_hz is not None:
             n, nx = self.nq, self.dynamics.nx
             residual = _bind(model.residual, "fbmpc_residual", options,
-                             (np.zeros(nx), np.zeros(n), np.zeros(1), np.zeros(n)), np.zeros(n))
+                             (np.zeros(nx), np.zeros(n), np.zeros(1), np.zeros(n), np.zeros(n)),
+                             np.zeros(n))
             self.disturbance_observer = DisturbanceObserver(
                 self.estimator.config, limits, self.control_dt)
         self.touch = TouchStage(touch_config, task, self.control_dt, self.touch_signal)
@@ -1011,10 +1013,20 @@ def _delay_model(agent: "MPCAgent", robot: SymbolicRobot) -> Any:
     return ca.Function("delay_predictor", [x, torques, contact], [state], {"cse": True})
 
 
-def _residual_model(agent: "MPCAgent", robot: SymbolicRobot) -> Any:
+def _residual_model(agent: "MPCAgent", robot: SymbolicRobot, stick_speed: float | None = None,
+                    stick_mode: str = "hold") -> Any:
     """r = M(q)·(dq − dq_model)/dt (N·m): the formulation's one-period velocity mismatch as a
     joint torque, the disturbance observer's model: a CasADi function of (x_previous, torque,
-    contact, dq) that the pre-solve stage calls, compiled."""
+    contact, dq, d̂_previous) that the pre-solve stage calls, compiled.
+
+    With a ``stick_speed`` v_s (m/s), in the contact phase (contact = 1) it returns
+    r − w·J_tᵀ·f_t, with J_t the tool's linear Jacobian (rows world x and y),
+    w = exp(−|J_t·dq|²/v_s²) and f_t = (J_t M⁻¹ J_tᵀ)⁻¹ J_t M⁻¹ e the force along the table at
+    the tool whose acceleration matches e's: e = r − d̂_previous for ``stick_mode="hold"``, so
+    that the observer's update d̂ + β(r − d̂) leaves d̂'s part along the table as it was while
+    the tool sticks; e = r for ``"decay"``, so that it decays
+    (:attr:`~fbmpc_gym.agents.estimation.EstimatorConfig.disturbance_stick_speed`). Either way
+    it learns that part while the tool slides. Otherwise d̂_previous is not used."""
     import casadi as ca
 
     dt = agent.control_dt
@@ -1024,10 +1036,21 @@ def _residual_model(agent: "MPCAgent", robot: SymbolicRobot) -> Any:
     torque = ca.SX.sym("torque", n)
     contact = ca.SX.sym("contact")
     dq = ca.SX.sym("dq", n)
+    disturbance = ca.SX.sym("disturbance", n)
     state = dynamics.with_plant_torque(x, torque)
     predicted = dynamics.step(state, torque, contact).x_next[n : 2 * n]
     residual = ca.mtimes(robot.mass_matrix(x[:n]), dq - predicted) / dt
-    return ca.Function("model_residual", [x, torque, contact, dq], [residual], {"cse": True})
+    if stick_speed is not None:
+        q = x[:n]
+        tangent = robot.frame_jacobian(q)[0:2, :]  # (2, n)
+        mobility = ca.mtimes(tangent, robot.inverse_mass_times(q, tangent.T))  # J_t M⁻¹ J_tᵀ
+        explained = residual - disturbance if stick_mode == "hold" else residual
+        innovation = robot.inverse_mass_times(q, explained)
+        friction = ca.solve(mobility, ca.mtimes(tangent, innovation))
+        sticking = ca.exp(-ca.sumsqr(ca.mtimes(tangent, dq)) / stick_speed ** 2)
+        residual = residual - contact * sticking * ca.mtimes(tangent.T, friction)
+    return ca.Function("model_residual", [x, torque, contact, dq, disturbance], [residual],
+                       {"cse": True})
 
 
 class _AgentModel:
@@ -1037,14 +1060,14 @@ class _AgentModel:
     their buffers and memories stay their own."""
 
     def __init__(self, agent: "MPCAgent", options: SQPOptions, with_residual: bool,
-                 with_signature: bool) -> None:
+                 with_signature: bool, stick: tuple[float | None, str] = (None, "hold")) -> None:
         symbolic = SymbolicRobot(agent.pin_model, "contact")
         self.dynamics = agent._make_dynamics(symbolic, agent.node_dt)
         self.stage_model = PolishingStageModel(self.dynamics)
         self.problem = OptimalControlProblem(self.stage_model, agent.horizon)
         self.iteration = build_iteration(self.problem, options)
         self.predictor = _delay_model(agent, symbolic) if agent.delay_compensation > 0 else None
-        self.residual = _residual_model(agent, symbolic) if with_residual else None
+        self.residual = _residual_model(agent, symbolic, *stick) if with_residual else None
         self.signature = _signature_model(agent, symbolic) if with_signature else None
 
 
@@ -1053,20 +1076,22 @@ _AGENT_MODELS_MAX = 8  # a tuning run may vary the model (K, B, N, Δt): keep th
 
 
 def _agent_model(agent: "MPCAgent", options: SQPOptions, with_residual: bool,
-                 with_signature: bool) -> _AgentModel:
+                 with_signature: bool,
+                 stick: tuple[float | None, str] = (None, "hold")) -> _AgentModel:
     """The :class:`_AgentModel` of ``agent``'s structure, built on first use in this process.
 
     Its key is everything the model is built from: the formulation, the Pinocchio model (its
-    serialised bytes), N, Δt, the control period, the delay, whether the observer's residual and
-    the touch stage's signature are needed, the dynamics' own numbers and the solver options.
+    serialised bytes), N, Δt, the control period, the delay, whether the observer's residual
+    (and its stick speed and mode) and the touch stage's signature are needed, the dynamics'
+    own numbers and the solver options.
     """
     key = (type(agent).__module__, type(agent).__qualname__,
            hashlib.sha256(pickle.dumps(agent.pin_model)).hexdigest(), agent.horizon,
            agent.node_dt, agent.control_dt, agent.delay_compensation, with_residual,
-           with_signature, agent._dynamics_parameters(), options)
+           stick, with_signature, agent._dynamics_parameters(), options)
     model = _AGENT_MODELS.pop(key, None)
     if model is None:
-        model = _AgentModel(agent, options, with_residual, with_signature)
+        model = _AgentModel(agent, options, with_residual, with_signature, stick)
     _AGENT_MODELS[key] = model  # the most recent last
     if len(_AGENT_MODELS) > _AGENT_MODELS_MAX:
         del _AGENT_MODELS[next(iter(_AGENT_MODELS))]

@@ -161,7 +161,8 @@ class PresolveStage:
     :param observer: the agent's :class:`~fbmpc_gym.agents.estimation.DisturbanceObserver`,
         or None.
     :param residual: the observer's compiled residual (a
-        :class:`~fbmpc_gym.agents.codegen.BoundFunction` of (x_previous, torque, contact, dq)),
+        :class:`~fbmpc_gym.agents.codegen.BoundFunction` of (x_previous, torque, contact, dq,
+        the previous d̂)),
         or None without an observer.
     :param predictor: the delay predictor's compiled model (a ``BoundFunction`` of (x, torques
         (nq, substeps), contact)), or None without delay compensation.
@@ -234,9 +235,10 @@ class PresolveStage:
             s.residual = residual.address
             s.residual_arg, s.residual_res = ctypes.addressof(residual.arg), ctypes.addressof(residual.res)
             s.residual_iw, s.residual_w = residual.iw.ctypes.data, residual.w.ctypes.data
-            x, torque, contact, dq = residual.inputs
+            x, torque, contact, dq, disturbance = residual.inputs
             s.residual_x, s.residual_torque = x.ctypes.data, torque.ctypes.data
             s.residual_contact, s.residual_dq = contact.ctypes.data, dq.ctypes.data
+            s.residual_disturbance = disturbance.ctypes.data
             s.residual_out = residual.output.ctypes.data
         s.predictor_on = int(self.predictor_on)
         if predictor is not None:

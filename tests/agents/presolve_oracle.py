@@ -78,12 +78,13 @@ def update_disturbance(observer, residual, disturbance: np.ndarray, x_previous: 
                        torque: np.ndarray, contact: float, dq: np.ndarray, dt: float,
                        t: float = 0.0) -> np.ndarray:
     """The observer's state (d̂ first) after an interval of ``dt`` s ending at ``t`` (a new
-    array), with ``residual(x_previous, torque, contact, dq) -> r`` (N·m) the model's velocity
-    mismatch; unchanged over an interval other than the observer's period."""
+    array), with ``residual(x_previous, torque, contact, dq, d_previous) -> r`` (N·m) the
+    model's velocity mismatch (``d_previous``: d̂ before the update); unchanged over an
+    interval other than the observer's period."""
     if not -1e-9 <= dt - observer.dt <= 1e-9:
         return disturbance.copy()
-    r = residual(x_previous, torque, contact, dq)
     n = observer.limit.size
+    r = residual(x_previous, torque, contact, dq, disturbance[:n])
     out = disturbance.copy()
     gain = observer.gain
     if observer.jump_on and math.isfinite(r.dot(r)):

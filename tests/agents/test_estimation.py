@@ -147,7 +147,7 @@ def test_bad_settings_name_the_field(kwargs, word):
 INERTIA = np.array([2.0, 0.5])  # kg·m²
 
 
-def _double_integrator_residual(x_previous, torque, contact, dq):
+def _double_integrator_residual(x_previous, torque, contact, dq, disturbance):
     predicted = x_previous[2:4] + DT * torque / INERTIA
     return INERTIA * (dq - predicted) / DT
 
