@@ -215,6 +215,7 @@ def agent_readme(choice: SeedChoice, name: str, command: str = "") -> str:
         f"{int(evaluation.get('eval_freq', 0)):,} policy steps); `baseline.json` is the zero "
         "residual on the same episodes.",
     ]
+    lines += ["", "![The chosen seed's learning curve](learning_curve.png)"]
     if command:
         lines += ["", "Trained by", "", f"    {command}"]
     lines += [

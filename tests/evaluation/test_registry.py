@@ -99,9 +99,13 @@ def test_specs_carry_their_sample_cost():
 
 def test_a_trained_agent_spec_reads_its_cost_from_its_run_directory():
     pytest.importorskip("yaml")
+    from fbmpc_gym.agents.rl import pretrained_dir, read_run_config  # noqa: PLC0415
+
     spec = resolve_controller("ppo:pretrained")
-    assert (spec.sample_cost.env_steps, spec.sample_cost.lower_bound) == (600_000, False)
-    assert resolve_controller("ppo:pretrained/ppo_torque").sample_cost.env_steps == 600_000
+    trained = read_run_config(pretrained_dir("ppo_force"))["trained_env_steps"]
+    assert (spec.sample_cost.env_steps, spec.sample_cost.lower_bound) == (trained, False)
+    assert trained >= 2_000_000  # the plateau agent, not the 60k-step one of the v0 tables
+    assert resolve_controller("ppo:pretrained/v0/ppo_torque").sample_cost.env_steps == 600_000
 
 
 def test_sample_cost_of_a_saved_name():
@@ -112,4 +116,4 @@ def test_sample_cost_of_a_saved_name():
     assert registry.sample_cost_of("force@horizon=1") is TUNING_SAMPLE_COSTS["force"]
     assert registry.sample_cost_of("zero") is None  # a custom spec of a test
     assert registry.sample_cost_of("ppo:/no/such/run") is None  # a run moved away
-    assert registry.sample_cost_of("ppo:pretrained@a-variant").env_steps == 600_000
+    assert registry.sample_cost_of("ppo:pretrained/v0/ppo_force@a-variant").env_steps == 600_000

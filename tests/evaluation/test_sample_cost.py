@@ -143,12 +143,15 @@ def _fake_run(tmp_path, data, config):
 
 def test_a_trained_run_costs_its_policy_steps_times_the_action_repeat(tmp_path):
     pytest.importorskip("yaml")
-    from fbmpc_gym.agents.rl import pretrained_dir  # noqa: PLC0415
+    from fbmpc_gym.agents.rl import pretrained_dir, read_run_config  # noqa: PLC0415
 
-    shipped = training_sample_cost(pretrained_dir("ppo_force"))
+    shipped = training_sample_cost(pretrained_dir("v0/ppo_force"))  # the v0 tables' agent
     assert (shipped.env_steps, shipped.lower_bound, shipped.label) == (600_000, False, "600 k")
     assert "60,000 policy steps (num_timesteps) × decimation 10" in shipped.source
-    assert training_sample_cost(pretrained_dir("ppo_force") / "model.zip") == shipped
+    assert training_sample_cost(pretrained_dir("v0/ppo_force") / "model.zip") == shipped
+    plateau = training_sample_cost(pretrained_dir("ppo_force"))
+    steps = read_run_config(pretrained_dir("ppo_force"))["trained_timesteps"]
+    assert (plateau.env_steps, plateau.lower_bound) == (10 * steps, False)
 
     config = {"algo": "sac", "wrapper": {"decimation": 5}, "timesteps": 4_000,
               "trained_timesteps": 4_032}

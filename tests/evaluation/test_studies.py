@@ -278,10 +278,10 @@ def test_a_finished_study_made_again_gets_the_sample_cost_row(tmp_path, capsys, 
     """Saved runs (of before the row existed) and `fbmpc study` on their directory: no run,
     the tables written again with the row; `fbmpc table` writes it too, from the names."""
     pytest.importorskip("yaml")
-    for controller in ("force", "ppo:pretrained"):
+    for controller in ("force", "ppo:pretrained/v0/ppo_force"):
         for pid, e_l in ((False, 9.0), (True, 3.0)):
             _saved_run(tmp_path, controller, pid, e_l)
-    config = StudyConfig(out_dir=str(tmp_path), controllers=("force", "ppo:pretrained"),
+    config = StudyConfig(out_dir=str(tmp_path), controllers=("force", "ppo:pretrained/v0/ppo_force"),
                          tilts=(0.0,), seeds=(0,))
     outcome = run_study(config, progress=False)
     assert (outcome.n_new, outcome.n_skipped) == (0, 4)
@@ -290,7 +290,7 @@ def test_a_finished_study_made_again_gets_the_sample_cost_row(tmp_path, capsys, 
     assert md.count(row) == 2 and md == outcome.table.to_markdown()  # Tables II and III
     csv_lines = (tmp_path / "table.csv").read_text().splitlines()
     assert csv_lines[0].endswith(",sample_cost_env_steps,sample_cost_lower_bound")
-    assert json.loads((tmp_path / "table.json").read_text())["sample_costs"]["ppo:pretrained"][
+    assert json.loads((tmp_path / "table.json").read_text())["sample_costs"]["ppo:pretrained/v0/ppo_force"][
         "env_steps"] == 600_000
 
     (tmp_path / "table.md").write_text("stale\n")

@@ -287,12 +287,18 @@ def test_pretrained_agent_ships_and_loads():
 
 @pytest.mark.parametrize("variant", ["classical", "torque", "force"])
 def test_a_pretrained_agent_ships_per_state_variant(variant):
+    # the plateau agents of the learning-curve grid, on this env; the 60k-step agents of the
+    # v0 tables beside them
     path = pretrained_dir(f"ppo_{variant}")
     for name in ("model.zip", "vecnormalize.json", "config.yaml", "evaluations.csv",
-                 "learning_curve.png", "README.md"):
+                 "learning_curve.png", "README.md", "baseline.json"):
         assert (path / name).is_file(), name
     config = read_run_config(path)
-    assert config["state_variant"] == variant and config["trained_timesteps"] == 60_000
+    assert config["state_variant"] == variant and config["env_id"] == ENV_ID
+    assert config["trained_timesteps"] >= 200_000 and config["status"] == "done"
+    assert "trained to its plateau" in (path / "README.md").read_text()
+    old = read_run_config(pretrained_dir(f"v0/ppo_{variant}"))
+    assert old["env_id"] == "fbmpc_gym/IiwaPolishing-v0" and old["trained_timesteps"] == 60_000
     loader = SB3PolicyLoader.from_argument("ppo", f"pretrained/ppo_{variant}")
     assert loader.state_variant == variant
     env = make(state_variant=variant)
@@ -445,9 +451,9 @@ def test_malformed_statistics_name_the_file_and_the_field(tmp_path, edit, messag
 
 
 def test_shipped_statistics_are_the_converted_pickle():
-    """Spot values of the shipped agent's original vecnormalize.pkl (converted to JSON: every
+    """Spot values of the v0 agent's original vecnormalize.pkl (converted to JSON: every
     array was bit-identical, and 500 steps of the policy gave identical torques)."""
-    stats = ObservationNormalizer.load(pretrained_dir("ppo_force") / "vecnormalize.json")
+    stats = ObservationNormalizer.load(pretrained_dir("v0/ppo_force") / "vecnormalize.json")
     assert stats.obs_rms.mean.shape == (21,) and stats.obs_rms.count == 60001.000100000005
     assert stats.ret_rms.mean.item() == -213.7959370357324 and stats.ret_rms.var.item() == 5200.455910206233
     assert (stats.norm_obs, stats.norm_reward, stats.clip_obs, stats.gamma, stats.epsilon) == (

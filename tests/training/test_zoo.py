@@ -116,9 +116,10 @@ def test_rl_zoo3_trains_on_the_shipped_ppo_file(tmp_path):
 
 
 def test_the_old_layout_still_reads_and_the_shipped_ppo_file_is_the_pretrained_agents_one(tmp_path):
-    """The pretrained agents were trained from the layout before the zoo one (their
-    config.yaml records it); the shipped file, converted, gives the same model arguments."""
-    config = read_run_config(pretrained_dir("ppo_force"))
+    """The v0 tables' pretrained agents were trained from the layout before the zoo one (their
+    config.yaml records it); the shipped file, converted, gives the same model arguments, and
+    the plateau agents were trained from it."""
+    config = read_run_config(pretrained_dir("v0/ppo_force"))
     legacy = {ENV_ID: {k: config[k] for k in ("policy", "normalize", "wrapper", "model")}}
     import yaml
 
@@ -135,6 +136,9 @@ def test_the_old_layout_still_reads_and_the_shipped_ppo_file_is_the_pretrained_a
     assert policy_a == policy_b == {"log_std_init": -1.0, "net_arch": [64, 64]}
     assert a == b
     assert set(new["search_space"]) >= {"model.learning_rate", "model.policy_kwargs.log_std_init"}
+    plateau = read_run_config(pretrained_dir("ppo_force"))
+    assert plateau["hyperparams_file"] == "fbmpc_gym/training/hyperparams/ppo.yaml"
+    assert _model_kwargs("ppo", plateau["model"], 3) == _model_kwargs("ppo", new["model"], 3)
 
 
 @pytest.mark.parametrize("section, message", [

@@ -1,14 +1,14 @@
 algo: ppo
-env_id: fbmpc_gym/IiwaPolishing-v0
+env_id: fbmpc_gym/IiwaPolishing-v1
 env_kwargs:
   state_variant: force
   torque_pid: true
   preset: paper
 state_variant: force
-seed: 0
+seed: 2
 n_envs: 1
-timesteps: 60000
-env_steps: 600000
+timesteps: 1000000
+env_steps: 10000000
 policy_rate_hz: 50.0
 wrapper:
   action: impedance_residual
@@ -36,15 +36,30 @@ model:
     net_arch:
     - 64
     - 64
-    activation_fn: tanh
-hyperparams_file: fbmpc_gym/agents/hyperparams/ppo.yaml
+hyperparams_file: fbmpc_gym/training/hyperparams/ppo.yaml
 n_threads: 1
+evaluation:
+- eval_freq: 50000
+  tilts:
+  - 5.0
+  - -3.0
+  seeds:
+  - 300
+  - 301
+  state_variant: null
+  env_kwargs: null
+  max_steps: null
+  stop_when_flat:
+    metric: objective
+    window: 3
+    tolerance: 0.05
+checkpoint_freq: 50000
 versions:
   python: 3.11.7
   stable_baselines3: 2.9.2
   torch: 2.13.0+cpu
   gymnasium: 1.4.0
 status: done
-wall_time_s: 212.0
-trained_timesteps: 60000
-trained_env_steps: 600000
+wall_time_s: 1902.6
+trained_timesteps: 350000
+trained_env_steps: 3500000
