@@ -41,7 +41,17 @@ def c_struct(lib: ctypes.CDLL, symbol: str) -> type[ctypes.Structure]:
         row = table[len(rows)]
         rows.append((row.name.decode(), _C_KINDS[row.kind], row.offset))
     size = table[len(rows)].offset
-    mirror = type(symbol, (ctypes.Structure,), {"_fields_": [(n, t) for n, t, _ in rows]})
+    names = frozenset(n for n, _, _ in rows)
+
+    def set_field(self: ctypes.Structure, name: str, value: object) -> None:
+        # a field the C side lacks (a stale build) would otherwise become a Python attribute
+        if name not in names:
+            raise AttributeError(f"{symbol} has no field {name!r}: the C extension is older "
+                                 "than its Python side; rebuild it (pip install -e .)")
+        ctypes.Structure.__setattr__(self, name, value)
+
+    mirror = type(symbol, (ctypes.Structure,), {"_fields_": [(n, t) for n, t, _ in rows],
+                                                "__setattr__": set_field})
     for name, _, offset in rows:
         if getattr(mirror, name).offset != offset:
             raise RuntimeError(f"{symbol}: field {name} at offset {offset} in C but "

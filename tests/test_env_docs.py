@@ -103,6 +103,9 @@ def test_the_c_struct_reads_the_parameters_by_their_names() -> None:
         value = getattr(configs[list(PRESETS["paper"]._fields).index(PLANT_PARAMETERS[name])], name)
         assert getattr(struct, name) == value, name
     assert struct.measurement_delay == 3 and struct.sim_dt == env.sim_dt
+    # a name the C struct lacks (a stale build against newer Python) is refused, not kept
+    with pytest.raises(AttributeError, match="has no field 'no_such_field'"):
+        struct.no_such_field = 1
 
 
 def test_configs_describe_their_fields() -> None:

@@ -64,7 +64,12 @@ from fbmpc_gym.agents.dynamics import (
     DynamicsRigidContact,
     DynamicsSoftContact,
 )
-from fbmpc_gym.agents.estimation import DisturbanceObserver, EstimatorConfig, StateEstimator
+from fbmpc_gym.agents.estimation import (
+    STICK_MODES,
+    DisturbanceObserver,
+    EstimatorConfig,
+    StateEstimator,
+)
 from fbmpc_gym.agents.ocp import OptimalControlProblem
 from fbmpc_gym.agents.policy import BatchedPolicy, single_env, vector_env_size
 from fbmpc_gym.agents.presolve import PresolveStage, SentCommands
@@ -390,9 +395,11 @@ class MPCAgent(BatchedPolicy):
         if not isinstance(touch_config, TouchConfig):
             raise TypeError(f"touch must be a TouchConfig, got {type(touch_config).__name__}")
         with_signature = touch_config.source != "schedule" and self.touch_signal == "torque"
-        model = _agent_model(self, options, estimator_config.disturbance_cutoff_hz is not None,
-                             with_signature, (estimator_config.disturbance_stick_speed,
-                                              estimator_config.disturbance_stick_mode))
+        observer_on = estimator_config.disturbance_cutoff_hz is not None
+        stick = ((estimator_config.disturbance_stick_speed, estimator_config.disturbance_stick_mode)
+                 if observer_on and estimator_config.disturbance_stick_speed is not None
+                 else (None, "hold"))
+        model = _agent_model(self, options, observer_on, with_signature, stick)
         self.dynamics = model.dynamics
         self.stage_model = model.stage_model
         self.problem = model.problem
@@ -1013,6 +1020,11 @@ def _delay_model(agent: "MPCAgent", robot: SymbolicRobot) -> Any:
     return ca.Function("delay_predictor", [x, torques, contact], [state], {"cse": True})
 
 
+STICK_MIN_CONDITION = 1e-4
+"""The observer's stick split applies where 4·det(A)/trace(A)² of A = J_t M⁻¹ J_tᵀ exceeds this
+(1 for a tool equally mobile along x and y, 0 at a singular pose)."""
+
+
 def _residual_model(agent: "MPCAgent", robot: SymbolicRobot, stick_speed: float | None = None,
                     stick_mode: str = "hold") -> Any:
     """r = M(q)·(dq − dq_model)/dt (N·m): the formulation's one-period velocity mismatch as a
@@ -1026,7 +1038,10 @@ def _residual_model(agent: "MPCAgent", robot: SymbolicRobot, stick_speed: float 
     that the observer's update d̂ + β(r − d̂) leaves d̂'s part along the table as it was while
     the tool sticks; e = r for ``"decay"``, so that it decays
     (:attr:`~fbmpc_gym.agents.estimation.EstimatorConfig.disturbance_stick_speed`). Either way
-    it learns that part while the tool slides. Otherwise d̂_previous is not used."""
+    it learns that part while the tool slides. Otherwise, and at poses where J_t M⁻¹ J_tᵀ is
+    ill-conditioned (:data:`STICK_MIN_CONDITION`), it is r, and d̂_previous is not used.
+    "Along the table" is world x and y at the contact frame's origin: the controllers do not
+    know the tilt, and the friction's moment about that origin stays in d̂."""
     import casadi as ca
 
     dt = agent.control_dt
@@ -1041,6 +1056,8 @@ def _residual_model(agent: "MPCAgent", robot: SymbolicRobot, stick_speed: float 
     predicted = dynamics.step(state, torque, contact).x_next[n : 2 * n]
     residual = ca.mtimes(robot.mass_matrix(x[:n]), dq - predicted) / dt
     if stick_speed is not None:
+        if stick_mode not in STICK_MODES:
+            raise ValueError(f"stick_mode must be one of {STICK_MODES}, got {stick_mode!r}")
         q = x[:n]
         tangent = robot.frame_jacobian(q)[0:2, :]  # (2, n)
         mobility = ca.mtimes(tangent, robot.inverse_mass_times(q, tangent.T))  # J_t M⁻¹ J_tᵀ
@@ -1048,7 +1065,13 @@ def _residual_model(agent: "MPCAgent", robot: SymbolicRobot, stick_speed: float 
         innovation = robot.inverse_mass_times(q, explained)
         friction = ca.solve(mobility, ca.mtimes(tangent, innovation))
         sticking = ca.exp(-ca.sumsqr(ca.mtimes(tangent, dq)) / stick_speed ** 2)
-        residual = residual - contact * sticking * ca.mtimes(tangent.T, friction)
+        # 4·det/trace² = 4σ₁σ₂/(σ₁+σ₂)² of J_t M⁻¹ J_tᵀ: near a singular pose the split is
+        # ill-conditioned (or NaN), and the observer takes the whole residual; if_else keeps
+        # a NaN of the branch not taken out of the result
+        conditioned = 4.0 * ca.det(mobility) > STICK_MIN_CONDITION * ca.trace(mobility) ** 2
+        split = ca.if_else(ca.logic_and(contact > 0.0, conditioned),
+                           contact * sticking * ca.mtimes(tangent.T, friction), ca.SX.zeros(n))
+        residual = residual - split
     return ca.Function("model_residual", [x, torque, contact, dq, disturbance], [residual],
                        {"cse": True})
 

@@ -106,6 +106,21 @@ def test_a_sliding_tool_keeps_the_whole_residual_and_the_weight_is_gaussian(setu
                                atol=1e-9 * np.abs(r).max())
 
 
+def test_at_a_singular_pose_the_observer_takes_the_whole_residual(setup):
+    agent, whole, modes = setup
+    rng = np.random.default_rng(2)
+    x = np.zeros(agent.dynamics.nx)  # q = 0: the arm stretched up, the tool cannot move along y
+    x[2 * agent.nq:] = 40.0
+    tangent, _ = _oracle(agent, x[:agent.nq])
+    assert np.linalg.svd(tangent, compute_uv=False).min() < 1e-9
+    torque, dq, d = (rng.normal(0.0, 1.0, agent.nq) for _ in range(3))
+    for sticking in modes.values():
+        for contact in (0.0, 1.0):
+            r = _call(whole, x, torque, contact, dq, d)
+            assert np.all(np.isfinite(r))
+            np.testing.assert_array_equal(_call(sticking, x, torque, contact, dq, d), r)
+
+
 def test_the_stick_speed_is_refused_by_name_with_its_range():
     for bad in (0.0, -0.01, float("inf"), float("nan"), True, "0.01"):
         with pytest.raises(ValueError, match="^disturbance_stick_speed must be None or finite and > 0 m/s"):
