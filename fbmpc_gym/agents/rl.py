@@ -31,6 +31,7 @@ before it have a pickled ``vecnormalize.pkl``. ``allow_pickle=True`` (``fbmpc st
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -628,6 +629,14 @@ class SB3PolicyLoader:
     def state_variant(self) -> str:
         """The state variant the model was trained on."""
         return str(read_run_config(self.path)["state_variant"])
+
+    def model_digest(self) -> str:
+        """The SHA-256 of the run's ``model.zip`` (hex): which model a saved run used."""
+        digest = hashlib.sha256()
+        with open(Path(self.path) / MODEL_FILE, "rb") as handle:
+            for block in iter(lambda: handle.read(1 << 20), b""):
+                digest.update(block)
+        return digest.hexdigest()
 
     def __call__(self, env: Any) -> SB3Policy:
         return load_policy(self.path, env, algo=self.algo, allow_pickle=self.allow_pickle)

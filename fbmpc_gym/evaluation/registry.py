@@ -84,6 +84,10 @@ class ControllerSpec:
     """The env steps (2 ms each) spent to make the controller: its tuning or its training
     (:mod:`fbmpc_gym.evaluation.sample_cost`); None when unknown. :meth:`configured` keeps it:
     a variant runs the same weights."""
+    model_digest: str | None = None
+    """A learned agent's model file, by its SHA-256 (hex): a study refuses to resume saved runs
+    of the same name made with another model (``ppo:pretrained`` after a new agent shipped).
+    None: the controller is its code."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -334,7 +338,8 @@ def _sb3_controller(algo: str, argument: str) -> ControllerSpec:
     loader = SB3PolicyLoader.from_argument(algo, argument)
     return ControllerSpec(f"{algo}:{argument}", loader.state_variant, loader, (),
                           f"{algo.upper()} policy from {loader.path}",
-                          sample_cost=training_sample_cost(loader.path))
+                          sample_cost=training_sample_cost(loader.path),
+                          model_digest=loader.model_digest())
 
 
 for _algo in ALGOS:

@@ -300,6 +300,26 @@ def check_same_study(out_dir: str | os.PathLike, config: StudyConfig,
 _FINGERPRINT_FIELDS = ("preset", "contact", "max_steps", "smoothing_window", "env_id")
 
 
+def check_same_models(out_dir: str | os.PathLike, specs: Mapping[str, ControllerSpec],
+                      records: Sequence[Mapping[str, Any]]) -> None:
+    """Refuse saved runs of a learned agent made with another model than the name gives now.
+
+    A record keeps its model's :attr:`~fbmpc_gym.evaluation.registry.ControllerSpec.model_digest`;
+    records from before it was kept are taken as they are.
+
+    :raises ValueError: naming the directory, the controller, a run and both digests.
+    """
+    for record in records:
+        spec = specs.get(record.get("controller"))
+        saved = record.get("model_digest")
+        if spec is None or spec.model_digest is None or saved is None or saved == spec.model_digest:
+            continue
+        raise ValueError(
+            f"out_dir {str(out_dir)!r} holds run {RunKey.from_record(record).stem} of "
+            f"{spec.name} made with another model (sha256 {saved[:12]}…, now "
+            f"{spec.model_digest[:12]}…): its saved runs would be reused; use another --out")
+
+
 # --------------------------------------------------------------------------- execution
 EnvFactory = Callable[[ControllerSpec, bool, StudyConfig], Any]
 
@@ -366,6 +386,8 @@ def _execute(key: RunKey, spec: ControllerSpec, config: StudyConfig,
              env_factory: EnvFactory) -> dict[str, Any]:
     """Run and save one run; returns its record. Never raises for the run's failures."""
     extra = {**key.as_dict(), "env_id": config.env_id, "study": config.fingerprint()}
+    if spec.model_digest is not None:
+        extra["model_digest"] = spec.model_digest
     try:
         env, policy = _env_and_policy(spec, key.pid, config, env_factory)
     except Exception as exc:  # noqa: BLE001
@@ -463,6 +485,7 @@ def run_study(
     saved_records = load_records(out)
     # Checked before anything is written: a refused study leaves the directory as it was.
     check_same_study(out, config, saved_records)
+    check_same_models(out, resolved, saved_records)
     check_compile_cache(resolved.values())
     (out / RUNS_DIR).mkdir(parents=True, exist_ok=True)
     write_json(out / STUDY_FILE, {**dataclasses.asdict(config), "title": title})

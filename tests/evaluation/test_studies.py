@@ -297,3 +297,30 @@ def test_a_finished_study_made_again_gets_the_sample_cost_row(tmp_path, capsys, 
     assert cli.main(["table", str(tmp_path)]) == 0
     assert row in capsys.readouterr().out
     assert (tmp_path / "table.md").read_text() == md
+
+
+def test_saved_runs_of_a_learned_agent_made_with_another_model_are_refused(tmp_path, no_figures):
+    """A name like ppo:pretrained can come to mean another model (a new agent shipped): its
+    saved runs are then refused before anything is written, not reused."""
+    pytest.importorskip("yaml")
+    from fbmpc_gym.evaluation.store import RunKey  # noqa: PLC0415
+
+    name = "ppo:pretrained/v0/ppo_force"
+    digest = resolve_controller(name).model_digest
+    assert len(digest) == 64 and digest == resolve_controller(name).model_digest
+    assert resolve_controller("ppo:pretrained").model_digest != digest  # the plateau agent
+    config = StudyConfig(out_dir=str(tmp_path), controllers=(name,), tilts=(0.0,), seeds=(0,),
+                         pid=(True,))
+    _saved_run(tmp_path, name, True, 3.0)
+    path = RunKey(name, True, 0.0, 0).record_path(tmp_path)
+    record = json.loads(path.read_text())
+    for saved, refused in ((digest, False), ("0" * 64, True)):
+        path.write_text(json.dumps({**record, "model_digest": saved}))
+        before = sorted(p.name for p in tmp_path.rglob("*"))
+        if refused:
+            with pytest.raises(ValueError, match=r"made with another model \(sha256 000000000000…"):
+                run_study(config, progress=False)
+            assert sorted(p.name for p in tmp_path.rglob("*")) == before  # nothing written
+        else:
+            outcome = run_study(config, progress=False)
+            assert (outcome.n_new, outcome.n_skipped) == (0, 1)

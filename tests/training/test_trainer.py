@@ -266,6 +266,7 @@ def test_study_scores_a_loaded_sb3_policy(sac_run, tmp_path):
     assert len(records) == 1 and records[0]["status"] == "ok", records
     metrics = records[0]["metrics"]
     assert np.isfinite(metrics["position_mae_mm"]) and np.isfinite(metrics["force_mae_n"])
+    assert records[0]["model_digest"] == SB3PolicyLoader.from_argument("sac", str(sac_run)).model_digest()
 
 
 def test_pretrained_agent_ships_and_loads():
