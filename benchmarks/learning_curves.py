@@ -79,12 +79,17 @@ def main(argv: list[str] | None = None) -> int:
                         help="ship: where the agents go (default the package's pretrained/)")
     parser.add_argument("--entries", default=None,
                         help="run: train only these entries' runs (comma-separated names; "
-                             "default all); ship: ship these (default every PPO entry)")
+                             "default all; the reference study is left to a run of the whole "
+                             "grid); ship: ship these (default every PPO entry)")
     parser.add_argument("--partial", action="store_true",
                         help="ship: choose among the seeds that ended, before all have")
     args = parser.parse_args(argv)
     config = _config(args)
-    names = [n.strip() for n in args.entries.split(",") if n.strip()] if args.entries else None
+    names = [n.strip() for n in args.entries.split(",") if n.strip()] if args.entries is not None else None
+    if names is not None and args.command not in ("run", "ship"):
+        parser.error(f"--entries is for run and ship, not {args.command}")
+    if names is not None and not names:
+        parser.error(f"--entries: name at least one entry of the grid ({[e.name for e in config.entries]})")
     if names is not None:
         unknown = sorted(set(names) - {e.name for e in config.entries})
         if unknown:

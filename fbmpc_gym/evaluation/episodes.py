@@ -234,14 +234,15 @@ class EpisodeResult:
         if self.solver_stats is not None:
             arrays.update({f"solver/{k}": v for k, v in self.solver_stats.items()})
         npz_path = directory / f"{stem}.npz"
-        tmp = directory / f".{stem}.npz.tmp"
+        # a name per process: two processes may write the same run (two grids' reference study)
+        tmp = directory / f".{stem}.npz.{os.getpid()}.tmp"
         with open(tmp, "wb") as handle:
             np.savez_compressed(handle, **arrays)
         os.replace(tmp, npz_path)
         record = self.to_record()
         record.update(json_safe(dict(extra or {})))
         json_path = directory / f"{stem}.json"
-        tmp = directory / f".{stem}.json.tmp"
+        tmp = directory / f".{stem}.json.{os.getpid()}.tmp"
         tmp.write_text(json.dumps(record, indent=2, ensure_ascii=False))
         os.replace(tmp, json_path)
         return json_path

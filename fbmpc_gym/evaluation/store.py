@@ -14,6 +14,7 @@ import json
 import math
 import os
 import re
+import tempfile
 import warnings
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping
@@ -119,10 +120,16 @@ def write_json(path: str | os.PathLike, data: Any) -> None:
     """Write ``data`` as JSON to ``path`` atomically (a reader never sees half a file)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    # a name per process: two processes writing the same file must not share one temporary
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(json_safe(data), indent=2, ensure_ascii=False))
-    os.replace(tmp, path)
+    text = json.dumps(json_safe(data), indent=2, ensure_ascii=False)
+    # a temporary of its own: two processes (or threads) may write the same file
+    handle, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(handle, "w", encoding="utf-8") as stream:
+            stream.write(text)
+        os.replace(name, path)
+    except BaseException:
+        Path(name).unlink(missing_ok=True)
+        raise
 
 
 def read_records(out_dir: str | os.PathLike) -> tuple[list[dict[str, Any]], list[tuple[Path, str]]]:

@@ -383,8 +383,9 @@ def run_grid(config: GridConfig, *, entries: Collection[str] | None = None, refe
 
     :param config: the grid.
     :param entries: train only the runs of these entries (:attr:`GridEntry.name`), e.g. to
-        give them a process of their own; ``None`` trains every run. The grid's identity is
-        the whole grid's either way.
+        give them a process of their own, and leave the reference study to the call of the
+        whole grid; ``None`` trains every run. The grid's identity is the whole grid's either
+        way.
     :param reference: after the runs, run (or resume) the reference study
         (:func:`run_reference_study`; 16 episodes, against hours of training: the runs go
         first).
@@ -392,7 +393,9 @@ def run_grid(config: GridConfig, *, entries: Collection[str] | None = None, refe
     :param verbose: 1 prints a line per run and per evaluation.
     :return: what was done.
     :raises ValueError: if ``out_dir`` holds another grid, or a run directory another run,
-        or ``entries`` names an entry the grid does not have, before anything is written.
+        or ``entries`` is empty or names an entry the grid does not have, before anything is
+        written.
+    :raises TypeError: if ``entries`` is a string.
     """
     from fbmpc_gym.evaluation import backends  # noqa: PLC0415
     from fbmpc_gym.training.seeds import (  # noqa: PLC0415
@@ -408,7 +411,11 @@ def run_grid(config: GridConfig, *, entries: Collection[str] | None = None, refe
     _check_grid_file(config)
     configs = config.train_configs()
     if entries is not None:
+        if isinstance(entries, str):
+            raise TypeError(f"entries must be a collection of entry names, got the string {entries!r}")
         names = [e.name for e in config.entries]
+        if not entries:
+            raise ValueError(f"entries must name at least one entry of the grid ({names}), or be None")
         unknown = sorted(set(entries) - set(names))
         if unknown:
             raise ValueError(f"entries: {unknown} are not entries of the grid ({names})")
@@ -454,7 +461,7 @@ def run_grid(config: GridConfig, *, entries: Collection[str] | None = None, refe
                              max_retries=1)
     runs = _runs_summary(config)
     write_json(out / RUNS_FILE, {"runs": runs})
-    if reference:
+    if reference and entries is None:  # one process for the study: not each of the entries
         if verbose:
             print(f"reference study of {', '.join(REFERENCE_CONTROLLERS)} in {out / REFERENCE_DIR}",
                   flush=True)

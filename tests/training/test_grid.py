@@ -286,6 +286,10 @@ def test_grid_trains_only_the_named_entries_and_refuses_an_unknown_one(tmp_path)
     config = dataclasses.replace(config, entries=(force, classical))
     with pytest.raises(ValueError, match=r"entries: \['ppo_torque'\] are not entries"):
         run_grid(config, entries=["ppo_torque"], reference=False, figures=False, verbose=0)
+    with pytest.raises(ValueError, match=r"entries must name at least one entry"):
+        run_grid(config, entries=[], reference=False, figures=False, verbose=0)
+    with pytest.raises(TypeError, match=r"entries must be a collection of entry names"):
+        run_grid(config, entries=force.name, reference=False, figures=False, verbose=0)
     assert not (tmp_path / "some").exists()
     outcome = run_grid(config, entries=[force.name], reference=False, figures=False, verbose=0)
     assert (outcome.n_new, outcome.n_skipped, outcome.n_failed) == (1, 0, 0)
