@@ -11,17 +11,19 @@ Three steps, each resumable (``OUT`` default ``results/showcase``)::
     python benchmarks/rl_state_variants.py score --out OUT [--backend ray] [--workers 2]
 
     # 3. the table (mean ± std over the training seeds beside the MPCs), the best seed per
-    #    variant, and with --ship its files in fbmpc_gym/pretrained/ppo_<variant>/
+    #    variant, and with --ship its files in fbmpc_gym/pretrained/v0/ppo_<variant>/
     python benchmarks/rl_state_variants.py report --out OUT --mpc-study results/study [--ship]
 
 Step 2 is ``fbmpc study --controllers ppo:OUT/<variant>/seed_<s> (×9) --pid both --tilts
 6,4,2,0,-2,-4,-6 --seeds 10 --preset paper`` into ``OUT/study``. Step 3 picks each variant's
 best seed by the sweep's objective on the sweep's runs (``fbmpc_gym.training.sweeps.
 SWEEP_RUNS``: tilts and seeds the study never uses), not by the study's own numbers, and
-scores the shipped ``ppo_force`` on the same runs. ``--ship`` writes ``ppo_classical`` and
-``ppo_torque``; ``ppo_force`` is replaced only with ``--replace-force`` and only by a force
-seed with a lower objective there (the shipped agent's numbers are quoted in the README's
-study and experiment tables, which would have to be run again).
+scores the v0 tables' ``v0/ppo_force`` on the same runs. ``--ship`` writes
+``v0/ppo_classical`` and ``v0/ppo_torque``; ``v0/ppo_force`` is replaced only with
+``--replace-force`` and only by a force seed with a lower objective there (its numbers are
+quoted in the v0 study and experiment tables, which would have to be run again). This is the
+60 000-step showcase of the v0 tables: the agents shipped as ``pretrained/ppo_<variant>`` are
+the plateau agents of ``benchmarks/learning_curves.py ship``, which this script never writes.
 """
 
 from __future__ import annotations
@@ -124,8 +126,8 @@ def report(args: argparse.Namespace) -> None:
                   f"E_P {result['position_mae_mm']:.2f} mm), trained in {train['wall_time_s']} s")
         best = min(scored, key=lambda item: item[0])
         selection[v] = {"seed": best[1], "objective": best[0], "all": {s: j for j, s, *_ in scored}}
-    shipped = score_run_dir(pretrained_dir("ppo_force"))
-    print(f"  shipped ppo_force: J {shipped['objective']:.3f} (E_λ {shipped['force_mae_n']:.2f} N, "
+    shipped = score_run_dir(pretrained_dir("v0/ppo_force"))
+    print(f"  v0/ppo_force: J {shipped['objective']:.3f} (E_λ {shipped['force_mae_n']:.2f} N, "
           f"E_P {shipped['position_mae_mm']:.2f} mm)")
     selection["shipped_ppo_force"] = {"objective": shipped["objective"]}
     (out / "selection.json").write_text(json.dumps(selection, indent=2))
@@ -133,11 +135,11 @@ def report(args: argparse.Namespace) -> None:
         return
     for v in STATE_VARIANTS:
         if v == "force" and (not args.replace_force or selection[v]["objective"] >= shipped["objective"]):
-            print(f"  ppo_force kept (J {shipped['objective']:.3f}); the best new force seed: seed "
+            print(f"  v0/ppo_force kept (J {shipped['objective']:.3f}); the best new force seed: seed "
                   f"{selection[v]['seed']}, J {selection[v]['objective']:.3f}")
             continue
         source = seed_dir(out / v, selection[v]["seed"])
-        target = Path(__file__).resolve().parents[1] / "fbmpc_gym" / "pretrained" / f"ppo_{v}"
+        target = Path(__file__).resolve().parents[1] / "fbmpc_gym" / "pretrained" / "v0" / f"ppo_{v}"
         target.mkdir(parents=True, exist_ok=True)
         for name in SHIPPED_FILES:
             shutil.copyfile(source / name, target / name)
@@ -156,9 +158,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--mpc-study", default=None,
                    help="a study directory with the classical, torque and force MPC rows")
     r.add_argument("--ship", action="store_true",
-                   help="copy the best seed per variant into fbmpc_gym/pretrained/ppo_<variant>/")
+                   help="copy the best seed per variant into fbmpc_gym/pretrained/v0/ppo_<variant>/")
     r.add_argument("--replace-force", action="store_true",
-                   help="with --ship: replace ppo_force by the best force seed if its J is lower")
+                   help="with --ship: replace v0/ppo_force by the best force seed if its J is lower")
     args = parser.parse_args(argv)
     if args.step == "score":
         score(args)

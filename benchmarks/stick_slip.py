@@ -5,7 +5,8 @@ Runs each MPC with its shipped estimator, with the observer's stick speed of 3 o
 with the observer off, PID on and off, on
 tuning-only runs (tilts ±5, ±3°; seeds 400-405; no published table uses them), each episode cut
 after 4.5 s (the landing, the hold and the circle's first 1.5 s), one at a time in this
-process (``--full``: whole episodes), and appends one JSON line per run to ``OUT``: the stick and slip in the hold before the
+process (``--full``: whole episodes), and appends one JSON line per run to ``OUT`` (a second
+run appends again: give it another file): the stick and slip in the hold before the
 circle (peak-to-peak and RMS of the tool's offset along x and y over [2, 3) s, mm), the event
 metrics, E_λ, E_P and the peak joint-velocity ratio::
 
@@ -31,6 +32,7 @@ import numpy as np
 
 import fbmpc_gym
 from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, TorqueFeedbackMPC
+from fbmpc_gym.envs.polishing_env import MAX_TILT_DEG
 from fbmpc_gym.evaluation.episodes import run_episode
 from fbmpc_gym.option_lists import parse_seeds
 
@@ -79,8 +81,10 @@ def summary(path: str) -> None:
           "| E_P (mm) | circle-start error, median / max (N) | > 8 N | settle > 0.3 s "
           "| peak dq/dq_max |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    order = list(AGENTS)
-    for key in sorted(groups, key=lambda k: (order.index(k[0]), not k[1], list(VARIANTS).index(k[2]))):
+    def rank(name: str, names: list[str]) -> int:  # a line of another script's version last
+        return names.index(name) if name in names else len(names)
+
+    for key in sorted(groups, key=lambda k: (rank(k[0], list(AGENTS)), not k[1], rank(k[2], list(VARIANTS)))):
         rows = groups[key]
         ok = [r for r in rows if r["status"] == "ok"]
         if not ok:
@@ -119,9 +123,15 @@ def main(argv: list[str] | None = None) -> None:
     try:
         tilts = [float(t) for t in args.tilts.split(",")]
     except ValueError:
-        parser.error(f"--tilts: a comma-separated list of degrees, got {args.tilts!r}")
-    run(args.out, controllers, variants, parse_seeds("--seeds", args.seeds), tilts,
-        None if args.full else STEPS)
+        tilts = []
+    if not tilts or not all(-MAX_TILT_DEG <= t <= MAX_TILT_DEG for t in tilts):
+        parser.error(f"--tilts: a comma-separated list of degrees in [-{MAX_TILT_DEG:g}, "
+                     f"{MAX_TILT_DEG:g}], got {args.tilts!r}")
+    try:
+        seeds = parse_seeds("--seeds", args.seeds)
+    except ValueError as error:
+        parser.error(str(error))
+    run(args.out, controllers, variants, seeds, tilts, None if args.full else STEPS)
 
 
 if __name__ == "__main__":
