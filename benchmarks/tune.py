@@ -3,10 +3,13 @@
 Each controller (the three MPCs and the impedance baseline) gets the same seeded TPE sampler,
 the same number of trials, the same median pruner and a search space of the same shape: its
 cost weights (MPCs) or gains (impedance), its estimator (MPCs: σa, σq and, for τ̂ or λ̂, a
-low-pass), the disturbance observer (MPCs: on or off, its cutoff, and the jump detector on or
-off with its gate) and the touch stage (every controller: contact from the measured touch or by
-the schedule, and the threshold on the signal the controller watches). The impedance law reads
-only q and dq and has no estimator or observer, so those dimensions do not exist for it.
+low-pass), the disturbance observer (MPCs: on or off, its cutoff, the jump detector on or off
+with its gate, and the stick split on or off with its speed and mode), the circle-start
+prefilter (MPCs: on or off, its duration) and the touch stage (every controller: contact from
+the measured touch or by the schedule, and the threshold on the signal the controller
+watches). The impedance law reads only q and dq and has no estimator, observer or prefilter,
+so those dimensions do not exist for it. The stick split and the prefilter came in round 2
+(:data:`ADDED_CHOICES`): a trial recorded before replays with both off.
 Trial 0 of each controller is its shipped default, so the best trial is never worse than what
 ships. Every trial is scored on the same fixed runs, so one set of parameters per controller
 serves every experiment: none is tuned on its own.
@@ -98,6 +101,7 @@ import numpy as np
 import fbmpc_gym  # noqa: F401  (registers the env)
 from fbmpc_gym import ENV_ID
 from fbmpc_gym.agents.baselines import ImpedanceController, ImpedanceGains
+from fbmpc_gym.agents.circle_start import CircleStartConfig
 from fbmpc_gym.agents.estimation import EstimatorConfig
 from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, TorqueFeedbackMPC
 from fbmpc_gym.agents.touch import TouchConfig
@@ -249,7 +253,13 @@ IMPEDANCE_RANGES: dict[str, tuple[float, float]] = {
     "rotational_damping": (0.1, 3.0), "posture_stiffness": (2.0, 50.0)}
 ESTIMATOR_RANGES = {"acceleration_std": (5.0, 500.0), "position_noise_std": (3e-4, 3e-3),
                     "extra_cutoff_hz": (20.0, 1000.0)}
-OBSERVER_RANGES = {"disturbance_cutoff_hz": (0.2, 5.0), "disturbance_jump_gate": (0.08, 0.3)}
+OBSERVER_RANGES = {"disturbance_cutoff_hz": (0.2, 5.0), "disturbance_jump_gate": (0.08, 0.3),
+                   "disturbance_stick_speed": (3e-3, 3e-2)}
+CIRCLE_START_RANGE = (0.1, 0.4)
+"""T of the circle-start prefilter (``CircleStartConfig("smooth", T)``), s."""
+ADDED_CHOICES = {"stick_split": False, "circle_start": False}
+"""Choices the search gained after trials were recorded (round 2, docs/tuning.md §16), with
+the value that replays a recorded trial as it ran."""
 TOUCH_THRESHOLD_RANGES = {"force": (0.5, 4.0), "torque": (2.0, 8.0)}
 """The touch threshold on λ̂ (N) or on the torque signature (N); the release follows it at the
 default's ratio."""
@@ -275,13 +285,16 @@ class Settings:
     """The MPC's estimator (None: the impedance baseline)."""
     touch: TouchConfig
     """The touch stage."""
+    circle_reference: CircleStartConfig | None = None
+    """The MPC's circle-start prefilter (None: the impedance baseline, which has none)."""
 
     def build(self, env: Any) -> Any:
         """The controller for ``env``."""
         cls = CONTROLLERS[self.controller]
         if self.controller == "impedance":
             return cls(env, gains=self.weights, touch=self.touch)
-        return cls(env, weights=self.weights, estimator=self.estimator, touch=self.touch)
+        return cls(env, weights=self.weights, estimator=self.estimator, touch=self.touch,
+                   circle_reference=self.circle_reference)
 
     @classmethod
     def shipped(cls, controller: str) -> "Settings":
@@ -289,13 +302,14 @@ class Settings:
         agent = CONTROLLERS[controller]
         if controller == "impedance":
             return cls(controller, ImpedanceGains(), None, agent.default_touch)
-        return cls(controller, agent.weights_class(), agent.default_estimator, agent.default_touch)
+        return cls(controller, agent.weights_class(), agent.default_estimator, agent.default_touch,
+                   CircleStartConfig())
 
     def changes(self) -> str:
         """The fields that differ from the shipped defaults, as constructor arguments."""
         base = Settings.shipped(self.controller)
         parts = []
-        for name in ("weights", "estimator", "touch"):
+        for name in ("weights", "estimator", "touch", "circle_reference"):
             mine, theirs = getattr(self, name), getattr(base, name)
             if mine is None:
                 continue
@@ -338,7 +352,15 @@ def suggest(trial: Any, controller: str) -> Settings:
             if c("jump_detector", [True, False]):
                 fields["disturbance_jump_gate"] = f(
                     "disturbance_jump_gate", *OBSERVER_RANGES["disturbance_jump_gate"], log=True)
+            fields["disturbance_stick_speed"], fields["disturbance_stick_mode"] = None, "hold"
+            if c("stick_split", [False, True]):
+                fields["disturbance_stick_speed"] = f(
+                    "disturbance_stick_speed", *OBSERVER_RANGES["disturbance_stick_speed"], log=True)
+                fields["disturbance_stick_mode"] = c("stick_mode", ["hold", "decay"])
         estimator = dataclasses.replace(cls.default_estimator, **fields)
+        circle = CircleStartConfig()
+        if c("circle_start", [False, True]):
+            circle = CircleStartConfig("smooth", f("circle_start_duration", *CIRCLE_START_RANGE, log=True))
     touch = TouchConfig(source="schedule")
     if c("touch_source", ["touch", "schedule"]) == "touch":
         kind = "force" if touch_signal(controller) == "force" else "signature"
@@ -349,7 +371,9 @@ def suggest(trial: Any, controller: str) -> Settings:
             threshold / getattr(default, f"{kind}_threshold_n"))
         touch = dataclasses.replace(default, **{f"{kind}_threshold_n": threshold,
                                                 f"{kind}_release_n": release})
-    return Settings(controller, weights, estimator, touch)
+    if controller == "impedance":
+        return Settings(controller, weights, estimator, touch)
+    return Settings(controller, weights, estimator, touch, circle)
 
 
 def default_parameters(controller: str) -> dict[str, Any]:
@@ -374,6 +398,14 @@ def default_parameters(controller: str) -> dict[str, Any]:
             params["jump_detector"] = e.disturbance_jump_gate is not None
             if e.disturbance_jump_gate is not None:
                 params["disturbance_jump_gate"] = e.disturbance_jump_gate
+            params["stick_split"] = e.disturbance_stick_speed is not None
+            if e.disturbance_stick_speed is not None:
+                params["disturbance_stick_speed"] = e.disturbance_stick_speed
+                params["stick_mode"] = e.disturbance_stick_mode
+        circle = shipped.circle_reference
+        params["circle_start"] = circle.profile == "smooth"
+        if circle.profile == "smooth":
+            params["circle_start_duration"] = circle.duration
     params["touch_source"] = t.source
     if t.source == "touch":
         kind = "force" if touch_signal(controller) == "force" else "signature"
@@ -391,6 +423,8 @@ class FixedTrial:
         return float(self.params[name])
 
     def suggest_categorical(self, name: str, choices: Sequence[Any]) -> Any:
+        if name not in self.params and name in ADDED_CHOICES:  # recorded before the choice
+            return ADDED_CHOICES[name]
         return self.params[name]
 
 

@@ -141,8 +141,29 @@ def test_every_controller_searches_the_shared_stages():
         if controller in tune.MPCS:
             assert settings.estimator.disturbance_cutoff_hz == 1.5
             assert settings.estimator.disturbance_jump_gate == 0.2
+            assert settings.estimator.disturbance_stick_speed is None
+            assert settings.circle_reference.profile == "step"
+            stick = tune.settings_of(controller, {**params, "stick_split": True,
+                                                  "disturbance_stick_speed": 0.01, "stick_mode": "decay",
+                                                  "circle_start": True, "circle_start_duration": 0.25})
+            assert (stick.estimator.disturbance_stick_speed, stick.estimator.disturbance_stick_mode) == (
+                0.01, "decay")
+            assert (stick.circle_reference.profile, stick.circle_reference.duration) == ("smooth", 0.25)
+            assert "disturbance_stick_speed=0.01" in stick.changes() and "duration=0.25" in stick.changes()
+        else:
+            assert settings.circle_reference is None
         scheduled = tune.settings_of(controller, {**params, "touch_source": "schedule"})
         assert scheduled.touch.source == "schedule"
+
+
+@pytest.mark.parametrize("controller", list(tune.CONTROLLERS))
+def test_a_trial_recorded_before_round_two_replays_as_it_ran(controller):
+    # round 1's parameters have no stick split or circle-start choice: both off, as then
+    params = {k: v for k, v in tune.default_parameters(controller).items()
+              if k not in tune.ADDED_CHOICES}
+    assert tune.settings_of(controller, params) == tune.Settings.shipped(controller)
+    with pytest.raises(KeyError):
+        tune.settings_of(controller, {k: v for k, v in params.items() if k != "touch_source"})
 
 
 def _short_runs():
