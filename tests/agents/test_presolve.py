@@ -178,11 +178,10 @@ def _checked(agent, calls):
                                                      disturbance_jump_gate=0.01)}, 1),
     (ClassicalMPC, {"estimator": EstimatorConfig(disturbance_cutoff_hz=1.0, disturbance_jump_gate=0.01,
                                                  disturbance_jump_cutoff_hz=None)}, 1),
-    # the stick split, which reads the previous d̂ (hold) or not (decay), in the contact phase
+    # the stick split, which reads the previous d̂ (hold), in the contact phase; decay differs
+    # only in the compiled residual, held to Pinocchio in test_observer_friction.py
     (ForceFeedbackMPC, {"estimator": EstimatorConfig(disturbance_cutoff_hz=2.0,
                                                      disturbance_stick_speed=0.01)}, 1),
-    (ClassicalMPC, {"estimator": EstimatorConfig(disturbance_cutoff_hz=1.0, disturbance_stick_speed=0.003,
-                                                 disturbance_stick_mode="decay")}, 1),
 ])
 def test_the_closed_loop_stage_equals_the_oracle_bit_for_bit(cls, agent_kwargs, every):
     env = gym.make(ENV_ID, state_variant=cls.formulation, preset="paper", tilt_deg=2.0)

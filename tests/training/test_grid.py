@@ -281,7 +281,7 @@ def test_grid_trains_only_the_named_entries_and_refuses_an_unknown_one(tmp_path)
     import dataclasses
 
     config = tiny_grid(tmp_path, "some")
-    force = config.entries[0]
+    force = dataclasses.replace(config.entries[0], timesteps=32)  # one rollout, two evaluations
     classical = dataclasses.replace(force, state_variant="classical")
     config = dataclasses.replace(config, entries=(force, classical))
     with pytest.raises(ValueError, match=r"entries: \['ppo_torque'\] are not entries"):
