@@ -506,6 +506,9 @@ def _add_train_parser(sub: Any) -> None:
     eval_seeds.add_argument("--eval-seeds", default=None,
                             help="reset seeds of the evaluation episodes, one episode per tilt and "
                                  "seed: " + _SEEDS_HELP)
+    train.add_argument("--eval-max-steps", type=int, default=None,
+                       help="steps of each evaluation episode, 2 ms each (the metrics start at "
+                            "3 s: at least 1510; default the whole 10 s episode)")
     train.add_argument("--stop-when-flat", action="store_true",
                        help="stop a run once its last 3 evaluations lie within 5 %% of each other "
                             "(the sweep's objective J; fbmpc_gym.training.curves.FlatRule)")
@@ -567,8 +570,16 @@ def _train(args: argparse.Namespace) -> int:
         eval_seeds = parse_seed_range(args.eval_seeds, "--eval-seeds")
     else:
         eval_seeds = (check_int("--eval-seed", 0 if args.eval_seed is None else args.eval_seed, 0),)
+    if args.eval_max_steps is not None:
+        from fbmpc_gym.envs.polishing_env import CONTROL_DT  # noqa: PLC0415
+        from fbmpc_gym.evaluation.metrics import MetricsConfig  # noqa: PLC0415
+
+        # ten samples in the metrics' window at least (t >= 3 s)
+        check_int("--eval-max-steps", args.eval_max_steps,
+                  round(MetricsConfig().t_start / CONTROL_DT) + 10)
     evaluation = EvalSettings(args.eval_freq, StudyConfig.parse_tilts(args.eval_tilts, "--eval-tilts"),
-                              eval_seeds, FlatRule() if args.stop_when_flat else None)
+                              eval_seeds, FlatRule() if args.stop_when_flat else None,
+                              args.eval_max_steps)
     if seeds is None:  # another run in --out: refused before anything is written
         state = run_state(config, evaluation_callbacks(evaluation))
     _output_dir(args.out, "--out")

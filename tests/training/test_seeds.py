@@ -28,6 +28,7 @@ from fbmpc_gym.training.seeds import (  # noqa: E402
     (["--backend", "ray"], "--backend ray and --address train seeds in parallel: give --seeds"),
     (["--seeds", "0-1", "--workers", "0"], "--workers must be an int >= 1, got 0"),
     (["--seeds", "0-1", "--address", "auto"], "address (--address) needs backend 'ray'"),
+    (["--eval-max-steps", "1000"], "--eval-max-steps must be an int >= 1510, got 1000"),
 ])
 def test_cli_train_seeds_errors_name_the_option_before_writing(tmp_path, capsys, argv, message):
     out = tmp_path / "out"
@@ -47,8 +48,8 @@ def test_two_seeds_on_the_pool_record_a_failure_and_a_rerun_trains_only_it(tmp_p
     blocker = seed_dir(out, 1) / "vecnormalize.json"
     blocker.mkdir(parents=True)  # seed 1 cannot save its statistics: it fails after training
     argv = ["train", "--algo", "ppo", "--hyperparams", str(tiny_yaml), "--seeds", "0-1",
-            "--workers", "2", "--eval-freq", "100000", "--eval-tilts", "0", "--no-progress",
-            "--out", str(out)]
+            "--workers", "2", "--eval-freq", "100000", "--eval-tilts", "0", "--eval-max-steps",
+            "1600", "--no-progress", "--out", str(out)]
     assert main(argv) == 1
     printed = capsys.readouterr().out
     assert "new seeds: 2, skipped (already trained): 0, failed: 1" in printed

@@ -209,7 +209,7 @@ def sac_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("sac_run")
     code = main(["train", "--algo", "sac", "--state-variant", "force", "--timesteps", "2000",
                  "--seed", "0", "--n-envs", "1", "--out", str(out), "--eval-freq", "100000",
-                 "--eval-tilts", "0", "--no-progress"])
+                 "--eval-tilts", "0", "--eval-max-steps", "1600", "--no-progress"])
     assert code == 0
     return out
 
@@ -331,7 +331,7 @@ def test_train_with_its_progress_bar_needs_no_rich(tmp_path):
         "import sys; sys.modules['rich'] = None\n"  # `import rich` now raises ImportError
         "from fbmpc_gym.cli import main\n"
         f"sys.exit(main(['train', '--algo', 'sac', '--timesteps', '200', '--out', {str(out)!r}, "
-        "'--eval-freq', '100000', '--eval-tilts', '0']))\n"
+        "'--eval-freq', '100000', '--eval-tilts', '0', '--eval-max-steps', '1600']))\n"
     )
     done = _run_python(code, tmp_path)
     assert done.returncode == 0, done.stderr[-2000:]

@@ -18,11 +18,12 @@ from fbmpc_gym.training.checkpoints import EpisodeLog  # noqa: E402
 from fbmpc_gym.training.trainer import make_training_env  # noqa: E402
 from fbmpc_gym.training.vec_env import LocalFirstVecEnv  # noqa: E402
 
-# 100-step episodes (50 env steps per policy step), so that 120 steps cross a reset
-ENV_FN = functools.partial(make_training_env, {"state_variant": "force"}, WrapperConfig(decimation=50))
+# 1.6 s episodes of 16 policy steps (50 env steps each), so that 24 steps cross a reset
+ENV_FN = functools.partial(make_training_env, {"state_variant": "force", "max_episode_steps": 800},
+                           WrapperConfig(decimation=50))
 
 
-def rollout(venv, steps=120):
+def rollout(venv, steps=24):
     venv.seed(5)
     obs = [venv.reset()]
     rewards, dones, infos = [], [], []
