@@ -92,8 +92,7 @@ def smoothed_clock_rate(times: np.ndarray, start: float, duration: float) -> np.
     times = np.asarray(times, dtype=float)
     if duration <= 0.0:
         return (times >= start).astype(float)
-    tau = (times - start + 0.5 * duration) / duration
-    return np.fromiter((minimum_jerk(x) for x in tau.ravel().tolist()), float, tau.size).reshape(tau.shape)
+    return minimum_jerk((times - start + 0.5 * duration) / duration)
 
 
 @dataclasses.dataclass(frozen=True)

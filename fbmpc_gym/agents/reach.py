@@ -30,9 +30,11 @@ REACH_PROFILES: tuple[str, ...] = ("minimum_jerk", "step")
 """Legal values of the agents' ``reach``: a minimum-jerk path, or the task's step."""
 
 
-def minimum_jerk(tau: float) -> float:
-    """s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ for τ clipped to [0, 1] (dimensionless)."""
-    tau = min(max(tau, 0.0), 1.0)
+def minimum_jerk(tau: float | np.ndarray) -> float | np.ndarray:
+    """s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ for τ clipped to [0, 1] (dimensionless), of a float or, element
+    by element, of an array."""
+    # a float takes min/max: np.clip costs about a microsecond on the reach's per-step path
+    tau = np.clip(tau, 0.0, 1.0) if isinstance(tau, np.ndarray) else min(max(tau, 0.0), 1.0)
     return tau * tau * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
 
 
