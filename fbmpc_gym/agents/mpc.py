@@ -64,12 +64,7 @@ from fbmpc_gym.agents.dynamics import (
     DynamicsRigidContact,
     DynamicsSoftContact,
 )
-from fbmpc_gym.agents.estimation import (
-    STICK_MODES,
-    DisturbanceObserver,
-    EstimatorConfig,
-    StateEstimator,
-)
+from fbmpc_gym.agents.estimation import DisturbanceObserver, EstimatorConfig, StateEstimator
 from fbmpc_gym.agents.ocp import OptimalControlProblem
 from fbmpc_gym.agents.policy import BatchedPolicy, single_env, vector_env_size
 from fbmpc_gym.agents.presolve import PresolveStage, SentCommands
@@ -395,11 +390,7 @@ class MPCAgent(BatchedPolicy):
         if not isinstance(touch_config, TouchConfig):
             raise TypeError(f"touch must be a TouchConfig, got {type(touch_config).__name__}")
         with_signature = touch_config.source != "schedule" and self.touch_signal == "torque"
-        observer_on = estimator_config.disturbance_cutoff_hz is not None
-        stick = ((estimator_config.disturbance_stick_speed, estimator_config.disturbance_stick_mode)
-                 if observer_on and estimator_config.disturbance_stick_speed is not None
-                 else (None, "hold"))
-        model = _agent_model(self, options, observer_on, with_signature, stick)
+        model = _agent_model(self, options, _residual_kind(estimator_config), with_signature)
         self.dynamics = model.dynamics
         self.stage_model = model.stage_model
         self.problem = model.problem
@@ -1020,13 +1011,27 @@ def _delay_model(agent: "MPCAgent", robot: SymbolicRobot) -> Any:
     return ca.Function("delay_predictor", [x, torques, contact], [state], {"cse": True})
 
 
+ResidualKind = tuple[float | None, str | None]
+"""The observer residual's (stick speed, stick mode), :func:`_residual_kind`."""
+
+
+def _residual_kind(estimator: EstimatorConfig) -> ResidualKind | None:
+    """What the observer's residual model is built from: None without an observer, else the
+    stick split's (speed, mode), (None, None) without it (the key of :func:`_agent_model`)."""
+    if estimator.disturbance_cutoff_hz is None:
+        return None
+    if estimator.disturbance_stick_speed is None:
+        return None, None
+    return estimator.disturbance_stick_speed, estimator.disturbance_stick_mode
+
+
 STICK_MIN_CONDITION = 1e-4
 """The observer's stick split applies where 4·det(A)/trace(A)² of A = J_t M⁻¹ J_tᵀ exceeds this
 (1 for a tool equally mobile along x and y, 0 at a singular pose)."""
 
 
 def _residual_model(agent: "MPCAgent", robot: SymbolicRobot, stick_speed: float | None = None,
-                    stick_mode: str = "hold") -> Any:
+                    stick_mode: str | None = "hold") -> Any:
     """r = M(q)·(dq − dq_model)/dt (N·m): the formulation's one-period velocity mismatch as a
     joint torque, the disturbance observer's model: a CasADi function of (x_previous, torque,
     contact, dq, d̂_previous) that the pre-solve stage calls, compiled.
@@ -1056,8 +1061,6 @@ def _residual_model(agent: "MPCAgent", robot: SymbolicRobot, stick_speed: float 
     predicted = dynamics.step(state, torque, contact).x_next[n : 2 * n]
     residual = ca.mtimes(robot.mass_matrix(x[:n]), dq - predicted) / dt
     if stick_speed is not None:
-        if stick_mode not in STICK_MODES:
-            raise ValueError(f"stick_mode must be one of {STICK_MODES}, got {stick_mode!r}")
         q = x[:n]
         tangent = robot.frame_jacobian(q)[0:2, :]  # (2, n)
         mobility = ca.mtimes(tangent, robot.inverse_mass_times(q, tangent.T))  # J_t M⁻¹ J_tᵀ
@@ -1082,15 +1085,15 @@ class _AgentModel:
     residual models. Agents of the same structure in one process share one (:func:`_agent_model`);
     their buffers and memories stay their own."""
 
-    def __init__(self, agent: "MPCAgent", options: SQPOptions, with_residual: bool,
-                 with_signature: bool, stick: tuple[float | None, str] = (None, "hold")) -> None:
+    def __init__(self, agent: "MPCAgent", options: SQPOptions, residual: ResidualKind | None,
+                 with_signature: bool) -> None:
         symbolic = SymbolicRobot(agent.pin_model, "contact")
         self.dynamics = agent._make_dynamics(symbolic, agent.node_dt)
         self.stage_model = PolishingStageModel(self.dynamics)
         self.problem = OptimalControlProblem(self.stage_model, agent.horizon)
         self.iteration = build_iteration(self.problem, options)
         self.predictor = _delay_model(agent, symbolic) if agent.delay_compensation > 0 else None
-        self.residual = _residual_model(agent, symbolic, *stick) if with_residual else None
+        self.residual = None if residual is None else _residual_model(agent, symbolic, *residual)
         self.signature = _signature_model(agent, symbolic) if with_signature else None
 
 
@@ -1098,23 +1101,22 @@ _AGENT_MODELS: dict[tuple, _AgentModel] = {}
 _AGENT_MODELS_MAX = 8  # a tuning run may vary the model (K, B, N, Δt): keep the recent ones
 
 
-def _agent_model(agent: "MPCAgent", options: SQPOptions, with_residual: bool,
-                 with_signature: bool,
-                 stick: tuple[float | None, str] = (None, "hold")) -> _AgentModel:
+def _agent_model(agent: "MPCAgent", options: SQPOptions, residual: ResidualKind | None,
+                 with_signature: bool) -> _AgentModel:
     """The :class:`_AgentModel` of ``agent``'s structure, built on first use in this process.
 
     Its key is everything the model is built from: the formulation, the Pinocchio model (its
-    serialised bytes), N, Δt, the control period, the delay, whether the observer's residual
-    (and its stick speed and mode) and the touch stage's signature are needed, the dynamics'
-    own numbers and the solver options.
+    serialised bytes), N, Δt, the control period, the delay, the observer's residual
+    (:func:`_residual_kind`), whether the touch stage's signature is needed, the dynamics' own
+    numbers and the solver options.
     """
     key = (type(agent).__module__, type(agent).__qualname__,
            hashlib.sha256(pickle.dumps(agent.pin_model)).hexdigest(), agent.horizon,
-           agent.node_dt, agent.control_dt, agent.delay_compensation, with_residual,
-           stick, with_signature, agent._dynamics_parameters(), options)
+           agent.node_dt, agent.control_dt, agent.delay_compensation, residual,
+           with_signature, agent._dynamics_parameters(), options)
     model = _AGENT_MODELS.pop(key, None)
     if model is None:
-        model = _AgentModel(agent, options, with_residual, with_signature, stick)
+        model = _AgentModel(agent, options, residual, with_signature)
     _AGENT_MODELS[key] = model  # the most recent last
     if len(_AGENT_MODELS) > _AGENT_MODELS_MAX:
         del _AGENT_MODELS[next(iter(_AGENT_MODELS))]
