@@ -85,16 +85,15 @@ def main(argv: list[str] | None = None) -> int:
                         help="ship: choose among the seeds that ended, before all have")
     args = parser.parse_args(argv)
     config = _config(args)
-    names = [n.strip() for n in args.entries.split(",") if n.strip()] if args.entries is not None else None
-    if names is not None and args.command not in ("run", "ship"):
-        parser.error(f"--entries is for run and ship, not {args.command}")
-    if names is not None and not names:
-        parser.error(f"--entries: name at least one entry of the grid ({[e.name for e in config.entries]})")
-    if names is not None:
-        unknown = sorted(set(names) - {e.name for e in config.entries})
-        if unknown:
-            parser.error(f"--entries: {unknown} are not entries of the grid "
-                         f"({[e.name for e in config.entries]})")
+    names = None
+    if args.entries is not None:
+        if args.command not in ("run", "ship"):
+            parser.error(f"--entries is for run and ship, not {args.command}")
+        names = [n.strip() for n in args.entries.split(",") if n.strip()]
+        try:
+            config.select(names)
+        except ValueError as error:
+            parser.error(f"--{error}")
     if args.command == "run":
         outcome = run_grid(config, entries=names)
         print(f"new runs {outcome.n_new}, ended before {outcome.n_skipped}, failed "
@@ -107,8 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "ship":
         if args.smoke and args.to == str(PRETRAINED):
             parser.error("--smoke: the smoke grid's agents do not go into the package; give --to")
-        names = names if names is not None else [e.name for e in config.entries if e.algo == "ppo"]
-        entries = [e for e in config.entries if e.name in names]
+        entries = (config.select(names) if names is not None
+                   else [e for e in config.entries if e.algo == "ppo"])
         command = (f"benchmarks/learning_curves.py run --grid {args.grid} --out OUT --pid {args.pid}"
                    f" --n-envs {args.n_envs}" + (" --smoke" if args.smoke else ""))
         for path in ship_grid(config, args.to, entries, require_all=not args.partial, command=command):

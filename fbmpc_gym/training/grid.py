@@ -228,6 +228,22 @@ class GridConfig:
                     entry.pop(key)
         return json.loads(json.dumps(data))
 
+    def select(self, names: Collection[str]) -> tuple[GridEntry, ...]:
+        """The entries named ``names`` (:attr:`GridEntry.name`), in the grid's order.
+
+        :raises TypeError: if ``names`` is a string.
+        :raises ValueError: if it is empty or names an entry the grid does not have.
+        """
+        if isinstance(names, str):
+            raise TypeError(f"entries must be a collection of entry names, got the string {names!r}")
+        known = [e.name for e in self.entries]
+        if not names:
+            raise ValueError(f"entries must name at least one entry of the grid ({known}), or be None")
+        unknown = sorted(set(names) - set(known))
+        if unknown:
+            raise ValueError(f"entries: {unknown} are not entries of the grid ({known})")
+        return tuple(e for e in self.entries if e.name in names)
+
     def run_dir(self, entry: GridEntry, seed: int) -> Path:
         """The run directory of ``entry`` and ``seed``."""
         return seed_dir(Path(self.out_dir) / entry.name, seed)
@@ -393,8 +409,8 @@ def run_grid(config: GridConfig, *, entries: Collection[str] | None = None, refe
     :param verbose: 1 prints a line per run and per evaluation.
     :return: what was done.
     :raises ValueError: if ``out_dir`` holds another grid, or a run directory another run,
-        or ``entries`` is empty or names an entry the grid does not have, before anything is
-        written.
+        or ``entries`` is empty or names an entry the grid does not have
+        (:meth:`GridConfig.select`), before anything is written.
     :raises TypeError: if ``entries`` is a string.
     """
     from fbmpc_gym.evaluation import backends  # noqa: PLC0415
@@ -411,15 +427,7 @@ def run_grid(config: GridConfig, *, entries: Collection[str] | None = None, refe
     _check_grid_file(config)
     configs = config.train_configs()
     if entries is not None:
-        if isinstance(entries, str):
-            raise TypeError(f"entries must be a collection of entry names, got the string {entries!r}")
-        names = [e.name for e in config.entries]
-        if not entries:
-            raise ValueError(f"entries must name at least one entry of the grid ({names}), or be None")
-        unknown = sorted(set(entries) - set(names))
-        if unknown:
-            raise ValueError(f"entries: {unknown} are not entries of the grid ({names})")
-        chosen = {str(config.run_dir(e, s)) for e in config.entries if e.name in entries for s in e.seeds}
+        chosen = {str(config.run_dir(e, s)) for e in config.select(entries) for s in e.seeds}
         configs = [c for c in configs if c.out_dir in chosen]
     pending = [c for c in configs if finished_run(Path(c.out_dir)) is None]
     for c in pending:
