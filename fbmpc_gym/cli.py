@@ -535,6 +535,7 @@ def _train(args: argparse.Namespace) -> int:
     from fbmpc_gym.evaluation.studies import StudyConfig  # noqa: PLC0415
     from fbmpc_gym.training.curves import FlatRule  # noqa: PLC0415
     from fbmpc_gym.training.seeds import (  # noqa: PLC0415
+        EVAL_MIN_STEPS,
         EvalSettings,
         evaluation_callbacks,
         parse_seed_range,
@@ -570,13 +571,8 @@ def _train(args: argparse.Namespace) -> int:
         eval_seeds = parse_seed_range(args.eval_seeds, "--eval-seeds")
     else:
         eval_seeds = (check_int("--eval-seed", 0 if args.eval_seed is None else args.eval_seed, 0),)
-    if args.eval_max_steps is not None:
-        from fbmpc_gym.envs.polishing_env import CONTROL_DT  # noqa: PLC0415
-        from fbmpc_gym.evaluation.metrics import MetricsConfig  # noqa: PLC0415
-
-        # ten samples in the metrics' window at least (t >= 3 s)
-        check_int("--eval-max-steps", args.eval_max_steps,
-                  round(MetricsConfig().t_start / CONTROL_DT) + 10)
+    if args.eval_max_steps is not None:  # EvalSettings' own check, by the option's name
+        check_int("--eval-max-steps", args.eval_max_steps, EVAL_MIN_STEPS)
     evaluation = EvalSettings(args.eval_freq, StudyConfig.parse_tilts(args.eval_tilts, "--eval-tilts"),
                               eval_seeds, FlatRule() if args.stop_when_flat else None,
                               args.eval_max_steps)

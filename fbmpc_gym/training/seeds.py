@@ -33,14 +33,16 @@ from typing import Any, Callable, Mapping, Sequence
 from fbmpc_gym import option_lists
 from fbmpc_gym.agents.rl import CONFIG_FILE, MODEL_FILE
 from fbmpc_gym.training.trainer import TrainConfig
-from fbmpc_gym.envs.polishing_env import MAX_TILT_DEG
+from fbmpc_gym.envs.polishing_env import CONTROL_DT, MAX_TILT_DEG
 from fbmpc_gym.evaluation import backends
+from fbmpc_gym.evaluation.metrics import MetricsConfig
 from fbmpc_gym.evaluation.store import write_json
 from fbmpc_gym.training.curves import FlatRule, read_curve
 from fbmpc_gym.validation import check_choice, check_int, check_tilt
 
 __all__ = [
     "BACKENDS",
+    "EVAL_MIN_STEPS",
     "RUN_FILE",
     "SEEDS_FILE",
     "EvalSettings",
@@ -74,6 +76,10 @@ def parse_seed_range(text: str, option: str = "--seeds") -> tuple[int, ...]:
     return option_lists.parse_seeds(option, text)
 
 
+EVAL_MIN_STEPS = round(MetricsConfig().t_start / CONTROL_DT) + 10
+"""The shortest evaluation episode, steps: ten samples in the metrics' window (t >= 3 s)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class EvalSettings:
     """The periodic study-metric evaluation of a training run."""
@@ -87,8 +93,8 @@ class EvalSettings:
     stop_when_flat: FlatRule | None = None
     """Stop a run once its curve is flat by this rule; None = train to the budget."""
     max_steps: int | None = None
-    """Steps of each evaluation episode (2 ms each; the metrics need more than 1500); None =
-    the full 10 s."""
+    """Steps of each evaluation episode (2 ms each; at least :data:`EVAL_MIN_STEPS`, for the
+    metrics); None = the full 10 s."""
 
     def __post_init__(self) -> None:
         check_int("eval_freq", self.eval_freq, 1)
@@ -103,7 +109,7 @@ class EvalSettings:
         for tilt in self.tilts:
             check_tilt("eval_tilts", tilt, MAX_TILT_DEG)
         if self.max_steps is not None:
-            check_int("eval max_steps", self.max_steps, 1)
+            check_int("eval max_steps", self.max_steps, EVAL_MIN_STEPS)
         if self.stop_when_flat is not None and not isinstance(self.stop_when_flat, FlatRule):
             raise TypeError(f"stop_when_flat must be a FlatRule or None, got "
                             f"{type(self.stop_when_flat).__name__}")
