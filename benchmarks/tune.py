@@ -102,7 +102,7 @@ import fbmpc_gym  # noqa: F401  (registers the env)
 from fbmpc_gym import ENV_ID
 from fbmpc_gym.agents.baselines import ImpedanceController, ImpedanceGains
 from fbmpc_gym.agents.circle_start import CircleStartConfig
-from fbmpc_gym.agents.estimation import EstimatorConfig
+from fbmpc_gym.agents.estimation import STICK_MODES, EstimatorConfig
 from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, TorqueFeedbackMPC
 from fbmpc_gym.agents.touch import TouchConfig
 from fbmpc_gym.envs.disturbances import Push
@@ -356,7 +356,7 @@ def suggest(trial: Any, controller: str) -> Settings:
             if c("stick_split", [False, True]):
                 fields["disturbance_stick_speed"] = f(
                     "disturbance_stick_speed", *OBSERVER_RANGES["disturbance_stick_speed"], log=True)
-                fields["disturbance_stick_mode"] = c("stick_mode", ["hold", "decay"])
+                fields["disturbance_stick_mode"] = c("stick_mode", list(STICK_MODES))
         estimator = dataclasses.replace(cls.default_estimator, **fields)
         circle = CircleStartConfig()
         if c("circle_start", [False, True]):

@@ -148,11 +148,17 @@ def ship_agent(choice: SeedChoice, root: str | Path, name: str | None = None,
 
 
 def _cell(value: Any, digits: int = 2) -> str:
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        return "—"
+    value = _number(value)
     return f"{value:.{digits}f}" if math.isfinite(value) else "—"
+
+
+def _seed_row(label: str, steps: str, stopped: str, row: Mapping[str, Any]) -> str:
+    """A row of the README's seed table: J, E_λ, E_P and the event metrics of ``row``."""
+    cells = [_cell(row.get("objective"), 3)] + [
+        _cell(row.get(key), digits) for key, digits in (
+            ("force_mae_n", 2), ("position_mae_mm", 2), ("landing_overshoot_n", 2),
+            ("liftoff_samples", 1), ("circle_start_error_n", 2))]
+    return f"| {label} | {steps} | {stopped} | {' | '.join(cells)} |"
 
 
 def failure_modes(row: Mapping[str, Any], baseline: Mapping[str, Any] | None = None) -> list[str]:
@@ -225,20 +231,12 @@ def agent_readme(choice: SeedChoice, name: str, command: str = "") -> str:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for seed in sorted(choice.last_evaluations):
-        r, s = choice.last_evaluations[seed], choice.runs[seed]
+        r = choice.last_evaluations[seed]
         mark = "**" if seed == choice.seed else ""
-        lines.append(
-            f"| {mark}{seed}{mark} | {int(r['timesteps']):,} | {s.get('stopped', 'budget')} | "
-            f"{_cell(r.get('objective'), 3)} | {_cell(r.get('force_mae_n'))} | "
-            f"{_cell(r.get('position_mae_mm'))} | {_cell(r.get('landing_overshoot_n'))} | "
-            f"{_cell(r.get('liftoff_samples'), 1)} | {_cell(r.get('circle_start_error_n'))} |")
+        lines.append(_seed_row(f"{mark}{seed}{mark}", f"{int(r['timesteps']):,}",
+                               choice.runs[seed].get("stopped", "budget"), r))
     if baseline:
-        lines.append(
-            f"| zero residual | 0 | — | {_cell(baseline.get('objective'), 3)} | "
-            f"{_cell(baseline.get('force_mae_n'))} | {_cell(baseline.get('position_mae_mm'))} | "
-            f"{_cell(baseline.get('landing_overshoot_n'))} | "
-            f"{_cell(baseline.get('liftoff_samples'), 1)} | "
-            f"{_cell(baseline.get('circle_start_error_n'))} |")
+        lines.append(_seed_row("zero residual", "0", "—", baseline))
     lines += ["", "## Failure modes (the chosen seed's last evaluation)", ""]
     lines += [f"- {m}" for m in failure_modes(row, baseline)]
     lines += ["", "Use it as `fbmpc study --controllers "
