@@ -190,38 +190,58 @@ def read_curve(path: str | os.PathLike) -> list[dict[str, Any]]:
 
 # --------------------------------------------------------------------------- figures
 def seed_band(runs: Sequence[Sequence[Mapping[str, Any]]], metric: str, x: str = "env_steps",
+              ended: Sequence[bool] | None = None,
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Mean and spread over the runs (one per seed) of a column at each evaluation.
 
-    The evaluations are matched by their policy steps; at each, the runs that have it count
-    (a run that stopped flat or is still training has fewer). Against ``wall_time_s`` the x of
-    an evaluation is the runs' mean wall time at it.
+    The evaluations are matched by their policy steps; at each, the runs that have it count.
+    A run that ended (``ended``: flat or at its budget) holds its last value at the later
+    steps of the others, so that the mean past its end is not of the remaining seeds alone; a
+    run still training drops out. Against ``wall_time_s`` the x of an evaluation is the mean
+    wall time of the runs that made it.
 
     :param runs: each run's evaluation rows (:func:`read_curve`).
     :param metric: the column.
     :param x: one of :data:`CURVE_X_AXES`.
+    :param ended: per run, whether it ended; None = none did.
     :return: ``(x, mean, low, high, n)``, one entry per policy-step count with a finite value:
         the x values, the mean, the smallest and largest run's value, and the number of runs.
     """
     check_choice("x", x, tuple(CURVE_X_AXES))
-    by_step: dict[int, list[tuple[float, float]]] = {}
-    for rows in runs:
+    if ended is not None and len(ended) != len(runs):
+        raise ValueError(f"ended must have one flag per run ({len(runs)}), got {len(ended)}")
+    values_at: dict[int, list[float]] = {}
+    xs_at: dict[int, list[float]] = {}
+    lasts: list[tuple[int, float]] = []
+    for k, rows in enumerate(runs):
+        last: tuple[int, float] | None = None
         for r in rows:
             value = float(r.get(metric, math.nan))
             if math.isfinite(value):
-                by_step.setdefault(int(r["timesteps"]), []).append((float(r[x]), value))
-    steps = sorted(by_step)
-    xs = np.array([np.mean([p[0] for p in by_step[s]]) for s in steps])
-    values = [np.array([p[1] for p in by_step[s]]) for s in steps]
-    return (xs, np.array([v.mean() for v in values]), np.array([v.min() for v in values]),
-            np.array([v.max() for v in values]), np.array([v.size for v in values]))
+                step = int(r["timesteps"])
+                values_at.setdefault(step, []).append(value)
+                xs_at.setdefault(step, []).append(float(r[x]))
+                if last is None or step > last[0]:
+                    last = (step, value)
+        if ended is not None and ended[k] and last is not None:
+            lasts.append(last)
+    steps = sorted(values_at)
+    for end, value in lasts:
+        for step in steps:
+            if step > end:
+                values_at[step].append(value)
+    values = [np.array(values_at[s]) for s in steps]
+    return (np.array([np.mean(xs_at[s]) for s in steps]), np.array([v.mean() for v in values]),
+            np.array([v.min() for v in values]), np.array([v.max() for v in values]),
+            np.array([v.size for v in values]))
 
 
 def _draw(ax: Any, groups: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]], metric: str,
-          x: str, references: Mapping[str, Mapping[str, Any]]) -> None:
+          x: str, references: Mapping[str, Mapping[str, Any]],
+          ended: Mapping[str, Sequence[bool]]) -> None:
     colors = [f"C{k}" for k in range(10)]
     for k, (name, runs) in enumerate(groups.items()):
-        xs, mean, low, high, n = seed_band(runs, metric, x)
+        xs, mean, low, high, n = seed_band(runs, metric, x, ended.get(name))
         if not xs.size:
             continue
         color = colors[k % len(colors)]
@@ -246,7 +266,7 @@ def _draw(ax: Any, groups: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]], 
 
 def curve_figure(groups: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]], metric: str,
                  x: str = "env_steps", references: Mapping[str, Mapping[str, Any]] | None = None,
-                 title: str = "") -> Any:
+                 title: str = "", ended: Mapping[str, Sequence[bool]] | None = None) -> Any:
     """One column's learning curves: per group (e.g. ``"ppo_force"``) its mean over seeds
     (line) and the band from its smallest to its largest seed, and each reference (e.g.
     ``"force"`` MPC, ``"impedance"``) as a horizontal line.
@@ -255,6 +275,7 @@ def curve_figure(groups: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]], me
     :param metric: the column, one of :data:`CURVE_METRICS` (or ``return_mean``).
     :param x: one of :data:`CURVE_X_AXES`.
     :param references: name -> its row of :func:`score_records`; None = none.
+    :param ended: group name -> per run, whether it ended (:func:`seed_band`); None = none.
     :return: a pyplot-free :class:`matplotlib.figure.Figure`.
     """
     from fbmpc_gym.evaluation.plots import new_figure  # noqa: PLC0415
@@ -262,9 +283,10 @@ def curve_figure(groups: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]], me
     check_choice("metric", metric, CURVE_METRICS + ("return_mean",))
     fig = new_figure(7.5, 4.5)
     ax = fig.subplots()
-    _draw(ax, groups, metric, x, references or {})
+    _draw(ax, groups, metric, x, references or {}, ended or {})
     ax.legend(fontsize=7, loc="best")
-    ax.set_title(title or f"{_label(metric)}: mean over seeds, band min-max", fontsize=10)
+    held = "; an ended seed holds its last value" if any(any(v) for v in (ended or {}).values()) else ""
+    ax.set_title(title or f"{_label(metric)}: mean over seeds, band min-max{held}", fontsize=10)
     fig.tight_layout()
     return fig
 
@@ -273,7 +295,8 @@ def save_curve_figures(groups: Mapping[str, Sequence[Sequence[Mapping[str, Any]]
                        directory: str | os.PathLike,
                        references: Mapping[str, Mapping[str, Any]] | None = None,
                        metrics: Iterable[str] = CURVE_METRICS,
-                       x_axes: Iterable[str] = ("env_steps", "wall_time_s")) -> list[Path]:
+                       x_axes: Iterable[str] = ("env_steps", "wall_time_s"),
+                       ended: Mapping[str, Sequence[bool]] | None = None) -> list[Path]:
     """Save :func:`curve_figure` of every metric against every x axis as
     ``<directory>/<metric>_vs_<x>.png`` (x ``env_steps`` or ``wall_time``).
 
@@ -285,7 +308,7 @@ def save_curve_figures(groups: Mapping[str, Sequence[Sequence[Mapping[str, Any]]
     for metric in metrics:
         for x in x_axes:
             path = directory / f"{metric}_vs_{x.removesuffix('_s')}.png"
-            curve_figure(groups, metric, x, references).savefig(path, dpi=100)
+            curve_figure(groups, metric, x, references, ended=ended).savefig(path, dpi=100)
             paths.append(path)
     return paths
 
@@ -314,7 +337,7 @@ def plot_learning_curve(evaluations_csv: str | os.PathLike, png_path: str | os.P
     axes = fig.subplots(2, 5).ravel()
     refs = {"zero residual": baseline} if baseline else {}
     for ax, metric in zip(axes, panels):
-        _draw(ax, {"trained policy": [rows]}, metric, x, refs)
+        _draw(ax, {"trained policy": [rows]}, metric, x, refs, {})
         ax.set_title(_LABELS.get(metric, metric), fontsize=9)
     axes[0].legend(fontsize=7, loc="best")
     if title:

@@ -70,6 +70,7 @@ __all__ = [
     "run_reference_study",
     "reference_rows",
     "collect_curves",
+    "ended_runs",
     "draw_grid_figures",
 ]
 
@@ -335,19 +336,37 @@ def reference_rows(study_dir: str | Path, tilts: Sequence[float], seeds: Sequenc
     return {c: score_records([r for r in records if r["controller"] == c]) for c in controllers}
 
 
+def _grid_runs(out_dir: str | Path, entries: Sequence[GridEntry],
+               ) -> dict[str, list[tuple[Path, list[dict[str, Any]]]]]:
+    runs: dict[str, list[tuple[Path, list[dict[str, Any]]]]] = {}
+    for entry in entries:
+        found = [(d, read_curve(d)) for d in (seed_dir(Path(out_dir) / entry.name, s)
+                                              for s in entry.seeds)]
+        found = [(d, rows) for d, rows in found if rows]
+        if found:
+            runs[entry.name] = found
+    return runs
+
+
 def collect_curves(out_dir: str | Path, entries: Sequence[GridEntry] = CURVE_GRID,
                    ) -> dict[str, list[list[dict[str, Any]]]]:
     """The evaluation rows of every run of the grid in ``out_dir`` that has any.
 
     :return: entry name -> one list of rows per seed with an ``evaluations.csv``.
     """
-    curves: dict[str, list[list[dict[str, Any]]]] = {}
-    for entry in entries:
-        runs = [read_curve(seed_dir(Path(out_dir) / entry.name, s)) for s in entry.seeds]
-        runs = [rows for rows in runs if rows]
-        if runs:
-            curves[entry.name] = runs
-    return curves
+    return {name: [rows for _, rows in found] for name, found in _grid_runs(out_dir, entries).items()}
+
+
+def ended_runs(out_dir: str | Path, entries: Sequence[GridEntry] = CURVE_GRID,
+               ) -> dict[str, list[bool]]:
+    """Per run of :func:`collect_curves` (the same order), whether it ended: its ``run.json``
+    says done (at its budget or flat)."""
+    def ended(directory: Path) -> bool:
+        try:
+            return json.loads((directory / RUN_FILE).read_text()).get("status") == "done"
+        except (OSError, ValueError):
+            return False
+    return {name: [ended(d) for d, _ in found] for name, found in _grid_runs(out_dir, entries).items()}
 
 
 def draw_grid_figures(config: GridConfig, reference_dir: str | Path | None = None,
@@ -362,6 +381,7 @@ def draw_grid_figures(config: GridConfig, reference_dir: str | Path | None = Non
     """
     out = Path(config.out_dir)
     curves = collect_curves(out, config.entries)
+    ended = ended_runs(out, config.entries)
     if not curves:
         return []
     references: dict[str, dict[str, Any]] = {}
@@ -375,7 +395,7 @@ def draw_grid_figures(config: GridConfig, reference_dir: str | Path | None = Non
                 raise
     labels = {"impedance": "impedance baseline"}
     references = {labels.get(name, f"{name} MPC"): row for name, row in references.items()}
-    return save_curve_figures(curves, out / FIGURES_DIR, references, metrics)
+    return save_curve_figures(curves, out / FIGURES_DIR, references, metrics, ended=ended)
 
 
 def _runs_summary(config: GridConfig) -> list[dict[str, Any]]:

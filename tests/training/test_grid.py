@@ -17,7 +17,7 @@ from fbmpc_gym.training.curves import (
 )
 from fbmpc_gym.training.grid import (
     ABLATION_GRID, CURVE_EVALUATION, CURVE_GRID, FIGURES_DIR, GRID_FILE, GridConfig, GridEntry, collect_curves,
-    draw_grid_figures, reference_rows,
+    draw_grid_figures, ended_runs, reference_rows,
 )
 from fbmpc_gym.training.seeds import EvalSettings, seed_dir
 from fakes import run_record as record
@@ -65,6 +65,16 @@ def test_grid_figures_from_synthetic_run_directories(tmp_path):
     x, mean, low, high, n = seed_band(curves["ppo_force"], "force_mae_n", "env_steps")
     np.testing.assert_array_equal(n, [3, 3, 3, 2, 2])  # seed 2 stopped after 3 evaluations
     assert mean[0] == pytest.approx(2 * 8.0) and low[0] == pytest.approx(2 * 6.4)
+    assert ended_runs(config.out_dir, config.entries) == {"ppo_force": [False] * 3, "sac_force": [False]}
+    # seed 2 ended flat: it holds its last value (0.8 * 4.0) at the later steps
+    (seed_dir(tmp_path / "grid" / "ppo_force", 2) / "run.json").write_text('{"status": "done"}')
+    ended = ended_runs(config.out_dir, config.entries)
+    assert ended == {"ppo_force": [False, False, True], "sac_force": [False]}
+    _, held, held_low, _, held_n = seed_band(curves["ppo_force"], "force_mae_n", "env_steps",
+                                             ended["ppo_force"])
+    np.testing.assert_array_equal(held_n, [3, 3, 3, 3, 3])
+    assert held[3] == pytest.approx(2 * (3.5 + 1.2 * 3.5 + 0.8 * 4.0) / 3)
+    assert held_low[4] == pytest.approx(2 * 3.2) and held[:3] == pytest.approx(mean[:3])
     refs = reference_rows(study, config.evaluation.tilts, config.evaluation.seeds)
     assert set(refs) == {"force", "impedance"}
     assert refs["force"]["force_mae_n"] == pytest.approx(1.5)  # the tilt-0 runs left out
