@@ -4,6 +4,7 @@ recorded, a study resumes after a kill, bad arguments are named."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import pathlib
@@ -15,6 +16,7 @@ import pytest
 
 import fbmpc_gym  # noqa: F401  (registers the env ids)
 from fbmpc_gym import ENV_ID
+from fbmpc_gym.agents.estimation import EstimatorConfig
 from fbmpc_gym.evaluation.experiments import EXPERIMENTS
 from fbmpc_gym.evaluation.objective import TUNING_FAILED_RUN_COST
 from fbmpc_gym.evaluation.studies import StudyConfig
@@ -134,6 +136,8 @@ def test_every_controller_searches_the_shared_stages():
             "filter_extra": True, "extra_cutoff_hz": 80.0}
     for controller in tune.CONTROLLERS:
         params = {**tune.default_parameters(controller), **full}
+        if controller in tune.MPCS:  # what ships may have them on
+            params.update(stick_split=False, circle_start=False)
         settings = tune.settings_of(controller, params)
         kind = "force" if tune.touch_signal(controller) == "force" else "signature"
         assert getattr(settings.touch, f"{kind}_threshold_n") == 2.0
@@ -161,7 +165,13 @@ def test_a_trial_recorded_before_round_two_replays_as_it_ran(controller):
     # round 1's parameters have no stick split or circle-start choice: both off, as then
     params = {k: v for k, v in tune.default_parameters(controller).items()
               if k not in tune.ADDED_CHOICES}
-    assert tune.settings_of(controller, params) == tune.Settings.shipped(controller)
+    shipped = tune.Settings.shipped(controller)
+    if shipped.estimator is not None:  # the torque MPC ships with the stick split on
+        off = EstimatorConfig()
+        shipped = dataclasses.replace(shipped, estimator=dataclasses.replace(
+            shipped.estimator, disturbance_stick_speed=off.disturbance_stick_speed,
+            disturbance_stick_mode=off.disturbance_stick_mode))
+    assert tune.settings_of(controller, params) == shipped
     with pytest.raises(KeyError):
         tune.settings_of(controller, {k: v for k, v in params.items() if k != "touch_source"})
 

@@ -185,16 +185,16 @@ class TorqueFeedbackWeights(MPCWeights):
     """Torque-feedback MPC weights (docs/tuning.md)."""
 
     posture_q: float | tuple[float, ...] = 1.0
-    torque: float = 4.51e-5
-    rotation: float = 1280.0
+    torque: float = 2.57e-5
+    rotation: float = 2460.0
     translation_contact: float = 200.0
-    translation_circle: float = 1.06e4
+    translation_circle: float = 5.06e4
     translation_circle_ramp: float = 0.1
     track_z_in_contact: bool = False
-    velocity: float = 0.0304
-    force: float = 1080.0
-    force_terminal: float = 1080.0
-    extra: float = 3.11e-6
+    velocity: float = 0.0184
+    force: float = 4590.0
+    force_terminal: float = 4590.0
+    extra: float = 4.58e-6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1169,11 +1169,13 @@ class TorqueFeedbackMPC(MPCAgent):
     observation_keys = ("q", "dq", "tau", "time")
     # With the PID on, the loop τ̂ → command → PID → τ̂ rings through the OCP delay; a low-pass
     # on τ̂ damps it (docs/tuning.md, "The estimator stage"); cutoff, noise: benchmarks/tune.py.
+    # The second equal tuning on v1 (docs/tuning.md §16) chose the observer's stick split.
     default_estimator = EstimatorConfig(
-        acceleration_std=24.1, position_noise_std=3.50e-4, extra_cutoff_hz=62.5,
-        disturbance_cutoff_hz=1.90,
+        acceleration_std=49.2, position_noise_std=4.99e-4, extra_cutoff_hz=25.3,
+        disturbance_cutoff_hz=0.679, disturbance_stick_speed=7.02e-3,
+        disturbance_stick_mode="decay",
     )
-    default_touch = TouchConfig(signature_threshold_n=4.76, signature_release_n=1.36)
+    default_touch = TouchConfig(signature_threshold_n=5.90, signature_release_n=1.69)
 
     def _make_dynamics(self, robot, dt):
         return DynamicsLowPassActuation(robot, dt)

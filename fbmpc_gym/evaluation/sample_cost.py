@@ -15,8 +15,8 @@ change by hand.
 Exact or a lower bound: the v0 rounds (docs/tuning.md, sections 5-7) kept how many trials were
 complete and how many pruned, but not how many runs each pruned trial ran. A pruned trial is
 counted as :data:`PRUNED_TRIAL_RUNS` runs, the pruner's earliest stop, so those rounds (and
-any total that holds one) are lower bounds. The v1 round (section 15) counted every run of
-every trial from its trial records: exact.
+any total that holds one) are lower bounds. The v1 rounds (sections 15 and 16) counted every
+run of every trial from its trial records: exact.
 """
 
 from __future__ import annotations
@@ -237,32 +237,43 @@ def _v0_rounds(round_1: tuple[int, int], round_2: tuple[int, int],
     )
 
 
-def _v1_rounds(complete: int, pruned: int, runs: int, env_steps: int) -> tuple[TuningRound, ...]:
-    """The v1 round of one controller (docs/tuning.md, section 15, "Sample cost of the tuning"):
-    its tuning counted from its trial records, and its validation (10 full episodes)."""
+def _v1_rounds(complete: int, pruned: int, runs: int, env_steps: int, round_number: int = 1,
+               ) -> tuple[TuningRound, ...]:
+    """One v1 round of one controller (docs/tuning.md, "Sample cost of the tuning": round 1 in
+    section 15, round 2 in section 16): its tuning counted from its trial records, and its
+    validation (10 full episodes)."""
+    section = 14 + round_number
+    name = "v1" if round_number == 1 else f"v1 round {round_number}"
     return (
-        TuningRound("v1 tuning", 15, complete, _V1_TUNING_RUNS, pruned_trials=pruned,
+        TuningRound(f"{name} tuning", section, complete, _V1_TUNING_RUNS, pruned_trials=pruned,
                     recorded_env_steps=env_steps, recorded_runs=runs),
-        TuningRound("v1 validation", 15, _VALIDATION_TRIALS, 10, _STEPS_10_S),
+        TuningRound(f"{name} validation", section, _VALIDATION_TRIALS, 10, _STEPS_10_S),
     )
 
 
 _TUNED = ("benchmarks/tune.py rounds that chose the shipped weights (docs/tuning.md, "
           "sections {})")
 TUNING_SAMPLE_COSTS: Mapping[str, SampleCost] = types.MappingProxyType({
-    # (complete, pruned) trials: section 5, 6 and 7's tables; v1: section 15's tables
+    # (complete, pruned) trials: section 5, 6 and 7's tables; v1: sections 15 and 16's tables.
+    # Round 2 counts for every controller: it spent its steps whether it kept or changed one.
     "classical": SampleCost.of_rounds(
-        _v0_rounds((20, 20), (25, 5), (25, 5)) + _v1_rounds(9, 31, 161, 472_900),
-        _TUNED.format("5-7 and 15")),
+        _v0_rounds((20, 20), (25, 5), (25, 5)) + _v1_rounds(9, 31, 161, 472_900)
+        + _v1_rounds(13, 27, 194, 568_300, round_number=2),
+        _TUNED.format("5-7, 15 and 16")),
     "torque": SampleCost.of_rounds(
-        _v0_rounds((31, 9), (20, 10), (24, 6)) + _v1_rounds(31, 9, 330, 961_850),
-        _TUNED.format("5-7 and 15")),
+        _v0_rounds((31, 9), (20, 10), (24, 6)) + _v1_rounds(31, 9, 330, 961_850)
+        + _v1_rounds(28, 12, 309, 901_050, round_number=2),
+        _TUNED.format("5-7, 15 and 16")),
     "force": SampleCost.of_rounds(
-        _v0_rounds((18, 22), (16, 14), (15, 15)) + _v1_rounds(22, 18, 256, 748_200),
-        _TUNED.format("5-7 and 15")),
+        _v0_rounds((18, 22), (16, 14), (15, 15)) + _v1_rounds(22, 18, 256, 748_200)
+        + _v1_rounds(32, 8, 336, 979_200, round_number=2),
+        _TUNED.format("5-7, 15 and 16")),
     # hand-tuned on v0 (section 11); on v1 its gains come from the tuning with the minimum-jerk
-    # reach (section 15, "The impedance baseline's reach"); the step reach's round chose nothing
-    "impedance": SampleCost.of_rounds(_v1_rounds(24, 16, 278, 811_400), _TUNED.format("11 and 15")),
+    # reach (section 15, "The impedance baseline's reach") and round 2; the step reach's round
+    # chose nothing
+    "impedance": SampleCost.of_rounds(
+        _v1_rounds(24, 16, 278, 811_400) + _v1_rounds(35, 5, 360, 1_048_500, round_number=2),
+        _TUNED.format("11, 15 and 16")),
 })
 """Registry name -> the env steps ``benchmarks/tune.py`` spent to choose its shipped weights.
 The first start of the v1 tuning and the impedance baseline's round with the step reach are not

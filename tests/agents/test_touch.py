@@ -225,7 +225,9 @@ def test_a_closed_loop_landing_starts_contact_at_the_measured_touch(name):
            "impedance": ImpedanceController}[name]
     variant = "classical" if name == "impedance" else cls.formulation
     env = gym.make(ENV_ID, state_variant=variant, torque_pid=True, contact_native_impedance=0.5)
-    agent = cls(env, touch=TouchConfig())  # the impedance baseline ships the schedule
+    # the MPCs' own thresholds (tuned); the impedance baseline ships the schedule
+    agent = cls(env, touch=TouchConfig()) if name == "impedance" else cls(env)
+    assert not agent.touch.scheduled
     result = run_episode(env, agent, seed=LANDING_SEED, options=LANDING,
                          max_steps=int(round(2.2 / env.unwrapped.dt)))
     env.close()

@@ -255,19 +255,22 @@ def test_experiment_tables_end_with_the_sample_cost_row():
     from fbmpc_gym.evaluation.sample_cost import TUNING_SAMPLE_COSTS, SampleCost  # noqa: PLC0415
 
     costs = {"force": TUNING_SAMPLE_COSTS["force"], "ppo:pretrained": SampleCost(600_000)}
+    force = TUNING_SAMPLE_COSTS["force"]
+    assert force.label.startswith("≥ ")  # the v0 rounds make it a lower bound
     md = _experiment_table("controllers", costs).to_markdown()
     assert ("| runs ok / failed | 2 / 0 |  | 2 / 0 |  |\n"
-            "| env steps to make it | ≥ 3.0 M |  | 600 k |  |\n") in md
+            f"| env steps to make it | {force.label} |  | 600 k |  |\n") in md
     assert md.rstrip().endswith("the impedance baseline, the training of a learned agent; "
                                 "0 = hand-tuned weights, ≥ a lower bound, — unknown.")
     # a sweep: one table of it after the metrics', the same for every variant
     variants = (("h=1", {"agent.horizon": 1}), ("h=5", {"agent.horizon": 5}))
     swept = _experiment_table("sweep", {"force": costs["force"]}, ("agent.horizon",), variants)
     assert ("**env steps to make it** (every variant)\n\n| metric | force | ppo:pretrained |\n|---|---|---|\n"
-            "| env steps to make it | ≥ 3.0 M | — |\n") in swept.to_markdown()
+            f"| env steps to make it | {force.label} | — |\n") in swept.to_markdown()
     rows = swept.rows()
     assert [(r["variant"], r["sample_cost_env_steps"], r["sample_cost_lower_bound"]) for r in rows] == [
-        ("h=1", 3_033_200, True), ("h=1", None, None), ("h=5", 3_033_200, True), ("h=5", None, None)]
+        ("h=1", force.env_steps, True), ("h=1", None, None), ("h=5", force.env_steps, True),
+        ("h=5", None, None)]
     assert swept.to_csv().splitlines()[0].endswith(",n_failed,sample_cost_env_steps,sample_cost_lower_bound")
     data = json.loads(swept.to_json())
     assert data["sample_costs"]["force"]["lower_bound"] is True and data["sample_costs"]["ppo:pretrained"] is None

@@ -138,8 +138,10 @@ def test_user_yaml_experiment_runs_with_quick_and_resumes(tmp_path, capsys):
     assert len(means) == 2 and all(0.0 < m < 20.0 for m in means.values())
     assert means["contact_stiffness=5000"] != means["contact_stiffness=10000"]  # the plant changed
     # the plant's variants share the classical MPC's weights, so its cost
-    assert table["sample_costs"]["classical"]["env_steps"] == 3_167_900
-    assert "| env steps to make it | ≥ 3.1 M |" in (out / "experiment.md").read_text()
+    from fbmpc_gym.evaluation.sample_cost import TUNING_SAMPLE_COSTS  # noqa: PLC0415
+    classical = TUNING_SAMPLE_COSTS["classical"]
+    assert table["sample_costs"]["classical"]["env_steps"] == classical.env_steps
+    assert f"| env steps to make it | {classical.label} |" in (out / "experiment.md").read_text()
     assert main(args) == 0  # resumed: nothing runs again
     assert "new runs: 0, skipped (already saved): 2" in capsys.readouterr().out
     path.write_text(_USER_EXPERIMENT.replace("5000.0, 10000.0]\n", "3000.0]\n"))

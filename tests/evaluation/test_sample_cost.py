@@ -19,12 +19,12 @@ from fbmpc_gym.evaluation.sample_cost import (
 )
 
 # docs/tuning.md: the env steps of each round as the sections report them (5-7: complete trials
-# × runs × steps, pruned trials at 2 runs; 15: its "Sample cost of the tuning" table)
+# × runs × steps, pruned trials at 2 runs; 15 and 16: their "Sample cost of the tuning" tables)
 DOCUMENTED_ROUNDS = {
-    "classical": [600_000, 800_000, 735_000, 160_000, 200_000, 472_900, 200_000],
-    "torque": [710_000, 700_000, 714_000, 160_000, 200_000, 961_850, 200_000],
-    "force": [580_000, 620_000, 525_000, 160_000, 200_000, 748_200, 200_000],
-    "impedance": [811_400, 200_000],
+    "classical": [600_000, 800_000, 735_000, 160_000, 200_000, 472_900, 200_000, 568_300, 200_000],
+    "torque": [710_000, 700_000, 714_000, 160_000, 200_000, 961_850, 200_000, 901_050, 200_000],
+    "force": [580_000, 620_000, 525_000, 160_000, 200_000, 748_200, 200_000, 979_200, 200_000],
+    "impedance": [811_400, 200_000, 1_048_500, 200_000],
 }
 
 
@@ -43,7 +43,7 @@ def test_the_tuning_costs_are_the_sums_of_their_rounds_fields():
         assert cost.env_steps == sum(per_round), name
     # the totals the tables show, from the sums above
     assert {n: c.env_steps for n, c in TUNING_SAMPLE_COSTS.items()} == {
-        "classical": 3_167_900, "torque": 3_645_850, "force": 3_033_200, "impedance": 1_011_400}
+        "classical": 3_936_200, "torque": 4_746_900, "force": 4_212_400, "impedance": 2_259_900}
 
 
 def test_v0_rounds_with_pruned_trials_make_a_lower_bound_v1_rounds_are_exact():
@@ -54,9 +54,11 @@ def test_v0_rounds_with_pruned_trials_make_a_lower_bound_v1_rounds_are_exact():
         assert all(not r.exact and r.pruned_trials > 0 for r in tuning), name
         assert all(r.exact for r in cost.rounds if r not in tuning), name
         assert cost.lower_bound
-    # hand-tuned on v0 (nothing counted), then one exact v1 round
+    # hand-tuned on v0 (nothing counted), then two exact v1 rounds
     impedance = TUNING_SAMPLE_COSTS["impedance"]
-    assert [r.name for r in impedance.rounds] == ["v1 tuning", "v1 validation"]
+    assert [r.name for r in impedance.rounds] == ["v1 tuning", "v1 validation", "v1 round 2 tuning",
+                                                  "v1 round 2 validation"]
+    assert [r.section for r in impedance.rounds] == [15, 15, 16, 16]
     assert not impedance.lower_bound
     v1 = TUNING_SAMPLE_COSTS["classical"].rounds[5]
     assert (v1.trials, v1.runs, v1.pruned_trials, v1.exact) == (40, 161, 31, True)

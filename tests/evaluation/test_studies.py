@@ -285,7 +285,8 @@ def test_a_finished_study_made_again_gets_the_sample_cost_row(tmp_path, capsys, 
                          tilts=(0.0,), seeds=(0,))
     outcome = run_study(config, progress=False)
     assert (outcome.n_new, outcome.n_skipped) == (0, 4)
-    row = "| env steps to make it | ≥ 3.0 M |  | 600 k |  |"
+    from fbmpc_gym.evaluation.sample_cost import TUNING_SAMPLE_COSTS  # noqa: PLC0415
+    row = f"| env steps to make it | {TUNING_SAMPLE_COSTS['force'].label} |  | 600 k |  |"
     md = (tmp_path / "table.md").read_text()
     assert md.count(row) == 2 and md == outcome.table.to_markdown()  # Tables II and III
     csv_lines = (tmp_path / "table.csv").read_text().splitlines()

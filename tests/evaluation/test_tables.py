@@ -389,9 +389,10 @@ def test_the_sample_cost_row_column_and_json_entry():
              "not in the table": SampleCost(1)}
     table = aggregate(RECS, title="probe", skipped_files=("runs/bad.json",), sample_costs=costs)
     md = table.to_markdown()
+    force = TUNING_SAMPLE_COSTS["force"]
     # each table of the paper's layout ends with the row, after the runs' counts; the rest is as before
-    for part in ("| runs ok / failed | 2 / 0 |  | — |  |\n| env steps to make it | ≥ 3.0 M |  | 600 k |  |\n",
-                 "| runs ok / failed | 1 / 2 |  | 1 / 0 |  |\n| env steps to make it | ≥ 3.0 M |  | 600 k |  |\n"):
+    for part in (f"| runs ok / failed | 2 / 0 |  | — |  |\n| env steps to make it | {force.label} |  | 600 k |  |\n",
+                 f"| runs ok / failed | 1 / 2 |  | 1 / 0 |  |\n| env steps to make it | {force.label} |  | 600 k |  |\n"):
         assert part in md
     assert "Env steps to make it (2 ms each): the tuning (benchmarks/tune.py)" in md
     without = [line for line in md.splitlines() if "nv steps to make it" not in line]
@@ -400,11 +401,11 @@ def test_the_sample_cost_row_column_and_json_entry():
     lines = table.to_csv().replace("\r\n", "\n").splitlines()
     assert lines[0] == GOLDEN_CSV.splitlines()[0] + ",sample_cost_env_steps,sample_cost_lower_bound"
     assert [line.rsplit(",", 2)[0] for line in lines[1:]] == GOLDEN_CSV.splitlines()[1:]
-    assert lines[1].endswith(",3033200,True") and lines[-3].endswith(",600000,False")
+    assert lines[1].endswith(f",{force.env_steps},True") and lines[-3].endswith(",600000,False")
     data = json.loads(table.to_json())
     assert list(data) == ["title", "env_id", "groups", "deltas", "skipped_files", "rows", "sample_costs"]
     assert list(data["sample_costs"]) == ["force", "impedance"]  # the table's controllers
-    assert data["sample_costs"]["force"]["env_steps"] == 3_033_200
+    assert data["sample_costs"]["force"]["env_steps"] == force.env_steps
     assert [r["env_steps"] for r in data["sample_costs"]["force"]["rounds"]][:3] == [580_000, 620_000, 525_000]
     assert data["sample_costs"]["impedance"] == {"env_steps": 600_000, "lower_bound": False,
                                                  "source": "x", "rounds": []}
@@ -426,4 +427,5 @@ def test_the_table_across_robots_gets_a_sample_cost_column():
 
     md = aggregate(ARMS, title="arms", sample_costs=TUNING_SAMPLE_COSTS).to_markdown()
     assert "| E_τ (N·m) | runs ok / failed | env steps to make it |\n|---|---|---|---|---|---|---|---|---|---|\n" in md
-    assert "| panda | force | on | 2.50 ± 0.00 | 3.50 ± 0.00 | 60.00 | 0.00 | 1.25 ± 0.00 | 1 / 1 | ≥ 3.0 M |" in md
+    label = TUNING_SAMPLE_COSTS["force"].label
+    assert f"| panda | force | on | 2.50 ± 0.00 | 3.50 ± 0.00 | 60.00 | 0.00 | 1.25 ± 0.00 | 1 / 1 | {label} |" in md
