@@ -115,7 +115,7 @@ class ImpedanceController(BatchedPolicy):
     :param robot: the robot (when ``env`` is None).
     :param task: the task schedule (when ``env`` is None).
     :param torque_limits: τmax, N·m, shape (nq,); default the robot's.
-    :param gains: the impedance gains; default :class:`ImpedanceGains()` (tuned).
+    :param gains: the impedance gains; None is :attr:`default_gains` (tuned).
     :param reach: ``"minimum_jerk"`` (follow a minimum-jerk path from the pose measured at the
         episode's first observation to the task's target over the reach phase,
         :mod:`fbmpc_gym.agents.reach`) or ``"step"`` (the task's target from t = 0).
@@ -129,6 +129,8 @@ class ImpedanceController(BatchedPolicy):
 
     default_touch: ClassVar[TouchConfig] = TouchConfig(source="schedule")
     """The touch stage a controller gets when built without ``touch=``."""
+    default_gains: ClassVar[ImpedanceGains] = ImpedanceGains()
+    """The gains a controller gets when built without ``gains=``."""
 
     def __init__(
         self,
@@ -162,7 +164,7 @@ class ImpedanceController(BatchedPolicy):
         """``"minimum_jerk"`` or ``"step"``: the reach reference :meth:`predict` follows."""
         self.robot = robot
         self.task = task
-        self.gains = gains if gains is not None else ImpedanceGains()
+        self.gains = gains if gains is not None else self.default_gains
         if not isinstance(self.gains, ImpedanceGains):
             raise TypeError(f"gains must be an ImpedanceGains, got {type(self.gains).__name__}")
         self.model = robot.pinocchio_model()

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import inspect
 import re
 from typing import Any, Callable, Iterable, Mapping
@@ -52,6 +53,7 @@ __all__ = [
     "sample_cost_of",
     "make_study_env",
     "check_compile_cache",
+    "settings_digest",
 ]
 
 PolicyFactory = Callable[[Any], Policy]
@@ -88,6 +90,10 @@ class ControllerSpec:
     """A learned agent's model file, by its SHA-256 (hex): a study refuses to resume saved runs
     of the same name made with another model (``ppo:pretrained`` after a new agent shipped).
     None: the controller is its code."""
+    settings_digest: str | None = None
+    """A controller of code (an MPC, the impedance baseline): its default settings, by
+    :func:`settings_digest`; a study refuses to resume saved runs of the same name made with
+    other defaults (a new tuning shipped). None: not known (a learned agent, a custom factory)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -134,7 +140,9 @@ class ControllerSpec:
             _check_factory_kwargs(self.name, factory, agent)
             factory = ConfiguredFactory(factory, tuple(sorted(agent.items())))
         env = {**dict(self.env_kwargs), **dict(env_kwargs or {})}
-        return dataclasses.replace(self, name=name, factory=factory, env_kwargs=tuple(env.items()))
+        digest = settings_digest(factory) if self.settings_digest is not None else None
+        return dataclasses.replace(self, name=name, factory=factory, env_kwargs=tuple(env.items()),
+                                   settings_digest=digest)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -184,6 +192,35 @@ def _check_factory_kwargs(name: str, factory: Any, kwargs: Mapping[str, Any]) ->
         )
 
 
+def settings_digest(factory: Any) -> str | None:
+    """The SHA-256 (hex) of what a controller class is built with by default: its class-level
+    settings (every public attribute that is a dataclass value, e.g. ``default_estimator``,
+    ``default_touch``, ``default_gains``, and the defaults of a dataclass type it names, e.g.
+    ``weights_class``), the defaults of its constructors along its MRO, and a
+    :class:`ConfiguredFactory`'s keyword arguments. So a new tuning changes it; the code does
+    not (one study directory per code version).
+
+    :return: the digest; None if ``factory`` is not a class (or a configured one).
+    """
+    kwargs: tuple[tuple[str, Any], ...] = ()
+    if isinstance(factory, ConfiguredFactory):
+        factory, kwargs = factory.factory, factory.kwargs
+    if not isinstance(factory, type):
+        return None
+    parts = [f"{factory.__module__}.{factory.__qualname__}", repr(kwargs)]
+    for name in sorted(n for n in dir(factory) if not n.startswith("_")):
+        value = getattr(factory, name)
+        if isinstance(value, type) and dataclasses.is_dataclass(value):
+            parts.append(f"{name}={value()!r}")  # its defaults, not only its name
+        elif dataclasses.is_dataclass(value):
+            parts.append(f"{name}={value!r}")
+    for cls in factory.__mro__:
+        if "__init__" in vars(cls) and cls is not object:
+            parameters = inspect.signature(vars(cls)["__init__"]).parameters.values()
+            parts.append(f"{cls.__qualname__}({', '.join(f'{p.name}={p.default!r}' for p in parameters)})")
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()
+
+
 def _summary(cls: type) -> str:
     """The first line of a class docstring, up to its first colon: ``Classical MPC``."""
     return (inspect.getdoc(cls) or cls.__name__).splitlines()[0].partition(":")[0].strip()
@@ -202,7 +239,8 @@ def mpc_spec(cls: type[mpc.MPCAgent]) -> ControllerSpec:
     """The registry entry of an MPC agent class: named and run on its ``formulation`` (the
     agents require that state variant), reading its ``observation_keys``."""
     return ControllerSpec(cls.formulation, cls.formulation, cls, (), _summary(cls),
-                          tuple(cls.observation_keys), TUNING_SAMPLE_COSTS.get(cls.formulation))
+                          tuple(cls.observation_keys), TUNING_SAMPLE_COSTS.get(cls.formulation),
+                          settings_digest=settings_digest(cls))
 
 
 def _builtin_controllers() -> dict[str, ControllerSpec]:
@@ -210,11 +248,12 @@ def _builtin_controllers() -> dict[str, ControllerSpec]:
     specs["impedance"] = ControllerSpec(
         "impedance", "classical", ImpedanceController, (), "Cartesian impedance baseline",
         tuple(ImpedanceController.observation_keys), TUNING_SAMPLE_COSTS["impedance"],
+        settings_digest=settings_digest(ImpedanceController),
     )
     specs["hold"] = ControllerSpec(
         "hold", "classical", JointPDPolicy, (),
         "gravity compensation + joint PD holding q0: never touches the table; a smoke test",
-        JointPDPolicy.observation_keys,
+        JointPDPolicy.observation_keys, settings_digest=settings_digest(JointPDPolicy),
     )
     return specs
 

@@ -300,24 +300,38 @@ def check_same_study(out_dir: str | os.PathLike, config: StudyConfig,
 _FINGERPRINT_FIELDS = ("preset", "contact", "max_steps", "smoothing_window", "env_id")
 
 
-def check_same_models(out_dir: str | os.PathLike, specs: Mapping[str, ControllerSpec],
-                      records: Sequence[Mapping[str, Any]]) -> None:
-    """Refuse saved runs of a learned agent made with another model than the name gives now.
+_DIGESTS = (("model_digest", "another model"), ("settings_digest", "other default settings"))
+"""The record fields that say what made a run's controller, and what a mismatch means."""
 
-    A record keeps its model's :attr:`~fbmpc_gym.evaluation.registry.ControllerSpec.model_digest`;
-    records from before it was kept are taken as they are.
+
+def check_same_controllers(out_dir: str | os.PathLike, specs: Mapping[str, ControllerSpec],
+                           records: Sequence[Mapping[str, Any]]) -> None:
+    """Refuse saved runs of a controller made with another model (a learned agent) or other
+    default settings (an MPC or the impedance baseline after a new tuning) than its name gives
+    now.
+
+    A record keeps the :attr:`~fbmpc_gym.evaluation.registry.ControllerSpec.model_digest` and
+    :attr:`~fbmpc_gym.evaluation.registry.ControllerSpec.settings_digest` of its controller;
+    records from before they were kept are taken as they are.
 
     :raises ValueError: naming the directory, the controller, a run and both digests.
     """
     for record in records:
         spec = specs.get(record.get("controller"))
-        saved = record.get("model_digest")
-        if spec is None or spec.model_digest is None or saved is None or saved == spec.model_digest:
+        if spec is None:
             continue
-        raise ValueError(
-            f"out_dir {str(out_dir)!r} holds run {RunKey.from_record(record).stem} of "
-            f"{spec.name} made with another model (sha256 {saved[:12]}…, now "
-            f"{spec.model_digest[:12]}…): its saved runs would be reused; use another --out")
+        for field, what in _DIGESTS:
+            ours, saved = getattr(spec, field), record.get(field)
+            if ours is None or saved is None or saved == ours:
+                continue
+            raise ValueError(
+                f"out_dir {str(out_dir)!r} holds run {RunKey.from_record(record).stem} of "
+                f"{spec.name} made with {what} ({field} {saved[:12]}…, now {ours[:12]}…): its "
+                "saved runs would be reused; use another --out")
+
+
+def _digests(spec: ControllerSpec) -> dict[str, str]:
+    return {field: getattr(spec, field) for field, _ in _DIGESTS if getattr(spec, field) is not None}
 
 
 # --------------------------------------------------------------------------- execution
@@ -372,8 +386,9 @@ def _env_and_policy(spec: ControllerSpec, pid: bool, config: StudyConfig,
     return entry
 
 
-def _failed_record(key: RunKey, config: StudyConfig, reason: str) -> dict[str, Any]:
-    return json_safe({
+def _failed_record(key: RunKey, config: StudyConfig, reason: str,
+                   spec: ControllerSpec) -> dict[str, Any]:
+    return json_safe({**_digests(spec),
         **key.as_dict(), "status": "failed", "reason": reason, "seed": key.seed,
         "options": {"tilt_deg": key.tilt_deg}, "n_steps": 0, "final_time_s": 0.0,
         "wall_time_s": 0.0, "cpu_time_s": None, "involuntary_context_switches": None,
@@ -385,13 +400,12 @@ def _failed_record(key: RunKey, config: StudyConfig, reason: str) -> dict[str, A
 def _execute(key: RunKey, spec: ControllerSpec, config: StudyConfig,
              env_factory: EnvFactory) -> dict[str, Any]:
     """Run and save one run; returns its record. Never raises for the run's failures."""
-    extra = {**key.as_dict(), "env_id": config.env_id, "study": config.fingerprint()}
-    if spec.model_digest is not None:
-        extra["model_digest"] = spec.model_digest
+    extra = {**key.as_dict(), "env_id": config.env_id, "study": config.fingerprint(), **_digests(spec)}
     try:
         env, policy = _env_and_policy(spec, key.pid, config, env_factory)
     except Exception as exc:  # noqa: BLE001
-        record = _failed_record(key, config, f"controller construction failed: {type(exc).__name__}: {exc}")
+        record = _failed_record(key, config, f"controller construction failed: {type(exc).__name__}: {exc}",
+                                spec)
         write_json(key.record_path(config.out_dir), record)
         return record
     try:
@@ -405,7 +419,7 @@ def _execute(key: RunKey, spec: ControllerSpec, config: StudyConfig,
             plots.save_run_figures(result, Path(config.out_dir) / "figures" / "runs", key.stem, key.label())
         return json.loads(path.read_text())
     except Exception as exc:  # noqa: BLE001 - a harness error must not abort the study
-        record = _failed_record(key, config, f"harness error: {type(exc).__name__}: {exc}")
+        record = _failed_record(key, config, f"harness error: {type(exc).__name__}: {exc}", spec)
         write_json(key.record_path(config.out_dir), record)
         return record
 
@@ -485,7 +499,7 @@ def run_study(
     saved_records = load_records(out)
     # Checked before anything is written: a refused study leaves the directory as it was.
     check_same_study(out, config, saved_records)
-    check_same_models(out, resolved, saved_records)
+    check_same_controllers(out, resolved, saved_records)
     check_compile_cache(resolved.values())
     (out / RUNS_DIR).mkdir(parents=True, exist_ok=True)
     write_json(out / STUDY_FILE, {**dataclasses.asdict(config), "title": title})
@@ -566,7 +580,7 @@ def _run_pool(pending: list[RunKey], resolved: Mapping[str, ControllerSpec], con
     _clear_cache()
 
     def lost(key: RunKey, reason: str) -> None:
-        record = _failed_record(key, config, reason)
+        record = _failed_record(key, config, reason, _spec_for(resolved, key))
         write_json(key.record_path(config.out_dir), record)
         finished(record)
 
@@ -622,7 +636,7 @@ def _run_ray(pending: list[RunKey], resolved: Mapping[str, ControllerSpec], conf
     def lost(key: RunKey, reason: str) -> None:
         record = _saved_ok(key, config)
         if record is None:
-            record = _failed_record(key, config, reason)
+            record = _failed_record(key, config, reason, _spec_for(resolved, key))
             write_json(key.record_path(config.out_dir), record)
         finished(record)
 

@@ -1,6 +1,10 @@
 """The controller registry: MPC entries come from the agent classes, observation keys are
 checked against the env, constants have one home."""
 
+import dataclasses
+import subprocess
+import sys
+
 import pytest
 
 from fbmpc_gym.agents import mpc
@@ -117,3 +121,35 @@ def test_sample_cost_of_a_saved_name():
     assert registry.sample_cost_of("zero") is None  # a custom spec of a test
     assert registry.sample_cost_of("ppo:/no/such/run") is None  # a run moved away
     assert registry.sample_cost_of("ppo:pretrained/v0/ppo_force@a-variant").env_steps == 600_000
+
+
+def test_a_code_controller_carries_the_digest_of_its_default_settings(monkeypatch):
+    from fbmpc_gym.agents.baselines import ImpedanceController, ImpedanceGains  # noqa: PLC0415
+    from fbmpc_gym.agents.mpc import ForceFeedbackMPC, ForceFeedbackWeights  # noqa: PLC0415
+    from fbmpc_gym.evaluation.registry import ConfiguredFactory, settings_digest  # noqa: PLC0415
+
+    digests = {n: resolve_controller(n).settings_digest for n in ("classical", "torque", "force", "impedance")}
+    assert all(len(d) == 64 for d in digests.values()) and len(set(digests.values())) == 4
+    assert digests["force"] == settings_digest(ForceFeedbackMPC)
+    # the same in another process: nothing in it depends on the process (no id-based repr)
+    code = ("from fbmpc_gym.evaluation.registry import resolve_controller as r; "
+            "print(' '.join(r(n).settings_digest for n in ('classical', 'torque', 'force', 'impedance')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == list(digests.values())
+    # what a tuning ships counts: the class-level gains, a weight's default
+    monkeypatch.setattr(ImpedanceController, "default_gains", ImpedanceGains(stiffness_xy=1000.0))
+    assert settings_digest(ImpedanceController) != digests["impedance"]
+
+    @dataclasses.dataclass(frozen=True)
+    class Retuned(ForceFeedbackWeights):
+        force: float = 1.0
+
+    monkeypatch.setattr(ForceFeedbackMPC, "weights_class", Retuned)
+    assert settings_digest(ForceFeedbackMPC) != digests["force"]
+    monkeypatch.undo()
+    assert settings_digest(ForceFeedbackMPC) == digests["force"]
+    configured = resolve_controller("force").configured("force@horizon=1", agent_kwargs={"horizon": 1})
+    assert configured.settings_digest == settings_digest(ConfiguredFactory(ForceFeedbackMPC, (("horizon", 1),)))
+    assert configured.settings_digest != digests["force"]
+    # not a class: a learned agent's loader has its model's digest instead
+    assert settings_digest(lambda env: None) is None

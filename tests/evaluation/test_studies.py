@@ -319,9 +319,44 @@ def test_saved_runs_of_a_learned_agent_made_with_another_model_are_refused(tmp_p
         path.write_text(json.dumps({**record, "model_digest": saved}))
         before = sorted(p.name for p in tmp_path.rglob("*"))
         if refused:
-            with pytest.raises(ValueError, match=r"made with another model \(sha256 000000000000…"):
+            with pytest.raises(ValueError, match=r"made with another model \(model_digest 000000000000…"):
                 run_study(config, progress=False)
             assert sorted(p.name for p in tmp_path.rglob("*")) == before  # nothing written
         else:
             outcome = run_study(config, progress=False)
             assert (outcome.n_new, outcome.n_skipped) == (0, 1)
+
+
+def test_saved_runs_of_an_mpc_made_with_other_default_settings_are_refused(tmp_path, no_figures,
+                                                                          monkeypatch):
+    """After a new tuning ships, "force" means other weights: its saved runs are refused
+    before anything is written; a record from before the digest was kept is reused."""
+    import dataclasses  # noqa: PLC0415
+
+    from fbmpc_gym.agents.mpc import ForceFeedbackMPC  # noqa: PLC0415
+    from fbmpc_gym.evaluation import registry  # noqa: PLC0415
+    from fbmpc_gym.evaluation.registry import settings_digest  # noqa: PLC0415
+    from fbmpc_gym.evaluation.store import RunKey  # noqa: PLC0415
+
+    config = StudyConfig(out_dir=str(tmp_path), controllers=("force",), tilts=(0.0,), seeds=(0,),
+                         pid=(True,))
+    _saved_run(tmp_path, "force", True, 3.0)
+    path = RunKey("force", True, 0.0, 0).record_path(tmp_path)
+    record = {k: v for k, v in json.loads(path.read_text()).items() if k != "settings_digest"}
+    digest = resolve_controller("force").settings_digest
+    for saved in (None, digest):  # no digest (an older record), the same digest: reused
+        path.write_text(json.dumps(record if saved is None else {**record, "settings_digest": saved}))
+        assert (run_study(config, progress=False).n_skipped) == 1
+    # a new tuning: the class-level estimator changes, and so the digest of the registry's
+    # entry (made at import, as in the next process after the tuning shipped)
+    monkeypatch.setattr(ForceFeedbackMPC, "default_estimator", dataclasses.replace(
+        ForceFeedbackMPC.default_estimator, disturbance_cutoff_hz=1.0))
+    tuned = settings_digest(ForceFeedbackMPC)
+    assert tuned != digest
+    monkeypatch.setitem(registry._CONTROLLERS, "force", dataclasses.replace(
+        resolve_controller("force"), settings_digest=tuned))
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    with pytest.raises(ValueError, match=r"run force_pid-on_tilt\+0\.0_seed000 of force made with "
+                                         r"other default settings \(settings_digest "):
+        run_study(config, progress=False)
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before  # nothing written
