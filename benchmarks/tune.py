@@ -301,7 +301,7 @@ class Settings:
         """The controller's shipped defaults."""
         agent = CONTROLLERS[controller]
         if controller == "impedance":
-            return cls(controller, ImpedanceGains(), None, agent.default_touch)
+            return cls(controller, agent.default_gains, None, agent.default_touch)
         return cls(controller, agent.weights_class(), agent.default_estimator, agent.default_touch,
                    CircleStartConfig())
 
@@ -840,7 +840,15 @@ def measure(controllers: Sequence[str], runs: Sequence[TuningRun] = TUNING_RUNS,
     return times
 
 
+CIRCLE_START_SCAN = "circle_start_duration"
+"""The ``--scan`` field of the MPCs' circle-start prefilter: none is the step (off), a number T
+is ``CircleStartConfig("smooth", T)``, s."""
+
+
 def _settings_field(settings: Settings, field: str, value: Any) -> Settings:
+    if field == CIRCLE_START_SCAN and settings.circle_reference is not None:
+        circle = CircleStartConfig() if value is None else CircleStartConfig("smooth", value)
+        return dataclasses.replace(settings, circle_reference=circle)
     for part in ("weights", "estimator", "touch"):
         obj = getattr(settings, part)
         if obj is not None and field in {f.name for f in dataclasses.fields(obj)}:
@@ -855,6 +863,8 @@ def scan_fields(controller: str) -> set[str]:
     for part in (settings.weights, settings.estimator, settings.touch):
         if part is not None:
             names |= {f.name for f in dataclasses.fields(part)}
+    if settings.circle_reference is not None:
+        names.add(CIRCLE_START_SCAN)
     return names - {"kind", "source"}
 
 
@@ -907,8 +917,9 @@ def main(argv: list[str] | None = None) -> int:
                              "tuning")
     parser.add_argument("--scan", metavar="FIELD=V1,V2,...", default=None,
                         help="score the shipped settings with one weights, gains, estimator or "
-                             "touch field set to each value (a number, or none) on the "
-                             "validation runs instead of tuning")
+                             "touch field (or an MPC's circle_start_duration, none = the step) "
+                             "set to each value (a number, or none) on the validation runs "
+                             "instead of tuning")
     args = parser.parse_args(argv)
     try:
         import optuna  # noqa: F401

@@ -384,3 +384,11 @@ def test_scan_sets_a_weight_an_estimator_or_a_touch_field(monkeypatch, tmp_path)
                     (ramp, cutoff, 2.0)]
     rows = (tmp_path / "scan_disturbance_cutoff_hz.csv").read_text().splitlines()
     assert rows[0].startswith("controller,disturbance_cutoff_hz,objective") and len(rows) == 3
+    # the MPCs' circle-start prefilter: none is the step, a number its smooth start's T
+    circles = []
+    monkeypatch.setattr(tune.Runner, "score", lambda self, settings, report=None, records=None: (
+        circles.append(settings.circle_reference) or 3.5, [{"status": "ok", "share": 3.5}]))
+    tune.main(["--scan", "circle_start_duration=none,0.2", "--controllers", "classical,force",
+               "--out", str(tmp_path)])
+    assert [(c.profile, c.duration) for c in circles] == [("step", 0.2), ("smooth", 0.2)] * 2
+    assert "circle_start_duration" not in tune.scan_fields("impedance")
