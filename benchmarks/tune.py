@@ -303,7 +303,7 @@ class Settings:
         if controller == "impedance":
             return cls(controller, agent.default_gains, None, agent.default_touch)
         return cls(controller, agent.weights_class(), agent.default_estimator, agent.default_touch,
-                   CircleStartConfig())
+                   agent.default_circle_reference)
 
     def changes(self) -> str:
         """The fields that differ from the shipped defaults, as constructor arguments."""

@@ -16,6 +16,8 @@ import pytest
 
 import fbmpc_gym  # noqa: F401  (registers the env ids)
 from fbmpc_gym import ENV_ID
+from fbmpc_gym.envs.polishing_env import CONTROL_DT
+from fbmpc_gym.agents.circle_start import CircleStartConfig
 from fbmpc_gym.agents.estimation import EstimatorConfig
 from fbmpc_gym.evaluation.experiments import EXPERIMENTS
 from fbmpc_gym.evaluation.objective import TUNING_FAILED_RUN_COST
@@ -166,11 +168,11 @@ def test_a_trial_recorded_before_round_two_replays_as_it_ran(controller):
     params = {k: v for k, v in tune.default_parameters(controller).items()
               if k not in tune.ADDED_CHOICES}
     shipped = tune.Settings.shipped(controller)
-    if shipped.estimator is not None:  # the torque MPC ships with the stick split on
+    if shipped.estimator is not None:  # what ships may have the stick split or the prefilter on
         off = EstimatorConfig()
         shipped = dataclasses.replace(shipped, estimator=dataclasses.replace(
             shipped.estimator, disturbance_stick_speed=off.disturbance_stick_speed,
-            disturbance_stick_mode=off.disturbance_stick_mode))
+            disturbance_stick_mode=off.disturbance_stick_mode), circle_reference=CircleStartConfig())
     assert tune.settings_of(controller, params) == shipped
     with pytest.raises(KeyError):
         tune.settings_of(controller, {k: v for k, v in params.items() if k != "touch_source"})
@@ -392,3 +394,12 @@ def test_scan_sets_a_weight_an_estimator_or_a_touch_field(monkeypatch, tmp_path)
                "--out", str(tmp_path)])
     assert [(c.profile, c.duration) for c in circles] == [("step", 0.2), ("smooth", 0.2)] * 2
     assert "circle_start_duration" not in tune.scan_fields("impedance")
+
+
+def test_the_sample_cost_counts_a_tuning_trial_as_the_tuning_runs_are():
+    from fbmpc_gym.evaluation import sample_cost  # noqa: PLC0415
+
+    assert sample_cost._V1_TUNING_RUNS == len(tune.TUNING_RUNS)
+    assert sample_cost._V1_TUNING_TRIAL_STEPS == sum(round(r.duration / CONTROL_DT)
+                                                     for r in tune.TUNING_RUNS)
+    assert all(r.duration == 10.0 for r in tune.VALIDATION_RUNS)  # 5,000 steps each

@@ -293,7 +293,8 @@ class MPCAgent(BatchedPolicy):
         ``TouchConfig(source="schedule")`` starts it at the task's ``approach_end``.
     :param circle_reference: the circle-start prefilter's settings
         (:class:`~fbmpc_gym.agents.circle_start.CircleStartConfig`, or a dict of its fields);
-        None is ``CircleStartConfig()``, the task's reference unchanged (off).
+        None takes the formulation's :attr:`default_circle_reference`;
+        ``CircleStartConfig()`` is the task's reference unchanged (off).
     :raises ValueError: if the env's state variant is not the one this formulation needs.
     """
 
@@ -307,6 +308,8 @@ class MPCAgent(BatchedPolicy):
     """The estimator an agent gets when built without ``estimator=``."""
     default_touch: ClassVar[TouchConfig] = TouchConfig()
     """The touch stage an agent gets when built without ``touch=``."""
+    default_circle_reference: ClassVar[CircleStartConfig] = CircleStartConfig()
+    """The circle-start prefilter an agent gets when built without ``circle_reference=``."""
     torque_in_state: ClassVar[bool] = False
     """Whether the state holds the sensed joint torque τ̂ (entries 2n..3n). The disturbance
     observer then explains what τ̂ does not (the sensor already sees the actuation's gain and
@@ -420,7 +423,7 @@ class MPCAgent(BatchedPolicy):
         self.reach = reach
         """``"minimum_jerk"`` or ``"step"``: the reach reference the agent plans with."""
         if circle_reference is None:
-            circle_reference = CircleStartConfig()
+            circle_reference = self.default_circle_reference
         elif isinstance(circle_reference, Mapping):
             circle_reference = CircleStartConfig(**circle_reference)
         self.circle_reference = CircleStartReference(circle_reference, task)
@@ -1152,6 +1155,8 @@ class ClassicalMPC(MPCAgent):
     weights_class = ClassicalWeights
     default_estimator = EstimatorConfig(acceleration_std=13.4, position_noise_std=2.14e-3,
                                         disturbance_cutoff_hz=0.5)
+    # The prefilter's scan on the shipped settings (docs/tuning.md §16) chose it.
+    default_circle_reference = CircleStartConfig("smooth", 0.2)
 
     def _make_dynamics(self, robot, dt):
         return DynamicsRigidContact(robot, dt)
@@ -1216,6 +1221,8 @@ class ForceFeedbackMPC(MPCAgent):
     default_estimator = EstimatorConfig(acceleration_std=141.0, position_noise_std=5.46e-4,
                                         disturbance_cutoff_hz=2.68)
     default_touch = TouchConfig(force_threshold_n=1.03, force_release_n=0.309)
+    # The prefilter's scan on the shipped settings (docs/tuning.md §16) chose it.
+    default_circle_reference = CircleStartConfig("smooth", 0.2)
 
     def __init__(self, env: Any = None, *, contact_stiffness: float = 1e3,
                  contact_damping: float = 1e2, **kwargs: Any) -> None:

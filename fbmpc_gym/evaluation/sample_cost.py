@@ -251,22 +251,38 @@ def _v1_rounds(complete: int, pruned: int, runs: int, env_steps: int, round_numb
     )
 
 
+_V1_TUNING_TRIAL_STEPS = 29_100  # one trial of TUNING_RUNS: 58.2 s of episodes
+_PREFILTER_VALUES = 5  # --scan circle_start_duration=none,0.1,0.2,0.3,0.4
+
+
+def _prefilter_scan() -> tuple[TuningRound, ...]:
+    """The circle-start prefilter's scan on an MPC's shipped settings (docs/tuning.md, section
+    16): five values on the validation runs, then the step and the best value on the tuning
+    runs."""
+    return (
+        TuningRound("v1 prefilter scan", 16, _PREFILTER_VALUES, 10, _STEPS_10_S),
+        TuningRound("v1 prefilter check", 16, 2, _V1_TUNING_RUNS,
+                    recorded_env_steps=2 * _V1_TUNING_TRIAL_STEPS, recorded_runs=2 * _V1_TUNING_RUNS),
+    )
+
+
 _TUNED = ("benchmarks/tune.py rounds that chose the shipped weights (docs/tuning.md, "
           "sections {})")
 TUNING_SAMPLE_COSTS: Mapping[str, SampleCost] = types.MappingProxyType({
     # (complete, pruned) trials: section 5, 6 and 7's tables; v1: sections 15 and 16's tables.
-    # Round 2 counts for every controller: it spent its steps whether it kept or changed one.
+    # Round 2 and the prefilter's scan count for every MPC: they spent their steps whether they
+    # kept the settings or changed them.
     "classical": SampleCost.of_rounds(
         _v0_rounds((20, 20), (25, 5), (25, 5)) + _v1_rounds(9, 31, 161, 472_900)
-        + _v1_rounds(13, 27, 194, 568_300, round_number=2),
+        + _v1_rounds(13, 27, 194, 568_300, round_number=2) + _prefilter_scan(),
         _TUNED.format("5-7, 15 and 16")),
     "torque": SampleCost.of_rounds(
         _v0_rounds((31, 9), (20, 10), (24, 6)) + _v1_rounds(31, 9, 330, 961_850)
-        + _v1_rounds(28, 12, 309, 901_050, round_number=2),
+        + _v1_rounds(28, 12, 309, 901_050, round_number=2) + _prefilter_scan(),
         _TUNED.format("5-7, 15 and 16")),
     "force": SampleCost.of_rounds(
         _v0_rounds((18, 22), (16, 14), (15, 15)) + _v1_rounds(22, 18, 256, 748_200)
-        + _v1_rounds(32, 8, 336, 979_200, round_number=2),
+        + _v1_rounds(32, 8, 336, 979_200, round_number=2) + _prefilter_scan(),
         _TUNED.format("5-7, 15 and 16")),
     # hand-tuned on v0 (section 11); on v1 its gains come from the tuning with the minimum-jerk
     # reach (section 15, "The impedance baseline's reach") and round 2; the step reach's round

@@ -166,7 +166,13 @@ def _translation_weight(agent, node_times, start):
 
 @pytest.mark.parametrize("formulation", ["classical", "torque", "force"])
 def test_agents_plan_with_the_prefiltered_reference_only_when_on(formulation):
-    _, off = _agent(formulation, None)
+    _, off = _agent(formulation, {"profile": "step"})
+    _, default = _agent(formulation, None)
+    cls = type(default)
+    assert default.circle_reference.config == cls.default_circle_reference
+    # the prefilter's scan shipped it for the classical and force-feedback MPCs (tuning §16)
+    assert cls.default_circle_reference == (CircleStartConfig() if formulation == "torque"
+                                            else CircleStartConfig("smooth", 0.2))
     _, on = _agent(formulation, {"profile": "smooth", "duration": 0.2})
     _, only_p = _agent(formulation, {"profile": "smooth", "duration": 0.2,
                                      "move_weight_ramp": False})

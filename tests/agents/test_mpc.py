@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import fbmpc_gym  # noqa: F401  (registers the env)
+from fbmpc_gym.agents.circle_start import CircleStartConfig
 from fbmpc_gym.agents.mpc import (
     ClassicalMPC,
     ForceFeedbackMPC,
@@ -27,7 +28,8 @@ def force_env():
 
 @pytest.fixture(scope="module")
 def force_agent(force_env):
-    return ForceFeedbackMPC(force_env)
+    # the task's own reference (the step): the prefilter's parameters are tested in test_circle_start
+    return ForceFeedbackMPC(force_env, circle_reference=CircleStartConfig())
 
 
 @pytest.mark.parametrize(
@@ -203,7 +205,7 @@ def test_the_circle_translation_weight_ramps_from_the_contact_value(ramp):
     # node; the control-grid blocks and the one-time path give the oracle's doubles
     env = gym.make(ENV_ID, state_variant="force", tilt_deg=0.0)
     weights = dataclasses.replace(ForceFeedbackWeights(), translation_circle_ramp=ramp)
-    agent = ForceFeedbackMPC(env, weights=weights)
+    agent = ForceFeedbackMPC(env, weights=weights, circle_reference=CircleStartConfig())
     task, layout, dt = agent.task, agent.stage_model.layout, agent.node_dt
     w = agent.weights
     start_step = round((task.circle_start - agent.delay_compensation) / agent.control_dt)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import fbmpc_gym
+from fbmpc_gym.agents.circle_start import CircleStartConfig
 from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, MPCAgent, TorqueFeedbackMPC
 from fbmpc_gym.agents.touch import TouchConfig, TouchState
 from fbmpc_gym.envs.task import Phase
@@ -22,10 +23,12 @@ _TOUCH_AGENTS: dict[type, tuple] = {}
 
 def _agent(cls: type[MPCAgent] = ForceFeedbackMPC):
     """(env, agent) of ``cls`` on the paper preset (δo = 5 ms), with every cache cleared. The
-    contact phase is the schedule's: the touch stage's parameters are tested in test_touch."""
+    contact phase is the schedule's and the circle the task's step: the touch stage's and the
+    prefilter's parameters are tested in test_touch and test_circle_start."""
     if cls not in _AGENTS:
         env = gym.make(fbmpc_gym.ENV_ID, state_variant=cls.formulation, tilt_deg=0.0)
-        _AGENTS[cls] = (env, cls(env, touch=TouchConfig(source="schedule")))
+        _AGENTS[cls] = (env, cls(env, touch=TouchConfig(source="schedule"),
+                                 circle_reference=CircleStartConfig()))
     env, agent = _AGENTS[cls]
     agent.reset()
     agent._parameter_blocks.clear()
