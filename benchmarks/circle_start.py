@@ -33,7 +33,7 @@ from fbmpc_gym.option_lists import parse_seeds
 
 TILTS = (5.0, -5.0, 3.0, -3.0, 1.0, -1.0)
 VARIANTS = {
-    "off": None,
+    "off": {"profile": "step"},  # the task's step, whatever the formulation ships
     "ramp-at-t0": {"profile": "smooth", "duration": 0.2, "move_weight_ramp": False},
     "smooth": {"profile": "smooth", "duration": 0.2},
 }
@@ -53,8 +53,7 @@ def run(out: str, seeds_force: tuple[int, ...], seeds_others: tuple[int, ...],
                     kwargs["task"] = {"circle_angular_speed": omega}
                 env = gym.make(fbmpc_gym.ENV_ID, **kwargs)
                 config = VARIANTS[variant]
-                policy = (spec.build(env) if config is None else
-                          spec.configured(controller, agent_kwargs={"circle_reference": config}).build(env))
+                policy = spec.configured(controller, agent_kwargs={"circle_reference": config}).build(env)
                 for tilt, seed in itertools.product(TILTS, seeds):
                     start = time.perf_counter()
                     result = run_episode(env, policy, seed=seed, options={"tilt_deg": tilt})

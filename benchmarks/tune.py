@@ -257,6 +257,9 @@ OBSERVER_RANGES = {"disturbance_cutoff_hz": (0.2, 5.0), "disturbance_jump_gate":
                    "disturbance_stick_speed": (3e-3, 3e-2)}
 CIRCLE_START_RANGE = (0.1, 0.4)
 """T of the circle-start prefilter (``CircleStartConfig("smooth", T)``), s."""
+CIRCLE_START_SCAN = "circle_start_duration"
+"""The search's parameter for T, also the ``--scan`` field of the MPCs' prefilter: none is the
+step (off), a number T the shipped prefilter with profile "smooth" and duration T, s."""
 ADDED_CHOICES = {"stick_split": False, "circle_start": False}
 """Choices the search gained after trials were recorded (round 2, docs/tuning.md §16), with
 the value that replays a recorded trial as it ran."""
@@ -360,7 +363,7 @@ def suggest(trial: Any, controller: str) -> Settings:
         estimator = dataclasses.replace(cls.default_estimator, **fields)
         circle = CircleStartConfig()
         if c("circle_start", [False, True]):
-            circle = CircleStartConfig("smooth", f("circle_start_duration", *CIRCLE_START_RANGE, log=True))
+            circle = CircleStartConfig("smooth", f(CIRCLE_START_SCAN, *CIRCLE_START_RANGE, log=True))
     touch = TouchConfig(source="schedule")
     if c("touch_source", ["touch", "schedule"]) == "touch":
         kind = "force" if touch_signal(controller) == "force" else "signature"
@@ -405,7 +408,7 @@ def default_parameters(controller: str) -> dict[str, Any]:
         circle = shipped.circle_reference
         params["circle_start"] = circle.profile == "smooth"
         if circle.profile == "smooth":
-            params["circle_start_duration"] = circle.duration
+            params[CIRCLE_START_SCAN] = circle.duration
     params["touch_source"] = t.source
     if t.source == "touch":
         kind = "force" if touch_signal(controller) == "force" else "signature"
@@ -840,14 +843,10 @@ def measure(controllers: Sequence[str], runs: Sequence[TuningRun] = TUNING_RUNS,
     return times
 
 
-CIRCLE_START_SCAN = "circle_start_duration"
-"""The ``--scan`` field of the MPCs' circle-start prefilter: none is the step (off), a number T
-is ``CircleStartConfig("smooth", T)``, s."""
-
-
 def _settings_field(settings: Settings, field: str, value: Any) -> Settings:
     if field == CIRCLE_START_SCAN and settings.circle_reference is not None:
-        circle = CircleStartConfig() if value is None else CircleStartConfig("smooth", value)
+        circle = (CircleStartConfig() if value is None else
+                  dataclasses.replace(settings.circle_reference, profile="smooth", duration=value))
         return dataclasses.replace(settings, circle_reference=circle)
     for part in ("weights", "estimator", "touch"):
         obj = getattr(settings, part)

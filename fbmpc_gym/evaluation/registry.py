@@ -91,8 +91,8 @@ class ControllerSpec:
     of the same name made with another model (``ppo:pretrained`` after a new agent shipped).
     None: the controller is its code."""
     settings_digest: str | None = None
-    """A controller of code (an MPC, the impedance baseline): its default settings, by
-    :func:`settings_digest`; a study refuses to resume saved runs of the same name made with
+    """A controller of code (the MPCs, the impedance baseline, ``hold``): its default settings,
+    by :func:`settings_digest`; a study refuses to resume saved runs of the same name made with
     other defaults (a new tuning shipped). None: not known (a learned agent, a custom factory)."""
 
     def __post_init__(self) -> None:
@@ -195,19 +195,22 @@ def _check_factory_kwargs(name: str, factory: Any, kwargs: Mapping[str, Any]) ->
 def settings_digest(factory: Any) -> str | None:
     """The SHA-256 (hex) of what a controller class is built with by default: its class-level
     settings (every public attribute that is a dataclass value, e.g. ``default_estimator``,
-    ``default_touch``, ``default_gains``, and the defaults of a dataclass type it names, e.g.
-    ``weights_class``), the defaults of its constructors along its MRO, and a
-    :class:`ConfiguredFactory`'s keyword arguments. So a new tuning changes it; the code does
-    not (one study directory per code version).
+    ``default_touch``, ``default_circle_reference``, ``default_gains``, and the defaults of a
+    dataclass type it names, e.g. ``weights_class``), its name and its constructors' parameters
+    and defaults along its MRO, and the keyword arguments of a (nested) :class:`ConfiguredFactory`.
+    So a new tuning changes it, and so does a new constructor parameter or class-level setting.
+    Defaults made inside a constructor (the MPC's ``SQPOptions()`` for ``solver_options=None``)
+    and the code are not covered: one study directory per code version.
 
     :return: the digest; None if ``factory`` is not a class (or a configured one).
     """
-    kwargs: tuple[tuple[str, Any], ...] = ()
-    if isinstance(factory, ConfiguredFactory):
-        factory, kwargs = factory.factory, factory.kwargs
+    kwargs: dict[str, Any] = {}
+    while isinstance(factory, ConfiguredFactory):  # the outer layer's options win
+        kwargs = {**dict(factory.kwargs), **kwargs}
+        factory = factory.factory
     if not isinstance(factory, type):
         return None
-    parts = [f"{factory.__module__}.{factory.__qualname__}", repr(kwargs)]
+    parts = [f"{factory.__module__}.{factory.__qualname__}", repr(tuple(sorted(kwargs.items())))]
     for name in sorted(n for n in dir(factory) if not n.startswith("_")):
         value = getattr(factory, name)
         if isinstance(value, type) and dataclasses.is_dataclass(value):

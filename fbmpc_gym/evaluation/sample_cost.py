@@ -16,7 +16,7 @@ Exact or a lower bound: the v0 rounds (docs/tuning.md, sections 5-7) kept how ma
 complete and how many pruned, but not how many runs each pruned trial ran. A pruned trial is
 counted as :data:`PRUNED_TRIAL_RUNS` runs, the pruner's earliest stop, so those rounds (and
 any total that holds one) are lower bounds. The v1 rounds (sections 15 and 16) counted every
-run of every trial from its trial records: exact.
+run of every trial, from its trial records (the prefilter's scan from its runs): exact.
 """
 
 from __future__ import annotations
@@ -69,8 +69,8 @@ class TuningRound:
     pruned_trials: int = 0
     """Trials the pruner stopped early."""
     recorded_env_steps: int | None = None
-    """Env steps of the round counted run by run from its trial records (exact); None when
-    they are counted from the trials."""
+    """Env steps of the round counted run by run, from its trial records or its runs' lengths
+    (exact); None when they are counted from the trials."""
     recorded_runs: int | None = None
     """Runs of the round counted from its trial records, pruned trials' included; None when
     they are counted from the trials."""
@@ -219,6 +219,7 @@ _V0_TUNING_RUNS_ROUND_3 = 8  # section 7: two one-strong-joint runs added
 _STEPS_10_S = EPISODE_STEPS  # a full 10 s episode: 5,000 steps
 _V0_STEPS_7_S = round(7.0 / CONTROL_DT)  # section 7: episodes cut after 7 s, 3,500 steps
 _V1_TUNING_RUNS = 10  # section 15: TUNING_RUNS of benchmarks/tune.py
+_VALIDATION_RUNS = 10  # sections 7, 15 and 16: VALIDATION_RUNS, 10 s episodes
 _VALIDATION_TRIALS = 4  # --validate: trial 0 and the three best trials
 
 
@@ -233,7 +234,7 @@ def _v0_rounds(round_1: tuple[int, int], round_2: tuple[int, int],
         # section 6: round 1's validation, 8 more runs (seeds 110-117)
         TuningRound("v0 round 1 validation", 6, _VALIDATION_TRIALS, 8, _STEPS_10_S),
         # section 7: 10 full episodes, seeds 110-119
-        TuningRound("v0 round 3 validation", 7, _VALIDATION_TRIALS, 10, _STEPS_10_S),
+        TuningRound("v0 round 3 validation", 7, _VALIDATION_TRIALS, _VALIDATION_RUNS, _STEPS_10_S),
     )
 
 
@@ -247,7 +248,7 @@ def _v1_rounds(complete: int, pruned: int, runs: int, env_steps: int, round_numb
     return (
         TuningRound(f"{name} tuning", section, complete, _V1_TUNING_RUNS, pruned_trials=pruned,
                     recorded_env_steps=env_steps, recorded_runs=runs),
-        TuningRound(f"{name} validation", section, _VALIDATION_TRIALS, 10, _STEPS_10_S),
+        TuningRound(f"{name} validation", section, _VALIDATION_TRIALS, _VALIDATION_RUNS, _STEPS_10_S),
     )
 
 
@@ -260,7 +261,7 @@ def _prefilter_scan() -> tuple[TuningRound, ...]:
     16): five values on the validation runs, then the step and the best value on the tuning
     runs."""
     return (
-        TuningRound("v1 prefilter scan", 16, _PREFILTER_VALUES, 10, _STEPS_10_S),
+        TuningRound("v1 prefilter scan", 16, _PREFILTER_VALUES, _VALIDATION_RUNS, _STEPS_10_S),
         TuningRound("v1 prefilter check", 16, 2, _V1_TUNING_RUNS,
                     recorded_env_steps=2 * _V1_TUNING_TRIAL_STEPS, recorded_runs=2 * _V1_TUNING_RUNS),
     )
@@ -292,8 +293,11 @@ TUNING_SAMPLE_COSTS: Mapping[str, SampleCost] = types.MappingProxyType({
         _TUNED.format("11, 15 and 16")),
 })
 """Registry name -> the env steps ``benchmarks/tune.py`` spent to choose its shipped weights.
-The first start of the v1 tuning and the impedance baseline's round with the step reach are not
-counted: they chose nothing that ships (docs/tuning.md, section 15)."""
+The rule: a round counts if its choice stands, whether it changed the settings or kept them
+(round 2 and the prefilter scan for every MPC). A round whose choice was thrown away and
+searched again from the start is not counted: the first start of the v1 tuning (restarted
+with another objective) and the impedance baseline's round with the step reach (its choice
+not shipped, the round repeated with the minimum-jerk reach; docs/tuning.md, section 15)."""
 
 
 # --------------------------------------------------------------------------- trained agents

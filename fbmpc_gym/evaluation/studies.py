@@ -312,22 +312,29 @@ def check_same_controllers(out_dir: str | os.PathLike, specs: Mapping[str, Contr
 
     A record keeps the :attr:`~fbmpc_gym.evaluation.registry.ControllerSpec.model_digest` and
     :attr:`~fbmpc_gym.evaluation.registry.ControllerSpec.settings_digest` of its controller;
-    records from before they were kept are taken as they are.
+    records from before they were kept are taken as they are, with a warning per controller.
 
     :raises ValueError: naming the directory, the controller, a run and both digests.
     """
+    undigested: dict[tuple[str, str], int] = {}
     for record in records:
         spec = specs.get(record.get("controller"))
         if spec is None:
             continue
         for field, what in _DIGESTS:
             ours, saved = getattr(spec, field), record.get(field)
+            if ours is not None and saved is None:
+                undigested[(spec.name, field)] = undigested.get((spec.name, field), 0) + 1
             if ours is None or saved is None or saved == ours:
                 continue
             raise ValueError(
                 f"out_dir {str(out_dir)!r} holds run {RunKey.from_record(record).stem} of "
                 f"{spec.name} made with {what} ({field} {saved[:12]}…, now {ours[:12]}…): its "
                 "saved runs would be reused; use another --out")
+    for (name, field), count in undigested.items():
+        warnings.warn(f"out_dir {str(out_dir)!r}: {count} saved run(s) of {name} carry no {field} "
+                      "(saved before it was recorded) and are reused as they are; if its "
+                      "defaults or model changed since, use another --out", stacklevel=2)
 
 
 def _digests(spec: ControllerSpec) -> dict[str, str]:

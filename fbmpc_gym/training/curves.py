@@ -214,17 +214,18 @@ def seed_band(runs: Sequence[Sequence[Mapping[str, Any]]], metric: str, x: str =
     xs_at: dict[int, list[float]] = {}
     lasts: list[tuple[int, float]] = []
     for k, rows in enumerate(runs):
-        last: tuple[int, float] | None = None
         for r in rows:
             value = float(r.get(metric, math.nan))
             if math.isfinite(value):
                 step = int(r["timesteps"])
                 values_at.setdefault(step, []).append(value)
                 xs_at.setdefault(step, []).append(float(r[x]))
-                if last is None or step > last[0]:
-                    last = (step, value)
-        if ended is not None and ended[k] and last is not None:
-            lasts.append(last)
+        if ended is not None and ended[k] and rows:
+            # its last evaluation, if it has a value: a run that ended on a NaN holds nothing
+            last = max(rows, key=lambda r: int(r["timesteps"]))
+            value = float(last.get(metric, math.nan))
+            if math.isfinite(value):
+                lasts.append((int(last["timesteps"]), value))
     steps = sorted(values_at)
     for end, value in lasts:
         for step in steps:
@@ -264,6 +265,17 @@ def _draw(ax: Any, groups: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]], 
     ax.grid(alpha=0.3)
 
 
+def _holds_any(groups: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]],
+               ended: Mapping[str, Sequence[bool]]) -> bool:
+    """Whether some ended run of a group stopped before another run of it (so it holds)."""
+    for name, runs in groups.items():
+        flags = ended.get(name) or [False] * len(runs)
+        ends = [max((int(r["timesteps"]) for r in rows), default=0) for rows in runs]
+        if any(flag and end < max(ends) for flag, end in zip(flags, ends)):
+            return True
+    return False
+
+
 def curve_figure(groups: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]], metric: str,
                  x: str = "env_steps", references: Mapping[str, Mapping[str, Any]] | None = None,
                  title: str = "", ended: Mapping[str, Sequence[bool]] | None = None) -> Any:
@@ -285,7 +297,7 @@ def curve_figure(groups: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]], me
     ax = fig.subplots()
     _draw(ax, groups, metric, x, references or {}, ended or {})
     ax.legend(fontsize=7, loc="best")
-    held = "; an ended seed holds its last value" if any(any(v) for v in (ended or {}).values()) else ""
+    held = "; an ended seed holds its last value" if _holds_any(groups, ended or {}) else ""
     ax.set_title(title or f"{_label(metric)}: mean over seeds, band min-max{held}", fontsize=10)
     fig.tight_layout()
     return fig

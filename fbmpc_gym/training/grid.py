@@ -357,16 +357,18 @@ def collect_curves(out_dir: str | Path, entries: Sequence[GridEntry] = CURVE_GRI
     return {name: [rows for _, rows in found] for name, found in _grid_runs(out_dir, entries).items()}
 
 
+def _ended(directory: Path) -> bool:
+    try:
+        return json.loads((directory / RUN_FILE).read_text()).get("status") == "done"
+    except (OSError, ValueError):
+        return False
+
+
 def ended_runs(out_dir: str | Path, entries: Sequence[GridEntry] = CURVE_GRID,
                ) -> dict[str, list[bool]]:
     """Per run of :func:`collect_curves` (the same order), whether it ended: its ``run.json``
     says done (at its budget or flat)."""
-    def ended(directory: Path) -> bool:
-        try:
-            return json.loads((directory / RUN_FILE).read_text()).get("status") == "done"
-        except (OSError, ValueError):
-            return False
-    return {name: [ended(d) for d, _ in found] for name, found in _grid_runs(out_dir, entries).items()}
+    return {name: [_ended(d) for d, _ in found] for name, found in _grid_runs(out_dir, entries).items()}
 
 
 def draw_grid_figures(config: GridConfig, reference_dir: str | Path | None = None,
@@ -380,8 +382,10 @@ def draw_grid_figures(config: GridConfig, reference_dir: str | Path | None = Non
     :return: the figures written ([] while no run has an evaluation).
     """
     out = Path(config.out_dir)
-    curves = collect_curves(out, config.entries)
-    ended = ended_runs(out, config.entries)
+    # one read of the run directories: a seed training meanwhile cannot misalign the flags
+    found = _grid_runs(out, config.entries)
+    curves = {name: [rows for _, rows in runs] for name, runs in found.items()}
+    ended = {name: [_ended(d) for d, _ in runs] for name, runs in found.items()}
     if not curves:
         return []
     references: dict[str, dict[str, Any]] = {}

@@ -1,5 +1,6 @@
 """Studies: config validation, the CLI mini-study, resume, failing policies, the pool."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -8,7 +9,7 @@ import pytest
 from fbmpc_gym import cli
 from fbmpc_gym.evaluation.registry import ControllerSpec, resolve_controller
 from fbmpc_gym.evaluation.studies import StudyConfig, run_study
-from fakes import FailingPolicy, FakePolishingEnv
+from fakes import FailingPolicy, FakePolishingEnv, ZeroTorquePolicy
 
 SHORT = 1600  # steps: 3.2 s, so 101 circle-phase samples
 
@@ -344,9 +345,11 @@ def test_saved_runs_of_an_mpc_made_with_other_default_settings_are_refused(tmp_p
     path = RunKey("force", True, 0.0, 0).record_path(tmp_path)
     record = {k: v for k, v in json.loads(path.read_text()).items() if k != "settings_digest"}
     digest = resolve_controller("force").settings_digest
-    for saved in (None, digest):  # no digest (an older record), the same digest: reused
-        path.write_text(json.dumps(record if saved is None else {**record, "settings_digest": saved}))
-        assert (run_study(config, progress=False).n_skipped) == 1
+    path.write_text(json.dumps(record))  # no digest, an older record: reused, with a warning
+    with pytest.warns(UserWarning, match=r"1 saved run\(s\) of force carry no settings_digest"):
+        assert run_study(config, progress=False).n_skipped == 1
+    path.write_text(json.dumps({**record, "settings_digest": digest}))  # the same: reused
+    assert run_study(config, progress=False).n_skipped == 1
     # a new tuning: the class-level estimator changes, and so the digest of the registry's
     # entry (made at import, as in the next process after the tuning shipped)
     monkeypatch.setattr(ForceFeedbackMPC, "default_estimator", dataclasses.replace(
@@ -360,3 +363,29 @@ def test_saved_runs_of_an_mpc_made_with_other_default_settings_are_refused(tmp_p
                                          r"other default settings \(settings_digest "):
         run_study(config, progress=False)
     assert sorted(p.name for p in tmp_path.rglob("*")) == before  # nothing written
+
+
+def test_ok_and_failed_runs_record_their_controllers_settings_digest(tmp_path, no_figures):
+    """Every run record of a controller with a digest carries it: an ok run, and a run whose
+    controller could not be built (the record _failed_record writes)."""
+    from fbmpc_gym.evaluation.registry import ConfiguredFactory, settings_digest  # noqa: PLC0415
+    from fbmpc_gym.evaluation.store import RunKey  # noqa: PLC0415
+
+    class Broken(ZeroTorquePolicy):
+        def __init__(self, env, **kwargs):
+            raise RuntimeError("no controller today")
+
+    hold = dataclasses.replace(resolve_controller("hold"), factory=ZeroTorquePolicy,
+                               settings_digest=settings_digest(ZeroTorquePolicy))
+    broken = ControllerSpec("broken", "classical", ConfiguredFactory(Broken, ()), (), "fails",
+                            settings_digest=settings_digest(Broken))
+    assert hold.settings_digest != broken.settings_digest
+    config = StudyConfig(out_dir=str(tmp_path), controllers=("hold", "broken"), tilts=(0.0,),
+                         seeds=(0,), pid=(True,))
+    outcome = run_study(config, specs={"hold": hold, "broken": broken}, progress=False,
+                        env_factory=fake_env_factory)
+    assert (outcome.n_new, outcome.n_failed) == (2, 1)
+    for spec, status in ((hold, "ok"), (broken, "failed")):
+        record = json.loads(RunKey(spec.name, True, 0.0, 0).record_path(tmp_path).read_text())
+        assert (record["status"], record["settings_digest"]) == (status, spec.settings_digest)
+        assert "model_digest" not in record

@@ -94,11 +94,16 @@ def test_seed_band_matches_evaluations_by_step_and_averages_wall_time():
     np.testing.assert_array_equal(x, [0.0, 10.0, 20.0])  # b's NaN at 50 steps does not count
     with pytest.raises(ValueError, match="x must be one of"):
         seed_band([a], "objective", "steps")
-    # b ended at 0 steps (its NaN is no value): it holds 6.0; x stays a's own wall time
+    # b ended on a NaN at 50 steps: it holds nothing (not its value at 0 steps)
+    _, mean, _, _, n = seed_band([a, b], "objective", "env_steps", ended=[False, True])
+    np.testing.assert_array_equal(mean, [5.0, 2.0, 1.0])
+    np.testing.assert_array_equal(n, [2, 1, 1])
+    # b ended at 50 steps with a value: it holds 3.0 at 100; x stays a's own wall time
+    b[1] = {**b[1], "objective": 3.0}
     x, mean, low, high, n = seed_band([a, b], "objective", "wall_time_s", ended=[False, True])
-    np.testing.assert_array_equal(x, [0.0, 10.0, 20.0])
-    np.testing.assert_array_equal(mean, [5.0, 4.0, 3.5])
-    np.testing.assert_array_equal(high, [6.0, 6.0, 6.0])
+    np.testing.assert_array_equal(x, [0.0, 20.0, 20.0])
+    np.testing.assert_array_equal(mean, [5.0, 2.5, 2.0])
+    np.testing.assert_array_equal(high, [6.0, 3.0, 3.0])
     np.testing.assert_array_equal(n, [2, 2, 2])
     with pytest.raises(ValueError, match="ended must have one flag per run"):
         seed_band([a, b], "objective", ended=[True])

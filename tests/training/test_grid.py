@@ -75,6 +75,11 @@ def test_grid_figures_from_synthetic_run_directories(tmp_path):
     np.testing.assert_array_equal(held_n, [3, 3, 3, 3, 3])
     assert held[3] == pytest.approx(2 * (3.5 + 1.2 * 3.5 + 0.8 * 4.0) / 3)
     assert held_low[4] == pytest.approx(2 * 3.2) and held[:3] == pytest.approx(mean[:3])
+    title = curve_figure(curves, "force_mae_n", ended=ended).axes[0].get_title()
+    assert title.endswith("an ended seed holds its last value")
+    # every seed ended at the same step: nothing is held, and the title says nothing of it
+    same = {"ppo_force": [rows[:3] for rows in curves["ppo_force"]]}
+    assert "holds" not in curve_figure(same, "force_mae_n", ended={"ppo_force": [True] * 3}).axes[0].get_title()
     refs = reference_rows(study, config.evaluation.tilts, config.evaluation.seeds)
     assert set(refs) == {"force", "impedance"}
     assert refs["force"]["force_mae_n"] == pytest.approx(1.5)  # the tilt-0 runs left out
