@@ -235,9 +235,11 @@ def traces_figure(runs: Sequence[tuple[Mapping[str, Any], EpisodeResult]], contr
         for ax in row:
             ax.grid(alpha=0.3)
         row[0].legend(fontsize=6, ncol=2)
+    top = 1.0
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+        top -= 0.4 / fig.get_figheight()  # 0.4 in for the title: tight_layout leaves it out
+    fig.tight_layout(rect=(0.0, 0.0, 1.0, top))
     return fig
 
 
