@@ -160,13 +160,29 @@ class ConfiguredFactory:
         return self.factory(env, **dict(self.kwargs))
 
 
+def _unwrapped(factory: Any) -> tuple[Any, dict[str, Any]]:
+    """The factory under (nested) :class:`ConfiguredFactory` layers and their merged keyword
+    arguments, the outer layer's winning."""
+    kwargs: dict[str, Any] = {}
+    while isinstance(factory, ConfiguredFactory):
+        kwargs = {**dict(factory.kwargs), **kwargs}
+        factory = factory.factory
+    return factory, kwargs
+
+
+def _constructors(cls: type) -> list[tuple[type, inspect.Signature]]:
+    """The classes along ``cls``'s MRO that define ``__init__`` (``object`` left out), with
+    its signature, most derived first."""
+    return [(k, inspect.signature(vars(k)["__init__"])) for k in cls.__mro__
+            if "__init__" in vars(k) and k is not object]
+
+
 def _accepted_kwargs(factory: Any) -> set[str] | None:
     """The keyword arguments ``factory`` takes; None if it takes any. A class passing
     ``**kwargs`` on to its base's ``__init__`` (the MPC agents) is followed down its MRO."""
     signatures = []
     if isinstance(factory, type):
-        signatures = [inspect.signature(vars(k)["__init__"]) for k in factory.__mro__
-                      if "__init__" in vars(k) and k is not object]
+        signatures = [signature for _, signature in _constructors(factory)]
     else:
         try:
             signatures = [inspect.signature(factory)]
@@ -204,10 +220,7 @@ def settings_digest(factory: Any) -> str | None:
 
     :return: the digest; None if ``factory`` is not a class (or a configured one).
     """
-    kwargs: dict[str, Any] = {}
-    while isinstance(factory, ConfiguredFactory):  # the outer layer's options win
-        kwargs = {**dict(factory.kwargs), **kwargs}
-        factory = factory.factory
+    factory, kwargs = _unwrapped(factory)
     if not isinstance(factory, type):
         return None
     parts = [f"{factory.__module__}.{factory.__qualname__}", repr(tuple(sorted(kwargs.items())))]
@@ -217,10 +230,9 @@ def settings_digest(factory: Any) -> str | None:
             parts.append(f"{name}={value()!r}")  # its defaults, not only its name
         elif dataclasses.is_dataclass(value):
             parts.append(f"{name}={value!r}")
-    for cls in factory.__mro__:
-        if "__init__" in vars(cls) and cls is not object:
-            parameters = inspect.signature(vars(cls)["__init__"]).parameters.values()
-            parts.append(f"{cls.__qualname__}({', '.join(f'{p.name}={p.default!r}' for p in parameters)})")
+    for cls, signature in _constructors(factory):
+        parameters = signature.parameters.values()
+        parts.append(f"{cls.__qualname__}({', '.join(f'{p.name}={p.default!r}' for p in parameters)})")
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 
 
@@ -333,8 +345,7 @@ def sample_cost_of(name: str) -> SampleCost | None:
 
 def _compiles(factory: Any) -> bool:
     """Whether ``factory`` builds an MPC agent (which loads compiled solvers from the cache)."""
-    while isinstance(factory, ConfiguredFactory):
-        factory = factory.factory
+    factory, _ = _unwrapped(factory)
     return isinstance(factory, type) and issubclass(factory, mpc.MPCAgent)
 
 
