@@ -15,9 +15,11 @@ ground truth, never the noisy observation); references come from the env's task
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import math
 import os
+import tempfile
 import time as _time
 from pathlib import Path
 from typing import Any, Callable, Iterable, Literal, Mapping, Protocol, runtime_checkable
@@ -38,7 +40,23 @@ __all__ = [
     "EpisodeResult",
     "run_episode",
     "json_safe",
+    "write_atomic",
 ]
+
+def write_atomic(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file of its own in the same directory, so
+    that a reader never sees half a file and two processes writing the same path (two grids'
+    reference study) never share a temporary."""
+    path = Path(path)
+    handle, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            stream.write(data)
+        os.replace(name, path)
+    except BaseException:
+        Path(name).unlink(missing_ok=True)
+        raise
+
 
 Status = Literal["ok", "failed"]
 _RUSAGE_THREAD = getattr(resource, "RUSAGE_THREAD", None)  # Linux only
@@ -233,18 +251,13 @@ class EpisodeResult:
         arrays = {f"series/{k}": v for k, v in self.series.arrays().items()}
         if self.solver_stats is not None:
             arrays.update({f"solver/{k}": v for k, v in self.solver_stats.items()})
-        npz_path = directory / f"{stem}.npz"
-        # a name per process: two processes may write the same run (two grids' reference study)
-        tmp = directory / f".{stem}.npz.{os.getpid()}.tmp"
-        with open(tmp, "wb") as handle:
-            np.savez_compressed(handle, **arrays)
-        os.replace(tmp, npz_path)
+        npz = io.BytesIO()
+        np.savez_compressed(npz, **arrays)
+        write_atomic(directory / f"{stem}.npz", npz.getvalue())
         record = self.to_record()
         record.update(json_safe(dict(extra or {})))
         json_path = directory / f"{stem}.json"
-        tmp = directory / f".{stem}.json.{os.getpid()}.tmp"
-        tmp.write_text(json.dumps(record, indent=2, ensure_ascii=False))
-        os.replace(tmp, json_path)
+        write_atomic(json_path, json.dumps(record, indent=2, ensure_ascii=False).encode("utf-8"))
         return json_path
 
     @classmethod

@@ -14,12 +14,11 @@ import json
 import math
 import os
 import re
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping
 
-from fbmpc_gym.evaluation.episodes import EpisodeResult, json_safe
+from fbmpc_gym.evaluation.episodes import EpisodeResult, json_safe, write_atomic
 from fbmpc_gym.robots import REFERENCE_ROBOT
 
 __all__ = [
@@ -120,16 +119,7 @@ def write_json(path: str | os.PathLike, data: Any) -> None:
     """Write ``data`` as JSON to ``path`` atomically (a reader never sees half a file)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(json_safe(data), indent=2, ensure_ascii=False)
-    # a temporary of its own: two processes (or threads) may write the same file
-    handle, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as stream:
-            stream.write(text)
-        os.replace(name, path)
-    except BaseException:
-        Path(name).unlink(missing_ok=True)
-        raise
+    write_atomic(path, json.dumps(json_safe(data), indent=2, ensure_ascii=False).encode("utf-8"))
 
 
 def read_records(out_dir: str | os.PathLike) -> tuple[list[dict[str, Any]], list[tuple[Path, str]]]:

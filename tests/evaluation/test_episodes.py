@@ -214,3 +214,22 @@ def test_an_episode_sharing_its_core_counts_its_preemptions():
     wall, cpu, switches = float(out[0]), float(out[1]), int(out[2])
     # the scheduler shares the core by preempting the rollout's thread
     assert switches >= 1 and 0 < cpu <= wall + CLOCK_TOLERANCE_S
+
+
+def test_write_atomic_replaces_whole_files_and_leaves_no_temporary(tmp_path, monkeypatch):
+    import os  # noqa: PLC0415
+
+    from fbmpc_gym.evaluation.episodes import write_atomic  # noqa: PLC0415
+
+    path = tmp_path / "run.json"
+    write_atomic(path, b"first")
+    write_atomic(path, b"second")
+    assert path.read_bytes() == b"second" and sorted(p.name for p in tmp_path.iterdir()) == ["run.json"]
+
+    def refused(src, dst):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(os, "replace", refused)
+    with pytest.raises(OSError, match="disk full"):
+        write_atomic(path, b"third")
+    assert path.read_bytes() == b"second" and sorted(p.name for p in tmp_path.iterdir()) == ["run.json"]
