@@ -35,7 +35,9 @@ and 0°, seeds 0-2, the arm pushes of ``fast-circle-pushes``), ``benchmarks/touc
 (seeds 200-223, its push grid) and the held-out validation below (seeds 110-119);
 ``tests/test_tune.py`` asserts it from those modules' constants. :data:`VALIDATION_RUNS`
 (``--validate``) are 10 full 10 s episodes of the same kinds at tilts ±5, ±3, ±1° with
-seeds 110-119 and two more pushes, to choose between trial 0 and the best trials.
+seeds 110-119 and two more pushes. With :data:`ARM_VALIDATION_RUNS`, 8 of the paper's circles
+on the UR3 (tilts ±4.5, ±3.5, ±2.5, ±1.5°, seeds 150-157), they choose between trial 0 and
+the best trials.
 
 **The objective** (``fbmpc_gym.evaluation.objective``, :data:`TUNING_WEIGHTS`): per run,
 
@@ -72,11 +74,11 @@ Usage (one process per controller runs them side by side)::
     .venv/bin/python benchmarks/tune.py --controllers force --trials 30 --out /work/runs/tune
     .venv/bin/python benchmarks/tune.py --validate /work/runs/tune --controllers force
 
-``--validate`` scores each controller's trial 0 and its 3 best trials on the validation runs
-and names the one with the lowest objective there, which is what ships. ``--measure`` times one
+``--validate`` scores each controller's trial 0 and its 3 best trials on the held-out runs
+(both sets) and names the one with the lowest objective there, which is what ships. ``--measure`` times one
 trial (trial 0's settings) per controller on the tuning runs without a study. ``--scan
 FIELD=V1,V2`` scores the shipped settings with one field of the weights or gains, the estimator
-or the touch stage set to each value on the validation runs. Needs the ``tune`` extra (``pip
+or the touch stage set to each value on the held-out runs. Needs the ``tune`` extra (``pip
 install -e .[tune]``).
 """
 
@@ -107,6 +109,7 @@ from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, TorqueFeedbackM
 from fbmpc_gym.agents.touch import TouchConfig
 from fbmpc_gym.envs.disturbances import Push
 from fbmpc_gym.envs.polishing_env import MAX_TILT_DEG
+from fbmpc_gym.robots import REFERENCE_ROBOT, ROBOTS
 from fbmpc_gym.evaluation.episodes import run_episode
 from fbmpc_gym.evaluation.experiments import EXPERIMENTS
 from fbmpc_gym.evaluation.metrics import MetricsConfig
@@ -154,6 +157,8 @@ class TuningRun:
     """A push on the arm, or None."""
     duration: float = 6.0
     """Episode length, s: after the metrics' start (3 s) and at most the task's 10 s."""
+    robot: str = REFERENCE_ROBOT
+    """The arm, a key of :data:`fbmpc_gym.robots.ROBOTS`."""
 
     def __post_init__(self) -> None:
         if self.exercise not in EXERCISES:
@@ -166,6 +171,8 @@ class TuningRun:
             raise ValueError(f"duration must lie in ({t_start:g}, 10] s, got {self.duration!r}")
         if self.push is not None and not isinstance(self.push, Push):
             raise TypeError(f"push must be a Push or None, got {self.push!r}")
+        if self.robot not in ROBOTS:
+            raise ValueError(f"robot must be one of {sorted(ROBOTS)}, got {self.robot!r}")
 
     @property
     def options(self) -> dict[str, Any]:
@@ -182,6 +189,8 @@ class TuningRun:
     def env_kwargs(self) -> dict[str, Any]:
         """The env's keyword arguments besides the state variant and the PID."""
         kwargs: dict[str, Any] = {"disturbances": () if self.push is None else (self.push,)}
+        if self.robot != REFERENCE_ROBOT:
+            kwargs["robot"] = self.robot
         task = dict(EXPERIMENTS[self.exercise].task)
         if task:
             kwargs["task"] = task
@@ -194,7 +203,8 @@ class TuningRun:
             "force": list(self.push.force)}
         gain = list(self.gain) if isinstance(self.gain, tuple) else self.gain
         return {"exercise": self.exercise, "tilt_deg": self.tilt_deg, "seed": self.seed,
-                "pid": self.pid, "gain": gain, "push": push, "duration": self.duration}
+                "pid": self.pid, "gain": gain, "push": push, "duration": self.duration,
+                "robot": self.robot}
 
 
 def _push(body: str, start: float, duration: float, newtons: float,
@@ -237,6 +247,16 @@ VALIDATION_RUNS: tuple[TuningRun, ...] = (
 )
 """Runs that choose between the default and the best trials (``--validate``): full 10 s
 episodes of the same kinds, held out from the tuning."""
+ARM_VALIDATION_RUNS: tuple[TuningRun, ...] = tuple(
+    TuningRun("slow-circle", tilt, seed, pid, duration=10.0, robot="ur3")
+    for tilt, seed, pid in ((4.5, 150, True), (-4.5, 151, False), (2.5, 152, False),
+                            (-2.5, 153, True), (3.5, 154, False), (-3.5, 155, True),
+                            (1.5, 156, True), (-1.5, 157, False)))
+"""The validation's runs on another arm: the UR3 (the arm whose held-out seeds fail most),
+the paper's circle, half of them without the PID, at tilts and seeds no table uses; a choice
+that holds on the iiwa alone must not ship."""
+HELD_OUT_RUNS: tuple[TuningRun, ...] = VALIDATION_RUNS + ARM_VALIDATION_RUNS
+"""What ``--validate`` and ``--scan`` score on."""
 
 # The search ranges, (low, high), log-uniform; the same for every controller where the
 # parameter exists.
@@ -791,7 +811,7 @@ def load_study(out: Path, controller: str) -> Any:
 def validate(out: Path, controllers: Sequence[str], candidates: int = 3,
              log: Callable[[str], None] = print) -> None:
     """Score trial 0 and the best ``candidates`` complete trials of each controller on
-    :data:`VALIDATION_RUNS`; write ``OUT/<controller>/validation.csv``."""
+    :data:`HELD_OUT_RUNS`; write ``OUT/<controller>/validation.csv``."""
     from optuna.trial import TrialState
 
     for controller in controllers:
@@ -800,7 +820,7 @@ def validate(out: Path, controllers: Sequence[str], candidates: int = 3,
         shipped = _shipped(trials)
         ranked = sorted((t for t in trials if t is not shipped), key=lambda t: t.value)
         chosen = ([] if shipped is None else [shipped]) + ranked[:candidates]
-        runner = Runner(controller, VALIDATION_RUNS)
+        runner = Runner(controller, HELD_OUT_RUNS)
         results = []
         try:
             for trial in chosen:
@@ -867,13 +887,21 @@ def scan_fields(controller: str) -> set[str]:
     return names - {"kind", "source"}
 
 
+SCAN_RUNS = {"held-out": HELD_OUT_RUNS, "tuning": TUNING_RUNS}
+"""The run sets ``--scan`` scores on (``--scan-runs``): the held-out runs choose a value, the
+tuning runs check it against the step."""
+
+
 def scan(field: str, values: Sequence[float | None], controllers: Sequence[str], out: Path,
-         log: Callable[[str], None] = print) -> None:
+         log: Callable[[str], None] = print, runs: str = "held-out") -> None:
     """Score each controller's shipped settings with ``field`` set to each of ``values`` on
-    :data:`VALIDATION_RUNS`; write ``OUT/scan_<field>.csv``."""
+    the runs ``SCAN_RUNS[runs]``; write ``OUT/scan_<field>.csv`` (``scan_<field>_tuning.csv``
+    on the tuning runs)."""
+    if runs not in SCAN_RUNS:
+        raise ValueError(f"runs must be one of {list(SCAN_RUNS)}, got {runs!r}")
     rows = []
     for controller in controllers:
-        runner = Runner(controller, VALIDATION_RUNS)
+        runner = Runner(controller, SCAN_RUNS[runs])
         try:
             for value in values:
                 settings = _settings_field(Settings.shipped(controller), field, value)
@@ -886,7 +914,8 @@ def scan(field: str, values: Sequence[float | None], controllers: Sequence[str],
         finally:
             runner.close()
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / f"scan_{field}.csv", "w", newline="") as handle:
+    suffix = "" if runs == "held-out" else f"_{runs}"
+    with open(out / f"scan_{field}{suffix}.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
@@ -910,15 +939,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="results/tune", help="output directory")
     parser.add_argument("--validate", metavar="DIR", default=None,
                         help="score trial 0 and the 3 best trials of the study in DIR on the "
-                             "validation runs instead of tuning")
+                             "held-out runs instead of tuning")
     parser.add_argument("--measure", action="store_true",
                         help="time one trial (the shipped settings) per controller instead of "
                              "tuning")
     parser.add_argument("--scan", metavar="FIELD=V1,V2,...", default=None,
                         help="score the shipped settings with one weights, gains, estimator or "
                              "touch field (or an MPC's circle_start_duration, none = the step) "
-                             "set to each value (a number, or none) on the validation runs "
+                             "set to each value (a number, or none) on the held-out runs "
                              "instead of tuning")
+    parser.add_argument("--scan-runs", choices=list(SCAN_RUNS), default="held-out",
+                        help="the runs --scan scores on (default %(default)s; tuning: the check "
+                             "of a chosen value)")
     args = parser.parse_args(argv)
     try:
         import optuna  # noqa: F401
@@ -954,7 +986,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--scan: values must be numbers or none, got {text!r}")
         if not values:
             parser.error("--scan needs FIELD=V1,V2,...")
-        scan(field, values, controllers, Path(args.out), log=log)
+        scan(field, values, controllers, Path(args.out), log=log, runs=args.scan_runs)
         return 0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -81,6 +81,29 @@ def test_tuning_runs_share_no_tilt_seed_or_push_with_anything_published():
     assert not {r.seed for r in tune.VALIDATION_RUNS} & seeds
 
 
+def test_the_arm_validation_shares_nothing_with_the_ur3_tables_or_the_other_runs():
+    tilts, seeds = _published_grids()
+    arm_runs = tune.ARM_VALIDATION_RUNS
+    assert {r.robot for r in arm_runs} == {"ur3"}
+    assert {r.pid for r in arm_runs} == {True, False}
+    # the UR3's held-out tables (docs/results.md: seeds 110-112 and 120-137, tilts ±5 and ±3°)
+    ur3_tables = set(range(110, 113)) | set(range(120, 138))
+    others = {r.seed for r in tune.TUNING_RUNS + tune.VALIDATION_RUNS}
+    assert not {r.seed for r in arm_runs} & (seeds | ur3_tables | others)
+    assert not {r.tilt_deg for r in arm_runs} & (tilts | {5.0, 3.0, -3.0, -5.0})
+    assert len({r.seed for r in arm_runs}) == len(arm_runs)
+    assert tune.HELD_OUT_RUNS == tune.VALIDATION_RUNS + arm_runs
+    assert all(r.robot == "iiwa14" for r in tune.TUNING_RUNS + tune.VALIDATION_RUNS)
+
+
+def test_a_tuning_run_names_its_arm_in_the_env_and_refuses_an_unknown_one():
+    run = tune.ARM_VALIDATION_RUNS[0]
+    assert run.env_kwargs()["robot"] == "ur3" and run.describe()["robot"] == "ur3"
+    assert "robot" not in tune.TUNING_RUNS[0].env_kwargs()
+    with pytest.raises(ValueError, match="robot must be one of"):
+        tune.TuningRun("slow-circle", 1.5, 150, True, robot="ur4")
+
+
 def test_the_runs_cover_every_exercise_with_and_without_the_pid():
     runs = tune.TUNING_RUNS
     assert {(r.exercise, r.pid) for r in runs} == {(e, p) for e in tune.EXERCISES for p in (True, False)}
@@ -90,7 +113,7 @@ def test_the_runs_cover_every_exercise_with_and_without_the_pid():
 
 
 def test_every_runs_env_takes_its_task_push_and_gain():
-    for run in tune.TUNING_RUNS + tune.VALIDATION_RUNS:
+    for run in tune.TUNING_RUNS + tune.HELD_OUT_RUNS:
         env = gym.make(ENV_ID, state_variant="classical", torque_pid=run.pid, **run.env_kwargs())
         env.reset(seed=run.seed, options=run.options)
         base = env.unwrapped
@@ -394,6 +417,23 @@ def test_scan_sets_a_weight_an_estimator_or_a_touch_field(monkeypatch, tmp_path)
                "--out", str(tmp_path)])
     assert [(c.profile, c.duration) for c in circles] == [("step", 0.2), ("smooth", 0.2)] * 2
     assert "circle_start_duration" not in tune.scan_fields("impedance")
+
+
+def test_scan_scores_the_held_out_runs_or_on_request_the_tuning_runs(monkeypatch, tmp_path):
+    scored = []
+    monkeypatch.setattr(tune.Runner, "score", lambda self, settings, report=None, records=None: (
+        scored.append(self.runs) or 3.5, [{"status": "ok", "share": 3.5}]))
+    tune.main(["--scan", "circle_start_duration=0.1", "--controllers", "force",
+               "--out", str(tmp_path)])
+    tune.main(["--scan", "circle_start_duration=0.1", "--controllers", "force",
+               "--scan-runs", "tuning", "--out", str(tmp_path)])
+    assert scored == [tune.HELD_OUT_RUNS, tune.TUNING_RUNS]
+    assert (tmp_path / "scan_circle_start_duration.csv").exists()
+    assert (tmp_path / "scan_circle_start_duration_tuning.csv").exists()
+    with pytest.raises(SystemExit):
+        tune.main(["--scan", "circle_start_duration=0.1", "--scan-runs", "tilts"])
+    with pytest.raises(ValueError, match="runs must be one of"):
+        tune.scan("circle_start_duration", [0.1], ["force"], tmp_path, runs="tilts")
 
 
 def test_the_sample_cost_counts_a_tuning_trial_as_the_tuning_runs_are():
