@@ -185,16 +185,16 @@ class TorqueFeedbackWeights(MPCWeights):
     """Torque-feedback MPC weights (docs/tuning.md)."""
 
     posture_q: float | tuple[float, ...] = 1.0
-    torque: float = 2.57e-5
-    rotation: float = 2460.0
+    torque: float = 3.84e-5
+    rotation: float = 2180.0
     translation_contact: float = 200.0
-    translation_circle: float = 5.06e4
+    translation_circle: float = 2.37e4
     translation_circle_ramp: float = 0.1
     track_z_in_contact: bool = False
-    velocity: float = 0.0184
-    force: float = 4590.0
-    force_terminal: float = 4590.0
-    extra: float = 4.58e-6
+    velocity: float = 0.0297
+    force: float = 863.0
+    force_terminal: float = 863.0
+    extra: float = 1.24e-7
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1155,8 +1155,9 @@ class ClassicalMPC(MPCAgent):
     weights_class = ClassicalWeights
     default_estimator = EstimatorConfig(acceleration_std=13.4, position_noise_std=2.14e-3,
                                         disturbance_cutoff_hz=0.5)
-    # The prefilter's scan on the shipped settings (docs/tuning.md §16) chose it.
-    default_circle_reference = CircleStartConfig("smooth", 0.2)
+    # The prefilter's scan on the shipped settings and the held-out runs of both arms
+    # (docs/tuning.md §17) chose T.
+    default_circle_reference = CircleStartConfig("smooth", 0.1)
 
     def _make_dynamics(self, robot, dt):
         return DynamicsRigidContact(robot, dt)
@@ -1174,13 +1175,14 @@ class TorqueFeedbackMPC(MPCAgent):
     observation_keys = ("q", "dq", "tau", "time")
     # With the PID on, the loop τ̂ → command → PID → τ̂ rings through the OCP delay; a low-pass
     # on τ̂ damps it (docs/tuning.md, "The estimator stage"); cutoff, noise: benchmarks/tune.py.
-    # The second equal tuning on v1 (docs/tuning.md §16) chose the observer's stick split.
+    # The second equal tuning on v1, validated on the iiwa and the UR3 (docs/tuning.md §16-17),
+    # chose the observer's stick split.
     default_estimator = EstimatorConfig(
-        acceleration_std=49.2, position_noise_std=4.99e-4, extra_cutoff_hz=25.3,
-        disturbance_cutoff_hz=0.679, disturbance_stick_speed=7.02e-3,
+        acceleration_std=14.8, position_noise_std=6.31e-4, extra_cutoff_hz=24.8,
+        disturbance_cutoff_hz=1.29, disturbance_stick_speed=1.13e-2,
         disturbance_stick_mode="decay",
     )
-    default_touch = TouchConfig(signature_threshold_n=5.90, signature_release_n=1.69)
+    default_touch = TouchConfig(signature_threshold_n=5.06, signature_release_n=1.45)
 
     def _make_dynamics(self, robot, dt):
         return DynamicsLowPassActuation(robot, dt)
@@ -1221,7 +1223,8 @@ class ForceFeedbackMPC(MPCAgent):
     default_estimator = EstimatorConfig(acceleration_std=141.0, position_noise_std=5.46e-4,
                                         disturbance_cutoff_hz=2.68)
     default_touch = TouchConfig(force_threshold_n=1.03, force_release_n=0.309)
-    # The prefilter's scan on the shipped settings (docs/tuning.md §16) chose it.
+    # The prefilter's scan on the shipped settings (docs/tuning.md §16, again on the held-out
+    # runs of both arms in §17) chose T.
     default_circle_reference = CircleStartConfig("smooth", 0.2)
 
     def __init__(self, env: Any = None, *, contact_stiffness: float = 1e3,

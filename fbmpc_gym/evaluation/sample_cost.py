@@ -221,6 +221,7 @@ _V0_STEPS_7_S = round(7.0 / CONTROL_DT)  # section 7: episodes cut after 7 s, 3,
 _V1_TUNING_RUNS = 10  # section 15: TUNING_RUNS of benchmarks/tune.py
 _VALIDATION_RUNS = 10  # sections 7, 15 and 16: VALIDATION_RUNS, 10 s episodes
 _VALIDATION_TRIALS = 4  # --validate: trial 0 and the three best trials
+_HELD_OUT_RUNS = 18  # section 17: HELD_OUT_RUNS, the 10 iiwa runs and 8 on the UR3, 10 s each
 
 
 def _v0_rounds(round_1: tuple[int, int], round_2: tuple[int, int],
@@ -256,15 +257,21 @@ _V1_TUNING_TRIAL_STEPS = 29_100  # one trial of TUNING_RUNS: 58.2 s of episodes
 _PREFILTER_VALUES = 5  # --scan circle_start_duration=none,0.1,0.2,0.3,0.4
 
 
-def _prefilter_scan() -> tuple[TuningRound, ...]:
-    """The circle-start prefilter's scan on an MPC's shipped settings (docs/tuning.md, section
-    16): five values on the validation runs, then the step and the best value on the tuning
-    runs."""
+def _prefilter_scan(section: int = 16) -> tuple[TuningRound, ...]:
+    """The circle-start prefilter's scan on an MPC's shipped settings (docs/tuning.md): five
+    values on the validation runs (section 16: the iiwa's 10; section 17: the 18 held-out
+    runs), then the step and the best value on the tuning runs."""
+    runs, suffix = (_VALIDATION_RUNS, "") if section == 16 else (_HELD_OUT_RUNS, " on two arms")
     return (
-        TuningRound("v1 prefilter scan", 16, _PREFILTER_VALUES, _VALIDATION_RUNS, _STEPS_10_S),
-        TuningRound("v1 prefilter check", 16, 2, _V1_TUNING_RUNS,
+        TuningRound(f"v1 prefilter scan{suffix}", section, _PREFILTER_VALUES, runs, _STEPS_10_S),
+        TuningRound(f"v1 prefilter check{suffix}", section, 2, _V1_TUNING_RUNS,
                     recorded_env_steps=2 * _V1_TUNING_TRIAL_STEPS, recorded_runs=2 * _V1_TUNING_RUNS),
     )
+
+
+_ARM_VALIDATION = (TuningRound("v1 round 2 validation on two arms", 17, _VALIDATION_TRIALS,
+                               _HELD_OUT_RUNS, _STEPS_10_S),)
+"""Round 2's candidates validated again on the held-out runs of both arms (section 17)."""
 
 
 _TUNED = ("benchmarks/tune.py rounds that chose the shipped weights (docs/tuning.md, "
@@ -275,26 +282,27 @@ TUNING_SAMPLE_COSTS: Mapping[str, SampleCost] = types.MappingProxyType({
     # kept the settings or changed them.
     "classical": SampleCost.of_rounds(
         _v0_rounds((20, 20), (25, 5), (25, 5)) + _v1_rounds(9, 31, 161, 472_900)
-        + _v1_rounds(13, 27, 194, 568_300, round_number=2) + _prefilter_scan(),
-        _TUNED.format("5-7, 15 and 16")),
+        + _v1_rounds(13, 27, 194, 568_300, round_number=2) + _prefilter_scan()
+        + _ARM_VALIDATION + _prefilter_scan(17), _TUNED.format("5-7 and 15-17")),
     "torque": SampleCost.of_rounds(
         _v0_rounds((31, 9), (20, 10), (24, 6)) + _v1_rounds(31, 9, 330, 961_850)
-        + _v1_rounds(28, 12, 309, 901_050, round_number=2) + _prefilter_scan(),
-        _TUNED.format("5-7, 15 and 16")),
+        + _v1_rounds(28, 12, 309, 901_050, round_number=2) + _prefilter_scan()
+        + _ARM_VALIDATION + _prefilter_scan(17), _TUNED.format("5-7 and 15-17")),
     "force": SampleCost.of_rounds(
         _v0_rounds((18, 22), (16, 14), (15, 15)) + _v1_rounds(22, 18, 256, 748_200)
-        + _v1_rounds(32, 8, 336, 979_200, round_number=2) + _prefilter_scan(),
-        _TUNED.format("5-7, 15 and 16")),
+        + _v1_rounds(32, 8, 336, 979_200, round_number=2) + _prefilter_scan()
+        + _ARM_VALIDATION + _prefilter_scan(17), _TUNED.format("5-7 and 15-17")),
     # hand-tuned on v0 (section 11); on v1 its gains come from the tuning with the minimum-jerk
     # reach (section 15, "The impedance baseline's reach") and round 2; the step reach's round
     # chose nothing
     "impedance": SampleCost.of_rounds(
-        _v1_rounds(24, 16, 278, 811_400) + _v1_rounds(35, 5, 360, 1_048_500, round_number=2),
-        _TUNED.format("11, 15 and 16")),
+        _v1_rounds(24, 16, 278, 811_400) + _v1_rounds(35, 5, 360, 1_048_500, round_number=2)
+        + _ARM_VALIDATION, _TUNED.format("11 and 15-17")),
 })
 """Registry name -> the env steps ``benchmarks/tune.py`` spent to choose its shipped weights.
 The rule: a round counts if its choice stands, whether it changed the settings or kept them
-(round 2 and the prefilter scan for every MPC). A round whose choice was thrown away and
+(round 2 and the prefilter scan for every MPC); a validation or scan run again on more runs
+counts both times (section 17). A round whose choice was thrown away and
 searched again from the start is not counted: the first start of the v1 tuning (restarted
 with another objective) and the impedance baseline's round with the step reach (its choice
 not shipped, the round repeated with the minimum-jerk reach; docs/tuning.md, section 15)."""

@@ -170,9 +170,10 @@ def test_agents_plan_with_the_prefiltered_reference_only_when_on(formulation):
     _, default = _agent(formulation, None)
     cls = type(default)
     assert default.circle_reference.config == cls.default_circle_reference
-    # the prefilter's scan shipped it for the classical and force-feedback MPCs (tuning §16)
-    assert cls.default_circle_reference == (CircleStartConfig() if formulation == "torque"
-                                            else CircleStartConfig("smooth", 0.2))
+    # the prefilter's scan shipped it for the classical and force-feedback MPCs (tuning §16-17)
+    assert cls.default_circle_reference == {
+        "classical": CircleStartConfig("smooth", 0.1), "torque": CircleStartConfig(),
+        "force": CircleStartConfig("smooth", 0.2)}[formulation]
     _, on = _agent(formulation, {"profile": "smooth", "duration": 0.2})
     _, only_p = _agent(formulation, {"profile": "smooth", "duration": 0.2,
                                      "move_weight_ramp": False})
