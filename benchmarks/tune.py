@@ -35,9 +35,9 @@ and 0°, seeds 0-2, the arm pushes of ``fast-circle-pushes``), ``benchmarks/touc
 (seeds 200-223, its push grid) and the held-out validation below (seeds 110-119);
 ``tests/test_tune.py`` asserts it from those modules' constants. :data:`VALIDATION_RUNS`
 (``--validate``) are 10 full 10 s episodes of the same kinds at tilts ±5, ±3, ±1° with
-seeds 110-119 and two more pushes. With :data:`ARM_VALIDATION_RUNS`, 8 of the paper's circles
-on the UR3 (tilts ±4.5, ±3.5, ±2.5, ±1.5°, seeds 150-157), they choose between trial 0 and
-the best trials.
+seeds 110-119 and two more pushes. With :data:`ARM_VALIDATION_RUNS`, 16 of the paper's
+circles on the UR3 (tilts ±4.5, ±3.5, ±2.5, ±1.5°, seeds 150-165, 12 without the PID), they
+choose between trial 0 and the best trials.
 
 **The objective** (``fbmpc_gym.evaluation.objective``, :data:`TUNING_WEIGHTS`): per run,
 
@@ -251,10 +251,14 @@ ARM_VALIDATION_RUNS: tuple[TuningRun, ...] = tuple(
     TuningRun("slow-circle", tilt, seed, pid, duration=10.0, robot="ur3")
     for tilt, seed, pid in ((4.5, 150, True), (-4.5, 151, False), (2.5, 152, False),
                             (-2.5, 153, True), (3.5, 154, False), (-3.5, 155, True),
-                            (1.5, 156, True), (-1.5, 157, False)))
+                            (1.5, 156, True), (-1.5, 157, False),
+                            # more actuation draws without the PID, where the UR3's runs fail
+                            (4.5, 158, False), (-4.5, 159, False), (3.5, 160, False),
+                            (-3.5, 161, False), (2.5, 162, False), (-2.5, 163, False),
+                            (1.5, 164, False), (-1.5, 165, False)))
 """The validation's runs on another arm: the UR3 (the arm whose held-out seeds fail most),
-the paper's circle, half of them without the PID, at tilts and seeds no table uses; a choice
-that holds on the iiwa alone must not ship."""
+the paper's circle, 12 of its 16 runs without the PID (12 actuation draws), at tilts and seeds
+no table uses; a choice that holds on the iiwa alone must not ship."""
 HELD_OUT_RUNS: tuple[TuningRun, ...] = VALIDATION_RUNS + ARM_VALIDATION_RUNS
 """What ``--validate`` and ``--scan`` score on."""
 
