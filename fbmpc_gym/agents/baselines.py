@@ -74,25 +74,26 @@ __all__ = ["ImpedanceGains", "ImpedanceController", "JointPDPolicy"]
 @dataclasses.dataclass(frozen=True)
 class ImpedanceGains:
     """Gains of the Cartesian impedance baseline (SI units); defaults tuned for the paper
-    preset on the iiwa (v1's equal tuning, ``docs/tuning.md`` §15-16). On another arm the joint-space gains
+    preset on the iiwa (v1's equal tuning, ``docs/tuning.md`` §15; kept by the validation on
+    two arms, §17). On another arm the joint-space gains
     (``posture_stiffness``, ``joint_damping``) are multiplied per joint by the arm's torque
     scale (:func:`fbmpc_gym.robots.torque_scale`, 1 on the iiwa); the Cartesian ones are the
     task's and stay. A joint with less viscous damping than its iiwa reference joint gets the
     difference added to ``joint_damping`` (:attr:`ImpedanceController.joint_damping`)."""
 
-    stiffness_xy: float = 5810.0
+    stiffness_xy: float = 6450.0
     """Translational stiffness along world x and y, N/m."""
-    stiffness_z_free: float = 5300.0
+    stiffness_z_free: float = 7280.0
     """Stiffness along z before contact (reach and approach), N/m."""
-    damping_xy: float = 27.4
+    damping_xy: float = 32.2
     """Translational damping along x and y, N·s/m."""
-    damping_z: float = 76.5
+    damping_z: float = 77.9
     """Damping along z (also in contact, where it damps the force), N·s/m."""
-    rotational_stiffness: float = 14.9
+    rotational_stiffness: float = 33.8
     """Orientation stiffness, N·m/rad."""
-    rotational_damping: float = 1.20
+    rotational_damping: float = 1.27
     """Orientation damping, N·m·s/rad."""
-    posture_stiffness: float = 3.71
+    posture_stiffness: float = 5.44
     """Joint-space stiffness towards the start posture q0, N·m/rad (stops the arm drifting)."""
     joint_damping: float = 0.0
     """Extra joint-space damping, N·m·s/rad."""

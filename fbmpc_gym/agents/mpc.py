@@ -185,16 +185,16 @@ class TorqueFeedbackWeights(MPCWeights):
     """Torque-feedback MPC weights (docs/tuning.md)."""
 
     posture_q: float | tuple[float, ...] = 1.0
-    torque: float = 3.84e-5
-    rotation: float = 2180.0
+    torque: float = 4.51e-5
+    rotation: float = 1280.0
     translation_contact: float = 200.0
-    translation_circle: float = 2.37e4
+    translation_circle: float = 1.06e4
     translation_circle_ramp: float = 0.1
     track_z_in_contact: bool = False
-    velocity: float = 0.0297
-    force: float = 863.0
-    force_terminal: float = 863.0
-    extra: float = 1.24e-7
+    velocity: float = 0.0304
+    force: float = 1080.0
+    force_terminal: float = 1080.0
+    extra: float = 3.11e-6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1175,14 +1175,13 @@ class TorqueFeedbackMPC(MPCAgent):
     observation_keys = ("q", "dq", "tau", "time")
     # With the PID on, the loop τ̂ → command → PID → τ̂ rings through the OCP delay; a low-pass
     # on τ̂ damps it (docs/tuning.md, "The estimator stage"); cutoff, noise: benchmarks/tune.py.
-    # The second equal tuning on v1, validated on the iiwa and the UR3 (docs/tuning.md §16-17),
-    # chose the observer's stick split.
+    # The validation of round two on the iiwa and the UR3 (docs/tuning.md §17) kept round one's
+    # settings: its three best trials, all with the observer's stick split, failed UR3 runs.
     default_estimator = EstimatorConfig(
-        acceleration_std=14.8, position_noise_std=6.31e-4, extra_cutoff_hz=24.8,
-        disturbance_cutoff_hz=1.29, disturbance_stick_speed=1.13e-2,
-        disturbance_stick_mode="decay",
+        acceleration_std=24.1, position_noise_std=3.50e-4, extra_cutoff_hz=62.5,
+        disturbance_cutoff_hz=1.90,
     )
-    default_touch = TouchConfig(signature_threshold_n=5.06, signature_release_n=1.45)
+    default_touch = TouchConfig(signature_threshold_n=4.76, signature_release_n=1.36)
 
     def _make_dynamics(self, robot, dt):
         return DynamicsLowPassActuation(robot, dt)

@@ -221,7 +221,8 @@ _V0_STEPS_7_S = round(7.0 / CONTROL_DT)  # section 7: episodes cut after 7 s, 3,
 _V1_TUNING_RUNS = 10  # section 15: TUNING_RUNS of benchmarks/tune.py
 _VALIDATION_RUNS = 10  # sections 7, 15 and 16: VALIDATION_RUNS, 10 s episodes
 _VALIDATION_TRIALS = 4  # --validate: trial 0 and the three best trials
-_HELD_OUT_RUNS = 18  # section 17: HELD_OUT_RUNS, the 10 iiwa runs and 8 on the UR3, 10 s each
+_HELD_OUT_RUNS_8_UR3 = 18  # section 17: the 10 iiwa validation runs and 8 on the UR3, 10 s each
+_HELD_OUT_RUNS = 26  # section 17: HELD_OUT_RUNS, the 10 iiwa runs and 16 on the UR3
 
 
 def _v0_rounds(round_1: tuple[int, int], round_2: tuple[int, int],
@@ -257,11 +258,11 @@ _V1_TUNING_TRIAL_STEPS = 29_100  # one trial of TUNING_RUNS: 58.2 s of episodes
 _PREFILTER_VALUES = 5  # --scan circle_start_duration=none,0.1,0.2,0.3,0.4
 
 
-def _prefilter_scan(section: int = 16) -> tuple[TuningRound, ...]:
+def _prefilter_scan(section: int = 16, runs: int = _VALIDATION_RUNS) -> tuple[TuningRound, ...]:
     """The circle-start prefilter's scan on an MPC's shipped settings (docs/tuning.md): five
-    values on the validation runs (section 16: the iiwa's 10; section 17: the 18 held-out
-    runs), then the step and the best value on the tuning runs."""
-    runs, suffix = (_VALIDATION_RUNS, "") if section == 16 else (_HELD_OUT_RUNS, " on two arms")
+    values on the validation runs (section 16: the iiwa's 10; section 17: the held-out runs of
+    both arms, first 18, then 26), then the step and the best value on the tuning runs."""
+    suffix = "" if section == 16 else f" on two arms, {runs} runs"
     return (
         TuningRound(f"v1 prefilter scan{suffix}", section, _PREFILTER_VALUES, runs, _STEPS_10_S),
         TuningRound(f"v1 prefilter check{suffix}", section, 2, _V1_TUNING_RUNS,
@@ -269,9 +270,15 @@ def _prefilter_scan(section: int = 16) -> tuple[TuningRound, ...]:
     )
 
 
-_ARM_VALIDATION = (TuningRound("v1 round 2 validation on two arms", 17, _VALIDATION_TRIALS,
-                               _HELD_OUT_RUNS, _STEPS_10_S),)
-"""Round 2's candidates validated again on the held-out runs of both arms (section 17)."""
+def _arm_validation(runs: int) -> TuningRound:
+    """Round 2's candidates validated again on the held-out runs of both arms (section 17)."""
+    return TuningRound(f"v1 round 2 validation on two arms, {runs} runs", 17, _VALIDATION_TRIALS,
+                       runs, _STEPS_10_S)
+
+
+_ARM_CHOICE = (_arm_validation(_HELD_OUT_RUNS_8_UR3), _arm_validation(_HELD_OUT_RUNS))
+"""Section 17's two validations, with 8 and then 16 UR3 runs: both spent their steps."""
+_ARM_SCANS = (_prefilter_scan(17, _HELD_OUT_RUNS_8_UR3) + _prefilter_scan(17, _HELD_OUT_RUNS))
 
 
 _TUNED = ("benchmarks/tune.py rounds that chose the shipped weights (docs/tuning.md, "
@@ -283,21 +290,21 @@ TUNING_SAMPLE_COSTS: Mapping[str, SampleCost] = types.MappingProxyType({
     "classical": SampleCost.of_rounds(
         _v0_rounds((20, 20), (25, 5), (25, 5)) + _v1_rounds(9, 31, 161, 472_900)
         + _v1_rounds(13, 27, 194, 568_300, round_number=2) + _prefilter_scan()
-        + _ARM_VALIDATION + _prefilter_scan(17), _TUNED.format("5-7 and 15-17")),
+        + _ARM_CHOICE + _ARM_SCANS, _TUNED.format("5-7 and 15-17")),
     "torque": SampleCost.of_rounds(
         _v0_rounds((31, 9), (20, 10), (24, 6)) + _v1_rounds(31, 9, 330, 961_850)
         + _v1_rounds(28, 12, 309, 901_050, round_number=2) + _prefilter_scan()
-        + _ARM_VALIDATION + _prefilter_scan(17), _TUNED.format("5-7 and 15-17")),
+        + _ARM_CHOICE + _ARM_SCANS, _TUNED.format("5-7 and 15-17")),
     "force": SampleCost.of_rounds(
         _v0_rounds((18, 22), (16, 14), (15, 15)) + _v1_rounds(22, 18, 256, 748_200)
         + _v1_rounds(32, 8, 336, 979_200, round_number=2) + _prefilter_scan()
-        + _ARM_VALIDATION + _prefilter_scan(17), _TUNED.format("5-7 and 15-17")),
+        + _ARM_CHOICE + _ARM_SCANS, _TUNED.format("5-7 and 15-17")),
     # hand-tuned on v0 (section 11); on v1 its gains come from the tuning with the minimum-jerk
     # reach (section 15, "The impedance baseline's reach") and round 2; the step reach's round
     # chose nothing
     "impedance": SampleCost.of_rounds(
         _v1_rounds(24, 16, 278, 811_400) + _v1_rounds(35, 5, 360, 1_048_500, round_number=2)
-        + _ARM_VALIDATION, _TUNED.format("11 and 15-17")),
+        + _ARM_CHOICE, _TUNED.format("11 and 15-17")),
 })
 """Registry name -> the env steps ``benchmarks/tune.py`` spent to choose its shipped weights.
 The rule: a round counts if its choice stands, whether it changed the settings or kept them

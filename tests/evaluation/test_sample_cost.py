@@ -21,15 +21,15 @@ from fbmpc_gym.evaluation.sample_cost import (
 # docs/tuning.md: the env steps of each round as the sections report them (5-7: complete trials
 # × runs × steps, pruned trials at 2 runs; 15 and 16: their "Sample cost of the tuning" tables,
 # and 16's prefilter scan: 5 values × 10 validation runs of 10 s, 2 trials of the tuning runs;
-# 17: 4 candidates × 18 held-out runs, and the scan again on the 18)
+# 17: 4 candidates × 18 held-out runs, then × 26, and the scan again on each)
 DOCUMENTED_ROUNDS = {
     "classical": [600_000, 800_000, 735_000, 160_000, 200_000, 472_900, 200_000, 568_300, 200_000,
-                  250_000, 58_200, 360_000, 450_000, 58_200],
+                  250_000, 58_200, 360_000, 520_000, 450_000, 58_200, 650_000, 58_200],
     "torque": [710_000, 700_000, 714_000, 160_000, 200_000, 961_850, 200_000, 901_050, 200_000,
-               250_000, 58_200, 360_000, 450_000, 58_200],
+               250_000, 58_200, 360_000, 520_000, 450_000, 58_200, 650_000, 58_200],
     "force": [580_000, 620_000, 525_000, 160_000, 200_000, 748_200, 200_000, 979_200, 200_000,
-              250_000, 58_200, 360_000, 450_000, 58_200],
-    "impedance": [811_400, 200_000, 1_048_500, 200_000, 360_000],
+              250_000, 58_200, 360_000, 520_000, 450_000, 58_200, 650_000, 58_200],
+    "impedance": [811_400, 200_000, 1_048_500, 200_000, 360_000, 520_000],
 }
 
 
@@ -48,7 +48,7 @@ def test_the_tuning_costs_are_the_sums_of_their_rounds_fields():
         assert cost.env_steps == sum(per_round), name
     # the totals the tables show, from the sums above
     assert {n: c.env_steps for n, c in TUNING_SAMPLE_COSTS.items()} == {
-        "classical": 5_112_600, "torque": 5_923_300, "force": 5_388_800, "impedance": 2_619_900}
+        "classical": 6_340_800, "torque": 7_151_500, "force": 6_617_000, "impedance": 3_139_900}
 
 
 def test_v0_rounds_with_pruned_trials_make_a_lower_bound_v1_rounds_are_exact():
@@ -63,8 +63,9 @@ def test_v0_rounds_with_pruned_trials_make_a_lower_bound_v1_rounds_are_exact():
     impedance = TUNING_SAMPLE_COSTS["impedance"]
     assert [r.name for r in impedance.rounds] == ["v1 tuning", "v1 validation", "v1 round 2 tuning",
                                                   "v1 round 2 validation",
-                                                  "v1 round 2 validation on two arms"]
-    assert [r.section for r in impedance.rounds] == [15, 15, 16, 16, 17]
+                                                  "v1 round 2 validation on two arms, 18 runs",
+                                                  "v1 round 2 validation on two arms, 26 runs"]
+    assert [r.section for r in impedance.rounds] == [15, 15, 16, 16, 17, 17]
     assert not impedance.lower_bound
     v1 = TUNING_SAMPLE_COSTS["classical"].rounds[5]
     assert (v1.trials, v1.runs, v1.pruned_trials, v1.exact) == (40, 161, 31, True)
