@@ -17,6 +17,8 @@ complete and how many pruned, but not how many runs each pruned trial ran. A pru
 counted as :data:`PRUNED_TRIAL_RUNS` runs, the pruner's earliest stop, so those rounds (and
 any total that holds one) are lower bounds. The v1 rounds (sections 15 and 16) counted every
 run of every trial, from its trial records (the prefilter's scan from its runs): exact.
+Section 17's validations recorded which runs failed but not when: a failed run counts at no
+steps, so those rounds are lower bounds too.
 """
 
 from __future__ import annotations
@@ -74,6 +76,9 @@ class TuningRound:
     recorded_runs: int | None = None
     """Runs of the round counted from its trial records, pruned trials' included; None when
     they are counted from the trials."""
+    failed_runs: int = 0
+    """Runs that ended early (a failure) in a round counted from the trials, whose lengths were
+    not recorded: counted at no steps, so that the round's env steps are a lower bound."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -90,6 +95,13 @@ class TuningRound:
                 f"round {self.name!r}: give exactly one of steps_per_run (count the env steps "
                 f"from the trials) and recorded_env_steps (the recorded sum), got "
                 f"steps_per_run={self.steps_per_run!r}, recorded_env_steps={self.recorded_env_steps!r}")
+        check_int("failed_runs", self.failed_runs, 0)
+        if self.failed_runs and self.recorded_env_steps is not None:
+            raise ValueError(f"round {self.name!r}: failed_runs is for a round counted from its "
+                             f"trials; recorded_env_steps already holds the runs' lengths")
+        if self.failed_runs > self.runs:
+            raise ValueError(f"round {self.name!r}: failed_runs must lie in [0, {self.runs}] (the "
+                             f"round's runs), got {self.failed_runs}")
 
     @property
     def trials(self) -> int:
@@ -109,14 +121,14 @@ class TuningRound:
         if self.recorded_env_steps is not None:
             return self.recorded_env_steps
         assert self.steps_per_run is not None  # __post_init__: one of the two is set
-        return self.runs * self.steps_per_run
+        return (self.runs - self.failed_runs) * self.steps_per_run
 
     @property
     def exact(self) -> bool:
         """Whether :attr:`env_steps` is the count (False: a lower bound, pruned trials that
-        were not recorded counted at their earliest stop)."""
+        were not recorded counted at their earliest stop, or failed runs at no steps)."""
         recorded = self.recorded_env_steps is not None or self.recorded_runs is not None
-        return recorded or self.pruned_trials == 0
+        return (recorded or self.pruned_trials == 0) and self.failed_runs == 0
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready: the fields and the derived trials, runs, env steps and exactness."""
@@ -270,41 +282,49 @@ def _prefilter_scan(section: int = 16, runs: int = _VALIDATION_RUNS) -> tuple[Tu
     )
 
 
-def _arm_validation(runs: int) -> TuningRound:
-    """Round 2's candidates validated again on the held-out runs of both arms (section 17)."""
-    return TuningRound(f"v1 round 2 validation on two arms, {runs} runs", 17, _VALIDATION_TRIALS,
-                       runs, _STEPS_10_S)
+_ARM_VALIDATION_FAILED_RUNS = {"classical": (15, 28), "torque": (5, 15), "force": (0, 0),
+                               "impedance": (0, 7)}
+"""Failed runs over the 4 candidates of each of section 17's validations (18 and 26 runs)."""
 
 
-_ARM_CHOICE = (_arm_validation(_HELD_OUT_RUNS_8_UR3), _arm_validation(_HELD_OUT_RUNS))
-"""Section 17's two validations, with 8 and then 16 UR3 runs: both spent their steps."""
+def _arm_validation(controller: str) -> tuple[TuningRound, ...]:
+    """Round 2's candidates validated again on the held-out runs of both arms (section 17),
+    with 8 and then 16 UR3 runs: both spent their steps. The runs that failed (a UR3 run of a
+    candidate, section 17's table) count at no steps."""
+    failed = _ARM_VALIDATION_FAILED_RUNS[controller]
+    return tuple(
+        TuningRound(f"v1 round 2 validation on two arms, {runs} runs", 17, _VALIDATION_TRIALS,
+                    runs, _STEPS_10_S, failed_runs=n)
+        for runs, n in zip((_HELD_OUT_RUNS_8_UR3, _HELD_OUT_RUNS), failed))
+
+
 _ARM_SCANS = (_prefilter_scan(17, _HELD_OUT_RUNS_8_UR3) + _prefilter_scan(17, _HELD_OUT_RUNS))
 
 
 _TUNED = ("benchmarks/tune.py rounds that chose the shipped weights (docs/tuning.md, "
           "sections {})")
 TUNING_SAMPLE_COSTS: Mapping[str, SampleCost] = types.MappingProxyType({
-    # (complete, pruned) trials: section 5, 6 and 7's tables; v1: sections 15 and 16's tables.
-    # Round 2 and the prefilter's scan count for every MPC: they spent their steps whether they
-    # kept the settings or changed them.
+    # (complete, pruned) trials: section 5, 6 and 7's tables; v1: sections 15-17. Round 2, the
+    # validations and the prefilter's scans count for every MPC: they spent their steps whether
+    # they kept the settings or changed them.
     "classical": SampleCost.of_rounds(
         _v0_rounds((20, 20), (25, 5), (25, 5)) + _v1_rounds(9, 31, 161, 472_900)
         + _v1_rounds(13, 27, 194, 568_300, round_number=2) + _prefilter_scan()
-        + _ARM_CHOICE + _ARM_SCANS, _TUNED.format("5-7 and 15-17")),
+        + _arm_validation("classical") + _ARM_SCANS, _TUNED.format("5-7 and 15-17")),
     "torque": SampleCost.of_rounds(
         _v0_rounds((31, 9), (20, 10), (24, 6)) + _v1_rounds(31, 9, 330, 961_850)
         + _v1_rounds(28, 12, 309, 901_050, round_number=2) + _prefilter_scan()
-        + _ARM_CHOICE + _ARM_SCANS, _TUNED.format("5-7 and 15-17")),
+        + _arm_validation("torque") + _ARM_SCANS, _TUNED.format("5-7 and 15-17")),
     "force": SampleCost.of_rounds(
         _v0_rounds((18, 22), (16, 14), (15, 15)) + _v1_rounds(22, 18, 256, 748_200)
         + _v1_rounds(32, 8, 336, 979_200, round_number=2) + _prefilter_scan()
-        + _ARM_CHOICE + _ARM_SCANS, _TUNED.format("5-7 and 15-17")),
+        + _arm_validation("force") + _ARM_SCANS, _TUNED.format("5-7 and 15-17")),
     # hand-tuned on v0 (section 11); on v1 its gains come from the tuning with the minimum-jerk
-    # reach (section 15, "The impedance baseline's reach") and round 2; the step reach's round
-    # chose nothing
+    # reach (section 15, "The impedance baseline's reach"), which round 2 and section 17's
+    # validations kept; the step reach's round chose nothing
     "impedance": SampleCost.of_rounds(
         _v1_rounds(24, 16, 278, 811_400) + _v1_rounds(35, 5, 360, 1_048_500, round_number=2)
-        + _ARM_CHOICE, _TUNED.format("11 and 15-17")),
+        + _arm_validation("impedance"), _TUNED.format("11 and 15-17")),
 })
 """Registry name -> the env steps ``benchmarks/tune.py`` spent to choose its shipped weights.
 The rule: a round counts if its choice stands, whether it changed the settings or kept them

@@ -21,15 +21,16 @@ from fbmpc_gym.evaluation.sample_cost import (
 # docs/tuning.md: the env steps of each round as the sections report them (5-7: complete trials
 # × runs × steps, pruned trials at 2 runs; 15 and 16: their "Sample cost of the tuning" tables,
 # and 16's prefilter scan: 5 values × 10 validation runs of 10 s, 2 trials of the tuning runs;
-# 17: 4 candidates × 18 held-out runs, then × 26, and the scan again on each)
+# 17: 4 candidates × 18 held-out runs, then × 26, its failed runs at no steps, and the scan
+# again on each)
 DOCUMENTED_ROUNDS = {
     "classical": [600_000, 800_000, 735_000, 160_000, 200_000, 472_900, 200_000, 568_300, 200_000,
-                  250_000, 58_200, 360_000, 520_000, 450_000, 58_200, 650_000, 58_200],
+                  250_000, 58_200, 285_000, 380_000, 450_000, 58_200, 650_000, 58_200],
     "torque": [710_000, 700_000, 714_000, 160_000, 200_000, 961_850, 200_000, 901_050, 200_000,
-               250_000, 58_200, 360_000, 520_000, 450_000, 58_200, 650_000, 58_200],
+               250_000, 58_200, 335_000, 445_000, 450_000, 58_200, 650_000, 58_200],
     "force": [580_000, 620_000, 525_000, 160_000, 200_000, 748_200, 200_000, 979_200, 200_000,
               250_000, 58_200, 360_000, 520_000, 450_000, 58_200, 650_000, 58_200],
-    "impedance": [811_400, 200_000, 1_048_500, 200_000, 360_000, 520_000],
+    "impedance": [811_400, 200_000, 1_048_500, 200_000, 360_000, 485_000],
 }
 
 
@@ -37,7 +38,7 @@ def _steps_from_fields(r: TuningRound) -> int:
     """A round's env steps recomputed from its fields, as docs/tuning.md counts them."""
     if r.recorded_env_steps is not None:
         return r.recorded_env_steps
-    return (r.complete_trials * r.runs_per_trial + r.pruned_trials * 2) * r.steps_per_run
+    return (r.complete_trials * r.runs_per_trial + r.pruned_trials * 2 - r.failed_runs) * r.steps_per_run
 
 
 def test_the_tuning_costs_are_the_sums_of_their_rounds_fields():
@@ -48,7 +49,7 @@ def test_the_tuning_costs_are_the_sums_of_their_rounds_fields():
         assert cost.env_steps == sum(per_round), name
     # the totals the tables show, from the sums above
     assert {n: c.env_steps for n, c in TUNING_SAMPLE_COSTS.items()} == {
-        "classical": 6_340_800, "torque": 7_151_500, "force": 6_617_000, "impedance": 3_139_900}
+        "classical": 6_125_800, "torque": 7_051_500, "force": 6_617_000, "impedance": 3_104_900}
 
 
 def test_v0_rounds_with_pruned_trials_make_a_lower_bound_v1_rounds_are_exact():
@@ -57,16 +58,21 @@ def test_v0_rounds_with_pruned_trials_make_a_lower_bound_v1_rounds_are_exact():
         tuning = [r for r in cost.rounds if r.name.startswith("v0 round") and "validation" not in r.name]
         assert [r.section for r in tuning] == [5, 6, 7]
         assert all(not r.exact and r.pruned_trials > 0 for r in tuning), name
-        assert all(r.exact for r in cost.rounds if r not in tuning), name
+        # and section 17's validations where a candidate failed runs, counted at no steps
+        failed = [r for r in cost.rounds if r.failed_runs]
+        assert all(r.section == 17 and not r.exact for r in failed), name
+        assert all(r.exact for r in cost.rounds if r not in tuning + failed), name
         assert cost.lower_bound
-    # hand-tuned on v0 (nothing counted), then two exact v1 rounds
+    assert not any(r.failed_runs for r in TUNING_SAMPLE_COSTS["force"].rounds)
+    # hand-tuned on v0 (nothing counted), then v1 rounds, exact except a failed run
     impedance = TUNING_SAMPLE_COSTS["impedance"]
     assert [r.name for r in impedance.rounds] == ["v1 tuning", "v1 validation", "v1 round 2 tuning",
                                                   "v1 round 2 validation",
                                                   "v1 round 2 validation on two arms, 18 runs",
                                                   "v1 round 2 validation on two arms, 26 runs"]
     assert [r.section for r in impedance.rounds] == [15, 15, 16, 16, 17, 17]
-    assert not impedance.lower_bound
+    assert [r.failed_runs for r in impedance.rounds] == [0, 0, 0, 0, 0, 7]
+    assert impedance.lower_bound and impedance.label == "≥ 3.1 M"
     v1 = TUNING_SAMPLE_COSTS["classical"].rounds[5]
     assert (v1.trials, v1.runs, v1.pruned_trials, v1.exact) == (40, 161, 31, True)
     assert PRUNED_TRIAL_RUNS == 2
@@ -82,6 +88,9 @@ def test_a_round_counts_its_runs_and_steps():
     # the runs recorded, each of the same length: counted, not bounded
     runs_known = TuningRound("v", 5, 1, 10, 100, pruned_trials=1, recorded_runs=13)
     assert (runs_known.env_steps, runs_known.exact) == (1300, True)
+    # failed runs whose lengths were not kept: counted at no steps, a lower bound
+    failed = TuningRound("v", 17, 4, 26, 5000, failed_runs=3)
+    assert (failed.runs, failed.env_steps, failed.exact) == (104, 101 * 5000, False)
 
 
 @pytest.mark.parametrize("kwargs, error, match", [
@@ -92,6 +101,10 @@ def test_a_round_counts_its_runs_and_steps():
     (dict(steps_per_run=2.5), TypeError, "steps_per_run must be an int"),
     (dict(section=0), ValueError, "section must be an int >= 1"),
     (dict(name=""), ValueError, "name must be a non-empty str"),
+    (dict(failed_runs=-1), ValueError, "failed_runs must be an int >= 0"),
+    (dict(failed_runs=99), ValueError, r"failed_runs must lie in \[0, 1\]"),
+    (dict(steps_per_run=None, recorded_env_steps=5, failed_runs=1), ValueError,
+     "failed_runs is for a round counted from its trials"),
 ])
 def test_a_bad_round_names_its_parameter(kwargs, error, match):
     with pytest.raises(error, match=match):
