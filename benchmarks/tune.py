@@ -32,7 +32,8 @@ square wave):
 Seeds 400-409, one per run. **The split**: the tuning runs share no tilt, seed or push with
 anything published: the study (tilts ±6, ±4, ±2, 0°, seeds 0-9), the experiments (tilts ±4
 and 0°, seeds 0-2, the arm pushes of ``fast-circle-pushes``), ``benchmarks/touch_and_pushes.py``
-(seeds 200-223, its push grid) and the held-out validation below (seeds 110-119);
+(seeds 200-223, its push grid) and the held-out validation below (seeds 110-119 and, on
+the UR3, 150-165);
 ``tests/test_tune.py`` asserts it from those modules' constants. :data:`VALIDATION_RUNS`
 (``--validate``) are 10 full 10 s episodes of the same kinds at tilts ±5, ±3, ±1° with
 seeds 110-119 and two more pushes. With :data:`ARM_VALIDATION_RUNS`, 16 of the paper's
@@ -75,10 +76,11 @@ Usage (one process per controller runs them side by side)::
     .venv/bin/python benchmarks/tune.py --validate /work/runs/tune --controllers force
 
 ``--validate`` scores each controller's trial 0 and its 3 best trials on the held-out runs
-(both sets) and names the one with the lowest objective there, which is what ships. ``--measure`` times one
-trial (trial 0's settings) per controller on the tuning runs without a study. ``--scan
-FIELD=V1,V2`` scores the shipped settings with one field of the weights or gains, the estimator
-or the touch stage set to each value on the held-out runs. Needs the ``tune`` extra (``pip
+(both sets, :data:`HELD_OUT_RUNS`) and names the one with the lowest objective there, which is
+what ships. ``--measure`` times one trial (trial 0's settings) per controller on the tuning
+runs without a study. ``--scan FIELD=V1,V2`` scores the shipped settings with one field of the
+weights or gains, the estimator or the touch stage set to each value on the held-out runs
+(``--scan-runs tuning``: on the tuning runs, the check of a chosen value). Needs the ``tune`` extra (``pip
 install -e .[tune]``).
 """
 
@@ -109,7 +111,6 @@ from fbmpc_gym.agents.mpc import ClassicalMPC, ForceFeedbackMPC, TorqueFeedbackM
 from fbmpc_gym.agents.touch import TouchConfig
 from fbmpc_gym.envs.disturbances import Push
 from fbmpc_gym.envs.polishing_env import MAX_TILT_DEG
-from fbmpc_gym.robots import REFERENCE_ROBOT, ROBOTS
 from fbmpc_gym.evaluation.episodes import run_episode
 from fbmpc_gym.evaluation.experiments import EXPERIMENTS
 from fbmpc_gym.evaluation.metrics import MetricsConfig
@@ -117,7 +118,8 @@ from fbmpc_gym.evaluation.objective import (
     TUNING_FAILED_RUN_COST, TUNING_WEIGHTS, TUNING_WORST_WEIGHT, objective_value, score_run,
 )
 from fbmpc_gym.evaluation.registry import resolve_controller
-from fbmpc_gym.validation import check_tilt
+from fbmpc_gym.robots import REFERENCE_ROBOT, ROBOTS
+from fbmpc_gym.validation import check_choice, check_tilt
 
 CONTROLLERS: dict[str, type] = {
     "classical": ClassicalMPC,
@@ -171,8 +173,7 @@ class TuningRun:
             raise ValueError(f"duration must lie in ({t_start:g}, 10] s, got {self.duration!r}")
         if self.push is not None and not isinstance(self.push, Push):
             raise TypeError(f"push must be a Push or None, got {self.push!r}")
-        if self.robot not in ROBOTS:
-            raise ValueError(f"robot must be one of {sorted(ROBOTS)}, got {self.robot!r}")
+        check_choice("robot", self.robot, sorted(ROBOTS))
 
     @property
     def options(self) -> dict[str, Any]:
@@ -245,8 +246,8 @@ VALIDATION_RUNS: tuple[TuningRun, ...] = (
     TuningRun("slow-circle", 1.0, 118, False, _STRONG_SHOULDER, duration=10.0),
     TuningRun("fast-circle-tilt", 3.0, 119, False, _STRONG_ELBOW, duration=10.0),
 )
-"""Runs that choose between the default and the best trials (``--validate``): full 10 s
-episodes of the same kinds, held out from the tuning."""
+"""The iiwa's half of :data:`HELD_OUT_RUNS`, which choose between the default and the best
+trials (``--validate``): full 10 s episodes of the same kinds, held out from the tuning."""
 ARM_VALIDATION_RUNS: tuple[TuningRun, ...] = tuple(
     TuningRun("slow-circle", tilt, seed, pid, duration=10.0, robot="ur3")
     for tilt, seed, pid in ((4.5, 150, True), (-4.5, 151, False), (2.5, 152, False),
@@ -952,8 +953,8 @@ def main(argv: list[str] | None = None) -> int:
                              "touch field (or an MPC's circle_start_duration, none = the step) "
                              "set to each value (a number, or none) on the held-out runs "
                              "instead of tuning")
-    parser.add_argument("--scan-runs", choices=list(SCAN_RUNS), default="held-out",
-                        help="the runs --scan scores on (default %(default)s; tuning: the check "
+    parser.add_argument("--scan-runs", choices=list(SCAN_RUNS), default=None,
+                        help="the runs --scan scores on (default held-out; tuning: the check "
                              "of a chosen value)")
     args = parser.parse_args(argv)
     try:
@@ -969,6 +970,8 @@ def main(argv: list[str] | None = None) -> int:
     def log(text: str) -> None:
         print(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {text}", flush=True)
 
+    if args.scan_runs is not None and args.scan is None:
+        parser.error("--scan-runs needs --scan")
     if args.measure:
         measure(controllers, log=log)
         return 0
@@ -990,7 +993,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--scan: values must be numbers or none, got {text!r}")
         if not values:
             parser.error("--scan needs FIELD=V1,V2,...")
-        scan(field, values, controllers, Path(args.out), log=log, runs=args.scan_runs)
+        scan(field, values, controllers, Path(args.out), log=log, runs=args.scan_runs or "held-out")
         return 0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -85,14 +85,16 @@ def test_the_arm_validation_shares_nothing_with_the_ur3_tables_or_the_other_runs
     tilts, seeds = _published_grids()
     arm_runs = tune.ARM_VALIDATION_RUNS
     assert {r.robot for r in arm_runs} == {"ur3"}
-    assert {r.pid for r in arm_runs} == {True, False}
+    assert sum(not r.pid for r in arm_runs) == 12 and len(arm_runs) == 16  # 12 actuation draws
     # the UR3's held-out tables (docs/results.md: seeds 110-112 and 120-137, tilts ±5 and ±3°)
     ur3_tables = set(range(110, 113)) | set(range(120, 138))
     others = {r.seed for r in tune.TUNING_RUNS + tune.VALIDATION_RUNS}
     assert not {r.seed for r in arm_runs} & (seeds | ur3_tables | others)
     assert not {r.tilt_deg for r in arm_runs} & (tilts | {5.0, 3.0, -3.0, -5.0})
     assert len({r.seed for r in arm_runs}) == len(arm_runs)
-    assert tune.HELD_OUT_RUNS == tune.VALIDATION_RUNS + arm_runs
+    others = {s for _, s, _ in touch_and_pushes.EVENT_CASES + touch_and_pushes.STEADY_CASES}
+    others |= {seed for *_, seed in touch_and_pushes.PUSHES}
+    assert not {r.seed for r in arm_runs} & others
     assert all(r.robot == "iiwa14" for r in tune.TUNING_RUNS + tune.VALIDATION_RUNS)
 
 
@@ -102,6 +104,9 @@ def test_a_tuning_run_names_its_arm_in_the_env_and_refuses_an_unknown_one():
     assert "robot" not in tune.TUNING_RUNS[0].env_kwargs()
     with pytest.raises(ValueError, match="robot must be one of"):
         tune.TuningRun("slow-circle", 1.5, 150, True, robot="ur4")
+    env = gym.make(ENV_ID, state_variant="classical", torque_pid=run.pid, **run.env_kwargs())
+    assert env.unwrapped.robot.name == "ur3"
+    env.close()
 
 
 def test_the_runs_cover_every_exercise_with_and_without_the_pid():
@@ -387,8 +392,8 @@ def test_each_process_adds_its_controller_to_the_summary(monkeypatch, tmp_path):
 
 
 def test_scan_sets_a_weight_an_estimator_or_a_touch_field(monkeypatch, tmp_path):
-    # the scan scores each value on the validation runs: here a stand-in scorer records what
-    # it was given, so the test checks the plumbing, not 10 full episodes
+    # the scan scores each value on the held-out runs: here a stand-in scorer records what
+    # it was given, so the test checks the plumbing, not 26 full episodes
     seen = []
 
     def fake_score(self, settings, report=None, records=None):
@@ -432,6 +437,8 @@ def test_scan_scores_the_held_out_runs_or_on_request_the_tuning_runs(monkeypatch
     assert (tmp_path / "scan_circle_start_duration_tuning.csv").exists()
     with pytest.raises(SystemExit):
         tune.main(["--scan", "circle_start_duration=0.1", "--scan-runs", "tilts"])
+    with pytest.raises(SystemExit):  # alone it would start a tuning
+        tune.main(["--scan-runs", "tuning", "--out", str(tmp_path)])
     with pytest.raises(ValueError, match="runs must be one of"):
         tune.scan("circle_start_duration", [0.1], ["force"], tmp_path, runs="tilts")
 
@@ -442,4 +449,6 @@ def test_the_sample_cost_counts_a_tuning_trial_as_the_tuning_runs_are():
     assert sample_cost._V1_TUNING_RUNS == len(tune.TUNING_RUNS)
     assert sample_cost._V1_TUNING_TRIAL_STEPS == sum(round(r.duration / CONTROL_DT)
                                                      for r in tune.TUNING_RUNS)
-    assert all(r.duration == 10.0 for r in tune.VALIDATION_RUNS)  # 5,000 steps each
+    assert all(r.duration == 10.0 for r in tune.HELD_OUT_RUNS)  # 5,000 steps each
+    assert sample_cost._VALIDATION_RUNS == len(tune.VALIDATION_RUNS)
+    assert sample_cost._HELD_OUT_RUNS == len(tune.HELD_OUT_RUNS)
