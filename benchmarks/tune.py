@@ -494,10 +494,12 @@ class Runner:
         run = self.runs[k]
         start = time.perf_counter()
         env = self.env(k)
+        steps = 0  # env steps simulated, for the sample cost (an exception building: none)
         try:
             agent = settings.build(env)
             result = run_episode(env, agent, seed=run.seed, options=run.options,
                                  max_steps=int(round(run.duration / env.unwrapped.dt)))
+            steps = result.series.n_steps
             value, scored = score_run(result, run.weights, TUNING_FAILED_RUN_COST)
         except Exception as exc:  # noqa: BLE001  (a trial's failure is recorded, not raised)
             value = TUNING_FAILED_RUN_COST
@@ -507,7 +509,8 @@ class Runner:
             value, scored = TUNING_FAILED_RUN_COST, {"status": "failed",
                                                      "reason": f"non-finite share {value!r}"}
         record = {**run.describe(), "share": value, "status": scored["status"],
-                  "reason": scored.get("reason"), "wall_s": round(time.perf_counter() - start, 2)}
+                  "reason": scored.get("reason"), "env_steps": steps,
+                  "wall_s": round(time.perf_counter() - start, 2)}
         record.update({m: scored.get(m) for m in RUN_METRICS})
         return value, _json_ready(record)
 
@@ -566,6 +569,7 @@ def _summary_of(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
                                            "landing_overshoot_n", "liftoff_max_ms",
                                            "circle_start_error_n")}
     out["runs"], out["failed"] = len(records), len(records) - len(ok)
+    out["env_steps"] = sum(r.get("env_steps", 0) for r in records)
     out["worst_share"] = max((r["share"] for r in records), default=None)
     return out
 
@@ -816,7 +820,8 @@ def load_study(out: Path, controller: str) -> Any:
 def validate(out: Path, controllers: Sequence[str], candidates: int = 3,
              log: Callable[[str], None] = print) -> None:
     """Score trial 0 and the best ``candidates`` complete trials of each controller on
-    :data:`HELD_OUT_RUNS`; write ``OUT/<controller>/validation.csv``."""
+    :data:`HELD_OUT_RUNS`; write ``OUT/<controller>/validation.csv``, and each candidate's
+    runs (their metrics and env steps) to ``OUT/<controller>/validation.jsonl``."""
     from optuna.trial import TrialState
 
     for controller in controllers:
@@ -833,6 +838,8 @@ def validate(out: Path, controllers: Sequence[str], candidates: int = 3,
                 worst = max(r["share"] for r in records)
                 failed = sum(r["status"] != "ok" for r in records)
                 results.append((value, trial.number, trial.value, worst, failed))
+                _append(out / controller / "validation.jsonl",
+                        {"trial": trial.number, "validation_objective": value, "runs": records})
                 log(f"{controller}: trial {trial.number}: tuning J {trial.value:.3f}, validation "
                     f"J {value:.3f} (worst run {worst:.2f}, failed {failed})")
         finally:
@@ -901,10 +908,12 @@ def scan(field: str, values: Sequence[float | None], controllers: Sequence[str],
          log: Callable[[str], None] = print, runs: str = "held-out") -> None:
     """Score each controller's shipped settings with ``field`` set to each of ``values`` on
     the runs ``SCAN_RUNS[runs]``; write ``OUT/scan_<field>.csv`` (``scan_<field>_tuning.csv``
-    on the tuning runs)."""
+    on the tuning runs) and each value's runs, with their env steps, to the ``.jsonl`` beside
+    it."""
     if runs not in SCAN_RUNS:
         raise ValueError(f"runs must be one of {list(SCAN_RUNS)}, got {runs!r}")
     rows = []
+    suffix = "" if runs == "held-out" else f"_{runs}"
     for controller in controllers:
         runner = Runner(controller, SCAN_RUNS[runs])
         try:
@@ -914,12 +923,12 @@ def scan(field: str, values: Sequence[float | None], controllers: Sequence[str],
                 row = {"controller": controller, field: value, "objective": objective,
                        **_summary_of(records)}
                 rows.append(row)
+                out.mkdir(parents=True, exist_ok=True)
+                _append(out / f"scan_{field}{suffix}.jsonl", {**row, "runs": records})
                 log(", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
                               for k, v in row.items()))
         finally:
             runner.close()
-    out.mkdir(parents=True, exist_ok=True)
-    suffix = "" if runs == "held-out" else f"_{runs}"
     with open(out / f"scan_{field}{suffix}.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()

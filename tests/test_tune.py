@@ -220,6 +220,7 @@ def test_a_short_study_records_each_trial_and_resumes_after_a_kill(tmp_path):
     assert lines[0]["params"] == tune.default_parameters("impedance")
     assert all(math.isfinite(r["objective"]) and len(r["runs"]) == 1 for r in lines)
     assert lines[0]["runs"][0]["exercise"] == "force-tracking"
+    assert lines[0]["runs"][0]["env_steps"] == round(3.1 / CONTROL_DT)  # each run's steps
     assert len((directory / "trials.csv").read_text().splitlines()) == 3
     # a kill in the middle of a trial leaves it running in the storage
     study = tune.load_study(tmp_path, "impedance")
@@ -312,6 +313,7 @@ def test_a_failing_run_is_recorded_not_raised(tmp_path, monkeypatch):
     run = line["runs"][0]
     assert run["status"] == "failed" and run["share"] == TUNING_FAILED_RUN_COST
     assert run["reason"] == "FloatingPointError: overflow in the plan"
+    assert run["env_steps"] == 0  # no episode ran
     assert line["failed"] == 1 and line["objective"] > TUNING_FAILED_RUN_COST
 
 
@@ -325,6 +327,20 @@ def test_a_trial_that_raises_is_recorded_and_counted(tmp_path, monkeypatch):
     lines = [json.loads(x) for x in (tmp_path / "impedance" / "trials.jsonl").read_text().splitlines()]
     assert [r["state"] for r in lines] == ["fail", "fail"]
     assert "touch_threshold_n out of range" in lines[0]["fail_reason"]
+
+
+def test_validate_keeps_each_candidates_runs_with_their_steps(tmp_path, monkeypatch):
+    tune.tune("impedance", 2, 0, tmp_path, runs=_short_runs()[1:], log=lambda _: None)
+    monkeypatch.setattr(tune, "HELD_OUT_RUNS", _short_runs()[1:])
+    tune.validate(tmp_path, ["impedance"], candidates=1, log=lambda _: None)
+    directory = tmp_path / "impedance"
+    lines = [json.loads(x) for x in (directory / "validation.jsonl").read_text().splitlines()]
+    rows = (directory / "validation.csv").read_text().splitlines()
+    assert [r["trial"] for r in lines] == [0, 1] and len(rows) == 3
+    assert all(len(r["runs"]) == 1 and r["runs"][0]["env_steps"] == round(3.1 / CONTROL_DT)
+               for r in lines)
+    assert [float(row.split(",")[2]) for row in rows[1:]] == [r["validation_objective"]
+                                                               for r in lines]
 
 
 def test_a_second_process_on_the_same_study_is_refused(tmp_path):
@@ -435,6 +451,8 @@ def test_scan_scores_the_held_out_runs_or_on_request_the_tuning_runs(monkeypatch
     assert scored == [tune.HELD_OUT_RUNS, tune.TUNING_RUNS]
     assert (tmp_path / "scan_circle_start_duration.csv").exists()
     assert (tmp_path / "scan_circle_start_duration_tuning.csv").exists()
+    kept = json.loads((tmp_path / "scan_circle_start_duration_tuning.jsonl").read_text())
+    assert kept["circle_start_duration"] == 0.1 and kept["runs"] == [{"status": "ok", "share": 3.5}]
     with pytest.raises(SystemExit):
         tune.main(["--scan", "circle_start_duration=0.1", "--scan-runs", "tilts"])
     with pytest.raises(SystemExit):  # alone it would start a tuning
