@@ -118,7 +118,7 @@ from fbmpc_gym.evaluation.objective import (
     TUNING_FAILED_RUN_COST, TUNING_WEIGHTS, TUNING_WORST_WEIGHT, objective_value, score_run,
 )
 from fbmpc_gym.evaluation.registry import resolve_controller
-from fbmpc_gym.robots import REFERENCE_ROBOT, ROBOTS
+from fbmpc_gym.robots import REFERENCE_ROBOT, robot_choices
 from fbmpc_gym.validation import check_choice, check_tilt
 
 CONTROLLERS: dict[str, type] = {
@@ -173,7 +173,7 @@ class TuningRun:
             raise ValueError(f"duration must lie in ({t_start:g}, 10] s, got {self.duration!r}")
         if self.push is not None and not isinstance(self.push, Push):
             raise TypeError(f"push must be a Push or None, got {self.push!r}")
-        check_choice("robot", self.robot, sorted(ROBOTS))
+        check_choice("robot", self.robot, robot_choices())
 
     @property
     def options(self) -> dict[str, Any]:
@@ -832,14 +832,16 @@ def validate(out: Path, controllers: Sequence[str], candidates: int = 3,
         chosen = ([] if shipped is None else [shipped]) + ranked[:candidates]
         runner = Runner(controller, HELD_OUT_RUNS)
         results = []
+        journal = out / controller / "validation.jsonl"
+        journal.unlink(missing_ok=True)  # this validation's runs, as the CSV holds its results
         try:
             for trial in chosen:
                 value, records = runner.score(settings_of(controller, trial.params))
-                worst = max(r["share"] for r in records)
-                failed = sum(r["status"] != "ok" for r in records)
+                summary = _summary_of(records)
+                worst, failed = summary["worst_share"], summary["failed"]
                 results.append((value, trial.number, trial.value, worst, failed))
-                _append(out / controller / "validation.jsonl",
-                        {"trial": trial.number, "validation_objective": value, "runs": records})
+                _append(journal, {"trial": trial.number, "validation_objective": value,
+                                  "runs": records})
                 log(f"{controller}: trial {trial.number}: tuning J {trial.value:.3f}, validation "
                     f"J {value:.3f} (worst run {worst:.2f}, failed {failed})")
         finally:
@@ -914,6 +916,9 @@ def scan(field: str, values: Sequence[float | None], controllers: Sequence[str],
         raise ValueError(f"runs must be one of {list(SCAN_RUNS)}, got {runs!r}")
     rows = []
     suffix = "" if runs == "held-out" else f"_{runs}"
+    out.mkdir(parents=True, exist_ok=True)
+    journal = out / f"scan_{field}{suffix}.jsonl"
+    journal.unlink(missing_ok=True)  # this scan's runs, as the CSV holds its rows
     for controller in controllers:
         runner = Runner(controller, SCAN_RUNS[runs])
         try:
@@ -923,8 +928,7 @@ def scan(field: str, values: Sequence[float | None], controllers: Sequence[str],
                 row = {"controller": controller, field: value, "objective": objective,
                        **_summary_of(records)}
                 rows.append(row)
-                out.mkdir(parents=True, exist_ok=True)
-                _append(out / f"scan_{field}{suffix}.jsonl", {**row, "runs": records})
+                _append(journal, {**row, "runs": records})
                 log(", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
                               for k, v in row.items()))
         finally:

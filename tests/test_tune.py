@@ -341,6 +341,9 @@ def test_validate_keeps_each_candidates_runs_with_their_steps(tmp_path, monkeypa
                for r in lines)
     assert [float(row.split(",")[2]) for row in rows[1:]] == [r["validation_objective"]
                                                                for r in lines]
+    # run again: the journal holds this validation's runs, as the CSV does, not both
+    tune.validate(tmp_path, ["impedance"], candidates=1, log=lambda _: None)
+    assert len((directory / "validation.jsonl").read_text().splitlines()) == 2
 
 
 def test_a_second_process_on_the_same_study_is_refused(tmp_path):
@@ -453,6 +456,10 @@ def test_scan_scores_the_held_out_runs_or_on_request_the_tuning_runs(monkeypatch
     assert (tmp_path / "scan_circle_start_duration_tuning.csv").exists()
     kept = json.loads((tmp_path / "scan_circle_start_duration_tuning.jsonl").read_text())
     assert kept["circle_start_duration"] == 0.1 and kept["runs"] == [{"status": "ok", "share": 3.5}]
+    tune.main(["--scan", "circle_start_duration=0.1,0.2", "--controllers", "force",
+               "--scan-runs", "tuning", "--out", str(tmp_path)])  # again: this scan's runs only
+    lines = (tmp_path / "scan_circle_start_duration_tuning.jsonl").read_text().splitlines()
+    assert [json.loads(x)["circle_start_duration"] for x in lines] == [0.1, 0.2]
     with pytest.raises(SystemExit):
         tune.main(["--scan", "circle_start_duration=0.1", "--scan-runs", "tilts"])
     with pytest.raises(SystemExit):  # alone it would start a tuning
