@@ -354,7 +354,7 @@ def collect_curves(out_dir: str | Path, entries: Sequence[GridEntry] = CURVE_GRI
 
     :return: entry name -> one list of rows per seed with an ``evaluations.csv``.
     """
-    return {name: [rows for _, rows in found] for name, found in _grid_runs(out_dir, entries).items()}
+    return _curves_and_ended(_grid_runs(out_dir, entries))[0]
 
 
 def _ended(directory: Path) -> bool:
@@ -364,11 +364,19 @@ def _ended(directory: Path) -> bool:
         return False
 
 
+def _curves_and_ended(found: Mapping[str, Sequence[tuple[Path, list[dict[str, Any]]]]],
+                      ) -> tuple[dict[str, list[list[dict[str, Any]]]], dict[str, list[bool]]]:
+    """From one read of the run directories (:func:`_grid_runs`): each entry's rows per seed,
+    and per seed whether its run ended, in the same order."""
+    return ({name: [rows for _, rows in runs] for name, runs in found.items()},
+            {name: [_ended(d) for d, _ in runs] for name, runs in found.items()})
+
+
 def ended_runs(out_dir: str | Path, entries: Sequence[GridEntry] = CURVE_GRID,
                ) -> dict[str, list[bool]]:
     """Per run of :func:`collect_curves` (the same order), whether it ended: its ``run.json``
     says done (at its budget or flat)."""
-    return {name: [_ended(d) for d, _ in found] for name, found in _grid_runs(out_dir, entries).items()}
+    return _curves_and_ended(_grid_runs(out_dir, entries))[1]
 
 
 def draw_grid_figures(config: GridConfig, reference_dir: str | Path | None = None,
@@ -383,9 +391,7 @@ def draw_grid_figures(config: GridConfig, reference_dir: str | Path | None = Non
     """
     out = Path(config.out_dir)
     # one read of the run directories: a seed training meanwhile cannot misalign the flags
-    found = _grid_runs(out, config.entries)
-    curves = {name: [rows for _, rows in runs] for name, runs in found.items()}
-    ended = {name: [_ended(d) for d, _ in runs] for name, runs in found.items()}
+    curves, ended = _curves_and_ended(_grid_runs(out, config.entries))
     if not curves:
         return []
     references: dict[str, dict[str, Any]] = {}
