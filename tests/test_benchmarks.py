@@ -319,3 +319,32 @@ def test_force_probe_blinds_only_what_the_network_sees():
         net._model_input({"time": np.array([0.2]), "force": observed})
         assert net.seen[-1][2] == 0.0
     assert task.force_reference(t_contact) == 50.0
+
+
+def test_tilt_share_splits_the_normal_error_from_the_regulated_one(tmp_path):
+    """A force exactly λ̄ along the tilted normal plus sliding friction that flips sign: no
+    error along n, and along world z the friction's share μλ̄ sin θ (the tilt unknown to the
+    controllers)."""
+    import tilt_share
+    from fbmpc_gym.envs.scene import table_normal, table_tangents
+
+    theta = np.radians(6.0)
+    time = np.arange(0.0, 5.0, 0.002)
+    phase = np.where(time >= 3.0, 3, 2)
+    sliding = np.sign(np.sin(3.0 * (time - 3.0)))[:, None] * (time >= 3.0)[:, None]
+    force = 50.0 * table_normal(theta) + 25.0 * sliding * table_tangents(theta)[1]
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    np.savez(runs / "force_pid-on_tilt+6.0_seed000.npz", **{
+        "series/time": time, "series/force": force, "series/force_reference": np.full(time.shape, 50.0),
+        "series/phase": phase})
+    (runs / "force_pid-on_tilt+6.0_seed000.json").write_text(json.dumps(
+        {"status": "ok", "controller": "force", "pid": True, "tilt_deg": 6.0}))
+
+    shares = tilt_share.collect(tmp_path, None, None)[("force", True, 6.0)][0]
+    assert shares["mae_normal"] == pytest.approx(0.0, abs=1e-9)
+    assert shares["max_friction_z"] == pytest.approx(25.0 * np.sin(theta), rel=1e-9)
+    expected_z = np.abs(force[time >= 3.0, 2] - 50.0)
+    assert shares["mae_z"] == pytest.approx(expected_z.mean(), rel=1e-9)
+    assert shares["max_z"] == pytest.approx(50.0 * (1 - np.cos(theta)) + 25.0 * np.sin(theta), rel=1e-9)
+    assert tilt_share.main([str(tmp_path)]) == 0

@@ -1,0 +1,110 @@
+"""How much of a study's normal-force error comes from the table tilt the controllers do not know.
+
+Every controller regulates the world-z component of the measured force (the paper's 1D contact
+along the nominal table normal; the tilt is unknown to it). The study scores the force along
+the true table normal n. With a tilt θ the two differ, and by more than cos θ, because the
+sliding friction f_t lies in the tilted plane and so has a world-z part::
+
+    λ_n − λ̄ = ((F_z − λ̄) − f_t·e_z + λ̄ (1 − n_z)) / n_z,   f_t = F − (n·F) n
+
+(F: the contact force in the world frame, ``series/force`` of a run file). The friction's part
+changes sign with the direction of sliding, so on a circle it comes once per revolution, up to
+μ λ̄ sin θ (2.6 N at 6°, μ = 0.5, λ̄ = 50 N). This script reads the run files of a finished
+``fbmpc study`` and prints, per controller, PID and tilt: E_λ along n (the study's metric) and
+along world z (what the controller regulates), both from the circle start on, and the largest of
+each, with the largest |f_t·e_z|, from 0.3 s after the circle start on (the settling target's
+window)::
+
+    python benchmarks/tilt_share.py STUDY_DIR [--controllers force] [--pid on]
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from fbmpc_gym.envs.scene import table_normal
+from fbmpc_gym.envs.task import Phase
+
+SETTLE_S = 0.3
+"""The circle-start target's settling time, s: the largest errors count from then on."""
+
+
+def run_shares(npz: Path, tilt_deg: float) -> dict[str, float]:
+    """One run's errors along n and along world z (N), from its circle phase on."""
+    with np.load(npz) as data:
+        time = data["series/time"]
+        force = data["series/force"]
+        reference = data["series/force_reference"]
+        circle = data["series/phase"] == Phase.CIRCLE
+    circle_start = time[circle][0]
+    n = table_normal(np.radians(tilt_deg))
+    along_n = force @ n
+    friction_z = (force - along_n[:, None] * n)[:, 2]
+    settled = time >= circle_start + SETTLE_S
+    error_n = np.abs(along_n - reference)
+    error_z = np.abs(force[:, 2] - reference)
+    return {"mae_normal": float(error_n[circle].mean()), "mae_z": float(error_z[circle].mean()),
+            "max_normal": float(error_n[settled].max()), "max_z": float(error_z[settled].max()),
+            "max_friction_z": float(np.abs(friction_z[settled]).max())}
+
+
+def collect(study: Path, controllers: set[str] | None, pid: set[bool] | None
+            ) -> dict[tuple[str, bool, float], list[dict[str, float]]]:
+    """The runs' shares grouped by (controller, PID, tilt); failed runs are left out."""
+    groups: dict[tuple[str, bool, float], list[dict[str, float]]] = collections.defaultdict(list)
+    for record in sorted((study / "runs").glob("*.json")):
+        meta = json.loads(record.read_text())
+        if meta["status"] != "ok":
+            continue
+        if controllers is not None and meta["controller"] not in controllers:
+            continue
+        if pid is not None and meta["pid"] not in pid:
+            continue
+        key = (meta["controller"], bool(meta["pid"]), float(meta["tilt_deg"]))
+        groups[key].append(run_shares(record.with_suffix(".npz"), key[2]))
+    return groups
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("study", type=Path, help="a finished `fbmpc study` --out directory")
+    parser.add_argument("--controllers", default=None,
+                        help="comma-separated controllers (default: every one in the study)")
+    parser.add_argument("--pid", choices=("on", "off", "both"), default="both")
+    args = parser.parse_args(argv)
+    if not (args.study / "runs").is_dir():
+        parser.error(f"study: {args.study} has no runs/ directory")
+    controllers = None if args.controllers is None else set(args.controllers.split(","))
+    pid = {"on": {True}, "off": {False}, "both": None}[args.pid]
+    groups = collect(args.study, controllers, pid)
+    if not groups:
+        parser.error("no finished runs match --controllers and --pid")
+    print("| controller | PID | tilt (°) | runs | E_λ along n | E_λ along z | max along n "
+          f"after {SETTLE_S:g} s | max along z | max friction along z |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    totals: dict[tuple[str, bool], list[dict[str, float]]] = collections.defaultdict(list)
+    for (controller, with_pid, tilt), runs in sorted(groups.items()):
+        totals[(controller, with_pid)] += runs
+        mean = {k: np.mean([r[k] for r in runs]) for k in ("mae_normal", "mae_z")}
+        top = {k: max(r[k] for r in runs) for k in ("max_normal", "max_z", "max_friction_z")}
+        print(f"| {controller} | {'on' if with_pid else 'off'} | {tilt:+g} | {len(runs)} | "
+              f"{mean['mae_normal']:.2f} | {mean['mae_z']:.2f} | {top['max_normal']:.2f} | "
+              f"{top['max_z']:.2f} | {top['max_friction_z']:.2f} |")
+    print()
+    for (controller, with_pid), runs in sorted(totals.items()):
+        print(f"{controller}, PID {'on' if with_pid else 'off'}: E_λ along n "
+              f"{np.mean([r['mae_normal'] for r in runs]):.2f} N, along z "
+              f"{np.mean([r['mae_z'] for r in runs]):.2f} N over {len(runs)} runs; runs over 5 N "
+              f"after {SETTLE_S:g} s: {sum(r['max_normal'] > 5 for r in runs)} along n, "
+              f"{sum(r['max_z'] > 5 for r in runs)} along z")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
