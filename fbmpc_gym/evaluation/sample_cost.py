@@ -16,7 +16,7 @@ Exact or a lower bound: the v0 rounds (docs/tuning.md, sections 5-7) kept how ma
 complete and how many pruned, but not how many runs each pruned trial ran. A pruned trial is
 counted as :data:`PRUNED_TRIAL_RUNS` runs, the pruner's earliest stop, so those rounds (and
 any total that holds one) are lower bounds. The v1 rounds (sections 15 and 16) counted every
-run of every trial, from its trial records (the prefilter's scan from its runs): exact.
+run of every trial, from its trial records (the scans from their runs): exact.
 Section 17's validations recorded which runs failed but not when: a failed run counts at no
 steps, so those rounds are lower bounds too.
 """
@@ -300,11 +300,21 @@ def _arm_validation(controller: str) -> tuple[TuningRound, ...]:
 
 _ARM_SCANS = (_prefilter_scan(17, _HELD_OUT_RUNS_8_UR3) + _prefilter_scan(17, _HELD_OUT_RUNS))
 
+_ORIENTATION_SCAN = (
+    # section 18: --scan rotational_stiffness=33.8,60,100,170,300 on the 26 held-out runs, its
+    # runs' lengths recorded (a failed run ends early), then the shipped value and 170 on the
+    # tuning runs
+    TuningRound("v1 orientation-stiffness scan on two arms, 26 runs", 18, 5, _HELD_OUT_RUNS,
+                recorded_env_steps=631_717, recorded_runs=5 * _HELD_OUT_RUNS),
+    TuningRound("v1 orientation-stiffness check", 18, 2, _V1_TUNING_RUNS,
+                recorded_env_steps=2 * _V1_TUNING_TRIAL_STEPS, recorded_runs=2 * _V1_TUNING_RUNS),
+)
+
 
 _TUNED = ("benchmarks/tune.py rounds that chose the shipped weights (docs/tuning.md, "
           "sections {})")
 TUNING_SAMPLE_COSTS: Mapping[str, SampleCost] = types.MappingProxyType({
-    # (complete, pruned) trials: section 5, 6 and 7's tables; v1: sections 15-17. Round 2, the
+    # (complete, pruned) trials: section 5, 6 and 7's tables; v1: sections 15-18. Round 2, the
     # validations and the prefilter's scans count for every MPC: they spent their steps whether
     # they kept the settings or changed them.
     "classical": SampleCost.of_rounds(
@@ -320,15 +330,16 @@ TUNING_SAMPLE_COSTS: Mapping[str, SampleCost] = types.MappingProxyType({
         + _v1_rounds(32, 8, 336, 979_200, round_number=2) + _prefilter_scan()
         + _arm_validation("force") + _ARM_SCANS, _TUNED.format("5-7 and 15-17")),
     # hand-tuned on v0 (section 11); on v1 its gains come from the tuning with the minimum-jerk
-    # reach (section 15, "The impedance baseline's reach"), which round 2 and section 17's
-    # validations kept; the step reach's round chose nothing
+    # reach (section 15, "The impedance baseline's reach"), which round 2, section 17's
+    # validations and section 18's scan kept; the step reach's round chose nothing
     "impedance": SampleCost.of_rounds(
         _v1_rounds(24, 16, 278, 811_400) + _v1_rounds(35, 5, 360, 1_048_500, round_number=2)
-        + _arm_validation("impedance"), _TUNED.format("11 and 15-17")),
+        + _arm_validation("impedance") + _ORIENTATION_SCAN, _TUNED.format("11 and 15-18")),
 })
 """Registry name -> the env steps ``benchmarks/tune.py`` spent to choose its shipped weights.
 The rule: a round counts if its choice stands, whether it changed the settings or kept them
-(round 2 and the prefilter scan for every MPC); a validation or scan run again on more runs
+(round 2 and the prefilter scan for every MPC, the orientation-stiffness scan for the impedance
+baseline); a validation or scan run again on more runs
 counts both times (section 17). A round whose choice was thrown away and
 searched again from the start is not counted: the first start of the v1 tuning (restarted
 with another objective) and the impedance baseline's round with the step reach (its choice

@@ -22,7 +22,8 @@ from fbmpc_gym.evaluation.sample_cost import (
 # × runs × steps, pruned trials at 2 runs; 15 and 16: their "Sample cost of the tuning" tables,
 # and 16's prefilter scan: 5 values × 10 validation runs of 10 s, 2 trials of the tuning runs;
 # 17: 4 candidates × 18 held-out runs, then × 26, its failed runs at no steps, and the scan
-# again on each)
+# again on each; 18: the impedance baseline's scan of 5 values × 26 runs, its runs' lengths
+# summed from its journal, and 2 trials of the tuning runs)
 DOCUMENTED_ROUNDS = {
     "classical": [600_000, 800_000, 735_000, 160_000, 200_000, 472_900, 200_000, 568_300, 200_000,
                   250_000, 58_200, 285_000, 380_000, 450_000, 58_200, 650_000, 58_200],
@@ -30,7 +31,7 @@ DOCUMENTED_ROUNDS = {
                250_000, 58_200, 335_000, 445_000, 450_000, 58_200, 650_000, 58_200],
     "force": [580_000, 620_000, 525_000, 160_000, 200_000, 748_200, 200_000, 979_200, 200_000,
               250_000, 58_200, 360_000, 520_000, 450_000, 58_200, 650_000, 58_200],
-    "impedance": [811_400, 200_000, 1_048_500, 200_000, 360_000, 485_000],
+    "impedance": [811_400, 200_000, 1_048_500, 200_000, 360_000, 485_000, 631_717, 58_200],
 }
 
 
@@ -49,7 +50,7 @@ def test_the_tuning_costs_are_the_sums_of_their_rounds_fields():
         assert cost.env_steps == sum(per_round), name
     # the totals the tables show, from the sums above
     assert {n: c.env_steps for n, c in TUNING_SAMPLE_COSTS.items()} == {
-        "classical": 6_125_800, "torque": 7_051_500, "force": 6_617_000, "impedance": 3_104_900}
+        "classical": 6_125_800, "torque": 7_051_500, "force": 6_617_000, "impedance": 3_794_817}
 
 
 def test_v0_rounds_with_pruned_trials_make_a_lower_bound_v1_rounds_are_exact():
@@ -69,10 +70,13 @@ def test_v0_rounds_with_pruned_trials_make_a_lower_bound_v1_rounds_are_exact():
     assert [r.name for r in impedance.rounds] == ["v1 tuning", "v1 validation", "v1 round 2 tuning",
                                                   "v1 round 2 validation",
                                                   "v1 round 2 validation on two arms, 18 runs",
-                                                  "v1 round 2 validation on two arms, 26 runs"]
-    assert [r.section for r in impedance.rounds] == [15, 15, 16, 16, 17, 17]
-    assert [r.failed_runs for r in impedance.rounds] == [0, 0, 0, 0, 0, 7]
-    assert impedance.lower_bound and impedance.label == "≥ 3.1 M"
+                                                  "v1 round 2 validation on two arms, 26 runs",
+                                                  "v1 orientation-stiffness scan on two arms, 26 runs",
+                                                  "v1 orientation-stiffness check"]
+    assert [r.section for r in impedance.rounds] == [15, 15, 16, 16, 17, 17, 18, 18]
+    assert [r.failed_runs for r in impedance.rounds] == [0, 0, 0, 0, 0, 7, 0, 0]
+    assert [r.exact for r in impedance.rounds[-2:]] == [True, True]
+    assert impedance.lower_bound and impedance.label == "≥ 3.7 M"
     v1 = TUNING_SAMPLE_COSTS["classical"].rounds[5]
     assert (v1.trials, v1.runs, v1.pruned_trials, v1.exact) == (40, 161, 31, True)
     assert PRUNED_TRIAL_RUNS == 2
