@@ -348,3 +348,14 @@ def test_tilt_share_splits_the_normal_error_from_the_regulated_one(tmp_path):
     assert shares["mae_z"] == pytest.approx(expected_z.mean(), rel=1e-9)
     assert shares["max_z"] == pytest.approx(50.0 * (1 - np.cos(theta)) + 25.0 * np.sin(theta), rel=1e-9)
     assert tilt_share.main([str(tmp_path)]) == 0
+
+
+def test_stiffness_margin_rejects_bad_cells_and_scales(capsys):
+    import stiffness_margin
+
+    assert stiffness_margin._cells("100/1e4,1e3/1.4e4") == [(100.0, 1e4), (1e3, 1.4e4)]
+    for option, text in (("--cells", "100"), ("--cells", "nan/1e4"), ("--cells", "0/1e4"),
+                         ("--scales", "0,1"), ("--scales", "inf"), ("--scales", "a")):
+        with pytest.raises(SystemExit):
+            stiffness_margin.main([option, text])
+        assert f"argument {option}:" in capsys.readouterr().err
