@@ -13,7 +13,8 @@ changes sign with the direction of sliding, so on a circle it comes once per rev
 ``fbmpc study`` and prints, per controller, PID and tilt: E_λ along n (the study's metric) and
 along world z (what the controller regulates), both from the circle start on, and the largest of
 each, with the largest |f_t·e_z|, from 0.3 s after the circle start on (the settling target's
-window)::
+window), and the largest error of each over the circle's first second (the circle-start
+error)::
 
     python benchmarks/tilt_share.py STUDY_DIR [--controllers force] [--pid on]
 """
@@ -30,9 +31,12 @@ import numpy as np
 
 from fbmpc_gym.envs.scene import table_normal
 from fbmpc_gym.envs.task import Phase
+from fbmpc_gym.evaluation.metrics import EVENT_WINDOW_S, SETTLE_BAND_N
 
 SETTLE_S = 0.3
 """The circle-start target's settling time, s: the largest errors count from then on."""
+START_TARGET_N = 8.0
+"""The circle-start target's bound on the error over the circle's first second, N."""
 
 
 def run_shares(npz: Path, tilt_deg: float) -> dict[str, float]:
@@ -47,11 +51,13 @@ def run_shares(npz: Path, tilt_deg: float) -> dict[str, float]:
     along_n = force @ n
     friction_z = (force - along_n[:, None] * n)[:, 2]
     settled = time >= circle_start + SETTLE_S
+    start = circle & (time < circle_start + EVENT_WINDOW_S)
     error_n = np.abs(along_n - reference)
     error_z = np.abs(force[:, 2] - reference)
     return {"mae_normal": float(error_n[circle].mean()), "mae_z": float(error_z[circle].mean()),
             "max_normal": float(error_n[settled].max()), "max_z": float(error_z[settled].max()),
-            "max_friction_z": float(np.abs(friction_z[settled]).max())}
+            "max_friction_z": float(np.abs(friction_z[settled]).max()),
+            "start_normal": float(error_n[start].max()), "start_z": float(error_z[start].max())}
 
 
 def collect(study: Path, controllers: set[str] | None, pid: set[bool] | None
@@ -86,23 +92,29 @@ def main(argv: list[str] | None = None) -> int:
     if not groups:
         parser.error("no finished runs match --controllers and --pid")
     print("| controller | PID | tilt (°) | runs | E_λ along n | E_λ along z | max along n "
-          f"after {SETTLE_S:g} s | max along z | max friction along z |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          f"after {SETTLE_S:g} s | max along z | max friction along z | circle-start error "
+          "along n / z |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     totals: dict[tuple[str, bool], list[dict[str, float]]] = collections.defaultdict(list)
     for (controller, with_pid, tilt), runs in sorted(groups.items()):
         totals[(controller, with_pid)] += runs
         mean = {k: np.mean([r[k] for r in runs]) for k in ("mae_normal", "mae_z")}
-        top = {k: max(r[k] for r in runs) for k in ("max_normal", "max_z", "max_friction_z")}
+        top = {k: max(r[k] for r in runs)
+               for k in ("max_normal", "max_z", "max_friction_z", "start_normal", "start_z")}
         print(f"| {controller} | {'on' if with_pid else 'off'} | {tilt:+g} | {len(runs)} | "
               f"{mean['mae_normal']:.2f} | {mean['mae_z']:.2f} | {top['max_normal']:.2f} | "
-              f"{top['max_z']:.2f} | {top['max_friction_z']:.2f} |")
+              f"{top['max_z']:.2f} | {top['max_friction_z']:.2f} | {top['start_normal']:.2f} / "
+              f"{top['start_z']:.2f} |")
     print()
     for (controller, with_pid), runs in sorted(totals.items()):
         print(f"{controller}, PID {'on' if with_pid else 'off'}: E_λ along n "
               f"{np.mean([r['mae_normal'] for r in runs]):.2f} N, along z "
-              f"{np.mean([r['mae_z'] for r in runs]):.2f} N over {len(runs)} runs; runs over 5 N "
-              f"after {SETTLE_S:g} s: {sum(r['max_normal'] > 5 for r in runs)} along n, "
-              f"{sum(r['max_z'] > 5 for r in runs)} along z")
+              f"{np.mean([r['mae_z'] for r in runs]):.2f} N over {len(runs)} runs; runs over "
+              f"{SETTLE_BAND_N:g} N after {SETTLE_S:g} s: "
+              f"{sum(r['max_normal'] > SETTLE_BAND_N for r in runs)} along n, "
+              f"{sum(r['max_z'] > SETTLE_BAND_N for r in runs)} along z; circle-start error over "
+              f"{START_TARGET_N:g} N: {sum(r['start_normal'] > START_TARGET_N for r in runs)} "
+              f"along n, {sum(r['start_z'] > START_TARGET_N for r in runs)} along z")
     return 0
 
 

@@ -347,6 +347,9 @@ def test_tilt_share_splits_the_normal_error_from_the_regulated_one(tmp_path):
     expected_z = np.abs(force[time >= 3.0, 2] - 50.0)
     assert shares["mae_z"] == pytest.approx(expected_z.mean(), rel=1e-9)
     assert shares["max_z"] == pytest.approx(50.0 * (1 - np.cos(theta)) + 25.0 * np.sin(theta), rel=1e-9)
+    assert shares["start_normal"] == pytest.approx(0.0, abs=1e-9)
+    # over the first second it slides one way (sin > 0): friction lifts F_z
+    assert shares["start_z"] == pytest.approx(25.0 * np.sin(theta) - 50.0 * (1 - np.cos(theta)), rel=1e-9)
     assert tilt_share.main([str(tmp_path)]) == 0
 
 
