@@ -362,3 +362,18 @@ def test_stiffness_margin_rejects_bad_cells_and_scales(capsys):
         with pytest.raises(SystemExit):
             stiffness_margin.main([option, text])
         assert f"argument {option}:" in capsys.readouterr().err
+
+
+def test_known_normal_puts_the_force_along_the_true_normal_in_lambdas_slot():
+    import known_normal
+    from fbmpc_gym.envs.scene import table_normal
+
+    env = known_normal.KnownNormal(gym.make("fbmpc_gym/IiwaPolishing-v1", state_variant="force"))
+    env.reset(seed=0, options={"tilt_deg": 6.0})
+    raw = {"q": np.zeros(7), "force": np.array([3.0, -32.0, 51.0])}
+    seen = env.observation(raw)
+    assert seen["force"][2] == pytest.approx(raw["force"] @ table_normal(np.radians(6.0)))
+    assert seen["force"][2] != pytest.approx(51.0, abs=1.0)
+    np.testing.assert_array_equal(seen["force"][:2], raw["force"][:2])
+    np.testing.assert_array_equal(raw["force"], [3.0, -32.0, 51.0])  # the env's own is kept
+    env.close()
