@@ -4,9 +4,10 @@ Every controller takes λ̂ as the world-z part of the measured force, the tilt 
 it (as in the paper). Here a wrapper gives the MPC, in that slot, the measured force along the
 true table normal instead (read from the env: an oracle that no real controller has). The
 MPC's model still moves along world z (cos 6° = 0.9945). The script runs the force-feedback
-MPC with and without the oracle on tilts and seeds that no table uses, paper preset, and
-prints one JSON line per run: E_λ (along the normal, the study's metric), the circle-start
-error and the settle time (the time after which |λ − λ̄| stays under 5 N)::
+MPC with and without the oracle on seeds that no table uses (the study's steepest tilts
+and ±5°), paper preset, and prints one JSON line per run: E_λ (along the normal, the
+study's metric), the circle-start error and the settle time (the time after which
+|λ − λ̄| stays under 5 N)::
 
     python benchmarks/known_normal.py [--tilts 6,-6,5,-5] [--seeds 600-603] [--pid on]
 """
@@ -54,12 +55,16 @@ def run(tilt: float, seed: int, pid: bool, oracle: bool) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--tilts", type=StudyConfig.parse_tilts, default=(6.0, -6.0, 5.0, -5.0))
-    parser.add_argument("--seeds", type=StudyConfig.parse_seeds, default=(600, 601, 602, 603))
+    parser.add_argument("--tilts", default="6,-6,5,-5", help="deg (default %(default)s)")
+    parser.add_argument("--seeds", default="600-603", help="default %(default)s")
     parser.add_argument("--pid", choices=("on", "off", "both"), default="on")
     args = parser.parse_args(argv)
+    try:
+        tilts, seeds = StudyConfig.parse_tilts(args.tilts), StudyConfig.parse_seeds(args.seeds)
+    except ValueError as exc:
+        parser.error(str(exc))
     pids = {"on": (True,), "off": (False,), "both": (True, False)}[args.pid]
-    for pid, tilt, seed, oracle in itertools.product(pids, args.tilts, args.seeds, (False, True)):
+    for pid, tilt, seed, oracle in itertools.product(pids, tilts, seeds, (False, True)):
         print(json.dumps(run(tilt, seed, pid, oracle)), flush=True)
     return 0
 

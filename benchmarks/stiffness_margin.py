@@ -81,10 +81,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cells", type=_cells, default=_cells("100/1e4,100/1.4e4,300/1.4e4,1e3/1e4"))
     parser.add_argument("--scales", type=_scales, default=_scales("1,0.5,0.3,0.1"))
-    parser.add_argument("--seeds", type=lambda text: parse_seeds("--seeds", text),
-                        default=parse_seeds("--seeds", "500,501"))
+    parser.add_argument("--seeds", default="500,501", help="default %(default)s")
     args = parser.parse_args(argv)
-    for (model, plant), scale, seed in itertools.product(args.cells, args.scales, args.seeds):
+    try:
+        seeds = parse_seeds("--seeds", args.seeds)
+    except ValueError as exc:
+        parser.error(str(exc))
+    for (model, plant), scale, seed in itertools.product(args.cells, args.scales, seeds):
         print(json.dumps(run_cell(model, plant, scale, seed)), flush=True)
     return 0
 

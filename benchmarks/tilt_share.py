@@ -32,6 +32,7 @@ import numpy as np
 from fbmpc_gym.envs.scene import table_normal
 from fbmpc_gym.envs.task import Phase
 from fbmpc_gym.evaluation.metrics import EVENT_WINDOW_S, SETTLE_BAND_N
+from fbmpc_gym.evaluation.store import RUNS_DIR, record_robot
 
 SETTLE_S = 0.3
 """The circle-start target's settling time, s: the largest errors count from then on."""
@@ -39,13 +40,17 @@ START_TARGET_N = 8.0
 """The circle-start target's bound on the error over the circle's first second, N."""
 
 
-def run_shares(npz: Path, tilt_deg: float) -> dict[str, float]:
-    """One run's errors along n and along world z (N), from its circle phase on."""
+def run_shares(npz: Path, tilt_deg: float) -> dict[str, float] | None:
+    """One run's errors along n and along world z (N), from its circle phase on (None for a
+    run without one). The raw series to the episode's end: unlike the study's settle time,
+    no smoothing and no cut at a push."""
     with np.load(npz) as data:
         time = data["series/time"]
         force = data["series/force"]
         reference = data["series/force_reference"]
         circle = data["series/phase"] == Phase.CIRCLE
+    if not circle.any():
+        return None
     circle_start = time[circle][0]
     n = table_normal(np.radians(tilt_deg))
     along_n = force @ n
@@ -60,11 +65,16 @@ def run_shares(npz: Path, tilt_deg: float) -> dict[str, float]:
             "start_normal": float(error_n[start].max()), "start_z": float(error_z[start].max())}
 
 
+Key = tuple[str, str, bool, float]
+"""(robot, controller, PID, tilt in degrees)."""
+
+
 def collect(study: Path, controllers: set[str] | None, pid: set[bool] | None
-            ) -> dict[tuple[str, bool, float], list[dict[str, float]]]:
-    """The runs' shares grouped by (controller, PID, tilt); failed runs are left out."""
-    groups: dict[tuple[str, bool, float], list[dict[str, float]]] = collections.defaultdict(list)
-    for record in sorted((study / "runs").glob("*.json")):
+            ) -> dict[Key, list[dict[str, float]]]:
+    """The runs' shares grouped by (robot, controller, PID, tilt); failed runs, and runs that
+    never reached the circle, are left out."""
+    groups: dict[Key, list[dict[str, float]]] = collections.defaultdict(list)
+    for record in sorted((study / RUNS_DIR).glob("*.json")):
         meta = json.loads(record.read_text())
         if meta["status"] != "ok":
             continue
@@ -72,8 +82,10 @@ def collect(study: Path, controllers: set[str] | None, pid: set[bool] | None
             continue
         if pid is not None and meta["pid"] not in pid:
             continue
-        key = (meta["controller"], bool(meta["pid"]), float(meta["tilt_deg"]))
-        groups[key].append(run_shares(record.with_suffix(".npz"), key[2]))
+        key = (record_robot(meta), meta["controller"], bool(meta["pid"]), float(meta["tilt_deg"]))
+        shares = run_shares(record.with_suffix(".npz"), key[3])
+        if shares is not None:
+            groups[key].append(shares)
     return groups
 
 
@@ -84,35 +96,35 @@ def main(argv: list[str] | None = None) -> int:
                         help="comma-separated controllers (default: every one in the study)")
     parser.add_argument("--pid", choices=("on", "off", "both"), default="both")
     args = parser.parse_args(argv)
-    if not (args.study / "runs").is_dir():
-        parser.error(f"study: {args.study} has no runs/ directory")
+    if not (args.study / RUNS_DIR).is_dir():
+        parser.error(f"study: {args.study} has no {RUNS_DIR}/ directory")
     controllers = None if args.controllers is None else set(args.controllers.split(","))
     pid = {"on": {True}, "off": {False}, "both": None}[args.pid]
     groups = collect(args.study, controllers, pid)
     if not groups:
         parser.error("no finished runs match --controllers and --pid")
-    print("| controller | PID | tilt (°) | runs | E_λ along n | E_λ along z | max along n "
+    print("| robot | controller | PID | tilt (°) | runs | E_λ along n | E_λ along z | max along n "
           f"after {SETTLE_S:g} s | max along z | max friction along z | circle-start error "
           "along n / z |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    totals: dict[tuple[str, bool], list[dict[str, float]]] = collections.defaultdict(list)
-    for (controller, with_pid, tilt), runs in sorted(groups.items()):
-        totals[(controller, with_pid)] += runs
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    totals: dict[tuple[str, str, bool], list[dict[str, float]]] = collections.defaultdict(list)
+    for (robot, controller, with_pid, tilt), runs in sorted(groups.items()):
+        totals[(robot, controller, with_pid)] += runs
         mean = {k: np.mean([r[k] for r in runs]) for k in ("mae_normal", "mae_z")}
         top = {k: max(r[k] for r in runs)
                for k in ("max_normal", "max_z", "max_friction_z", "start_normal", "start_z")}
-        print(f"| {controller} | {'on' if with_pid else 'off'} | {tilt:+g} | {len(runs)} | "
+        print(f"| {robot} | {controller} | {'on' if with_pid else 'off'} | {tilt:+g} | {len(runs)} | "
               f"{mean['mae_normal']:.2f} | {mean['mae_z']:.2f} | {top['max_normal']:.2f} | "
               f"{top['max_z']:.2f} | {top['max_friction_z']:.2f} | {top['start_normal']:.2f} / "
               f"{top['start_z']:.2f} |")
     print()
-    for (controller, with_pid), runs in sorted(totals.items()):
-        print(f"{controller}, PID {'on' if with_pid else 'off'}: E_λ along n "
+    for (robot, controller, with_pid), runs in sorted(totals.items()):
+        print(f"{robot}, {controller}, PID {'on' if with_pid else 'off'}: E_λ along n "
               f"{np.mean([r['mae_normal'] for r in runs]):.2f} N, along z "
-              f"{np.mean([r['mae_z'] for r in runs]):.2f} N over {len(runs)} runs; runs over "
-              f"{SETTLE_BAND_N:g} N after {SETTLE_S:g} s: "
-              f"{sum(r['max_normal'] > SETTLE_BAND_N for r in runs)} along n, "
-              f"{sum(r['max_z'] > SETTLE_BAND_N for r in runs)} along z; circle-start error over "
+              f"{np.mean([r['mae_z'] for r in runs]):.2f} N over {len(runs)} runs; runs at or over "
+              f"{SETTLE_BAND_N:g} N after {SETTLE_S:g} s (the metric's band): "
+              f"{sum(r['max_normal'] >= SETTLE_BAND_N for r in runs)} along n, "
+              f"{sum(r['max_z'] >= SETTLE_BAND_N for r in runs)} along z; circle-start error over "
               f"{START_TARGET_N:g} N: {sum(r['start_normal'] > START_TARGET_N for r in runs)} "
               f"along n, {sum(r['start_z'] > START_TARGET_N for r in runs)} along z")
     return 0

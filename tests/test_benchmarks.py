@@ -322,34 +322,59 @@ def test_force_probe_blinds_only_what_the_network_sees():
 
 
 def test_tilt_share_splits_the_normal_error_from_the_regulated_one(tmp_path):
-    """A force exactly λ̄ along the tilted normal plus sliding friction that flips sign: no
-    error along n, and along world z the friction's share μλ̄ sin θ (the tilt unknown to the
-    controllers)."""
+    """A force exactly λ̄ along the tilted normal plus sliding friction that flips sign: along
+    world z the friction's share μλ̄ sin θ (the tilt unknown to the controllers). A 10 N error
+    along n in the circle's first 0.2 s counts in the circle-start error only, a 4 N one at
+    0.32-0.36 s after the start counts after the settling time."""
     import tilt_share
     from fbmpc_gym.envs.scene import table_normal, table_tangents
 
     theta = np.radians(6.0)
     time = np.arange(0.0, 5.0, 0.002)
-    phase = np.where(time >= 3.0, 3, 2)
-    sliding = np.sign(np.sin(3.0 * (time - 3.0)))[:, None] * (time >= 3.0)[:, None]
+    circle_start = 2.9  # not the task's 3 s: read from the phase series
+    phase = np.where(time >= circle_start, 3, 2)
+    sliding = np.sign(np.sin(3.0 * (time - circle_start)))[:, None] * (time >= circle_start)[:, None]
     force = 50.0 * table_normal(theta) + 25.0 * sliding * table_tangents(theta)[1]
+    kick = (time >= circle_start) & (time < circle_start + 0.2)  # the start only
+    force[kick] += 10.0 * table_normal(theta)
+    late = (time >= circle_start + 0.32) & (time < circle_start + 0.36)  # after settling
+    force[late] += 4.0 * table_normal(theta)
     runs = tmp_path / "runs"
     runs.mkdir()
-    np.savez(runs / "force_pid-on_tilt+6.0_seed000.npz", **{
-        "series/time": time, "series/force": force, "series/force_reference": np.full(time.shape, 50.0),
-        "series/phase": phase})
-    (runs / "force_pid-on_tilt+6.0_seed000.json").write_text(json.dumps(
-        {"status": "ok", "controller": "force", "pid": True, "tilt_deg": 6.0}))
 
-    shares = tilt_share.collect(tmp_path, None, None)[("force", True, 6.0)][0]
-    assert shares["mae_normal"] == pytest.approx(0.0, abs=1e-9)
+    def write(name, status, phases, force=force):
+        np.savez(runs / f"{name}.npz", **{
+            "series/time": time, "series/force": force,
+            "series/force_reference": np.full(time.shape, 50.0), "series/phase": phases})
+        (runs / f"{name}.json").write_text(json.dumps(
+            {"status": status, "controller": "force", "pid": True, "tilt_deg": 6.0, "robot": "iiwa14"}))
+
+    write("force_pid-on_tilt+6.0_seed000", "ok", phase)
+    write("force_pid-on_tilt+6.0_seed001", "failed", phase)  # left out
+    write("force_pid-on_tilt+6.0_seed002", "ok", np.full(time.shape, 2))  # no circle: left out
+    later = 50.0 * table_normal(theta) + 25.0 * sliding * table_tangents(theta)[1]
+    later[(time >= circle_start + 1.5) & (time < circle_start + 1.52)] += 12.0 * table_normal(theta)
+    write("force_pid-on_tilt+6.0_seed003", "ok", phase, later)  # an error after the first second
+    groups = tilt_share.collect(tmp_path, None, None)
+    assert list(groups) == [("iiwa14", "force", True, 6.0)]
+    shares, other = groups[("iiwa14", "force", True, 6.0)]
+    assert other["start_normal"] == pytest.approx(0.0, abs=1e-9)
+    assert other["max_normal"] == pytest.approx(12.0, rel=1e-9)
+    after = time >= circle_start + tilt_share.SETTLE_S
+    assert shares["max_normal"] == pytest.approx(4.0, rel=1e-9)
+    assert shares["start_normal"] == pytest.approx(10.0, rel=1e-9)
+    assert shares["mae_normal"] == pytest.approx(
+        (10.0 * kick.sum() + 4.0 * late.sum()) / (time >= circle_start).sum(), rel=1e-9)
     assert shares["max_friction_z"] == pytest.approx(25.0 * np.sin(theta), rel=1e-9)
-    expected_z = np.abs(force[time >= 3.0, 2] - 50.0)
-    assert shares["mae_z"] == pytest.approx(expected_z.mean(), rel=1e-9)
-    assert shares["max_z"] == pytest.approx(50.0 * (1 - np.cos(theta)) + 25.0 * np.sin(theta), rel=1e-9)
-    assert shares["start_normal"] == pytest.approx(0.0, abs=1e-9)
-    # over the first second it slides one way (sin > 0): friction lifts F_z
-    assert shares["start_z"] == pytest.approx(25.0 * np.sin(theta) - 50.0 * (1 - np.cos(theta)), rel=1e-9)
+    expected_z = np.abs(force[:, 2] - 50.0)
+    assert shares["mae_z"] == pytest.approx(expected_z[time >= circle_start].mean(), rel=1e-9)
+    assert shares["max_z"] == pytest.approx(expected_z[after].max(), rel=1e-9)
+    # the late error while sliding up, beyond the friction's share while sliding down
+    assert shares["max_z"] == pytest.approx(54.0 * np.cos(theta) + 25.0 * np.sin(theta) - 50.0, rel=1e-9)
+    first_second = (time >= circle_start) & (time < circle_start + 1.0)
+    assert shares["start_z"] == pytest.approx(expected_z[first_second].max(), rel=1e-9)
+    assert tilt_share.collect(tmp_path, {"classical"}, None) == {}
+    assert tilt_share.collect(tmp_path, None, {False}) == {}
     assert tilt_share.main([str(tmp_path)]) == 0
 
 
@@ -376,4 +401,6 @@ def test_known_normal_puts_the_force_along_the_true_normal_in_lambdas_slot():
     assert seen["force"][2] != pytest.approx(51.0, abs=1.0)
     np.testing.assert_array_equal(seen["force"][:2], raw["force"][:2])
     np.testing.assert_array_equal(raw["force"], [3.0, -32.0, 51.0])  # the env's own is kept
+    env.reset(seed=0, options={"tilt_deg": -6.0})  # the current episode's tilt
+    assert env.observation(raw)["force"][2] == pytest.approx(raw["force"] @ table_normal(np.radians(-6.0)))
     env.close()
