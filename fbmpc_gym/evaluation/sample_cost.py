@@ -15,8 +15,8 @@ change by hand.
 Exact or a lower bound: the v0 rounds (docs/tuning.md, sections 5-7) kept how many trials were
 complete and how many pruned, but not how many runs each pruned trial ran. A pruned trial is
 counted as :data:`PRUNED_TRIAL_RUNS` runs, the pruner's earliest stop, so those rounds (and
-any total that holds one) are lower bounds. The v1 rounds (sections 15 and 16) counted every
-run of every trial, from its trial records (the scans from their runs): exact.
+any total that holds one) are lower bounds. The v1 rounds (sections 15, 16 and 18) counted
+every run of every trial, from its trial records (the scans from their runs): exact.
 Section 17's validations recorded which runs failed but not when: a failed run counts at no
 steps, so those rounds are lower bounds too.
 """
