@@ -404,3 +404,35 @@ def test_known_normal_puts_the_force_along_the_true_normal_in_lambdas_slot():
     env.reset(seed=0, options={"tilt_deg": -6.0})  # the current episode's tilt
     assert env.observation(raw)["force"][2] == pytest.approx(raw["force"] @ table_normal(np.radians(-6.0)))
     env.close()
+
+
+def test_known_normal_figure_draws_both_forces_along_the_normal(tmp_path):
+    import known_normal
+    from fbmpc_gym.evaluation.episodes import EpisodeSeries
+
+    def series(offset):
+        t = np.arange(0.0, 4.0, 0.002)
+        arrays = EpisodeSeries.empty(7).arrays()
+        arrays.update(time=t, force=np.column_stack([t * 0, t * 0, 50.0 + 0 * t]),
+                      force_normal=50.0 + offset * np.sin(t), force_reference=np.full(t.shape, 50.0),
+                      phase=np.where(t >= 3.0, 3, 2))
+        n = t.size
+        for name, width in (("tool_position", 3), ("position_reference", 3), ("tangential_error", 2),
+                            ("desired_torque", 7), ("applied_torque", 7), ("joint_velocity_ratio", 7)):
+            arrays[name] = np.zeros((n, width))
+        arrays["in_contact"] = np.ones(n, bool)
+        return EpisodeSeries.from_arrays(arrays)
+
+    unknown, known = series(5.0), series(1.0)
+    figure = known_normal.force_figure(unknown, known, 6.0, 600)
+    (ax,) = figure.axes
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    shown = unknown.time >= 2.5
+    np.testing.assert_array_equal(lines["λ along the normal, tilt unknown (as shipped)"].get_ydata(),
+                                  unknown.force_normal[shown])
+    np.testing.assert_array_equal(lines["λ along the normal, normal known (oracle)"].get_ydata(),
+                                  known.force_normal[shown])
+    np.testing.assert_array_equal(lines["world-z force (regulated), tilt unknown"].get_ydata(),
+                                  unknown.force[shown, 2])
+    figure.savefig(tmp_path / "f.png")
+    assert (tmp_path / "f.png").stat().st_size > 0
