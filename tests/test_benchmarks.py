@@ -406,7 +406,7 @@ def test_known_normal_puts_the_force_along_the_true_normal_in_lambdas_slot():
     env.close()
 
 
-def test_known_normal_figure_draws_both_forces_along_the_normal(tmp_path):
+def test_known_normal_figure_draws_each_force_along_the_normal(tmp_path):
     import known_normal
     from fbmpc_gym.evaluation.episodes import EpisodeSeries
 
@@ -423,8 +423,9 @@ def test_known_normal_figure_draws_both_forces_along_the_normal(tmp_path):
         arrays["in_contact"] = np.ones(n, bool)
         return EpisodeSeries.from_arrays(arrays)
 
-    unknown, known = series(5.0), series(1.0)
-    figure = known_normal.force_figure(unknown, known, 6.0, 600)
+    unknown, known, estimated = series(5.0), series(1.0), series(2.0)
+    figure = known_normal.force_figure({"unknown": unknown, "known": known, "estimated": estimated},
+                                       6.0, 600)
     (ax,) = figure.axes
     lines = {line.get_label(): line for line in ax.get_lines()}
     shown = unknown.time >= 2.5
@@ -432,7 +433,42 @@ def test_known_normal_figure_draws_both_forces_along_the_normal(tmp_path):
                                   unknown.force_normal[shown])
     np.testing.assert_array_equal(lines["λ along the normal, normal known (oracle)"].get_ydata(),
                                   known.force_normal[shown])
+    np.testing.assert_array_equal(lines["λ along the normal, normal estimated"].get_ydata(),
+                                  estimated.force_normal[shown])
     np.testing.assert_array_equal(lines["world-z force (regulated), tilt unknown"].get_ydata(),
                                   unknown.force[shown, 2])
     figure.savefig(tmp_path / "f.png")
     assert (tmp_path / "f.png").stat().st_size > 0
+
+
+def test_estimated_normal_fits_the_plane_the_tool_slides_on():
+    """Samples on a plane tilted 6° about x, taken only in the circle phase and in contact,
+    one per 2 mm of sliding, give its normal; standing still or before the circle they are
+    left out."""
+    import known_normal
+    from fbmpc_gym.envs.scene import table_normal
+
+    env = known_normal.EstimatedNormal(gym.make("fbmpc_gym/IiwaPolishing-v1", state_variant="force"))
+    env.reset(seed=0)
+    slope = np.tan(np.radians(6.0))  # z rises with y: the normal (0, −sin, cos)
+    env.contact_position = lambda q: np.array([q[0], q[1], 0.02 + slope * q[1]])
+
+    def seen(q, phase, force_z=50.0):
+        return env.observation({"q": q, "phase": np.array([phase]), "force": np.array([0.0, 0.0, force_z])})
+
+    seen(np.array([0.0, 0.0, 0, 0, 0, 0, 0]), phase=2)  # before the circle: left out
+    assert env.origin is None
+    angles = np.linspace(0.0, 2 * np.pi, 400)
+    for a in angles:
+        seen(np.array([0.07 * np.cos(a), 0.07 * np.sin(a), 0, 0, 0, 0, 0]), phase=3)
+    # the prior (slope std 0.2) shrinks it by 5e-5 of itself
+    np.testing.assert_allclose(env.normal, table_normal(np.radians(6.0)), atol=1e-4)
+    counted = env.information.copy()
+    seen(np.array([0.07, 0.0005, 0, 0, 0, 0, 0]), phase=3)  # 0.5 mm from the last: left out
+    seen(np.array([0.2, 0.2, 0, 0, 0, 0, 0]), phase=3, force_z=5.0)  # out of contact: left out
+    np.testing.assert_array_equal(env.information, counted)
+    observation = seen(np.array([0.0, 0.0, 0, 0, 0, 0, 0]), phase=3)
+    assert observation["force"][2] == pytest.approx(50.0 * table_normal(np.radians(6.0))[2], rel=1e-5)
+    env.reset(seed=0)
+    np.testing.assert_array_equal(env.normal, [0.0, 0.0, 1.0])  # a new episode starts over
+    env.close()
