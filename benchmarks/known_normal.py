@@ -58,9 +58,8 @@ class EstimatedNormal(gym.ObservationWrapper):
     from the measured joint angles (forward kinematics of the controller's own model) is a
     sample of the plane z = a (x − x₀) + b (y − y₀) + c, (x₀, y₀) the first sample (before
     the circle, the foam's compression under the force ramp moves z, not the plane). A sample
-    counts once the tool
-    has slid ``spacing`` (m) from the last one that counted: standing still, the encoder noise
-    moves x, y and z together and would fit a slope to it. The slopes' posterior mean under a
+    counts once the tool has slid ``spacing`` (m) from the last one that counted: standing
+    still, the encoder noise moves x, y and z together and would fit a slope to it. The slopes' posterior mean under a
     zero-mean prior of std ``slope_std`` and a height noise of std ``height_noise_std`` (m)
     gives n̂ ∝ (−a, −b, 1); before any sample n̂ is world z.
     """
@@ -75,7 +74,6 @@ class EstimatedNormal(gym.ObservationWrapper):
         self.weight = height_noise_std ** -2
         self.contact_force_n = contact_force_n
         self.spacing = spacing
-        self.normal = np.array([0.0, 0.0, 1.0])
         self._clear()
 
     def _clear(self) -> None:
