@@ -472,3 +472,21 @@ def test_estimated_normal_fits_the_plane_the_tool_slides_on():
     env.reset(seed=0)
     np.testing.assert_array_equal(env.normal, [0.0, 0.0, 1.0])  # a new episode starts over
     env.close()
+
+
+def test_tool_tilt_measures_the_axis_from_vertical_and_checks_its_options(capsys):
+    import tool_tilt
+
+    def about_x(deg):
+        a = np.radians(deg)
+        return np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+
+    assert tool_tilt.tool_axis_angle_deg(np.eye(3)) == 0.0
+    assert tool_tilt.tool_axis_angle_deg(about_x(13.0)) == pytest.approx(13.0)
+    assert tool_tilt.tool_axis_angle_deg(about_x(180.0 - 9.0)) == pytest.approx(9.0)  # axis down
+    for argv, message in ((["--tilt", "30"], "--tilt must lie in"), (["--seed", "-1"], "--seed"),
+                          (["--rotational-stiffness", "0"], "--rotational-stiffness must be"),
+                          (["--controller", "force", "--rotational-stiffness", "50"], "impedance")):
+        with pytest.raises(SystemExit):
+            tool_tilt.main(argv)
+        assert message in capsys.readouterr().err
