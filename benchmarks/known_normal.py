@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import os
 import sys
 
 import gymnasium as gym
@@ -59,9 +60,9 @@ class EstimatedNormal(gym.ObservationWrapper):
     sample of the plane z = a (x − x₀) + b (y − y₀) + c, (x₀, y₀) the first sample (before
     the circle, the foam's compression under the force ramp moves z, not the plane). A sample
     counts once the tool has slid ``spacing`` (m) from the last one that counted: standing
-    still, the encoder noise moves x, y and z together and would fit a slope to it. The slopes' posterior mean under a
-    zero-mean prior of std ``slope_std`` and a height noise of std ``height_noise_std`` (m)
-    gives n̂ ∝ (−a, −b, 1); before any sample n̂ is world z.
+    still, the encoder noise moves x, y and z together and would fit a slope to it. The
+    slopes' posterior mean under a zero-mean prior of std ``slope_std`` and a height noise of
+    std ``height_noise_std`` (m) gives n̂ ∝ (−a, −b, 1); before any sample n̂ is world z.
     """
 
     def __init__(self, env: gym.Env, slope_std: float = 0.2, height_noise_std: float = 1e-3,
@@ -134,10 +135,10 @@ _TRACES = {"unknown": ("tab:red", "λ along the normal, tilt unknown (as shipped
            "known": ("tab:blue", "λ along the normal, normal known (oracle)")}
 
 
-def force_figure(runs: dict[str, EpisodeSeries], tilt: float, seed: int) -> Figure:
+def force_figure(runs: dict[str, EpisodeSeries], tilt: float, seed: int, pid: bool) -> Figure:
     """The force along the normal for each of ``runs`` (keys of :data:`NORMALS`, "unknown"
-    among them), and the world-z force the shipped MPC regulates, from 2.5 s on, with the
-    settling band."""
+    among them), and the world-z part of the shipped run's contact force (the part the MPC
+    regulates through λ̂_z), from 2.5 s on, with the settling band."""
     fig = new_figure(9.0, 3.6)
     ax = fig.add_subplot(1, 1, 1)
     s = runs["unknown"]
@@ -145,16 +146,17 @@ def force_figure(runs: dict[str, EpisodeSeries], tilt: float, seed: int) -> Figu
     ax.fill_between(s.time[shown], s.force_reference[shown] - SETTLE_BAND_N,
                     s.force_reference[shown] + SETTLE_BAND_N, color="0.92", label="±5 N band")
     ax.plot(s.time[shown], s.force[shown, 2], lw=0.6, color="tab:gray",
-            label="world-z force (regulated), tilt unknown")
+            label="world-z contact force, tilt unknown (regulated)")
     for normal, (color, label) in _TRACES.items():
         if normal in runs:
             r = runs[normal]
-            ax.plot(r.time[shown], r.force_normal[shown], lw=0.8, color=color, label=label)
+            mine = r.time >= 2.5  # a run that ended early is shorter
+            ax.plot(r.time[mine], r.force_normal[mine], lw=0.8, color=color, label=label)
     ax.plot(s.time[shown], s.force_reference[shown], "k--", lw=0.8, label="λ̄")
     mark_circle_start(ax, s.circle_start)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("force (N)")
-    ax.set_title(f"force-feedback MPC, {tilt:+g}°, seed {seed}, PID on")
+    ax.set_title(f"force-feedback MPC, {tilt:+g}°, seed {seed}, PID {'on' if pid else 'off'}")
     ax.legend(loc="lower right", fontsize=7, ncol=2)
     fig.tight_layout()
     return fig
@@ -177,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(exc))
     if args.figure is not None and "unknown" not in normals:
         parser.error("--figure draws against the shipped run: --normals must hold unknown")
+    if args.figure is not None and not os.path.isdir(os.path.dirname(os.path.abspath(args.figure))):
+        parser.error(f"--figure: no directory {os.path.dirname(os.path.abspath(args.figure))!r}")
     pids = {"on": (True,), "off": (False,), "both": (True, False)}[args.pid]
     first: dict[str, EpisodeSeries] = {}
     for pid, tilt, seed, normal in itertools.product(pids, tilts, seeds, normals):
@@ -185,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
         if (pid, tilt, seed) == (pids[0], tilts[0], seeds[0]):
             first[normal] = result.series
     if args.figure is not None:
-        force_figure(first, tilts[0], seeds[0]).savefig(args.figure, dpi=120)
+        force_figure(first, tilts[0], seeds[0], pids[0]).savefig(args.figure, dpi=120)
     return 0
 
 

@@ -38,8 +38,8 @@ def tool_axis_angle_deg(sensor_rotation: np.ndarray) -> float:
 def run(controller: str, robot: str, tilt: float, seed: int, pid: bool,
         rotational_stiffness: float | None) -> None:
     spec = resolve_controller(controller)
-    env = gym.make(fbmpc_gym.ENV_ID, state_variant=spec.state_variant, torque_pid=pid,
-                   robot=robot, preset="paper")
+    env = gym.make(fbmpc_gym.ENV_ID, **{"state_variant": spec.state_variant, "torque_pid": pid,
+                                        "robot": robot, "preset": "paper", **dict(spec.env_kwargs)})
     kwargs = {}
     if rotational_stiffness is not None:
         kwargs["gains"] = dataclasses.replace(ImpedanceController.default_gains,
@@ -80,16 +80,24 @@ def main(argv: list[str] | None = None) -> int:
                         help="the impedance baseline's orientation gain, N·m/rad, > 0")
     args = parser.parse_args(argv)
     try:
-        (tilt,) = StudyConfig.parse_tilts(args.tilt, "--tilt")
+        tilts = StudyConfig.parse_tilts(args.tilt, "--tilt")
     except ValueError as exc:
         parser.error(str(exc))
+    try:
+        resolve_controller(args.controller)
+    except (ValueError, KeyError) as exc:
+        parser.error(f"--controller: {exc}")
+    if len(tilts) != 1:
+        parser.error(f"--tilt must be one angle, got {args.tilt!r}")
+    (tilt,) = tilts
     if args.seed < 0:
         parser.error(f"--seed must be >= 0, got {args.seed}")
     stiffness = args.rotational_stiffness
     if stiffness is not None and not (np.isfinite(stiffness) and stiffness > 0):
         parser.error(f"--rotational-stiffness must be a finite number > 0, got {stiffness}")
     if stiffness is not None and args.controller != "impedance":
-        parser.error("--rotational-stiffness is the impedance baseline's: use --controller impedance")
+        parser.error("--rotational-stiffness is the impedance baseline's gain: "
+                     "use --controller impedance")
     run(args.controller, args.robot, tilt, args.seed, args.pid == "on", stiffness)
     return 0
 

@@ -425,7 +425,7 @@ def test_known_normal_figure_draws_each_force_along_the_normal(tmp_path):
 
     unknown, known, estimated = series(5.0), series(1.0), series(2.0)
     figure = known_normal.force_figure({"unknown": unknown, "known": known, "estimated": estimated},
-                                       6.0, 600)
+                                       6.0, 600, True)
     (ax,) = figure.axes
     lines = {line.get_label(): line for line in ax.get_lines()}
     shown = unknown.time >= 2.5
@@ -435,8 +435,9 @@ def test_known_normal_figure_draws_each_force_along_the_normal(tmp_path):
                                   known.force_normal[shown])
     np.testing.assert_array_equal(lines["λ along the normal, normal estimated"].get_ydata(),
                                   estimated.force_normal[shown])
-    np.testing.assert_array_equal(lines["world-z force (regulated), tilt unknown"].get_ydata(),
+    np.testing.assert_array_equal(lines["world-z contact force, tilt unknown (regulated)"].get_ydata(),
                                   unknown.force[shown, 2])
+    assert ax.get_title().endswith("PID on")
     figure.savefig(tmp_path / "f.png")
     assert (tmp_path / "f.png").stat().st_size > 0
 
@@ -463,14 +464,22 @@ def test_estimated_normal_fits_the_plane_the_tool_slides_on():
         seen(np.array([0.07 * np.cos(a), 0.07 * np.sin(a), 0, 0, 0, 0, 0]), phase=3)
     # the prior (slope std 0.2) shrinks it by 5e-5 of itself
     np.testing.assert_allclose(env.normal, table_normal(np.radians(6.0)), atol=1e-4)
+    # 2.0 mm of arc between the angles' points would count every one; they are 1.1 mm apart,
+    # so every second one counts (spacing measured from the last that counted)
+    samples = (env.information[2, 2] - env.prior[2, 2]) / env.weight
+    assert samples == pytest.approx(200, abs=1)
     counted = env.information.copy()
-    seen(np.array([0.07, 0.0005, 0, 0, 0, 0, 0]), phase=3)  # 0.5 mm from the last: left out
+    last = np.array(env.last)
+    near = last + np.array([0.0, 0.0015])  # 1.5 mm from the last, 70 mm from the origin
+    seen(np.array([*near, 0, 0, 0, 0, 0]), phase=3)  # left out
     seen(np.array([0.2, 0.2, 0, 0, 0, 0, 0]), phase=3, force_z=5.0)  # out of contact: left out
     np.testing.assert_array_equal(env.information, counted)
     observation = seen(np.array([0.0, 0.0, 0, 0, 0, 0, 0]), phase=3)
     assert observation["force"][2] == pytest.approx(50.0 * table_normal(np.radians(6.0))[2], rel=1e-5)
-    env.reset(seed=0)
-    np.testing.assert_array_equal(env.normal, [0.0, 0.0, 1.0])  # a new episode starts over
+    env.reset(seed=0)  # a new episode starts over
+    np.testing.assert_array_equal(env.normal, [0.0, 0.0, 1.0])
+    np.testing.assert_array_equal(env.information, env.prior)
+    assert env.origin is None and env.last is None and not env.moment.any()
     env.close()
 
 
@@ -481,12 +490,21 @@ def test_tool_tilt_measures_the_axis_from_vertical_and_checks_its_options(capsys
         a = np.radians(deg)
         return np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
 
+    def about_y(deg):
+        a = np.radians(deg)
+        return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
     assert tool_tilt.tool_axis_angle_deg(np.eye(3)) == 0.0
     assert tool_tilt.tool_axis_angle_deg(about_x(13.0)) == pytest.approx(13.0)
+    assert tool_tilt.tool_axis_angle_deg(about_y(7.0)) == pytest.approx(7.0)
+    # a turn about the axis itself does not lean it
+    spin = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    assert tool_tilt.tool_axis_angle_deg(about_y(7.0) @ spin) == pytest.approx(7.0)
     assert tool_tilt.tool_axis_angle_deg(about_x(180.0 - 9.0)) == pytest.approx(9.0)  # axis down
     for argv, message in ((["--tilt", "30"], "--tilt must lie in"), (["--seed", "-1"], "--seed"),
                           (["--rotational-stiffness", "0"], "--rotational-stiffness must be"),
-                          (["--controller", "force", "--rotational-stiffness", "50"], "impedance")):
+                          (["--controller", "force", "--rotational-stiffness", "50"], "impedance"),
+                          (["--tilt", "5,6"], "one angle"), (["--controller", "nope"], "--controller")):
         with pytest.raises(SystemExit):
             tool_tilt.main(argv)
         assert message in capsys.readouterr().err
