@@ -354,7 +354,7 @@ def collect_curves(out_dir: str | Path, entries: Sequence[GridEntry] = CURVE_GRI
 
     :return: entry name -> one list of rows per seed with an ``evaluations.csv``.
     """
-    return _curves_and_ended(_grid_runs(out_dir, entries))[0]
+    return _rows_per_seed(_grid_runs(out_dir, entries))
 
 
 def _ended(directory: Path) -> bool:
@@ -364,19 +364,24 @@ def _ended(directory: Path) -> bool:
         return False
 
 
-def _curves_and_ended(found: Mapping[str, Sequence[tuple[Path, list[dict[str, Any]]]]],
-                      ) -> tuple[dict[str, list[list[dict[str, Any]]]], dict[str, list[bool]]]:
-    """From one read of the run directories (:func:`_grid_runs`): each entry's rows per seed,
-    and per seed whether its run ended, in the same order."""
-    return ({name: [rows for _, rows in runs] for name, runs in found.items()},
-            {name: [_ended(d) for d, _ in runs] for name, runs in found.items()})
+_Found = Mapping[str, Sequence[tuple[Path, list[dict[str, Any]]]]]
+"""One read of the run directories (:func:`_grid_runs`)."""
+
+
+def _rows_per_seed(found: _Found) -> dict[str, list[list[dict[str, Any]]]]:
+    return {name: [rows for _, rows in runs] for name, runs in found.items()}
+
+
+def _ended_per_seed(found: _Found) -> dict[str, list[bool]]:
+    """Per seed of :func:`_rows_per_seed` (the same order), whether its run ended."""
+    return {name: [_ended(d) for d, _ in runs] for name, runs in found.items()}
 
 
 def ended_runs(out_dir: str | Path, entries: Sequence[GridEntry] = CURVE_GRID,
                ) -> dict[str, list[bool]]:
     """Per run of :func:`collect_curves` (the same order), whether it ended: its ``run.json``
     says done (at its budget or flat)."""
-    return _curves_and_ended(_grid_runs(out_dir, entries))[1]
+    return _ended_per_seed(_grid_runs(out_dir, entries))
 
 
 def draw_grid_figures(config: GridConfig, reference_dir: str | Path | None = None,
@@ -391,7 +396,8 @@ def draw_grid_figures(config: GridConfig, reference_dir: str | Path | None = Non
     """
     out = Path(config.out_dir)
     # one read of the run directories: a seed training meanwhile cannot misalign the flags
-    curves, ended = _curves_and_ended(_grid_runs(out, config.entries))
+    found = _grid_runs(out, config.entries)
+    curves, ended = _rows_per_seed(found), _ended_per_seed(found)
     if not curves:
         return []
     references: dict[str, dict[str, Any]] = {}
