@@ -7,7 +7,7 @@ sliding friction f_t lies in the tilted plane and so has a world-z part::
 
     λ_n − λ̄ = ((F_z − λ̄) − f_t·e_z + λ̄ (1 − n_z)) / n_z,   f_t = F − (n·F) n
 
-(F: the contact force in the world frame, ``series/force`` of a run file). The friction's part
+(F: the contact force in the world frame, the ``force`` of a run's saved series). The friction's part
 changes sign with the direction of sliding, so on a circle it comes once per revolution, up to
 μ λ̄ sin θ (2.6 N at 6°, μ = 0.5, λ̄ = 50 N). This script reads the run files of a finished
 ``fbmpc study`` and prints, per controller, PID and tilt: E_λ along n (the study's metric) and
@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import sys
 from pathlib import Path
 
@@ -32,7 +31,8 @@ import numpy as np
 from fbmpc_gym.envs.scene import table_normal
 from fbmpc_gym.envs.task import Phase
 from fbmpc_gym.evaluation.metrics import EVENT_WINDOW_S, SETTLE_BAND_N
-from fbmpc_gym.evaluation.store import RUNS_DIR, record_robot
+from fbmpc_gym.evaluation.episodes import EpisodeSeries
+from fbmpc_gym.evaluation.store import RUNS_DIR, iter_run_results, load_records, record_robot
 
 SETTLE_S = 0.3
 """The circle-start target's settling time, s: the largest errors count from then on."""
@@ -40,18 +40,15 @@ START_TARGET_N = 8.0
 """The circle-start target's bound on the error over the circle's first second, N."""
 
 
-def run_shares(npz: Path, tilt_deg: float) -> dict[str, float] | None:
+def run_shares(series: EpisodeSeries, tilt_deg: float) -> dict[str, float] | None:
     """One run's errors along n and along world z (N), from its circle phase on (None for a
     run without one). The raw series to the episode's end: unlike the study's settle time,
     no smoothing and no cut at a push."""
-    with np.load(npz) as data:
-        time = data["series/time"]
-        force = data["series/force"]
-        reference = data["series/force_reference"]
-        circle = data["series/phase"] == Phase.CIRCLE
-    if not circle.any():
+    circle_start = series.circle_start
+    if circle_start is None:
         return None
-    circle_start = time[circle][0]
+    time, force, reference = series.time, series.force, series.force_reference
+    circle = series.phase == Phase.CIRCLE
     n = table_normal(np.radians(tilt_deg))
     along_n = force @ n
     friction_z = (force - along_n[:, None] * n)[:, 2]
@@ -73,17 +70,14 @@ def collect(study: Path, controllers: set[str] | None, pid: set[bool] | None
             ) -> dict[Key, list[dict[str, float]]]:
     """The runs' shares grouped by (robot, controller, PID, tilt); failed runs, and runs that
     never reached the circle, are left out."""
+    records = [r for r in load_records(study) if r.get("status") == "ok"
+               and (controllers is None or r["controller"] in controllers)
+               and (pid is None or r["pid"] in pid)]
     groups: dict[Key, list[dict[str, float]]] = collections.defaultdict(list)
-    for record in sorted((study / RUNS_DIR).glob("*.json")):
-        meta = json.loads(record.read_text())
-        if meta["status"] != "ok":
-            continue
-        if controllers is not None and meta["controller"] not in controllers:
-            continue
-        if pid is not None and meta["pid"] not in pid:
-            continue
-        key = (record_robot(meta), meta["controller"], bool(meta["pid"]), float(meta["tilt_deg"]))
-        shares = run_shares(record.with_suffix(".npz"), key[3])
+    for record, result in iter_run_results(study, records):
+        key = (record_robot(record), record["controller"], bool(record["pid"]),
+               float(record["tilt_deg"]))
+        shares = run_shares(result.series, key[3])
         if shares is not None:
             groups[key].append(shares)
     return groups

@@ -321,6 +321,20 @@ def test_force_probe_blinds_only_what_the_network_sees():
     assert task.force_reference(t_contact) == 50.0
 
 
+def _series(time, force, force_reference, phase, force_normal=None, nq=7):
+    """An EpisodeSeries with these fields and zeros elsewhere (tilt_share, the figures)."""
+    from fbmpc_gym.evaluation.episodes import EpisodeSeries
+
+    n = time.size
+    arrays = {name: np.zeros((n, width)) for name, width in (
+        ("tool_position", 3), ("position_reference", 3), ("tangential_error", 2),
+        ("desired_torque", nq), ("applied_torque", nq), ("joint_velocity_ratio", nq))}
+    arrays.update(time=time, force=force, force_reference=force_reference, phase=phase,
+                  force_normal=force[:, 2] if force_normal is None else force_normal,
+                  in_contact=np.ones(n, bool))
+    return EpisodeSeries.from_arrays(arrays)
+
+
 def test_tilt_share_splits_the_normal_error_from_the_regulated_one(tmp_path):
     """A force exactly λ̄ along the tilted normal plus sliding friction that flips sign: along
     world z the friction's share μλ̄ sin θ (the tilt unknown to the controllers). A 10 N error
@@ -328,6 +342,8 @@ def test_tilt_share_splits_the_normal_error_from_the_regulated_one(tmp_path):
     0.32-0.36 s after the start counts after the settling time."""
     import tilt_share
     from fbmpc_gym.envs.scene import table_normal, table_tangents
+    from fbmpc_gym.evaluation.episodes import EpisodeResult
+    from fbmpc_gym.evaluation.store import RunKey
 
     theta = np.radians(6.0)
     time = np.arange(0.0, 5.0, 0.002)
@@ -342,19 +358,18 @@ def test_tilt_share_splits_the_normal_error_from_the_regulated_one(tmp_path):
     runs = tmp_path / "runs"
     runs.mkdir()
 
-    def write(name, status, phases, force=force):
-        np.savez(runs / f"{name}.npz", **{
-            "series/time": time, "series/force": force,
-            "series/force_reference": np.full(time.shape, 50.0), "series/phase": phases})
-        (runs / f"{name}.json").write_text(json.dumps(
-            {"status": status, "controller": "force", "pid": True, "tilt_deg": 6.0, "robot": "iiwa14"}))
+    def write(seed, status, phases, force=force):
+        key = RunKey("force", True, 6.0, seed)
+        result = EpisodeResult(_series(time, force, np.full(time.shape, 50.0), phases), None,
+                               status, seed=seed, options={"tilt_deg": 6.0})
+        result.save(runs, key.stem, extra=key.as_dict())
 
-    write("force_pid-on_tilt+6.0_seed000", "ok", phase)
-    write("force_pid-on_tilt+6.0_seed001", "failed", phase)  # left out
-    write("force_pid-on_tilt+6.0_seed002", "ok", np.full(time.shape, 2))  # no circle: left out
+    write(0, "ok", phase)
+    write(1, "failed", phase)  # left out
+    write(2, "ok", np.full(time.shape, 2))  # no circle: left out
     later = 50.0 * table_normal(theta) + 25.0 * sliding * table_tangents(theta)[1]
     later[(time >= circle_start + 1.5) & (time < circle_start + 1.52)] += 12.0 * table_normal(theta)
-    write("force_pid-on_tilt+6.0_seed003", "ok", phase, later)  # an error after the first second
+    write(3, "ok", phase, later)  # an error after the first second
     groups = tilt_share.collect(tmp_path, None, None)
     assert list(groups) == [("iiwa14", "force", True, 6.0)]
     shares, other = groups[("iiwa14", "force", True, 6.0)]
@@ -408,20 +423,11 @@ def test_known_normal_puts_the_force_along_the_true_normal_in_lambdas_slot():
 
 def test_known_normal_figure_draws_each_force_along_the_normal(tmp_path):
     import known_normal
-    from fbmpc_gym.evaluation.episodes import EpisodeSeries
 
     def series(offset):
         t = np.arange(0.0, 4.0, 0.002)
-        arrays = EpisodeSeries.empty(7).arrays()
-        arrays.update(time=t, force=np.column_stack([t * 0, t * 0, 50.0 + 0 * t]),
-                      force_normal=50.0 + offset * np.sin(t), force_reference=np.full(t.shape, 50.0),
-                      phase=np.where(t >= 3.0, 3, 2))
-        n = t.size
-        for name, width in (("tool_position", 3), ("position_reference", 3), ("tangential_error", 2),
-                            ("desired_torque", 7), ("applied_torque", 7), ("joint_velocity_ratio", 7)):
-            arrays[name] = np.zeros((n, width))
-        arrays["in_contact"] = np.ones(n, bool)
-        return EpisodeSeries.from_arrays(arrays)
+        return _series(t, np.column_stack([0 * t, 0 * t, 50.0 + 0 * t]), np.full(t.shape, 50.0),
+                       np.where(t >= 3.0, 3, 2), force_normal=50.0 + offset * np.sin(t))
 
     unknown, known, estimated = series(5.0), series(1.0), series(2.0)
     figure = known_normal.force_figure({"unknown": unknown, "known": known, "estimated": estimated},
