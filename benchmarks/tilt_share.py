@@ -7,10 +7,10 @@ sliding friction f_t lies in the tilted plane and so has a world-z part::
 
     λ_n − λ̄ = ((F_z − λ̄) − f_t·e_z + λ̄ (1 − n_z)) / n_z,   f_t = F − (n·F) n
 
-(F: the contact force in the world frame, the ``force`` of a run's saved series). The friction's part
-changes sign with the direction of sliding, so on a circle it comes once per revolution, up to
-μ λ̄ sin θ (2.6 N at 6°, μ = 0.5, λ̄ = 50 N). This script reads the run files of a finished
-``fbmpc study`` and prints, per controller, PID and tilt: E_λ along n (the study's metric) and
+(F: the contact force in the world frame, the ``force`` of a run's saved series). The
+friction's part changes sign with the direction of sliding, so on a circle it comes once per
+revolution, up to μ λ_n sin θ (2.6 N at 6°, μ = 0.5, λ_n = λ̄ = 50 N). This script reads the
+run files of a finished ``fbmpc study`` and prints, per robot, controller, PID and tilt: E_λ along n (the study's metric) and
 along world z (what the controller regulates), both from the circle start on, and the largest of
 each, with the largest |f_t·e_z|, from 0.3 s after the circle start on (the settling target's
 window), and the largest error of each over the circle's first second (the circle-start
