@@ -1,8 +1,9 @@
 """How far the tool's axis leans from vertical during one run: the impedance baseline's UR3
 failures without the PID are a tool that tips over (docs/tuning.md, section 18).
 
-Steps one episode of a controller, paper preset, and prints every 0.1 s the angle between the
-F/T sensor's z axis and world z (deg) and the normal force (N), then how the run ended::
+Runs one episode of a controller (``run_episode``), paper preset, and prints every 0.1 s the
+angle between the F/T sensor's z axis and world z (deg) and the normal force (N), then how the
+run ended::
 
     python benchmarks/tool_tilt.py [--controller impedance] [--robot ur3] [--tilt 2.5]
         [--seed 162] [--pid off] [--rotational-stiffness 33.8]
@@ -17,12 +18,11 @@ import argparse
 import dataclasses
 import sys
 
-import gymnasium as gym
 import numpy as np
 
-import fbmpc_gym
 from fbmpc_gym.agents.baselines import ImpedanceController
-from fbmpc_gym.evaluation.registry import resolve_controller
+from fbmpc_gym.evaluation.episodes import run_episode
+from fbmpc_gym.evaluation.registry import make_study_env, resolve_controller
 from fbmpc_gym.evaluation.studies import StudyConfig
 from fbmpc_gym.robots import robot_choices
 
@@ -37,36 +37,26 @@ def tool_axis_angle_deg(sensor_rotation: np.ndarray) -> float:
 
 def run(controller: str, robot: str, tilt: float, seed: int, pid: bool,
         rotational_stiffness: float | None) -> None:
-    spec = resolve_controller(controller)
-    env = gym.make(fbmpc_gym.ENV_ID, **{"state_variant": spec.state_variant, "torque_pid": pid,
-                                        "robot": robot, "preset": "paper", **dict(spec.env_kwargs)})
     kwargs = {}
     if rotational_stiffness is not None:
         kwargs["gains"] = dataclasses.replace(ImpedanceController.default_gains,
                                               rotational_stiffness=rotational_stiffness)
-    policy = spec.configured(controller, agent_kwargs=kwargs).build(env)
+    spec = resolve_controller(controller).configured(controller, env_kwargs={"robot": robot},
+                                                     agent_kwargs=kwargs)
+    env = make_study_env(spec, pid, "paper")
     base = env.unwrapped
     every = int(round(PRINT_EVERY_S / base.dt))
-    if callable(getattr(policy, "reset", None)):
-        policy.reset()
-    obs, _ = env.reset(seed=seed, options={"tilt_deg": tilt})
-    state, step, info = None, 0, {}
-    ended = "the episode's end"
-    while True:
-        action, state = policy.predict(obs, state=state, episode_start=np.array([step == 0]),
-                                       deterministic=True)
-        obs, _, terminated, truncated, info = env.step(action)
-        step += 1
-        if step % every == 0 or terminated or truncated:
+
+    def show(_env, step: int, _obs, info) -> None:
+        if (step + 1) % every == 0:
             sensor = base.data.site_xmat[base.scene.ft_site].reshape(3, 3)
-            print(f"t = {step * base.dt:5.2f} s: tool axis {tool_axis_angle_deg(sensor):5.1f}° "
-                  f"off vertical, λ {info.get('contact_force_normal', float('nan')):6.1f} N")
-        if terminated or truncated:
-            if terminated:
-                ended = f"terminated: {info.get('termination_reason', 'unknown')}"
-            break
-    print(f"ended at t = {step * base.dt:.3f} s, {ended}")
+            print(f"t = {info['time']:5.2f} s: tool axis {tool_axis_angle_deg(sensor):5.1f}° off "
+                  f"vertical, λ {info.get('contact_force_normal', float('nan')):6.1f} N")
+
+    result = run_episode(env, spec.build(env), seed=seed, options={"tilt_deg": tilt},
+                         step_callback=show)
     env.close()
+    print(f"ended at t = {result.series.time[-1]:.3f} s: {result.reason or 'the episode ran to its end'}")
 
 
 def main(argv: list[str] | None = None) -> int:
