@@ -110,6 +110,9 @@ class EstimatedNormal(gym.ObservationWrapper):
         return {**observation, "force": force}
 
 
+KEYS = ("force_mae_n", "circle_start_error_n", "circle_settle_s")
+"""The metrics each JSON line carries."""
+
 NORMALS = {"unknown": None, "known": KnownNormal, "estimated": EstimatedNormal}
 """What the MPC's λ̂ slot holds: the world-z force (as shipped), the force along the true
 normal (the oracle) or along the estimated one."""
@@ -122,12 +125,10 @@ def run(tilt: float, seed: int, pid: bool, normal: str) -> tuple[dict, EpisodeRe
         env = NORMALS[normal](env)
     result = run_episode(env, ForceFeedbackMPC(env), seed=seed, options={"tilt_deg": tilt})
     env.close()
-    m = result.metrics
+    metrics = result.metrics.as_dict() if result.metrics is not None else {}
     return {"tilt_deg": tilt, "seed": seed, "pid": pid, "normal": normal,
             "status": result.status, "reason": result.reason,
-            "force_mae_n": None if m is None else round(m.force_mae_n, 2),
-            "circle_start_error_n": None if m is None else round(m.circle_start_error_n, 2),
-            "circle_settle_s": None if m is None else round(m.circle_settle_s, 2)}, result
+            **{k: metrics.get(k) for k in KEYS}}, result
 
 
 _TRACES = {"unknown": ("tab:red", "λ along the normal, tilt unknown (as shipped)"),

@@ -19,7 +19,6 @@ import argparse
 import dataclasses
 import itertools
 import json
-import math
 import sys
 import time
 
@@ -28,7 +27,11 @@ import gymnasium as gym
 import fbmpc_gym
 from fbmpc_gym.agents.mpc import ForceFeedbackMPC
 from fbmpc_gym.evaluation.episodes import run_episode
-from fbmpc_gym.option_lists import parse_seeds
+from fbmpc_gym.option_lists import parse_numbers, parse_seeds, split_items
+from fbmpc_gym.validation import check_real
+
+KEYS = ("force_mae_n", "position_mae_mm", "landing_overshoot_n", "liftoff_samples")
+"""The metrics each JSON line carries."""
 
 
 def run_cell(model_stiffness: float, plant_stiffness: float, scale: float, seed: int) -> dict:
@@ -42,52 +45,49 @@ def run_cell(model_stiffness: float, plant_stiffness: float, scale: float, seed:
     start = time.perf_counter()
     result = run_episode(env, agent, seed=seed, options={"tilt_deg": 0.0})
     env.close()
-    m = result.metrics
+    metrics = result.metrics.as_dict() if result.metrics is not None else {}
     return {"model_stiffness": model_stiffness, "plant_stiffness": plant_stiffness,
             "force_weight_scale": scale, "seed": seed, "status": result.status,
-            "reason": result.reason,
-            "force_mae_n": None if m is None else round(m.force_mae_n, 2),
-            "position_mae_mm": None if m is None else round(m.position_mae_mm, 2),
-            "landing_overshoot_n": None if m is None else round(m.landing_overshoot_n, 2),
-            "liftoff_samples": None if m is None else m.liftoff_samples,
+            "reason": result.reason, **{k: metrics.get(k) for k in KEYS},
             "wall_s": round(time.perf_counter() - start, 1)}
 
 
-def _cells(text: str) -> list[tuple[float, float]]:
+def _positive(option: str, value: float) -> float:
+    return check_real(option, value, 0.0, strict_low=True)
+
+
+def parse_cells(text: str) -> list[tuple[float, float]]:
+    """``"100/1e4,1e3/1.4e4"`` -> [(100, 1e4), (1000, 1.4e4)]: (model K, plant K), N/m.
+
+    :raises ValueError: naming ``--cells`` for an item that is not two numbers > 0.
+    """
     cells = []
-    for part in text.split(","):
+    for part in split_items("--cells", text, "MODEL_K/PLANT_K,..."):
         model, sep, plant = part.partition("/")
         try:
-            cell = (float(model), float(plant))
+            pair = (float(model), float(plant)) if sep else None
         except ValueError:
-            cell = None
-        if not sep or cell is None or not all(math.isfinite(k) and k > 0 for k in cell):
-            raise argparse.ArgumentTypeError(f"MODEL_K/PLANT_K with both finite and > 0, got {part!r}")
-        cells.append(cell)
+            pair = None
+        if pair is None:
+            raise ValueError(f"--cells must be MODEL_K/PLANT_K,..., got {part!r} in {text!r}")
+        cells.append(tuple(_positive("--cells", k) for k in pair))
     return cells
-
-
-def _scales(text: str) -> list[float]:
-    try:
-        scales = [float(s) for s in text.split(",")]
-    except ValueError:
-        scales = []
-    if not scales or not all(math.isfinite(s) and s > 0 for s in scales):
-        raise argparse.ArgumentTypeError(f"comma-separated finite numbers > 0, got {text!r}")
-    return scales
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cells", type=_cells, default=_cells("100/1e4,100/1.4e4,300/1.4e4,1e3/1e4"))
-    parser.add_argument("--scales", type=_scales, default=_scales("1,0.5,0.3,0.1"))
+    parser.add_argument("--cells", default="100/1e4,100/1.4e4,300/1.4e4,1e3/1e4",
+                        help="MODEL_K/PLANT_K pairs, N/m (default %(default)s)")
+    parser.add_argument("--scales", default="1,0.5,0.3,0.1", help="default %(default)s")
     parser.add_argument("--seeds", default="500,501", help="default %(default)s")
     args = parser.parse_args(argv)
     try:
+        cells = parse_cells(args.cells)
+        scales = parse_numbers("--scales", args.scales, _positive)
         seeds = parse_seeds("--seeds", args.seeds)
-    except ValueError as exc:
+    except (TypeError, ValueError) as exc:
         parser.error(str(exc))
-    for (model, plant), scale, seed in itertools.product(args.cells, args.scales, seeds):
+    for (model, plant), scale, seed in itertools.product(cells, scales, seeds):
         print(json.dumps(run_cell(model, plant, scale, seed)), flush=True)
     return 0
 

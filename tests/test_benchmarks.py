@@ -396,12 +396,14 @@ def test_tilt_share_splits_the_normal_error_from_the_regulated_one(tmp_path):
 def test_stiffness_margin_rejects_bad_cells_and_scales(capsys):
     import stiffness_margin
 
-    assert stiffness_margin._cells("100/1e4,1e3/1.4e4") == [(100.0, 1e4), (1e3, 1.4e4)]
+    assert stiffness_margin.parse_cells("100/1e4,1e3/1.4e4") == [(100.0, 1e4), (1e3, 1.4e4)]
+    assert stiffness_margin.parse_cells("1e4/1e4") == [(1e4, 1e4)]  # a model as stiff as the plant
     for option, text in (("--cells", "100"), ("--cells", "nan/1e4"), ("--cells", "0/1e4"),
-                         ("--scales", "0,1"), ("--scales", "inf"), ("--scales", "a")):
+                         ("--scales", "0,1"), ("--scales", "inf"), ("--scales", "a"),
+                         ("--seeds", "-1")):
         with pytest.raises(SystemExit):
             stiffness_margin.main([option, text])
-        assert f"argument {option}:" in capsys.readouterr().err
+        assert f"error: {option} must be" in capsys.readouterr().err
 
 
 def test_known_normal_puts_the_force_along_the_true_normal_in_lambdas_slot():
